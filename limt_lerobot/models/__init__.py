@@ -1,0 +1,1 @@
+"""LIMT models: tokenizer, perceptual loss, world model, actor-critic, MT-SAC."""

@@ -1,0 +1,385 @@
+"""The task registry: the only place that knows a task's instructions, success rule and reward.
+
+Every consumer asks here: the play table (feasible resets, ``info["is_success"]``), the dataset
+converter and relabeling (canonical names, rewards), the world-model training (relabeling on the
+batch) and the evaluation (validation instructions).
+
+* ``TARGET_TASKS``: the six tasks of the paper, in the order of its task weights w.
+* ``PLAY_TASKS``: targets plus the other tasks the play table and its scripted controller perform;
+  each has this project's own training paraphrases (at least ten) and one held-out validation
+  instruction that appears in no training list.
+* ``CALVIN_ONLY_TASKS``: the rest of CALVIN's 34 task names, so that converted CALVIN data keeps
+  its canonical names (its instructions come from CALVIN's own annotation files). Their success
+  rules need contact information that ``scene_obs`` alone does not carry, so CALVIN's annotations
+  decide them; their rewards have a distance term and, where one scene value measures progress, a
+  progress term.
+
+Success rules follow CALVIN (``calvin_env/envs/tasks.py`` semantics, reference/calvin.md §2.2) and
+are relative to the state at the start of the episode (or at the last task switch).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from limt_lerobot import scene as S
+
+# CALVIN's thresholds
+DOOR_THRESHOLDS = {"drawer": 0.12, "slider": 0.15}
+PUSH_DISTANCE = 0.10
+ROTATE_DEGREES = 60.0
+LIFT_HEIGHT = 0.05
+ON_SURFACE_TOLERANCE = 0.02  # a pushed block must stay on the surface (no lifting)
+
+
+@dataclass(frozen=True)
+class RewardSpec:
+    """The paper's reward for one task (appendix, "Reward Functions").
+
+    ``kind="boolean"``: R_b = 1 - |(theta - g) * f_s| + beta_b * 1[scene[scene_index] == desired].
+    ``kind="continuous"``: R_c = 1 - |(theta - g) * f_s| + beta_c * sign(desired - s_prev) * (s - s_prev),
+    with s = scene[scene_index]; ``scene_index=None`` drops the progress term.
+
+    The goal pose g (7,) follows the scene: g = goal_base + sum(coef * scene[i]) over
+    ``goal_terms`` entries (pose_dim, scene_index, coef), so the goal tracks a moving drawer handle
+    or block. Orientation goals are compared with angle wrapping.
+    """
+
+    kind: Literal["boolean", "continuous"]
+    goal_base: tuple[float, ...]
+    goal_terms: tuple[tuple[int, int, float], ...] = ()
+    scene_index: int | None = None
+    desired: float = 0.0
+
+    def goal_pose(self, scene_obs: np.ndarray) -> np.ndarray:
+        """Goal end-effector pose g for scene state(s) ``scene_obs`` (..., 24) -> (..., 7)."""
+        scene_obs = np.asarray(scene_obs, dtype=np.float32)
+        g = np.broadcast_to(np.asarray(self.goal_base, np.float32), scene_obs.shape[:-1] + (7,)).copy()
+        for dim, idx, coef in self.goal_terms:
+            g[..., dim] += coef * scene_obs[..., idx]
+        return g
+
+
+@dataclass(frozen=True)
+class Task:
+    name: str
+    train_instructions: tuple[str, ...]
+    val_instruction: str | None
+    reward: RewardSpec
+    is_target: bool = False
+    in_playtable: bool = True
+    _rule: tuple = field(default=(), repr=False)
+
+    def success(self, start_scene_obs: np.ndarray, scene_obs: np.ndarray) -> bool:
+        """CALVIN's success rule on (start, current) ``scene_obs`` (24,)."""
+        return bool(self.success_batch(np.asarray(start_scene_obs)[None], np.asarray(scene_obs)[None])[0])
+
+    def success_batch(self, start_scene_obs: np.ndarray, scene_obs: np.ndarray) -> np.ndarray:
+        """Vectorised success rule: (B, 24), (B, 24) -> (B,) bool."""
+        start = np.asarray(start_scene_obs, dtype=np.float64)
+        now = np.asarray(scene_obs, dtype=np.float64)
+        if start.shape[-1] != S.SCENE_OBS_DIM or now.shape[-1] != S.SCENE_OBS_DIM:
+            raise ValueError(f"{self.name}: scene_obs must have {S.SCENE_OBS_DIM} values, got {start.shape} and {now.shape}")
+        kind = self._rule[0] if self._rule else None
+        if kind == "door":  # move_door_rel: 0 < th < end - start, or 0 > th > end - start
+            _, idx, th = self._rule
+            delta = now[..., idx] - start[..., idx]
+            return delta > th if th > 0 else delta < th
+        if kind == "light":  # toggle_light: state `frm` at start and `to` now
+            _, idx, frm, to = self._rule
+            return (np.round(start[..., idx]) == frm) & (np.round(now[..., idx]) == to)
+        if kind == "push":
+            _, sl, direction = self._rule
+            dx = now[..., sl.start] - start[..., sl.start]
+            on_surface = np.abs(now[..., sl.start + 2] - start[..., sl.start + 2]) < ON_SURFACE_TOLERANCE
+            return (direction * dx > PUSH_DISTANCE) & on_surface
+        if kind == "rotate":
+            _, sl, direction = self._rule
+            dyaw = _wrap(now[..., sl.start + 5] - start[..., sl.start + 5])
+            return direction * np.degrees(dyaw) > ROTATE_DEGREES
+        if kind == "lift":
+            _, sl = self._rule
+            return now[..., sl.start + 2] - start[..., sl.start + 2] > LIFT_HEIGHT
+        raise ValueError(
+            f"task {self.name!r} has no state-based success rule: CALVIN decides it with contact "
+            "information, so its success comes from the dataset's annotations"
+        )
+
+    def feasible(self, scene_obs: np.ndarray) -> bool:
+        """Whether a start state ``scene_obs`` (24,) lets this task succeed under its rule."""
+        s = np.asarray(scene_obs, dtype=np.float64)
+        kind = self._rule[0] if self._rule else None
+        if kind == "door":
+            _, idx, th = self._rule
+            lo, hi = S.JOINT_RANGES["drawer" if idx == S.DRAWER else "slider"]
+            margin = 0.03
+            return bool(s[idx] + th < hi - margin) if th > 0 else bool(s[idx] + th > lo + margin)
+        if kind == "light":
+            _, idx, frm, _ = self._rule
+            return bool(round(s[idx]) == frm)
+        if kind in ("push", "rotate", "lift"):
+            sl = self._rule[1]
+            (x0, x1), (y0, y1) = S.BLOCK_AREAS["table"]
+            x, y = s[sl.start], s[sl.start + 1]
+            return bool(x0 - 0.05 <= x <= x1 + 0.05 and y0 - 0.05 <= y <= y1 + 0.05)
+        return True
+
+    @property
+    def instructions(self) -> tuple[str, ...]:
+        return self.train_instructions + ((self.val_instruction,) if self.val_instruction else ())
+
+
+def _wrap(angle):
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+# ------------------------------------------------------------------------------ reward specs
+def _fixture_goal(fixture, joint_index: int) -> tuple[tuple[float, ...], tuple[tuple[int, int, float], ...]]:
+    (px, py, pz), (dx, dy, dz) = fixture
+    base = (px, py, pz, *S.EULER_DOWN, 0.0)
+    terms = tuple((d, joint_index, c) for d, c in enumerate((dx, dy, dz)) if c != 0.0)
+    return base, terms
+
+
+def _block_goal(block: str, x_offset: float, z_offset: float = 0.0):
+    sl = S.BLOCK_SLICES[block]
+    base = (x_offset, 0.0, z_offset, *S.EULER_DOWN, 0.0)
+    return base, ((0, sl.start, 1.0), (1, sl.start + 1, 1.0), (2, sl.start + 2, 1.0))
+
+
+_DRAWER_GOAL = _fixture_goal(S.DRAWER_HANDLE, S.DRAWER)
+_SLIDER_GOAL = _fixture_goal(S.SLIDER_HANDLE, S.SLIDER)
+_SWITCH_GOAL = _fixture_goal(S.SWITCH_HANDLE, S.SWITCH)
+_BUTTON_GOAL = _fixture_goal(S.BUTTON_TOP, S.BUTTON)
+_NEUTRAL_GOAL = (tuple(S.NEUTRAL_ROBOT_OBS[:6]) + (0.0,), ())
+
+
+def _spec(kind, goal, scene_index=None, desired=0.0) -> RewardSpec:
+    return RewardSpec(kind=kind, goal_base=goal[0], goal_terms=goal[1], scene_index=scene_index, desired=desired)
+
+
+# ------------------------------------------------------------------------------ instructions
+# This project's own paraphrases (not CALVIN's strings). The validation instruction of each task
+# appears in no training list; evaluation always uses it.
+_INSTRUCTIONS: dict[str, tuple[tuple[str, ...], str]] = {
+    "open_drawer": ((
+        "open the drawer",
+        "pull the drawer out",
+        "slide the drawer open",
+        "grab the drawer handle and pull",
+        "pull open the drawer under the desk",
+        "get the drawer open",
+        "draw the drawer towards you",
+        "pull on the handle of the drawer",
+        "make the drawer open",
+        "extend the drawer",
+        "tug the drawer open",
+        "open up the drawer below the table top",
+    ), "pull the lower drawer out until it is open"),
+    "close_drawer": ((
+        "close the drawer",
+        "push the drawer in",
+        "slide the drawer shut",
+        "shut the drawer",
+        "push the drawer back closed",
+        "get the drawer closed",
+        "press the drawer into the desk",
+        "push on the drawer handle to close it",
+        "make the drawer close",
+        "retract the drawer",
+        "shove the drawer shut",
+        "close up the drawer below the table top",
+    ), "push the open drawer back into the desk"),
+    "move_slider_left": ((
+        "move the slider to the left",
+        "slide the door to the left",
+        "push the sliding door left",
+        "shift the sliding panel to the left",
+        "move the sliding door leftwards",
+        "drag the slider over to the left",
+        "slide the cabinet door to the left side",
+        "push the slider towards the left",
+        "open the sliding door by moving it left",
+        "move the door of the cabinet left",
+        "shove the slider left",
+        "take the sliding door to the left end",
+    ), "nudge the cupboard's sliding panel over to the left"),
+    "move_slider_right": ((
+        "move the slider to the right",
+        "slide the door to the right",
+        "push the sliding door right",
+        "shift the sliding panel to the right",
+        "move the sliding door rightwards",
+        "drag the slider over to the right",
+        "slide the cabinet door to the right side",
+        "push the slider towards the right",
+        "move the sliding door by pushing it right",
+        "move the door of the cabinet right",
+        "shove the slider right",
+        "take the sliding door to the right end",
+    ), "nudge the cupboard's sliding panel over to the right"),
+    "turn_on_lightbulb": ((
+        "turn on the lightbulb",
+        "switch the lightbulb on",
+        "flip the switch up to light the bulb",
+        "make the lightbulb glow",
+        "push the switch up",
+        "light up the yellow bulb",
+        "turn the lamp on with the switch",
+        "raise the switch so the bulb turns on",
+        "switch on the yellow light",
+        "move the lever up to turn on the light",
+        "get the lightbulb to shine",
+        "use the lever to light the lamp",
+    ), "lift the little lever so that the yellow lamp comes on"),
+    "turn_off_lightbulb": ((
+        "turn off the lightbulb",
+        "switch the lightbulb off",
+        "flip the switch down to darken the bulb",
+        "make the lightbulb go dark",
+        "push the switch down",
+        "put out the yellow bulb",
+        "turn the lamp off with the switch",
+        "lower the switch so the bulb turns off",
+        "switch off the yellow light",
+        "move the lever down to turn off the light",
+        "stop the lightbulb from shining",
+        "use the lever to put the lamp out",
+    ), "drop the little lever so that the yellow lamp goes out"),
+    "turn_on_led": ((
+        "turn on the led",
+        "press the button to switch the green light on",
+        "push the button",
+        "light up the green led",
+        "make the green light come on",
+        "press down on the button",
+        "switch on the green lamp",
+        "hit the button to turn on the led",
+        "turn the green light on",
+        "activate the led with the button",
+        "tap the button so the green light glows",
+        "push the button down to light the led",
+    ), "give the round push-button a press so the green diode lights up"),
+    "turn_off_led": ((
+        "turn off the led",
+        "press the button to switch the green light off",
+        "push the button again",
+        "darken the green led",
+        "make the green light go out",
+        "press down on the button to turn the light off",
+        "switch off the green lamp",
+        "hit the button to turn off the led",
+        "turn the green light off",
+        "deactivate the led with the button",
+        "tap the button so the green light stops glowing",
+        "push the button down to put out the led",
+    ), "give the round push-button a press so the green diode goes dark"),
+}
+
+
+def _push_instructions(color: str, side: str) -> tuple[tuple[str, ...], str]:
+    train = (
+        f"push the {color} block to the {side}",
+        f"slide the {color} block {side}",
+        f"move the {color} block to the {side}",
+        f"nudge the {color} block towards the {side}",
+        f"shove the {color} block {side}wards",
+        f"push the {color} cube to the {side}",
+        f"slide the {color} cube over to the {side}",
+        f"move the {color} brick {side}",
+        f"push the {color} object to the {side} side",
+        f"sweep the {color} block to the {side}",
+        f"drag the {color} block {side} along the table",
+        f"shift the {color} block a bit to the {side}",
+    )
+    return train, f"give the {color} box a shove in the {side} direction without lifting it"
+
+
+# ------------------------------------------------------------------------------ the registry
+TARGET_TASKS: tuple[str, ...] = (
+    "open_drawer", "close_drawer", "move_slider_left", "move_slider_right", "turn_on_lightbulb", "turn_on_led",
+)
+TASK_WEIGHTS: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 2.0 / 3.0, 2.0 / 3.0)  # paper's w, same order
+
+
+def _build() -> dict[str, Task]:
+    t: dict[str, Task] = {}
+
+    def add(name, reward, rule, instructions=None, in_playtable=True):
+        train, val = instructions if instructions else ((), None)
+        t[name] = Task(name, tuple(train), val, reward, name in TARGET_TASKS, in_playtable, rule)
+
+    drawer_hi, slider_hi = S.JOINT_RANGES["drawer"][1], S.JOINT_RANGES["slider"][1]
+    add("open_drawer", _spec("continuous", _DRAWER_GOAL, S.DRAWER, drawer_hi),
+        ("door", S.DRAWER, DOOR_THRESHOLDS["drawer"]), _INSTRUCTIONS["open_drawer"])
+    add("close_drawer", _spec("continuous", _DRAWER_GOAL, S.DRAWER, 0.0),
+        ("door", S.DRAWER, -DOOR_THRESHOLDS["drawer"]), _INSTRUCTIONS["close_drawer"])
+    add("move_slider_left", _spec("continuous", _SLIDER_GOAL, S.SLIDER, slider_hi),
+        ("door", S.SLIDER, DOOR_THRESHOLDS["slider"]), _INSTRUCTIONS["move_slider_left"])
+    add("move_slider_right", _spec("continuous", _SLIDER_GOAL, S.SLIDER, 0.0),
+        ("door", S.SLIDER, -DOOR_THRESHOLDS["slider"]), _INSTRUCTIONS["move_slider_right"])
+    add("turn_on_lightbulb", _spec("boolean", _SWITCH_GOAL, S.LIGHTBULB, 1.0),
+        ("light", S.LIGHTBULB, 0, 1), _INSTRUCTIONS["turn_on_lightbulb"])
+    add("turn_on_led", _spec("boolean", _BUTTON_GOAL, S.LED, 1.0),
+        ("light", S.LED, 0, 1), _INSTRUCTIONS["turn_on_led"])
+    add("turn_off_lightbulb", _spec("boolean", _SWITCH_GOAL, S.LIGHTBULB, 0.0),
+        ("light", S.LIGHTBULB, 1, 0), _INSTRUCTIONS["turn_off_lightbulb"])
+    add("turn_off_led", _spec("boolean", _BUTTON_GOAL, S.LED, 0.0),
+        ("light", S.LED, 1, 0), _INSTRUCTIONS["turn_off_led"])
+    for color in S.BLOCKS:
+        sl = S.BLOCK_SLICES[color]
+        for side, direction in (("left", -1.0), ("right", 1.0)):
+            # the effector pushes from the far side of the block, so the goal sits opposite the motion
+            add(f"push_{color}_block_{side}",
+                _spec("continuous", _block_goal(color, -direction * 0.04, 0.01), sl.start, direction * 10.0),
+                ("push", sl, direction), _push_instructions(color, side))
+    # CALVIN-only names (no play-table instructions)
+    for color in S.BLOCKS:
+        sl = S.BLOCK_SLICES[color]
+        for side, direction in (("left", 1.0), ("right", -1.0)):  # CALVIN: left = counter-clockwise yaw
+            add(f"rotate_{color}_block_{side}",
+                _spec("continuous", _block_goal(color, 0.0, 0.02), sl.start + 5, direction * 10.0),
+                ("rotate", sl, direction), in_playtable=False)
+        for surface in ("table", "slider", "drawer"):
+            add(f"lift_{color}_block_{surface}",
+                _spec("continuous", _block_goal(color, 0.0, 0.0), sl.start + 2, 10.0),
+                ("lift", sl), in_playtable=False)
+    for name in ("place_in_slider", "place_in_drawer", "stack_block", "unstack_block", "push_into_drawer"):
+        add(name, _spec("continuous", _NEUTRAL_GOAL), (), in_playtable=False)
+    return t
+
+
+TASKS: dict[str, Task] = _build()
+PLAY_TASKS: tuple[str, ...] = tuple(n for n, task in TASKS.items() if task.in_playtable)
+CALVIN_ONLY_TASKS: tuple[str, ...] = tuple(n for n, task in TASKS.items() if not task.in_playtable)
+ALL_TASKS: tuple[str, ...] = tuple(TASKS)  # stable order: a task's integer id is its index here
+
+_BY_INSTRUCTION: dict[str, str] = {}
+for _task in TASKS.values():
+    for _text in _task.instructions:
+        if _text in _BY_INSTRUCTION:
+            raise AssertionError(f"instruction {_text!r} belongs to two tasks")
+        _BY_INSTRUCTION[_text] = _task.name
+
+
+def get_task(name: str) -> Task:
+    """The registered task ``name``; a ValueError names the value and the known tasks otherwise."""
+    try:
+        return TASKS[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown task {name!r}; known tasks: {', '.join(ALL_TASKS)}") from None
+
+
+def task_index(name: str) -> int:
+    """Integer id of a task (its position in ``ALL_TASKS``)."""
+    get_task(name)
+    return ALL_TASKS.index(name)
+
+
+def task_of_instruction(text: str) -> str | None:
+    """Task name of one of this registry's instructions (training or validation), else None."""
+    return _BY_INSTRUCTION.get(text.strip())
