@@ -109,6 +109,7 @@ def reward_torch(task_id, proprio, scene, prev_scene):
     _check(proprio, scene, prev_scene)
     tab = reward_table()
     dev, dt = proprio.device, proprio.dtype
+    scene, prev_scene = scene.to(dt), prev_scene.to(dt)
     tid = torch.as_tensor(task_id, dtype=torch.long, device=dev).expand(proprio.shape[:-1])
     goal = torch.as_tensor(tab.goal_base, device=dev, dtype=dt)[tid] + torch.einsum(
         "...dk,...k->...d", torch.as_tensor(tab.goal_matrix, device=dev, dtype=dt)[tid], scene

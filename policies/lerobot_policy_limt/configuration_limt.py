@@ -1,0 +1,208 @@
+"""LIMTConfig: every hyperparameter of the paper's appendix tables, registered as ``--policy.type=limt``.
+
+Defaults are the paper's values (``configs/paper.json`` spells them out); ``configs/cpu.json`` keeps
+the architecture and shrinks widths, depths and budgets to fit 2 CPU cores. Options that depart
+from the paper (each off in the paper config) are documented where they are declared, with the
+measurement that motivated them (reference/learning-on-cpu.md).
+
+Offline training runs the paper's stages inside ``lerobot-train`` (there is no stage hook there,
+so the stage follows from a step counter kept as a registered buffer and advanced in ``update()``;
+it survives ``--resume``):
+
+* stage 0 ``tokenizer``: ``tokenizer_steps`` updates of the discrete autoencoder (N_t epochs);
+* stage 1 ``world_model``: ``world_model_steps`` updates of tokenizer and world model jointly, with
+  non-target samples relabeled on the batch to a target task (N_w epochs);
+* stage 2 ``filtered``: ``filtered_steps`` more updates on target-task samples only (D_filtered,
+  realised as a mask on the batch so one command and one dataset suffice; N_f epochs);
+* stage 3 ``actor_critic``: after that, the actor-critic trains in imagination (the paper starts it
+  with the online phase; offline it is the policy that ``select_action`` uses before fine-tuning).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.configs.types import FeatureType
+from lerobot.optim import AdamConfig
+
+from limt_lerobot.tasks import TARGET_TASKS, TASK_WEIGHTS
+
+IMAGE_KEY = "observation.images.static"
+STATE_KEY = "observation.state"
+SCENE_KEY = "observation.scene_state"
+TASK_ID_KEY = "observation.task_id"
+STAGES = ("tokenizer", "world_model", "filtered", "actor_critic")
+
+
+@PreTrainedConfig.register_subclass("limt")
+@dataclass
+class LIMTConfig(PreTrainedConfig):
+    # ------------------------------------------------------------------ inputs / outputs
+    n_obs_steps: int = 1
+    n_action_steps: int = 1
+    image_size: int = 64
+    # Inputs reach the policy un-normalised: rewards are computed from raw state by the task
+    # registry, and the tokenizer normalises proprioception itself with the dataset's statistics.
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ENV": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
+
+    # ------------------------------------------------------------------ tokenizer (Table: Tokenizer)
+    vocab_size: int = 512  # N, both codebooks
+    image_tokens: int = 16  # K_x (4x4 latent grid at 64x64)
+    proprio_tokens: int = 1  # K_theta
+    tokenizer_embed_dim: int = 512  # d_enc
+    tokenizer_channels: int = 64
+    tokenizer_ch_mult: tuple[int, ...] = (1, 1, 1, 1, 1)  # 5 encoder/decoder layers
+    tokenizer_res_blocks: int = 2
+    tokenizer_attn_resolutions: tuple[int, ...] = (8, 16)
+    tokenizer_lr: float = 1e-4
+    tokenizer_batch_size: int = 64  # frames per tokenizer update, drawn from the windows of a batch
+    perceptual_weight: float = 1.0  # LPIPS (VGG16) term; 0 disables (departure)
+    perceptual_every: int = 1  # compute LPIPS every n-th tokenizer update (CPU economy; 1 = paper)
+    # Codebook collapse is the default failure of VQ training (12/256 codes used in the prototype):
+    # dead codes are re-initialised from recent encoder outputs.
+    dead_code_reinit: bool = True
+    # Extra L1 weight on pixels that differ from the static scene (small moving parts, e.g. the
+    # slider, vanished under plain L1 in the prototype). 1.0 = the paper's plain L1.
+    foreground_weight: float = 1.0
+
+    # ------------------------------------------------------------------ language
+    # "minilm": frozen all-MiniLM-L6-v2 (the paper). "task_id": integer task ids repeated to the
+    # embedding width (LIMT:nl). ``actor_critic_instruction`` may differ (LIMT:nlac = minilm + task_id).
+    instruction_encoder: str = "minilm"
+    actor_critic_instruction: str = "minilm"
+    lang_dim: int = 384
+
+    # ------------------------------------------------------------------ world model (Table: World Model)
+    horizon: int = 8  # H
+    wm_embed_dim: int = 512  # D
+    wm_layers: int = 10  # L
+    wm_heads: int = 4
+    wm_embed_dropout: float = 0.1
+    wm_resid_dropout: float = 0.1
+    wm_attn_dropout: float = 0.1
+    wm_weight_decay: float = 1e-4
+    wm_lr: float = 2e-5
+    wm_head_layers: int = 3
+    reward_loss_weight: float = 10.0  # rho
+    # Departure: regression head for the next raw proprioception (the actor-critic consumes
+    # "predicted raw proprioception"); it cut 8-step effector drift 3x in the prototype. 0 = off.
+    proprio_head_weight: float = 0.0
+    # Departure: regression head for the next scene state, so rewards can be computed from
+    # predicted state with the task registry's R_b / R_c (``reward_from_state``). 0 = off.
+    scene_head_weight: float = 0.0
+    reward_from_state: bool = False
+
+    # ------------------------------------------------------------------ actor-critic (Table: Actor Critic)
+    ac_hidden_layers: int = 9  # n
+    ac_width: int = 2048
+    lam: float = 0.9
+    gamma: float = 0.65
+    ac_lr: float = 4e-5
+    critic_update_interval: int = 200  # target critic refresh, training steps
+    proprio_repeats: int = 10  # b
+    entropy_weight: float = 1e-4  # eta
+    # Departures (off in the paper config): return normalisation by the 5-95 percentile range
+    # (DreamerV3), and a behaviour-cloning term on offline data (the prototype's biggest lever).
+    return_normalization: str = "none"
+    bc_weight: float = 0.0
+
+    # ------------------------------------------------------------------ training (Table: General)
+    tokenizer_steps: int = 200 * 200  # N_t epochs x 200 steps
+    world_model_steps: int = 100 * 200  # N_w epochs x 200 steps
+    filtered_steps: int = 50 * 200  # N_f epochs x 200 steps
+    steps_per_epoch: int = 200
+    wm_batch_size: int = 128
+    ac_batch_size: int = 120
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    max_grad_norm: float = 10.0
+    target_tasks: tuple[str, ...] = TARGET_TASKS
+    task_weights: tuple[float, ...] = TASK_WEIGHTS  # w
+    relabel_probability: float = 0.15  # 1 - p (directive relabeling for the actor-critic)
+    # online phase (limt train-online)
+    p_max: float = 0.5
+    n_rollout: int = 120
+    episode_steps: int = 50  # T
+    n_max: int = 5000
+
+    # ------------------------------------------------------------------ acting
+    # Departure: plan with the world model at inference (CEM over action sequences), the paper's
+    # own stated limitation. 0 samples = act with the actor.
+    plan_samples: int = 0
+    plan_iterations: int = 2
+    plan_elites: int = 8
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.instruction_encoder not in ("minilm", "task_id"):
+            raise ValueError(f"instruction_encoder must be 'minilm' or 'task_id', got {self.instruction_encoder!r}")
+        if self.actor_critic_instruction not in ("minilm", "task_id"):
+            raise ValueError(
+                f"actor_critic_instruction must be 'minilm' or 'task_id', got {self.actor_critic_instruction!r}"
+            )
+        if len(self.task_weights) != len(self.target_tasks):
+            raise ValueError(
+                f"task_weights has {len(self.task_weights)} entries for {len(self.target_tasks)} target tasks"
+            )
+        if self.image_size % 16 != 0 or (self.image_size // 16) ** 2 != self.image_tokens:
+            raise ValueError(
+                f"image_size {self.image_size} with 4 downsamplings gives {(self.image_size // 16) ** 2} image tokens, "
+                f"not image_tokens={self.image_tokens}"
+            )
+
+    # ------------------------------------------------------------------ LeRobot contract
+    @property
+    def observation_delta_indices(self) -> list[int]:
+        return list(range(self.horizon + 1))  # o_t .. o_{t+H}
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.horizon))  # a_t .. a_{t+H-1}
+
+    @property
+    def reward_delta_indices(self) -> list[int]:
+        return list(range(self.horizon))  # r_t .. r_{t+H-1}
+
+    @property
+    def stage_boundaries(self) -> tuple[int, int, int]:
+        """Update counts at which the world-model, filtered and actor-critic stages begin."""
+        a = self.tokenizer_steps
+        b = a + self.world_model_steps
+        return a, b, b + self.filtered_steps
+
+    def get_optimizer_preset(self) -> AdamConfig:
+        # Per-module learning rates live in the param groups of LIMTPolicy.get_optim_params().
+        return AdamConfig(lr=self.tokenizer_lr, betas=self.adam_betas, grad_clip_norm=self.max_grad_norm)
+
+    def get_scheduler_preset(self):
+        return None
+
+    def validate_features(self) -> None:
+        missing = []
+        if IMAGE_KEY not in self.input_features:
+            missing.append(f"{IMAGE_KEY} (static camera image)")
+        if STATE_KEY not in self.input_features:
+            missing.append(f"{STATE_KEY} (7-d proprioception)")
+        if self.action_feature is None:
+            missing.append("action")
+        if missing:
+            have = ", ".join(sorted(self.input_features)) or "none"
+            raise ValueError(
+                f"LIMT needs these features, which the dataset/env does not provide: {'; '.join(missing)}. "
+                f"Features present: {have}."
+            )
+        img = self.input_features[IMAGE_KEY]
+        if img.type is not FeatureType.VISUAL or tuple(img.shape[-2:]) != (self.image_size, self.image_size):
+            raise ValueError(
+                f"{IMAGE_KEY} must be a {self.image_size}x{self.image_size} image, got shape {tuple(img.shape)}; "
+                "convert the dataset with --image-size 64"
+            )
+        if tuple(self.input_features[STATE_KEY].shape) != (7,):
+            raise ValueError(f"{STATE_KEY} must be 7-d (TCP pos, euler, gripper width), got {self.input_features[STATE_KEY].shape}")
