@@ -162,13 +162,16 @@ class LIMTConfig(PreTrainedConfig):
     def observation_delta_indices(self) -> list[int]:
         return list(range(self.horizon + 1))  # o_t .. o_{t+H}
 
+    # H + 1 complete steps (observation, action, reward) per window: the world model's context is H + 1
+    # blocks, and the reward of the last step is stored in the dataset even though its next frame is not
+    # in the window.
     @property
     def action_delta_indices(self) -> list[int]:
-        return list(range(self.horizon))  # a_t .. a_{t+H-1}
+        return list(range(self.horizon + 1))  # a_t .. a_{t+H}
 
     @property
     def reward_delta_indices(self) -> list[int]:
-        return list(range(self.horizon))  # r_t .. r_{t+H-1}
+        return list(range(self.horizon + 1))  # r_t .. r_{t+H}
 
     @property
     def stage_boundaries(self) -> tuple[int, int, int]:
@@ -206,3 +209,41 @@ class LIMTConfig(PreTrainedConfig):
             )
         if tuple(self.input_features[STATE_KEY].shape) != (7,):
             raise ValueError(f"{STATE_KEY} must be 7-d (TCP pos, euler, gripper width), got {self.input_features[STATE_KEY].shape}")
+
+    # ------------------------------------------------------------------ component configs
+    def tokenizer_config(self):
+        from limt_lerobot.models.tokenizer import TokenizerConfig
+
+        return TokenizerConfig(
+            vocab_size=self.vocab_size, embed_dim=self.tokenizer_embed_dim, channels=self.tokenizer_channels,
+            ch_mult=tuple(self.tokenizer_ch_mult), num_res_blocks=self.tokenizer_res_blocks,
+            attn_resolutions=tuple(self.tokenizer_attn_resolutions), image_size=self.image_size,
+            perceptual_weight=self.perceptual_weight, foreground_weight=self.foreground_weight,
+            dead_code_reinit=self.dead_code_reinit,
+        )
+
+    def world_model_config(self):
+        from limt_lerobot.models.world_model import WorldModelConfig
+
+        return WorldModelConfig(
+            vocab_size=self.vocab_size, image_tokens=self.image_tokens, proprio_tokens=self.proprio_tokens,
+            action_dim=7, lang_dim=self.lang_dim, horizon=self.horizon, embed_dim=self.wm_embed_dim,
+            num_layers=self.wm_layers, num_heads=self.wm_heads, embed_dropout=self.wm_embed_dropout,
+            resid_dropout=self.wm_resid_dropout, attn_dropout=self.wm_attn_dropout,
+            head_layers=self.wm_head_layers, reward_loss_weight=self.reward_loss_weight,
+            proprio_head_weight=self.proprio_head_weight,
+            scene_head_dim=24 if self.scene_head_weight > 0 else 0, scene_head_weight=self.scene_head_weight,
+            learning_rate=self.wm_lr, weight_decay=self.wm_weight_decay, max_grad_norm=self.max_grad_norm,
+        )
+
+    def actor_critic_config(self):
+        from limt_lerobot.models.actor_critic import ActorCriticConfig
+
+        return ActorCriticConfig(
+            obs_tokens=self.image_tokens + self.proprio_tokens, token_dim=self.tokenizer_embed_dim,
+            lang_dim=self.lang_dim, proprio_repeats=self.proprio_repeats, hidden_layers=self.ac_hidden_layers,
+            hidden_dim=self.ac_width, gamma=self.gamma, lam=self.lam, learning_rate=self.ac_lr,
+            target_update_interval=self.critic_update_interval, entropy_weight=self.entropy_weight,
+            return_normalization=self.return_normalization, bc_weight=self.bc_weight,
+            max_grad_norm=self.max_grad_norm,
+        )

@@ -1,0 +1,378 @@
+"""LIMTPolicy: tokenizer + language + world model + actor-critic as a LeRobot policy.
+
+``forward(batch)`` trains the current stage (see ``configuration_limt``); ``select_action(batch)``
+acts from an observation and the instruction in the batch's ``task``. The batch is LeRobot's:
+windows of H + 1 frames of ``observation.*`` and H + 1 actions / rewards with ``*_is_pad`` masks
+(padding only at the end of an episode), plus the list of instruction strings ``task``.
+
+Relabeling (world-model stage) and directive relabeling (actor-critic) happen on the batch: a
+sample gets another target task, one of its training instructions, and rewards recomputed from
+``observation.state`` / ``observation.scene_state`` with the task registry's R_b / R_c.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+from collections import deque
+from pathlib import Path
+
+import torch
+from lerobot.policies.pretrained import PreTrainedPolicy
+from torch import Tensor
+
+from limt_lerobot.imagination import imagine
+from limt_lerobot.language import InstructionEncoder, TaskIdEncoder
+from limt_lerobot.models.actor_critic import ActorCritic, BCBatch, ImaginedBatch
+from limt_lerobot.models.tokenizer import Tokenizer
+from limt_lerobot.models.world_model import WorldModel
+from limt_lerobot.rewards import reward_torch
+from limt_lerobot.tasks import ALL_TASKS, get_task, task_index, task_of_instruction
+
+from .configuration_limt import IMAGE_KEY, SCENE_KEY, STAGES, STATE_KEY, TASK_ID_KEY, LIMTConfig
+
+log = logging.getLogger(__name__)
+REWARD_KEY = "next.reward"
+
+
+class LIMTPolicy(PreTrainedPolicy):
+    config_class = LIMTConfig
+    name = "limt"
+
+    def __init__(self, config: LIMTConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = config
+        self.tokenizer = Tokenizer(config.tokenizer_config())
+        self.world_model = WorldModel(config.world_model_config())
+        self.actor_critic = ActorCritic(config.actor_critic_config())
+        self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
+        self.register_buffer("proprio_mean", torch.zeros(7))
+        self.register_buffer("proprio_std", torch.ones(7))
+        if dataset_stats and STATE_KEY in dataset_stats:
+            st = dataset_stats[STATE_KEY]
+            self.proprio_mean.copy_(torch.as_tensor(st["mean"], dtype=torch.float32).reshape(7))
+            self.proprio_std.copy_(torch.as_tensor(st["std"], dtype=torch.float32).reshape(7).clamp(min=1e-3))
+        # Frozen helpers that are not part of the checkpoint (kept out of the module tree on purpose).
+        self.__dict__["_lpips"] = None
+        self.__dict__["_encoders"] = {}
+        self._target_ids = torch.tensor([task_index(t) for t in config.target_tasks])
+        self._task_weights = torch.tensor(config.task_weights, dtype=torch.float32)
+        self.reset()
+
+    # ------------------------------------------------------------------ LeRobot API
+    def get_optim_params(self) -> list[dict]:
+        c = self.config
+        decay, no_decay = [], []
+        for mod in self.world_model.modules():
+            for pname, p in mod.named_parameters(recurse=False):
+                (decay if isinstance(mod, torch.nn.Linear) and pname == "weight" else no_decay).append(p)
+        return [
+            {"params": list(self.tokenizer.parameters()), "lr": c.tokenizer_lr},
+            {"params": decay, "lr": c.wm_lr, "weight_decay": c.wm_weight_decay},
+            {"params": no_decay, "lr": c.wm_lr, "weight_decay": 0.0},
+            {"params": self.actor_critic.trainable_parameters(), "lr": c.ac_lr},
+        ]
+
+    def reset(self):
+        self._action_queue = deque(maxlen=self.config.n_action_steps)
+
+    @property
+    def stage(self) -> int:
+        a, b, c = self.config.stage_boundaries
+        s = int(self.train_step)
+        return 0 if s < a else 1 if s < b else 2 if s < c else 3
+
+    def update(self):
+        """Called by lerobot-train after every optimiser step."""
+        if self.stage == 3:
+            self.actor_critic.after_update()
+        self.train_step += 1
+
+    # ------------------------------------------------------------------ helpers
+    def normalize_proprio(self, state: Tensor) -> Tensor:
+        return (state - self.proprio_mean) / self.proprio_std
+
+    def unnormalize_proprio(self, proprio: Tensor) -> Tensor:
+        return proprio * self.proprio_std + self.proprio_mean
+
+    @property
+    def lpips(self):
+        if self._lpips is None:
+            from limt_lerobot.models.perceptual import LPIPS
+
+            self.__dict__["_lpips"] = LPIPS().to(self.proprio_mean.device)
+        return self._lpips
+
+    def _encoder(self, kind: str):
+        if kind not in self._encoders:
+            self._encoders[kind] = (
+                InstructionEncoder() if kind == "minilm" else TaskIdEncoder(ALL_TASKS, _task_of_instruction_strict)
+            )
+        return self._encoders[kind]
+
+    def embed_instructions(self, texts: list[str], kind: str | None = None) -> Tensor:
+        """Instruction strings -> (B, lang_dim) embeddings for the world model (kind None) or a given kind."""
+        enc = self._encoder(kind or self.config.instruction_encoder)
+        return enc.encode(list(texts)).to(self.proprio_mean.device)
+
+    def _check_batch(self, batch: dict, keys: list[str]) -> None:
+        missing = [k for k in keys if k not in batch]
+        if missing:
+            raise KeyError(
+                f"LIMT: the batch lacks {missing}; the dataset must provide {IMAGE_KEY}, {STATE_KEY}, action, "
+                f"{REWARD_KEY} and task (the instruction){', and ' + SCENE_KEY + ' for relabeling' if SCENE_KEY in missing else ''}. "
+                f"Batch keys: {sorted(k for k in batch if not k.endswith('_is_pad'))}"
+            )
+
+    def _task_ids(self, batch: dict) -> Tensor:
+        """(B,) canonical task ids from ``observation.task_id`` or, failing that, the instruction."""
+        if TASK_ID_KEY in batch:
+            t = batch[TASK_ID_KEY]
+            return t.reshape(t.shape[0], -1)[:, 0].long()
+        ids = []
+        for text in batch["task"]:
+            name = task_of_instruction(text)
+            if name is None:
+                raise KeyError(
+                    f"LIMT: instruction {text!r} is not in the task registry and the batch has no {TASK_ID_KEY}; "
+                    "convert the dataset with limt-dataset, which stores each episode's task name"
+                )
+            ids.append(task_index(name))
+        return torch.tensor(ids, device=self.proprio_mean.device)
+
+    def _tokenize(self, images: Tensor, proprio_n: Tensor) -> Tensor:
+        """(B, T, 3, S, S), (B, T, 7) -> tokens (B, T, K) without gradient."""
+        b, t = images.shape[:2]
+        with torch.no_grad():
+            enc = self.tokenizer.encode(images.flatten(0, 1), proprio_n.flatten(0, 1))
+        return enc.tokens.view(b, t, -1)
+
+    def _random_instructions(self, task_ids: Tensor) -> list[str]:
+        return [random.choice(get_task(ALL_TASKS[int(i)]).train_instructions) for i in task_ids]
+
+    # ------------------------------------------------------------------ training
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        self._check_batch(batch, [IMAGE_KEY, STATE_KEY, "action", REWARD_KEY, "task"])
+        stage = self.stage
+        images = batch[IMAGE_KEY]
+        if images.dim() == 4:  # a single frame per sample (no delta timestamps): tokenizer only
+            images, state = images[:, None], batch[STATE_KEY][:, None]
+            valid = torch.ones(images.shape[:2], dtype=torch.bool, device=images.device)
+        else:
+            state = batch[STATE_KEY]
+            valid = ~batch.get(f"{STATE_KEY}_is_pad", torch.zeros(images.shape[:2], dtype=torch.bool, device=images.device))
+        proprio_n = self.normalize_proprio(state)
+        metrics: dict[str, float] = {"stage": float(stage), "train_step": float(int(self.train_step))}
+
+        loss = self._tokenizer_loss(images, proprio_n, valid, metrics)
+        if stage in (1, 2):
+            if images.shape[1] < 2:
+                raise ValueError("LIMT world-model stages need windows of frames: train with lerobot-train, "
+                                 "which sets delta_timestamps from the policy config")
+            loss = loss + self._world_model_loss(batch, images, state, proprio_n, valid, stage, metrics)
+        elif stage == 3:
+            loss = self._actor_critic_loss(batch, images, state, proprio_n, valid, metrics)
+
+        if not torch.isfinite(loss):
+            raise FloatingPointError(
+                f"LIMT: the {STAGES[stage]} loss became {loss.item()} at update {int(self.train_step)} "
+                f"(components: { {k: round(v, 4) for k, v in metrics.items()} }). Training stopped before "
+                "writing a checkpoint; lower the learning rates or check the dataset for NaN/inf values."
+            )
+        metrics["loss"] = loss.item()
+        return loss, metrics
+
+    def _tokenizer_loss(self, images, proprio_n, valid, metrics) -> Tensor:
+        c = self.config
+        if self.stage > 2:  # offline actor-critic stage: tokenizer and world model stay fixed
+            return images.new_zeros(())
+        flat_img, flat_pro = images[valid], proprio_n[valid]
+        if c.foreground_weight != 1.0 and not bool(self.tokenizer.has_background):
+            # The static scene: per-pixel median of the first batch's frames (the arm moves, the desk stays).
+            self.tokenizer.set_background(flat_img)
+        n = min(c.tokenizer_batch_size, flat_img.shape[0])
+        idx = torch.randperm(flat_img.shape[0], device=flat_img.device)[:n]
+        use_lpips = c.perceptual_weight > 0 and int(self.train_step) % max(1, c.perceptual_every) == 0
+        loss, m = self.tokenizer.compute_loss(flat_img[idx], flat_pro[idx], self.lpips if use_lpips else None)
+        metrics.update({f"tok_{k}": v for k, v in m.items()})
+        return loss
+
+    def _wm_targets(self, batch, state, valid):
+        """Rewards (B, T), ends (B, T), proprio/scene next (B, T, .) for the H + 1 steps of a window."""
+        rewards = batch[REWARD_KEY]
+        rewards = rewards.reshape(rewards.shape[0], -1).float()
+        t = valid.shape[1]
+        nxt_valid = torch.cat([valid[:, 1:], torch.zeros_like(valid[:, :1])], 1)
+        # d_t: frame t is the episode's last (unknown for the window's last step, taken as 0)
+        ends = valid & ~nxt_valid
+        ends[:, -1] = False
+        step_valid = valid & ~batch.get("action_is_pad", torch.zeros_like(valid))[:, :t]
+        return rewards, ends, step_valid
+
+    def _world_model_loss(self, batch, images, state, proprio_n, valid, stage, metrics) -> Tensor:
+        c = self.config
+        tokens = self._tokenize(images, proprio_n)
+        rewards, ends, step_valid = self._wm_targets(batch, state, valid)
+        actions = batch["action"][:, : valid.shape[1]]
+        task_ids = self._task_ids(batch)
+        is_target = torch.isin(task_ids, self._target_ids.to(task_ids.device))
+        texts = list(batch["task"])
+        scene = batch.get(SCENE_KEY)
+        if stage == 1 and not bool(is_target.all()):
+            # The paper's relabeling: non-target samples get a target task (equal probability), one of its
+            # instructions, and rewards recomputed from the stored state.
+            if scene is None:
+                self._check_batch(batch, [SCENE_KEY])
+            relabel = ~is_target
+            new = self._target_ids.to(task_ids.device)[torch.randint(len(self._target_ids), (int(relabel.sum()),), device=task_ids.device)]
+            task_ids = task_ids.clone()
+            task_ids[relabel] = new
+            for i, text in zip(relabel.nonzero().flatten().tolist(), self._random_instructions(new)):
+                texts[i] = text
+            r = reward_torch(task_ids[:, None].expand(-1, scene.shape[1] - 1), state[:, 1:], scene[:, 1:], scene[:, :-1])
+            rewards = rewards.clone()
+            rewards[relabel, :-1] = r[relabel]
+            # the last step's reward needs the frame after the window: drop that step for relabeled samples
+            step_valid = step_valid.clone()
+            step_valid[relabel, -1] = False
+            metrics["relabeled_frac"] = float(relabel.float().mean())
+        elif stage == 2:
+            step_valid = step_valid & is_target[:, None]  # D_filtered: target-task episodes only
+            metrics["filtered_frac"] = float(is_target.float().mean())
+        if not bool(step_valid.any()):
+            return images.new_zeros(())
+        # the prefix rule of the world model: a step is valid only if all earlier steps are
+        step_valid = torch.cumprod(step_valid.long(), 1).bool()
+        lang = self.embed_instructions(texts)
+        nan = torch.full_like(proprio_n[:, :1], float("nan"))
+        proprio_next = torch.cat([proprio_n[:, 1:], nan], 1)
+        scene_next = None
+        if scene is not None and self.world_model.config.has_scene_head:
+            scene_next = torch.cat([scene[:, 1:], torch.full_like(scene[:, :1], float("nan"))], 1)
+        wm_loss, m = self.world_model.compute_loss(
+            tokens, actions, lang, rewards, ends, step_valid, proprio_next=proprio_next, scene_next=scene_next
+        )
+        metrics.update({f"wm_{k}": v for k, v in m.items()})
+        return wm_loss
+
+    def _goal_instructions(self, task_ids: Tensor, texts: list[str]) -> tuple[Tensor, list[str]]:
+        """Non-target samples get a target task; then directive relabeling with probability 1 - p (weights w)."""
+        c = self.config
+        tid = task_ids.clone()
+        texts = list(texts)
+        targets = self._target_ids.to(tid.device)
+        non_target = ~torch.isin(tid, targets)
+        swap = non_target | (torch.rand(tid.shape, device=tid.device) < c.relabel_probability)
+        if bool(swap.any()):
+            draw = torch.multinomial(self._task_weights, int(swap.sum()), replacement=True).to(tid.device)
+            tid[swap] = targets[draw]
+            for i, text in zip(swap.nonzero().flatten().tolist(), self._random_instructions(tid[swap])):
+                texts[i] = text
+        return tid, texts
+
+    def _actor_critic_loss(self, batch, images, state, proprio_n, valid, metrics) -> Tensor:
+        c = self.config
+        b = images.shape[0]
+        tokens = self._tokenize(images, proprio_n)
+        # start states drawn uniformly among each window's valid frames
+        n_valid = valid.long().sum(1).clamp(min=1)
+        t0 = (torch.rand(b, device=images.device) * n_valid).long()
+        ar = torch.arange(b, device=images.device)
+        start_tokens, start_pro = tokens[ar, t0], proprio_n[ar, t0]
+        scene = batch.get(SCENE_KEY)
+        task_ids, texts = self._goal_instructions(self._task_ids(batch), list(batch["task"]))
+        lang_wm = self.embed_instructions(texts)
+        lang_ac = self.embed_instructions(texts, c.actor_critic_instruction)
+        out = imagine(
+            self.world_model,
+            self._imagination_policy(lang_ac),
+            start_tokens,
+            lang_wm,
+            c.horizon,
+            start_proprio=start_pro,
+            start_scene=None if scene is None else scene[ar, t0],
+            proprio_decoder=None if self.world_model.config.has_proprio_head else self._decode_proprio,
+            action_transform=binarize_gripper,
+        )
+        imagined = ImaginedBatch.from_imagine(out, self.tokenizer.embed)
+        imagined.lang = lang_ac
+        if c.reward_from_state and out.scene is not None and out.proprio is not None:
+            raw = self.unnormalize_proprio(out.proprio)
+            imagined.rewards = reward_torch(task_ids[:, None].expand(-1, c.horizon), raw[:, 1:], out.scene[:, 1:], out.scene[:, :-1])
+        bc = None
+        if c.bc_weight > 0:
+            # behaviour cloning on the recorded (observation, instruction, action) pairs
+            lang_real = self.embed_instructions(list(batch["task"]), c.actor_critic_instruction)
+            k = valid.shape[1]
+            acts = batch["action"][:, :k]
+            sel = valid & ~batch.get("action_is_pad", torch.zeros_like(valid))[:, :k]
+            with torch.no_grad():
+                emb = self.tokenizer.embed(tokens[sel])
+            bc = BCBatch(obs_emb=emb, lang=lang_real[:, None].expand(-1, k, -1)[sel], proprio=proprio_n[sel], actions=acts[sel])
+        loss, m = self.actor_critic.compute_loss(imagined, bc)
+        metrics.update({f"ac_{k}": v for k, v in m.items()})
+        return loss
+
+    def _imagination_policy(self, lang_ac: Tensor):
+        fn = self.actor_critic.policy_fn(self.tokenizer.embed)
+
+        def policy(inp):
+            inp.lang = lang_ac  # the actor-critic may read another instruction encoding (LIMT:nlac)
+            return fn(inp)
+
+        return policy
+
+    def _decode_proprio(self, tokens: Tensor) -> Tensor:
+        return self.tokenizer.decode_tokens(tokens).proprio
+
+    # ------------------------------------------------------------------ acting
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        self._check_batch(batch, [IMAGE_KEY, STATE_KEY, "task"])
+        images, state = batch[IMAGE_KEY], batch[STATE_KEY]
+        if images.dim() == 5:
+            images, state = images[:, -1], state[:, -1]
+        texts = batch["task"]
+        if isinstance(texts, str):
+            texts = [texts] * images.shape[0]
+        if len(texts) != images.shape[0] or any(not t for t in texts):
+            raise ValueError(f"LIMT.select_action needs one non-empty instruction per observation in batch['task'], got {texts!r}")
+        proprio_n = self.normalize_proprio(state.float())
+        tokens = self.tokenizer.encode(images.float(), proprio_n).tokens
+        emb = self.tokenizer.embed(tokens)
+        lang = self.embed_instructions(list(texts), self.config.actor_critic_instruction)
+        action = self.actor_critic.act(emb, lang, proprio_n, deterministic=True)
+        return binarize_gripper(action)[:, None]
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        if not self._action_queue:
+            self._action_queue.extend(self.predict_action_chunk(batch).transpose(0, 1))
+        return self._action_queue.popleft()
+
+    # ------------------------------------------------------------------ hub
+    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None, **kwargs):
+        from .hub import make_model_card
+
+        return make_model_card(self.config, dataset_repo_id, license, tags, cfg=cfg, dataset_meta=dataset_meta)
+
+    def push_model_to_hub(self, cfg, peft_model=None, state_dict=None, dataset_meta=None):
+        from .hub import hub_errors_as_messages
+
+        with hub_errors_as_messages(self.config.repo_id):
+            return super().push_model_to_hub(cfg, peft_model=peft_model, state_dict=state_dict, dataset_meta=dataset_meta)
+
+
+def binarize_gripper(action: Tensor) -> Tensor:
+    """The env boundary's rule: gripper >= 0 -> +1 (open), else -1 (close)."""
+    a = action.clone()
+    a[..., -1] = torch.where(a[..., -1] >= 0, 1.0, -1.0)
+    return a
+
+
+def _task_of_instruction_strict(text: str) -> str:
+    name = task_of_instruction(text)
+    if name is None:
+        raise ValueError(f"instruction {text!r} is not in the task registry; integer task ids (LIMT:nl/nlac) need a known task")
+    return name

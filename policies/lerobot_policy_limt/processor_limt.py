@@ -1,0 +1,21 @@
+"""Pre/post-processors for LIMT: LeRobot's default pipeline (rename, batch, device, normalise).
+
+LIMT's normalisation mapping is IDENTITY throughout: rewards are computed from raw state by the task
+registry, actions are already in [-1, 1], and the tokenizer normalises proprioception itself with
+the dataset statistics it keeps as buffers.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from lerobot.processor import PolicyAction, PolicyProcessorPipeline, make_default_pre_post_processors
+
+from .configuration_limt import LIMTConfig
+
+
+def make_limt_pre_post_processors(
+    config: LIMTConfig, dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None, **kwargs
+) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
+    return make_default_pre_post_processors(config, dataset_stats)
