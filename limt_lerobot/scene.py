@@ -59,20 +59,51 @@ MAX_REL_POS = 0.02  # metres per step at |action| = 1 (CALVIN)
 MAX_REL_ORN = 0.05  # radians per step at |action| = 1 (CALVIN)
 
 # ---------------------------------------------------------------- desk and fixtures
-DESK_TOP_Z = 0.44
-# TCP contact points: (point at joint = 0, world direction the point moves per metre of joint)
-DRAWER_HANDLE = ((0.18, -0.28, 0.36), (0.0, -1.0, 0.0))
-SLIDER_HANDLE = ((0.04, -0.03, 0.55), (-1.0, 0.0, 0.0))
-BUTTON_TOP = ((-0.12, -0.12, 0.47), (0.0, 0.0, -1.0))
-SWITCH_HANDLE = ((0.30, 0.02, 0.52), (0.0, 0.0, 1.0))
-LED_POS = (-0.12, 0.16, 0.648)
-LIGHTBULB_POS = (0.30, 0.132, 0.648)
+# The play table's geometry (built by limt_lerobot/envs/playtable.py from these numbers). It follows
+# scene D's layout, moved where the pybullet_data Panda (whose TCP sits 3.5 cm higher than CALVIN's
+# longer-finger Panda at the same joints) can reach: the switch tower stands at x = 0.22 instead of
+# CALVIN's 0.30, which the arm reaches only with a tilted hand.
+DESK_TOP_Z = 0.44  # blocks rest on this surface (their centres at about 0.46, as in scene D)
+DESK_FRONT_Y = -0.23  # front edge of the desk top; the closed drawer's face is 1 cm in front of it
+CABINET_FRONT_Y = 0.02  # the cabinet under the shelf (sliding door in front of it)
+SHELF_TOP_Z = 0.64  # top of the shelf carrying the LED and the lightbulb
+
+# TCP contact points: (TCP position at joint = 0, world direction the point moves per metre of joint).
+# The TCP is the pybullet_data Panda's ``panda_grasptarget`` with the hand pointing down (EULER_DOWN):
+# the fingers reach from 7 mm below it to the hand, whose underside is 3.9 cm above it. Handles stand
+# far enough out of the cabinet, and high enough, that the hand (+-3.2 cm in y, +-10 cm in x) and the
+# wrist (+-4.4 cm in y, 10.5-16 cm above the TCP) clear the door, the tower and the shelf.
+# - drawer: closed fingers in the 4.5 cm gap between the drawer face and its handle bar;
+# - slider: the centre of the door's handle (the fingers push it from the side, 4.6 cm away in x);
+# - button: closed fingertips on its top (scene D has it at (-0.12, -0.12); here it sits 5 cm nearer
+#   the desk front so that the arm at its neutral pose does not hide it from the camera);
+# - switch: open fingers around the knob, which they grasp and lift (its top is 1.7 cm higher).
+DRAWER_HANDLE = ((0.18, -0.28, 0.325), (0.0, -1.0, 0.0))
+SLIDER_HANDLE = ((0.025, -0.04, 0.555), (-1.0, 0.0, 0.0))
+BUTTON_TOP = ((-0.10, -0.17, 0.482), (0.0, 0.0, -1.0))
+SWITCH_HANDLE = ((0.22, -0.015, 0.555), (0.0, 0.0, 1.0))
+LED_POS = (-0.12, 0.11, 0.655)
+LIGHTBULB_POS = (0.235, 0.12, 0.675)
 
 # Block spawn areas (x, y ranges at desk height), from scene D.
 BLOCK_AREAS = {
     "table": ((0.0, 0.35), (-0.15, -0.03)),
     "slider_left": ((-0.32, -0.16), (0.05, 0.12)),
-    "slider_right": ((-0.05, 0.13), (0.05, 0.12)),
+    "slider_right": ((-0.05, 0.11), (0.05, 0.12)),  # scene D: x up to 0.13; here the switch tower is nearer
+}
+# Where a block can start for push_<color>_block_<side> (block centre x, y ranges): 0.1 m of free desk
+# in that direction (clear of the button and of the desk's right end), within the arm's reach, and
+# far enough from the cabinet that the hand passes in front of the switch knob. A block elsewhere on
+# the table area may not be pushable 0.1 m that way.
+PUSH_START_AREAS = {
+    "left": ((0.12, 0.32), (-0.15, -0.085)),
+    "right": ((0.0, 0.25), (-0.15, -0.085)),
+}
+# Block sizes (full extents x, y, z, metres): scene D's URDF boxes x 0.8 global scaling.
+BLOCK_SIZES = {
+    "red": (0.056, 0.04, 0.04),  # block_red_middle
+    "blue": (0.04, 0.04, 0.04),  # block_blue_small
+    "pink": (0.08, 0.04, 0.04),  # block_pink_big
 }
 
 

@@ -121,7 +121,13 @@ class Task:
         if kind == "light":
             _, idx, frm, _ = self._rule
             return bool(round(s[idx]) == frm)
-        if kind in ("push", "rotate", "lift"):
+        if kind == "push":
+            # start areas that leave 0.1 m of reachable desk in the push direction and keep the hand clear
+            # of the button and the switch (scene.PUSH_START_AREAS)
+            sl, direction = self._rule[1], self._rule[2]
+            (x0, x1), (y0, y1) = S.PUSH_START_AREAS["left" if direction < 0 else "right"]
+            return bool(x0 <= s[sl.start] <= x1 and y0 <= s[sl.start + 1] <= y1)
+        if kind in ("rotate", "lift"):
             sl = self._rule[1]
             (x0, x1), (y0, y1) = S.BLOCK_AREAS["table"]
             x, y = s[sl.start], s[sl.start + 1]
@@ -138,9 +144,10 @@ def _wrap(angle):
 
 
 # ------------------------------------------------------------------------------ reward specs
-def _fixture_goal(fixture, joint_index: int) -> tuple[tuple[float, ...], tuple[tuple[int, int, float], ...]]:
+def _fixture_goal(fixture, joint_index: int, offset=(0.0, 0.0, 0.0)) -> tuple[tuple[float, ...], tuple[tuple[int, int, float], ...]]:
+    """Goal pose at a fixture's contact point (plus ``offset``: where the fingers work it), tracking its joint."""
     (px, py, pz), (dx, dy, dz) = fixture
-    base = (px, py, pz, *S.EULER_DOWN, 0.0)
+    base = (px + offset[0], py + offset[1], pz + offset[2], *S.EULER_DOWN, 0.0)
     terms = tuple((d, joint_index, c) for d, c in enumerate((dx, dy, dz)) if c != 0.0)
     return base, terms
 
@@ -152,8 +159,12 @@ def _block_goal(block: str, x_offset: float, z_offset: float = 0.0):
 
 
 _DRAWER_GOAL = _fixture_goal(S.DRAWER_HANDLE, S.DRAWER)
-_SLIDER_GOAL = _fixture_goal(S.SLIDER_HANDLE, S.SLIDER)
+# The fingers push the door from beside its handle (the +x side to move it left, -x to move it right)
+# and press the switch down from just above its knob.
+_SLIDER_LEFT_GOAL = _fixture_goal(S.SLIDER_HANDLE, S.SLIDER, (0.046, 0.0, 0.0))
+_SLIDER_RIGHT_GOAL = _fixture_goal(S.SLIDER_HANDLE, S.SLIDER, (-0.046, 0.0, 0.0))
 _SWITCH_GOAL = _fixture_goal(S.SWITCH_HANDLE, S.SWITCH)
+_SWITCH_DOWN_GOAL = _fixture_goal(S.SWITCH_HANDLE, S.SWITCH, (0.0, 0.0, 0.017))
 _BUTTON_GOAL = _fixture_goal(S.BUTTON_TOP, S.BUTTON)
 _NEUTRAL_GOAL = (tuple(S.NEUTRAL_ROBOT_OBS[:6]) + (0.0,), ())
 
@@ -318,15 +329,15 @@ def _build() -> dict[str, Task]:
         ("door", S.DRAWER, DOOR_THRESHOLDS["drawer"]), _INSTRUCTIONS["open_drawer"])
     add("close_drawer", _spec("continuous", _DRAWER_GOAL, S.DRAWER, 0.0),
         ("door", S.DRAWER, -DOOR_THRESHOLDS["drawer"]), _INSTRUCTIONS["close_drawer"])
-    add("move_slider_left", _spec("continuous", _SLIDER_GOAL, S.SLIDER, slider_hi),
+    add("move_slider_left", _spec("continuous", _SLIDER_LEFT_GOAL, S.SLIDER, slider_hi),
         ("door", S.SLIDER, DOOR_THRESHOLDS["slider"]), _INSTRUCTIONS["move_slider_left"])
-    add("move_slider_right", _spec("continuous", _SLIDER_GOAL, S.SLIDER, 0.0),
+    add("move_slider_right", _spec("continuous", _SLIDER_RIGHT_GOAL, S.SLIDER, 0.0),
         ("door", S.SLIDER, -DOOR_THRESHOLDS["slider"]), _INSTRUCTIONS["move_slider_right"])
     add("turn_on_lightbulb", _spec("boolean", _SWITCH_GOAL, S.LIGHTBULB, 1.0),
         ("light", S.LIGHTBULB, 0, 1), _INSTRUCTIONS["turn_on_lightbulb"])
     add("turn_on_led", _spec("boolean", _BUTTON_GOAL, S.LED, 1.0),
         ("light", S.LED, 0, 1), _INSTRUCTIONS["turn_on_led"])
-    add("turn_off_lightbulb", _spec("boolean", _SWITCH_GOAL, S.LIGHTBULB, 0.0),
+    add("turn_off_lightbulb", _spec("boolean", _SWITCH_DOWN_GOAL, S.LIGHTBULB, 0.0),
         ("light", S.LIGHTBULB, 1, 0), _INSTRUCTIONS["turn_off_lightbulb"])
     add("turn_off_led", _spec("boolean", _BUTTON_GOAL, S.LED, 0.0),
         ("light", S.LED, 1, 0), _INSTRUCTIONS["turn_off_led"])

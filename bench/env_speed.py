@@ -1,0 +1,121 @@
+"""Play-table speed: env steps per second beside the bare loop of the same scene.
+
+For each image size (64 and 200 by default) this measures, in one process:
+
+* ``env``: ``PlayTableEnv.step`` with random actions (seeded), i.e. the full gym step: action checks,
+  target pose, IK, 8 physics substeps, state read, lights, success check, one camera image, obs dict;
+* ``bare``: the same scene (``PlayScene``) driven without any wrapper: it replays the joint targets
+  the env commanded (same motion, same contacts), one motor command, the 8 physics substeps and one
+  camera image per step (no gym API, no IK, no state read, no obs assembly).
+
+The two loops alternate for ``--repeats`` rounds and the best round of each is kept (the machine is
+shared; best-of is the least noisy estimate). Each figure is given per wall second and per CPU
+second of this process (``time.process_time``): the latter is the per-core throughput, robust to
+other processes competing for the cores. ``ratio`` = env / bare steps per second.
+
+Usage: ``python bench/env_speed.py [--steps 300] [--repeats 3] [--sizes 64 200]
+[--out outputs/bench/env_speed.json]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import pybullet  # noqa: E402
+
+from limt_lerobot.envs.playtable import PlayTableEnv  # noqa: E402
+
+
+def _timed(fn, steps: int) -> tuple[float, float]:
+    w0, c0 = time.perf_counter(), time.process_time()
+    for _ in range(steps):
+        fn()
+    return steps / (time.perf_counter() - w0), steps / max(time.process_time() - c0, 1e-9)
+
+
+def bench_size(size: int, steps: int, repeats: int, seed: int = 0) -> dict:
+    env = PlayTableEnv(image_size=size, terminate_on_success=False)
+    env.action_space.seed(seed)
+    actions = [env.action_space.sample() for _ in range(steps)]
+    scene = env.scene
+
+    # Record the joint targets the env commands, so the bare loop replays the same motion (same
+    # contacts, same pixels covered by the arm) and only the wrapper's work differs.
+    commands = []
+    original = scene.command_joints
+    scene.command_joints = lambda joints, grip=None: (commands.append((list(joints[:7]), grip)), original(joints, grip))
+    env.reset(seed=seed)
+    for a in actions:
+        env.step(a)
+    scene.command_joints = original
+
+    it = iter(())
+
+    def env_step():
+        env.step(next(it))
+
+    def bare_step():
+        joints, grip = next(it)
+        scene.command_joints(joints, grip)
+        scene.simulate()
+        scene.render()
+
+    best = {"env": (0.0, 0.0), "bare": (0.0, 0.0)}
+    for _ in range(repeats):
+        for name in ("bare", "env"):
+            env.reset(seed=seed)
+            it = iter(actions if name == "env" else commands)
+            best[name] = max(best[name], _timed(env_step if name == "env" else bare_step, steps))
+    env.close()
+    (ew, ec), (bw, bc) = best["env"], best["bare"]
+    return {
+        "image_size": size,
+        "env_steps_per_s": round(ew, 1),
+        "bare_steps_per_s": round(bw, 1),
+        "ratio": round(ew / bw, 3),
+        "env_steps_per_cpu_s": round(ec, 1),
+        "bare_steps_per_cpu_s": round(bc, 1),
+        "ratio_cpu": round(ec / bc, 3),
+    }
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--steps", type=int, default=300, help="steps per measured round")
+    parser.add_argument("--repeats", type=int, default=3, help="rounds per loop (best kept)")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[64, 200])
+    parser.add_argument("--out", type=Path, default=Path("outputs/bench/env_speed.json"))
+    args = parser.parse_args(argv)
+    results = [bench_size(s, args.steps, args.repeats) for s in args.sizes]
+    report = {
+        "results": results,
+        "steps": args.steps,
+        "repeats": args.repeats,
+        "processes": 1,
+        "cpu_count": os.cpu_count(),
+        "load_average_1m": round(os.getloadavg()[0], 2),
+        "pybullet_numpy": bool(pybullet.isNumpyEnabled()),
+        "python": platform.python_version(),
+        "renderer": "ER_TINY_RENDERER, DIRECT, low-poly Panda",
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=2) + "\n")
+    for r in results:
+        print(f"{r['image_size']}x{r['image_size']}: env {r['env_steps_per_s']:.0f} steps/s "
+              f"(per CPU s {r['env_steps_per_cpu_s']:.0f}), bare loop {r['bare_steps_per_s']:.0f} "
+              f"(per CPU s {r['bare_steps_per_cpu_s']:.0f}), ratio {r['ratio']:.2f} (CPU {r['ratio_cpu']:.2f})")
+    print(f"pybullet numpy: {report['pybullet_numpy']}, load average {report['load_average_1m']}; wrote {args.out}")
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,218 @@
+"""Learning checks for a LIMT checkpoint on held-out episodes of a LeRobot dataset.
+
+Each stage gets its own measurement (reference/learning-on-cpu.md: "it trains" is far from "it
+learns"), each against the obvious baseline:
+
+* tokenizer: image L1 of reconstructions vs predicting the mean image, overall and on the pixels
+  that differ from the static scene (drawer, door, button, switch, lights, blocks, arm); codebook use;
+* world model: next-token accuracy vs copying the previous frame's token (on all tokens and on the
+  tokens that change), reward MSE vs the reward variance, the effector after H open-loop imagined
+  steps with the recorded actions vs the start state, and whether imagined returns rank the
+  recorded (expert) actions above random actions from the same start states;
+* policy: whether ``select_action`` gives different actions for different instructions in one state.
+
+Used by tests/test_policy.py (tiny) and bench/offline_learning.py (the cpu config).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from limt_lerobot.imagination import imagine, open_loop_policy
+from limt_lerobot.tasks import TARGET_TASKS, get_task
+
+from .configuration_limt import IMAGE_KEY, SCENE_KEY, STATE_KEY, TASK_ID_KEY
+from .modeling_limt import REWARD_KEY, LIMTPolicy, binarize_gripper
+
+
+def window_dataset(root, horizon: int, repo_id: str | None = None, episodes=None):
+    """A LeRobotDataset giving the policy's windows (H + 1 frames, H + 1 actions and rewards)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    ds0 = LeRobotDataset(repo_id or f"local/{root.name}", root=root, episodes=episodes, video_backend="pyav")
+    dt = [i / ds0.fps for i in range(horizon + 1)]
+    keys = [k for k in ds0.meta.features if k.startswith("observation.")]
+    delta = {k: dt for k in keys} | {"action": dt, REWARD_KEY: dt}
+    return LeRobotDataset(repo_id or f"local/{root.name}", root=root, episodes=episodes, delta_timestamps=delta,
+                          video_backend="pyav")
+
+
+def collate(dataset, indices) -> dict:
+    items = [dataset[int(i)] for i in indices]
+    batch = {}
+    for k in items[0]:
+        v = [it[k] for it in items]
+        batch[k] = torch.stack(v) if isinstance(v[0], torch.Tensor) else v
+    img = batch[IMAGE_KEY]
+    if img.dtype == torch.uint8:
+        batch[IMAGE_KEY] = img.float() / 255.0
+    return batch
+
+
+@torch.no_grad()
+def tokenizer_report(policy: LIMTPolicy, batch: dict) -> dict:
+    """Reconstruction of every valid frame of ``batch`` vs the mean-image baseline."""
+    valid = ~batch[f"{STATE_KEY}_is_pad"]
+    images = batch[IMAGE_KEY][valid]
+    proprio = policy.normalize_proprio(batch[STATE_KEY][valid])
+    enc = policy.tokenizer.encode(images, proprio)
+    rec = policy.tokenizer.decode_tokens(enc.tokens)
+    mean_img = images.mean(0, keepdim=True)
+    bg = policy.tokenizer.background if bool(policy.tokenizer.has_background) else images.median(0).values
+    fg = ((images - bg[None]).abs().amax(1, keepdim=True) > 0.05).expand_as(images)
+    err, base = (rec.images - images).abs(), (mean_img - images).abs()
+    usage_img, usage_pro = policy.tokenizer.codebook_usage(enc.tokens)
+    return {
+        "frames": int(images.shape[0]),
+        "image_l1": err.mean().item(),
+        "mean_image_l1": base.mean().item(),
+        "l1_ratio_to_mean_image": err.mean().item() / max(base.mean().item(), 1e-9),
+        "foreground_fraction": fg.float().mean().item(),
+        "foreground_image_l1": err[fg].mean().item() if fg.any() else float("nan"),
+        "foreground_mean_image_l1": base[fg].mean().item() if fg.any() else float("nan"),
+        "proprio_mse_normalized": (rec.proprio - proprio).pow(2).mean().item(),
+        "image_code_usage": usage_img,
+        "proprio_code_usage": usage_pro,
+        "image_codes_used": int(enc.tokens[:, :-1].unique().numel()),
+        "proprio_codes_used": int(enc.tokens[:, -1].unique().numel()),
+        "vocab_size": policy.config.vocab_size,
+    }
+
+
+def _tokens_actions_lang(policy: LIMTPolicy, batch: dict):
+    valid = ~batch[f"{STATE_KEY}_is_pad"]
+    proprio_n = policy.normalize_proprio(batch[STATE_KEY])
+    tokens = policy._tokenize(batch[IMAGE_KEY], proprio_n)
+    lang = policy.embed_instructions(list(batch["task"]))
+    return valid, proprio_n, tokens, lang
+
+
+@torch.no_grad()
+def world_model_report(policy: LIMTPolicy, batch: dict, seed: int = 0, png_path: str | Path | None = None) -> dict:
+    """Teacher-forced metrics, open-loop effector tracking and expert-vs-random ranking on held-out windows."""
+    policy.eval()
+    cfg = policy.config
+    h = cfg.horizon
+    valid, proprio_n, tokens, lang = _tokens_actions_lang(policy, batch)
+    rewards, ends, step_valid = policy._wm_targets(batch, batch[STATE_KEY], valid)
+    step_valid = torch.cumprod(step_valid.long(), 1).bool()
+    actions = batch["action"][:, : valid.shape[1]]
+    proprio_next = torch.cat([proprio_n[:, 1:], torch.full_like(proprio_n[:, :1], float("nan"))], 1)
+    _, m = policy.world_model.compute_loss(tokens, actions, lang, rewards, ends, step_valid, proprio_next=proprio_next)
+    rv = rewards[step_valid]
+    out = {
+        "windows": int(tokens.shape[0]),
+        "token_acc": m["token_acc"], "copy_acc": m["copy_acc"],
+        "changed_token_acc": m["changed_acc"], "changed_token_copy_acc": 0.0, "changed_frac": m["changed_frac"],
+        "static_token_acc": m["static_acc"],
+        "reward_mse": m["reward_mse"], "reward_variance": rv.var().item() if rv.numel() > 1 else float("nan"),
+    }
+    out["reward_mse_over_variance"] = out["reward_mse"] / max(out["reward_variance"], 1e-9)
+
+    # open loop: H imagined steps with the recorded actions, from the window's first frame
+    full = step_valid.all(1)
+    if full.sum() >= 2:
+        sel = full.nonzero().flatten()
+        start, acts = tokens[sel, 0], actions[sel, :h]
+        gen = torch.Generator().manual_seed(seed)
+        torch.manual_seed(seed)
+        proprio_decoder = None if policy.world_model.config.has_proprio_head else policy._decode_proprio
+        im = imagine(policy.world_model, open_loop_policy(acts), start, lang[sel], h, start_proprio=proprio_n[sel, 0],
+                     proprio_decoder=proprio_decoder, greedy=True)
+        true_pos = batch[STATE_KEY][sel, h, :3]
+        start_pos = batch[STATE_KEY][sel, 0, :3]
+        if im.proprio is not None:
+            pred_pos = policy.unnormalize_proprio(im.proprio[:, h])[:, :3]
+            out["open_loop_steps"] = h
+            out["open_loop_effector_error_m"] = (pred_pos - true_pos).norm(dim=-1).mean().item()
+            out["start_state_effector_error_m"] = (start_pos - true_pos).norm(dim=-1).mean().item()
+            out["open_loop_error_ratio"] = out["open_loop_effector_error_m"] / max(out["start_state_effector_error_m"], 1e-9)
+        # expert vs random actions from the same starts, same instruction
+        rnd = torch.rand(acts.shape, generator=gen) * 2 - 1
+        rnd = binarize_gripper(rnd)
+        im_rand = imagine(policy.world_model, open_loop_policy(rnd), start, lang[sel], h, start_proprio=proprio_n[sel, 0],
+                          proprio_decoder=proprio_decoder, greedy=True)
+        ret_exp, ret_rnd = _discounted(im.rewards, cfg.gamma), _discounted(im_rand.rewards, cfg.gamma)
+        true_exp = _discounted(rewards[sel, :h], cfg.gamma)
+        out.update(
+            imagined_return_expert=ret_exp.mean().item(), imagined_return_random=ret_rnd.mean().item(),
+            true_return_expert=true_exp.mean().item(),
+            expert_ranked_above_random=(ret_exp > ret_rnd).float().mean().item(),
+        )
+        if png_path is not None:
+            save_imagined_png(policy, batch[IMAGE_KEY][sel[:3], : h + 1], im.tokens[:3], png_path)
+    return out
+
+
+def _discounted(rewards: torch.Tensor, gamma: float) -> torch.Tensor:
+    w = gamma ** torch.arange(rewards.shape[1], dtype=rewards.dtype)
+    return (rewards * w).sum(1)
+
+
+@torch.no_grad()
+def save_imagined_png(policy: LIMTPolicy, real: torch.Tensor, imagined_tokens: torch.Tensor, path) -> Path:
+    """Rows: recorded frames, then the world model's imagined frames decoded by the tokenizer (per sample)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n, t = imagined_tokens.shape[:2]
+    dec = policy.tokenizer.decode_tokens(imagined_tokens.flatten(0, 1)).images.view(n, t, 3, *real.shape[-2:])
+    fig, axes = plt.subplots(2 * n, t, figsize=(1.2 * t, 2.5 * n), squeeze=False)
+    for i in range(n):
+        for j in range(t):
+            for r, (img, label) in enumerate(((real[i, j], "recorded"), (dec[i, j], "imagined"))):
+                ax = axes[2 * i + r, j]
+                ax.imshow(img.permute(1, 2, 0).clamp(0, 1).numpy())
+                ax.set_xticks([]), ax.set_yticks([])
+                if j == 0:
+                    ax.set_ylabel(label, fontsize=7)
+                if i == 0 and r == 0:
+                    ax.set_title(f"t={j}", fontsize=7)
+    fig.suptitle("open-loop imagination with the recorded actions", fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+@torch.no_grad()
+def action_by_instruction(policy: LIMTPolicy, batch: dict) -> dict:
+    """Actions for the same observation under each target task's validation instruction."""
+    policy.eval()
+    obs = {IMAGE_KEY: batch[IMAGE_KEY][:1, 0].expand(len(TARGET_TASKS), -1, -1, -1),
+           STATE_KEY: batch[STATE_KEY][:1, 0].expand(len(TARGET_TASKS), -1),
+           "task": [get_task(t).val_instruction for t in TARGET_TASKS]}
+    policy.reset()
+    acts = policy.predict_action_chunk(obs)[:, 0]
+    diff = (acts[:, None, :6] - acts[None, :, :6]).abs().amax(-1)
+    off = diff[~torch.eye(len(TARGET_TASKS), dtype=torch.bool)]
+    return {"actions": {t: [round(float(x), 4) for x in a] for t, a in zip(TARGET_TASKS, acts)},
+            "min_pairwise_max_abs_diff": off.min().item(), "mean_pairwise_max_abs_diff": off.mean().item()}
+
+
+def held_out_batch(root, horizon: int, n: int = 64, seed: int = 0, repo_id: str | None = None) -> dict:
+    """``n`` windows drawn from a (held-out) dataset, starting at random frames."""
+    ds = window_dataset(root, horizon, repo_id=repo_id)
+    rng = np.random.default_rng(seed)
+    idx = rng.choice(len(ds), size=min(n, len(ds)), replace=False)
+    return collate(ds, idx)
+
+
+def full_report(policy: LIMTPolicy, heldout_root, n: int = 64, png_path=None, seed: int = 0) -> dict:
+    batch = held_out_batch(heldout_root, policy.config.horizon, n=n, seed=seed)
+    return {"tokenizer": tokenizer_report(policy, batch),
+            "world_model": world_model_report(policy, batch, seed=seed, png_path=png_path),
+            "select_action": action_by_instruction(policy, batch)}
+
+
+__all__ = ["window_dataset", "collate", "tokenizer_report", "world_model_report", "action_by_instruction",
+           "held_out_batch", "full_report", "save_imagined_png"]
