@@ -32,7 +32,7 @@ IMAGE_KEY = "observation.images.static"
 STATE_KEY = "observation.state"
 SCENE_KEY = "observation.scene_state"
 TASK_ID_KEY = "observation.task_id"
-STAGES = ("tokenizer", "world_model", "filtered", "actor_critic")
+STAGES = ("tokenizer", "world_model", "filtered", "actor_critic", "online")
 
 
 @PreTrainedConfig.register_subclass("limt")
@@ -126,7 +126,10 @@ class LIMTConfig(PreTrainedConfig):
     target_tasks: tuple[str, ...] = TARGET_TASKS
     task_weights: tuple[float, ...] = TASK_WEIGHTS  # w
     relabel_probability: float = 0.15  # 1 - p (directive relabeling for the actor-critic)
-    # online phase (limt train-online)
+    # online phase (limt train-online). With ``online=True`` every update trains tokenizer, world model
+    # (on target-task samples: D_filtered and D_online) and actor-critic jointly, as in the paper's
+    # last stage; the offline stage counter no longer applies.
+    online: bool = False
     p_max: float = 0.5
     n_rollout: int = 120
     episode_steps: int = 50  # T

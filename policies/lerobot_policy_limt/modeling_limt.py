@@ -79,13 +79,16 @@ class LIMTPolicy(PreTrainedPolicy):
 
     @property
     def stage(self) -> int:
+        """0 tokenizer, 1 world model + relabeling, 2 filtered, 3 actor-critic, 4 online (all jointly)."""
+        if self.config.online:
+            return 4
         a, b, c = self.config.stage_boundaries
         s = int(self.train_step)
         return 0 if s < a else 1 if s < b else 2 if s < c else 3
 
     def update(self):
         """Called by lerobot-train after every optimiser step."""
-        if self.stage == 3:
+        if self.stage >= 3:
             self.actor_critic.after_update()
         self.train_step += 1
 
@@ -173,6 +176,9 @@ class LIMTPolicy(PreTrainedPolicy):
             loss = loss + self._world_model_loss(batch, images, state, proprio_n, valid, stage, metrics)
         elif stage == 3:
             loss = self._actor_critic_loss(batch, images, state, proprio_n, valid, metrics)
+        elif stage == 4:
+            loss = loss + self._world_model_loss(batch, images, state, proprio_n, valid, 2, metrics)
+            loss = loss + self._actor_critic_loss(batch, images, state, proprio_n, valid, metrics)
 
         if not torch.isfinite(loss):
             raise FloatingPointError(
@@ -185,7 +191,7 @@ class LIMTPolicy(PreTrainedPolicy):
 
     def _tokenizer_loss(self, images, proprio_n, valid, metrics) -> Tensor:
         c = self.config
-        if self.stage > 2:  # offline actor-critic stage: tokenizer and world model stay fixed
+        if self.stage == 3:  # offline actor-critic stage: tokenizer and world model stay fixed
             return images.new_zeros(())
         flat_img, flat_pro = images[valid], proprio_n[valid]
         if c.foreground_weight != 1.0 and not bool(self.tokenizer.has_background):
