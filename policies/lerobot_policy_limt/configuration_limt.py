@@ -99,6 +99,14 @@ class LIMTConfig(PreTrainedConfig):
     # predicted state with the task registry's R_b / R_c (``reward_from_state``). 0 = off.
     scene_head_weight: float = 0.0
     reward_from_state: bool = False
+    # Departure: weight only the position dims of the proprio regression (the prototype: 300 on position
+    # worked, 1000 on the full vector raised the reward error).
+    proprio_head_position_only: bool = False
+    # Departures that help the transformer copy static tokens (measured on a synthetic world: copying learned
+    # in 1 of 3 seeds with the paper's layout, 3 of 3 with copy_hint): a learned per-slot embedding, and the
+    # previous frame's token of the same slot fed to the position that predicts it.
+    wm_slot_embedding: bool = False
+    wm_copy_hint: bool = False
 
     # ------------------------------------------------------------------ actor-critic (Table: Actor Critic)
     ac_hidden_layers: int = 9  # n
@@ -235,6 +243,8 @@ class LIMTConfig(PreTrainedConfig):
             resid_dropout=self.wm_resid_dropout, attn_dropout=self.wm_attn_dropout,
             head_layers=self.wm_head_layers, reward_loss_weight=self.reward_loss_weight,
             proprio_head_weight=self.proprio_head_weight,
+            proprio_loss_dim_weights=(1, 1, 1, 0, 0, 0, 0) if self.proprio_head_position_only else None,
+            slot_embedding=self.wm_slot_embedding, copy_hint=self.wm_copy_hint,
             scene_head_dim=24 if self.scene_head_weight > 0 else 0, scene_head_weight=self.scene_head_weight,
             learning_rate=self.wm_lr, weight_decay=self.wm_weight_decay, max_grad_norm=self.max_grad_norm,
         )

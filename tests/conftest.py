@@ -1,0 +1,20 @@
+"""Shared fixtures: one small play-table dataset recorded per test session (real PyBullet, scripted expert)."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+
+@pytest.fixture(scope="session")
+def play_dataset(tmp_path_factory):
+    """Annotated play windows (LeRobot v3 dataset root) of 16 episodes; its unsegmented play sits beside it."""
+    from dataset_tools.record_play import record_play
+
+    root = tmp_path_factory.mktemp("data") / "play"
+    record_play(root, episodes=16, workers=1, seed=3, progress=False)
+    return root

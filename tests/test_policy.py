@@ -1,0 +1,220 @@
+"""The LIMT policy in LeRobot: staged lerobot-train with resume, checkpoints, acting, errors, Hub push.
+
+Uses a small play-table dataset recorded once per session (real PyBullet, scripted expert), tiny model
+sizes and real MiniLM / LPIPS weights.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from lerobot.configs.types import FeatureType, PolicyFeature
+from safetensors.torch import load_file
+
+import lerobot_policy_limt  # noqa: F401  (registers the plugin)
+from lerobot_policy_limt import LIMTConfig, LIMTPolicy
+from lerobot_policy_limt.diagnostics import action_by_instruction, collate, tokenizer_report, window_dataset
+from lerobot_policy_limt.hub import HubUnreachableError, push_checkpoint
+
+BIN = Path(sys.executable).parent
+TINY = [
+    "--policy.vocab_size=32", "--policy.tokenizer_embed_dim=16", "--policy.tokenizer_channels=8",
+    "--policy.tokenizer_res_blocks=1", "--policy.tokenizer_batch_size=16", "--policy.perceptual_every=2",
+    "--policy.wm_embed_dim=32", "--policy.wm_layers=1", "--policy.wm_heads=2", "--policy.ac_hidden_layers=2",
+    "--policy.ac_width=32", "--policy.horizon=3", "--policy.bc_weight=1", "--policy.proprio_head_weight=10",
+]
+TINY_KW = {a.split("=")[0].removeprefix("--policy."): a.split("=")[1] for a in TINY}
+
+
+def tiny_config(**kw) -> LIMTConfig:
+    conv = {k: (float(v) if "." in v or "weight" in k else int(v)) for k, v in TINY_KW.items()}
+    feats = {"observation.images.static": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
+             "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+             "observation.scene_state": PolicyFeature(FeatureType.STATE, (24,)),
+             "observation.task_id": PolicyFeature(FeatureType.STATE, (1,))}
+    return LIMTConfig(input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+                      device="cpu", push_to_hub=False, **{**conv, **kw})
+
+
+def run(cmd: list[str], timeout=900) -> subprocess.CompletedProcess:
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+    assert p.returncode == 0, f"{cmd[0]} failed:\n{p.stdout[-3000:]}\n{p.stderr[-5000:]}"
+    return p
+
+
+@pytest.fixture(scope="module")
+def trained(play_dataset, tmp_path_factory):
+    """lerobot-train through all four stages (2 updates each), saving every 4 updates."""
+    out = tmp_path_factory.mktemp("train") / "run"
+    cmd = [str(BIN / "lerobot-train"), "--policy.type=limt", "--dataset.repo_id=local/play",
+           f"--dataset.root={play_dataset}", "--policy.push_to_hub=false", "--steps=8", "--batch_size=4",
+           "--num_workers=0", "--save_freq=4", "--log_freq=1", "--env_eval_freq=0", "--wandb.enable=false",
+           "--policy.tokenizer_steps=2", "--policy.world_model_steps=2", "--policy.filtered_steps=2",
+           f"--output_dir={out}", *TINY]
+    p = run(cmd)
+    return out, p.stdout + p.stderr
+
+
+def test_lerobot_train_runs_every_stage(trained):
+    out, log = trained
+    for stage in range(4):
+        assert f"stage:{stage}.000" in log, f"stage {stage} never ran"
+    assert "wm_token_ce" in log and "relabeled_frac" in log and "ac_bc_nll" in log
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    names = {p.name for p in ckpt.iterdir()}
+    assert {"config.json", "model.safetensors", "train_config.json", "policy_preprocessor.json",
+            "policy_postprocessor.json"} <= names
+    assert json.loads((ckpt / "config.json").read_text())["type"] == "limt"
+    assert int(load_file(ckpt / "model.safetensors")["train_step"]) == 8
+    # the perceptual network is a fixed metric, not part of the checkpoint
+    assert not any(k.startswith("_lpips") for k in load_file(ckpt / "model.safetensors"))
+
+
+def test_resume_continues_the_stage_counter(trained):
+    out, _ = trained
+    cfg = out / "checkpoints" / "000004" / "pretrained_model" / "train_config.json"
+    assert int(load_file(cfg.parent / "model.safetensors")["train_step"]) == 4
+    # resume from step 4 in a copy, to step 10: the counter (and so the stage) continues from 4
+    import shutil
+
+    copy = out.parent / "resumed"
+    shutil.copytree(out, copy, symlinks=True)
+    (copy / "checkpoints" / "last").unlink()
+    (copy / "checkpoints" / "last").symlink_to("000004")
+    shutil.rmtree(copy / "checkpoints" / "000008")
+    rcfg = copy / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    data = json.loads(rcfg.read_text())
+    data["output_dir"] = str(copy)
+    rcfg.write_text(json.dumps(data))
+    p = run([str(BIN / "lerobot-train"), f"--config_path={rcfg}", "--resume=true", "--steps=10"])
+    log = p.stdout + p.stderr
+    assert "stage:0.000" not in log and "stage:3.000" in log
+    final = copy / "checkpoints" / "last" / "pretrained_model" / "model.safetensors"
+    assert int(load_file(final)["train_step"]) == 10
+
+
+def test_from_pretrained_and_policy_path(trained, play_dataset):
+    out, _ = trained
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    policy = LIMTPolicy.from_pretrained(ckpt)
+    assert policy.config.vocab_size == 32 and int(policy.train_step) == 8
+    ds = window_dataset(play_dataset, policy.config.horizon)
+    batch = collate(ds, [0, 5])
+    obs = {"observation.images.static": batch["observation.images.static"][:, 0],
+           "observation.state": batch["observation.state"][:, 0], "task": list(batch["task"])}
+    a = policy.select_action(obs)
+    assert a.shape == (2, 7) and torch.isfinite(a).all() and set(a[:, -1].tolist()) <= {-1.0, 1.0}
+
+
+def test_select_action_depends_on_the_instruction(play_dataset):
+    """Behaviour cloning (the actor's BC term) on recorded play makes actions task dependent."""
+    torch.manual_seed(0)
+    cfg = tiny_config(tokenizer_steps=0, world_model_steps=0, filtered_steps=0, ac_lr=1e-3)
+    policy = LIMTPolicy(cfg)
+    ds = window_dataset(play_dataset, cfg.horizon)
+    before = action_by_instruction(policy, collate(ds, [0]))["mean_pairwise_max_abs_diff"]
+    opt = torch.optim.Adam(policy.get_optim_params())
+    policy.train()
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        loss, m = policy.forward(collate(ds, rng.choice(len(ds), 8, replace=False)))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        policy.update()
+    after = action_by_instruction(policy, collate(ds, [0]))
+    # one state, six instructions: the untrained actor barely separates them, the trained one does
+    assert after["mean_pairwise_max_abs_diff"] > max(10 * before, 1e-2), (before, after)
+
+
+def test_tokenizer_learns_on_play_data(play_dataset):
+    torch.manual_seed(0)
+    cfg = tiny_config(tokenizer_steps=10_000, tokenizer_lr=1e-3, perceptual_weight=0.0, foreground_weight=11.0)
+    policy = LIMTPolicy(cfg)
+    ds = window_dataset(play_dataset, 1)
+    n_eps = ds.meta.total_episodes
+    ep = np.asarray(ds.hf_dataset["episode_index"])
+    train_idx, held_idx = np.nonzero(ep < n_eps - 2)[0], np.nonzero(ep >= n_eps - 2)[0]
+    opt = torch.optim.Adam(policy.get_optim_params())
+    rng = np.random.default_rng(0)
+    policy.train()
+    for _ in range(120):
+        loss, _ = policy.forward(collate(ds, rng.choice(train_idx, 8, replace=False)))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        policy.update()
+    policy.eval()
+    rep = tokenizer_report(policy, collate(ds, rng.choice(held_idx, 24, replace=False)))
+    assert rep["image_l1"] < 0.5 * rep["mean_image_l1"], rep
+    assert rep["image_codes_used"] >= 8, rep  # of 32: dead-code re-initialisation keeps codes alive
+
+
+def test_missing_features_are_named():
+    cfg = tiny_config()
+    cfg.input_features.pop("observation.images.static")
+    with pytest.raises(ValueError, match="observation.images.static"):
+        LIMTPolicy(cfg)
+    policy = LIMTPolicy(tiny_config())
+    with pytest.raises(KeyError, match="task"):
+        policy.forward({"observation.images.static": torch.rand(1, 4, 3, 64, 64), "observation.state": torch.zeros(1, 4, 7),
+                        "action": torch.zeros(1, 4, 7), "next.reward": torch.zeros(1, 4)})
+
+
+def test_nan_loss_stops_training_with_a_message(play_dataset):
+    policy = LIMTPolicy(tiny_config())
+    batch = collate(window_dataset(play_dataset, 3), [0, 1])
+    batch["observation.state"][0, 0, 0] = float("nan")
+    with pytest.raises(FloatingPointError, match="tokenizer loss became nan"):
+        policy.forward(batch)
+
+
+def test_push_sends_checkpoint_processors_and_card(trained, monkeypatch):
+    import huggingface_hub
+
+    out, _ = trained
+    ckpt = out / "checkpoints" / "last" / "pretrained_model"
+    seen = {}
+
+    class Repo:
+        repo_id = "someone/limt-test"
+
+    def create_repo(self, repo_id, **kw):
+        seen["repo"] = repo_id
+        return Repo()
+
+    def upload_folder(self, repo_id, folder_path, allow_patterns=None, **kw):
+        import fnmatch
+
+        files = [p.name for p in Path(folder_path).iterdir() if any(fnmatch.fnmatch(p.name, pat) for pat in allow_patterns)]
+        seen["files"] = sorted(files)
+        seen["card"] = (Path(folder_path) / "README.md").read_text()
+        return None
+
+    monkeypatch.setattr(huggingface_hub.HfApi, "create_repo", create_repo)
+    monkeypatch.setattr(huggingface_hub.HfApi, "upload_folder", upload_folder)
+    push_checkpoint(ckpt, "someone/limt-test")
+    assert seen["repo"] == "someone/limt-test"
+    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json",
+            "README.md", "train_config.json"} <= set(seen["files"])
+    assert "LIMT" in seen["card"] and "local/play" in seen["card"] and "library_name: lerobot" in seen["card"]
+
+
+def test_push_without_network_is_a_clear_message(trained, monkeypatch):
+    out, _ = trained
+    monkeypatch.setenv("HF_ENDPOINT", "http://127.0.0.1:9")
+    monkeypatch.setenv("HF_TOKEN", "hf_dummy")
+    import huggingface_hub.constants as c
+
+    monkeypatch.setattr(c, "ENDPOINT", "http://127.0.0.1:9")
+    with pytest.raises(HubUnreachableError, match="cannot reach the Hub"):
+        push_checkpoint(out / "checkpoints" / "last" / "pretrained_model", "someone/limt-test")
+
