@@ -40,15 +40,32 @@ def _numpy_multiarray():
     return multiarray
 
 
+def _latin1_encode(text: str, encoding: str = "utf-8") -> bytes:
+    # Protocol-2 pickles spell bytes as _codecs.encode(str, "latin1"); allow only that use.
+    if encoding.lower().replace("_", "-") not in ("latin1", "latin-1", "iso-8859-1"):
+        raise UnsafePickleError(f"pickle calls _codecs.encode with encoding {encoding!r}; only latin1 is allowed")
+    return text.encode("latin1")
+
+
 def _safe_globals() -> dict[tuple[str, str], Any]:
     ma = _numpy_multiarray()
-    table: dict[tuple[str, str], Any] = {}
+    table: dict[tuple[str, str], Any] = {("_codecs", "encode"): _latin1_encode}
     for name in _BUILTIN_NAMES:
         table[("builtins", name)] = getattr(builtins, name)
         table[("__builtin__", name)] = getattr(builtins, name)  # protocol 0-2 pickles written by Python 2
     for mod in ("numpy.core.multiarray", "numpy._core.multiarray"):
         table[(mod, "_reconstruct")] = ma._reconstruct
         table[(mod, "scalar")] = ma.scalar
+    try:
+        from numpy._core.numeric import _frombuffer as frombuffer  # type: ignore[attr-defined]
+    except ImportError:
+        try:
+            from numpy.core.numeric import _frombuffer as frombuffer  # type: ignore[no-redef]
+        except ImportError:
+            frombuffer = None
+    if frombuffer is not None:  # arrays pickled with protocol 5
+        for mod in ("numpy.core.numeric", "numpy._core.numeric"):
+            table[(mod, "_frombuffer")] = frombuffer
     table[("numpy", "ndarray")] = np.ndarray
     table[("numpy", "dtype")] = np.dtype
     return table

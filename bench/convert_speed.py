@@ -1,0 +1,201 @@
+"""Throughput and peak memory of ``limt-dataset convert-calvin``, beside the time to only read the npz files.
+
+    python bench/convert_speed.py                      # 5,000 and 20,000 frames, 2 workers (+1 worker at 5,000)
+    python bench/convert_speed.py --sizes 5000 --workers 2 --out outputs/bench/convert_speed.json
+
+A CALVIN-format split is generated fast: ``--distinct`` (default 300) synthetic frames written once as
+CALVIN writes them (``np.savez_compressed`` with rgb_static 200x200, rgb_gripper 84x84, depth maps,
+actions, rel_actions, robot_obs, scene_obs), then hard-linked to fill N frames; the annotation tiles
+the frames with 64-frame windows (tasks cycled), so exactly N frames are converted to 64x64.
+
+Each conversion runs in its own process (``python -m dataset_tools.cli``-equivalent); its process tree
+(the command, the forkserver and the workers) is sampled every 0.1 s: the peak of the summed RSS, of the
+summed PSS (shared pages split between processes, the honest total) and the largest single-process
+high-water mark are reported. ``convert_fps`` counts the conversion call (shards, merge, validation,
+the workers' LeRobot import); ``end_to_end_s`` adds interpreter start and imports. The read-only
+baseline loads the same four arrays of every frame in one process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def make_split(root: Path, n_frames: int, distinct: int, seed: int = 0) -> dict:
+    from dataset_tools.calvin_format import frame_path, write_frame, write_split_meta
+    from dataset_tools.synthetic import TASK_CYCLE, scripted_states, synthetic_image
+
+    root.mkdir(parents=True)
+    base = root.parent / f"{root.name}_base"
+    if not base.exists():
+        base.mkdir()
+        rng = np.random.default_rng(seed)
+        scene, robot, act = scripted_states(distinct, rng)
+        for t in range(distinct):
+            write_frame(base, t, synthetic_image(t, scene[t]), act[t], robot[t], scene[t], extra={
+                "actions": np.concatenate([robot[t, :6], act[t, 6:]]),
+                "rgb_gripper": np.full((84, 84, 3), t % 255, np.uint8),
+                "depth_static": np.full((200, 200), 0.5 + t / distinct, np.float32),
+                "depth_gripper": np.full((84, 84), 0.1, np.float32),
+            })
+    for i in range(n_frames):
+        os.link(frame_path(base, i % distinct), frame_path(root, i))
+    windows = []
+    for k, start in enumerate(range(0, n_frames, 64)):
+        end = min(n_frames, start + 64) - 1
+        task = TASK_CYCLE[k % len(TASK_CYCLE)]
+        windows.append((start, end, f"instruction {k % 7} for {task}", task))
+    write_split_meta(root, [(0, n_frames - 1)], windows)
+    return {"frames": n_frames, "windows": len(windows), "bytes": sum(f.stat().st_size for f in base.glob("*.npz"))
+            * n_frames // distinct}
+
+
+def read_only(root: Path, n_frames: int) -> dict:
+    from dataset_tools.calvin_format import read_frame
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    for i in range(n_frames):
+        read_frame(root, i)
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"seconds": round(dt, 3), "cpu_seconds": round(cpu, 3), "frames_per_s": round(n_frames / dt, 1)}
+
+
+def _tree(pid: int):
+    import psutil
+
+    try:
+        p = psutil.Process(pid)
+        return [p, *p.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return []
+
+
+def run_conversion(src: Path, out: Path, workers: int) -> dict:
+    """Convert in a child process while sampling its process tree's memory."""
+    import psutil
+
+    cmd = [sys.executable, __file__, "--_child", str(src), str(out), str(workers)]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    peak_rss = peak_pss = hwm = 0
+    cpu_seen: dict[int, float] = {}  # last CPU time (user + system) seen per process of the tree
+    while proc.poll() is None:
+        rss = pss = 0
+        for p in _tree(proc.pid):
+            try:
+                ct = p.cpu_times()
+                cpu_seen[p.pid] = ct.user + ct.system
+                mi = p.memory_full_info()
+                rss += mi.rss
+                pss += getattr(mi, "pss", mi.rss)
+                with open(f"/proc/{p.pid}/status") as fh:
+                    for line in fh:
+                        if line.startswith("VmHWM:"):
+                            hwm = max(hwm, int(line.split()[1]) * 1024)
+            except (psutil.NoSuchProcess, psutil.AccessDenied, FileNotFoundError, ProcessLookupError):
+                pass
+        peak_rss, peak_pss = max(peak_rss, rss), max(peak_pss, pss)
+        time.sleep(0.1)
+    stdout, stderr = proc.communicate()
+    e2e = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"conversion failed ({proc.returncode}):\n{stderr[-3000:]}")
+    child = json.loads(stdout.strip().splitlines()[-1])
+    mb = 1024 * 1024
+    cpu_tree = sum(cpu_seen.values())
+    child["cpu_tree_s"] = round(cpu_tree, 2)  # sampled every 0.1 s: slightly under the true total
+    child["cpu_ms_per_frame"] = round(1e3 * cpu_tree / child["frames"], 3)
+    child["capacity_fps_2_idle_cores"] = round(child["frames"] / (cpu_tree / min(2, max(1, workers))), 1)
+    return {**child, "end_to_end_s": round(e2e, 2), "peak_rss_sum_mb": round(peak_rss / mb, 1),
+            "peak_pss_sum_mb": round(peak_pss / mb, 1), "peak_process_hwm_mb": round(hwm / mb, 1)}
+
+
+def _child(src: str, out: str, workers: int) -> None:
+    import resource
+
+    from dataset_tools.convert_calvin import convert_calvin
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    s = convert_calvin(src, out, workers=workers, progress=False)
+    dt = time.perf_counter() - t0
+    ch = resource.getrusage(resource.RUSAGE_CHILDREN)
+    timing = s.extra.get("timing", {})
+    steady = s.frames / timing["shards_s"] if timing.get("shards_s") else None
+    print(json.dumps({"frames": s.frames, "episodes": s.episodes, "workers": workers, "convert_s": round(dt, 2),
+                      "phase_s": timing, "shard_phase_fps": round(steady, 1) if steady else None,
+                      "convert_fps": round(s.frames / dt, 1), "cpu_self_s": round(time.process_time() - c0, 2),
+                      "cpu_waited_children_s": round(ch.ru_utime + ch.ru_stime, 2)}))
+
+
+def main() -> None:
+    if len(sys.argv) > 1 and sys.argv[1] == "--_child":
+        _child(sys.argv[2], sys.argv[3], int(sys.argv[4]))
+        return
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000])
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--also-one-worker", action=argparse.BooleanOptionalAction, default=True,
+                    help="also convert the smallest size with 1 worker")
+    ap.add_argument("--distinct", type=int, default=300, help="distinct frames generated (then hard-linked)")
+    ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "convert_speed.json"))
+    ap.add_argument("--workdir", default=None, help="where to generate (default: a temp dir, removed)")
+    args = ap.parse_args()
+
+    work = Path(args.workdir or tempfile.mkdtemp(prefix="limt_convert_bench_"))
+    results = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                           "loadavg_start": list(os.getloadavg())}, "runs": []}
+    try:
+        for n in args.sizes:
+            split = work / f"split_{n}"
+            t0 = time.perf_counter()
+            gen = make_split(split, n, args.distinct)
+            gen["generate_s"] = round(time.perf_counter() - t0, 2)
+            ro = read_only(split, n)
+            plan = [args.workers] + ([1] if args.also_one_worker and n == min(args.sizes) and args.workers != 1 else [])
+            for w in plan:
+                out = work / f"out_{n}_{w}"
+                conv = run_conversion(split, out, w)
+                shutil.rmtree(out, ignore_errors=True)
+                row = {"input_frames": n, "windows": gen["windows"], "input_mb": round(gen["bytes"] / 2**20, 1),
+                       "read_only": ro, **conv}
+                row["read_share_of_convert"] = round(ro["seconds"] / (conv["convert_s"] * w), 3)
+                results["runs"].append(row)
+                print(json.dumps(row))
+            shutil.rmtree(split, ignore_errors=True)
+    finally:
+        results["machine"]["loadavg_end"] = list(os.getloadavg())
+        if not args.workdir:
+            shutil.rmtree(work, ignore_errors=True)
+    floor = 400.0
+    main_runs = [r for r in results["runs"] if r["workers"] == args.workers]
+    results["summary"] = {
+        "convert_fps": {str(r["input_frames"]): r["convert_fps"] for r in main_runs},
+        "peak_pss_sum_mb": {str(r["input_frames"]): r["peak_pss_sum_mb"] for r in main_runs},
+        "floor_fps": floor,
+        "meets_floor": all(r["convert_fps"] >= floor for r in main_runs),
+        "capacity_fps_2_idle_cores": {str(r["input_frames"]): r.get("capacity_fps_2_idle_cores") for r in main_runs},
+        "note": ("2-core machine shared with other jobs: compare loadavg. cpu_tree_s is the CPU time of the "
+                 "conversion's whole process tree; capacity_fps_2_idle_cores = frames / (cpu_tree_s / 2) is "
+                 "what two idle cores would give with perfect overlap"),
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(results, indent=2) + "\n")
+    print(json.dumps(results["summary"], indent=2))
+
+
+if __name__ == "__main__":
+    main()

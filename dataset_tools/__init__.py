@@ -1,0 +1,1 @@
+"""The `limt-dataset` command: record-play, convert-calvin, filter, relabel, info, push."""
