@@ -16,5 +16,5 @@ def play_dataset(tmp_path_factory):
     from dataset_tools.record_play import record_play
 
     root = tmp_path_factory.mktemp("data") / "play"
-    record_play(root, episodes=16, workers=1, seed=3, progress=False)
+    record_play(root, episodes=16, workers=1, seed=3, sequence_length=150, progress=False)
     return root

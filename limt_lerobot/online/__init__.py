@@ -1,0 +1,1 @@
+"""Online fine-tuning: the online buffer, its sampling, and the online loop."""
