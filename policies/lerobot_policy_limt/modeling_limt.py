@@ -348,13 +348,14 @@ class LIMTPolicy(PreTrainedPolicy):
         tokens = self.tokenizer.encode(images.float(), proprio_n).tokens
         emb = self.tokenizer.embed(tokens)
         lang = self.embed_instructions(list(texts), self.config.actor_critic_instruction)
-        action = self.actor_critic.act(emb, lang, proprio_n, deterministic=True)
+        # ``sample=True`` (the online loop's data collection) draws from the actor's distribution; default: its mode
+        action = self.actor_critic.act(emb, lang, proprio_n, deterministic=not kwargs.get("sample", False))
         return binarize_gripper(action)[:, None]
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
         if not self._action_queue:
-            self._action_queue.extend(self.predict_action_chunk(batch).transpose(0, 1))
+            self._action_queue.extend(self.predict_action_chunk(batch, **kwargs).transpose(0, 1))
         return self._action_queue.popleft()
 
     # ------------------------------------------------------------------ hub

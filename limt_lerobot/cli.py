@@ -1,0 +1,171 @@
+"""The ``limt`` command: ``limt train-online``, ``limt eval``, ``limt demo``.
+
+``train-online`` and ``eval`` are configured the way LeRobot's own commands are (draccus, through
+``lerobot.configs.parser.wrap``; LeRobot's third-party plugins are imported first, so ``--policy.path``,
+``--policy.<field>=...``, ``--env.type=limt_playtable`` and ``--env.<field>=...`` work as in
+``lerobot-train`` / ``lerobot-eval``)::
+
+    limt train-online --policy.path=CKPT/pretrained_model --env.type=limt_playtable \\
+        --dataset.root=DIR_filtered [--n_rollout=120] [--episode_steps=50] [--epochs=100] \\
+        [--steps_per_epoch=200] [--eval_episodes=20] [--output_dir=outputs/online] [--resume=true]
+    limt eval --policy.path=CKPT/pretrained_model --env.type=limt_playtable [--episodes_per_task=20] \\
+        [--steps=50] [--random_baseline=true] [--task_switching='[turn_on_lightbulb,move_slider_left,move_slider_right]'] \\
+        [--output_dir=outputs/eval]
+    limt demo [--out outputs/demo] [--trials 20]     (the scripted controller on the target tasks)
+
+Every flag of a subcommand is listed by ``limt <subcommand> --help``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+
+try:
+    from lerobot.configs import parser
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.envs.configs import EnvConfig
+except ImportError:  # pragma: no cover
+    parser = PreTrainedConfig = EnvConfig = None
+
+
+@dataclass
+class EvalCommandConfig:
+    """``limt eval``: success with the validation instructions; without ``--policy.path`` a random policy."""
+
+    env: EnvConfig | None = None
+    policy: PreTrainedConfig | None = None
+    output_dir: Path | None = None
+    tasks: list[str] | None = None  # default: the policy's target tasks, else the paper's six
+    episodes_per_task: int = 20
+    steps: int = 50  # T
+    seed: int = 1000
+    envs_per_task: int = 4
+    random_baseline: bool = False  # also evaluate a random policy the same way
+    task_switching: list[str] | None = None  # a task sequence, e.g. [turn_on_lightbulb,move_slider_left,move_slider_right]
+    switch_steps: int | None = None  # steps per task of the sequence (default: steps)
+    switch_repeats: int = 1
+    switch_figure: str = "task_switching.png"  # .png strip or .gif, under output_dir
+    torch_threads: int = 0  # torch intra-op threads (0: torch's default)
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.policy is None and parser is not None:
+            path = parser.get_path_arg("policy")
+            if path:
+                self.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=parser.get_cli_overrides("policy") or [])
+                self.policy.pretrained_path = Path(path)
+
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        return ["policy"]
+
+
+def run_eval(cfg: EvalCommandConfig) -> dict:
+    """``limt eval``: writes ``OUTPUT/eval.json`` (and the task-switching figure); returns its content."""
+    from lerobot.utils.random_utils import set_seed
+
+    from limt_lerobot.evaluation import PolicyActor, RandomActor, evaluate_policy, load_policy, task_switching
+    from limt_lerobot.tasks import TARGET_TASKS
+
+    if cfg.env is None:
+        raise ValueError("limt eval needs an env: --env.type=limt_playtable")
+    out = Path(cfg.output_dir or Path("outputs/eval") / time.strftime("%Y-%m-%d/%H-%M-%S")).absolute()
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.torch_threads > 0:
+        import torch
+
+        torch.set_num_threads(cfg.torch_threads)
+    set_seed(cfg.seed)
+    actor, policy_type = None, "random"
+    if cfg.policy is not None:
+        policy = load_policy(cfg.policy.pretrained_path, config=cfg.policy)
+        actor, policy_type = PolicyActor(policy, cfg.env), cfg.policy.type
+    tasks = tuple(cfg.tasks or (getattr(cfg.policy, "target_tasks", None) if cfg.policy is not None else None)
+                  or TARGET_TASKS)
+    doc: dict = {"policy": str(cfg.policy.pretrained_path) if cfg.policy is not None else None,
+                 "policy_type": policy_type, "env": cfg.env.type, "tasks": list(tasks),
+                 "episodes_per_task": cfg.episodes_per_task, "steps": cfg.steps, "seed": cfg.seed}
+    kw = dict(tasks=tasks, episodes_per_task=cfg.episodes_per_task, steps=cfg.steps, seed=cfg.seed,
+              n_envs=min(cfg.envs_per_task, cfg.episodes_per_task), progress=cfg.progress)
+    if actor is not None:
+        doc["eval"] = evaluate_policy(actor, cfg.env, desc="eval policy", **kw).as_dict()
+        print(f"policy: multi-task success {doc['eval']['multi_task']:.3f}  {_fmt(doc['eval']['per_task'])}")
+    if actor is None or cfg.random_baseline:
+        doc["random_baseline"] = evaluate_policy(RandomActor(cfg.seed), cfg.env, desc="eval random", **kw).as_dict()
+        print(f"random: multi-task success {doc['random_baseline']['multi_task']:.3f}  "
+              f"{_fmt(doc['random_baseline']['per_task'])}")
+    if cfg.task_switching:
+        doc["task_switching"] = task_switching(actor or RandomActor(cfg.seed), cfg.env, cfg.task_switching,
+                                               steps_per_task=cfg.switch_steps or cfg.steps,
+                                               repeats=cfg.switch_repeats, seed=cfg.seed + 7,
+                                               out=out / cfg.switch_figure)
+        print(f"task switching: {doc['task_switching']['segment_success']} -> {doc['task_switching']['figure']}")
+    (out / "eval.json").write_text(json.dumps(doc, indent=2) + "\n")
+    print(f"wrote {out / 'eval.json'}")
+    return doc
+
+
+def _fmt(per_task: dict) -> str:
+    return ", ".join(f"{t} {v:.2f}" for t, v in per_task.items())
+
+
+@contextlib.contextmanager
+def _argv(prog: str, args: list[str]):
+    """LeRobot's parser reads ``sys.argv``: show it the subcommand's arguments only."""
+    saved = sys.argv
+    sys.argv = [prog, *args]
+    try:
+        yield
+    finally:
+        sys.argv = saved
+
+
+def _draccus(fn, config_cls, prog: str, args: list[str]):
+    from lerobot.utils.utils import init_logging
+
+    from limt_lerobot.evaluation import ensure_plugins
+
+    init_logging()
+    ensure_plugins()  # registers --policy.type=limt and --env.type=limt_playtable
+
+    def entry(cfg):
+        return fn(cfg)
+
+    entry.__annotations__ = {"cfg": config_cls}
+    with _argv(prog, args):
+        return parser.wrap()(entry)()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print(__doc__)
+        return 0
+    cmd, rest = args[0], args[1:]
+    if cmd == "train-online":
+        from limt_lerobot.online.loop import TrainOnlineConfig, train_online
+
+        _draccus(train_online, TrainOnlineConfig, "limt train-online", rest)
+        return 0
+    if cmd == "eval":
+        _draccus(run_eval, EvalCommandConfig, "limt eval", rest)
+        return 0
+    if cmd == "demo":
+        from limt_lerobot.envs import scripted_demo
+
+        scripted_demo.main(rest)
+        return 0
+    print(f"limt: unknown command {cmd!r}; commands: train-online, eval, demo (limt --help)", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    logging.basicConfig(level=logging.INFO)
+    sys.exit(main())

@@ -1,0 +1,193 @@
+"""Sampling for the online phase: the mixture of D_filtered and D_online, and windows of H + 1 frames.
+
+* ``p_online(n, n_max, p_max) = p_max * min(n, n_max) / n_max``: the share of a batch drawn from D_online
+  (the paper's appendix, "Online training"); it starts at 0 and reaches ``p_max`` when the buffer is full.
+  A batch of B takes ``B * p_online`` online samples with stochastic rounding (unbiased; Algorithm 1 splits
+  B(1 - p) / Bp).
+* Online episodes are drawn with the paper's (and IRIS') priorities on recency: the live episodes, oldest
+  first, are cut into quarters; 50 % of the draws come from the last quarter, 25 % from the third and the
+  remaining 25 % uniformly from the first half (``quarter_probabilities``). With fewer than four episodes a
+  group may be empty; its share then goes to the others in proportion.
+* Offline episodes are drawn uniformly.
+* Within an episode the start frame is uniform over its frames; the window is the start and the next H
+  frames, H + 1 actions and rewards, read through ``LeRobotDataset`` with the policy's delta timestamps
+  (``lerobot.datasets.factory.resolve_delta_timestamps``), so frames past the episode's end are padded
+  and flagged in ``*_is_pad`` exactly as lerobot-train does (padding only at the end, since the start is
+  inside the episode).
+
+The batch is what lerobot-train gives a policy: ``observation.images.static`` (B, H+1, 3, S, S) float in
+[0, 1], ``observation.state`` (B, H+1, 7), ``observation.scene_state`` (B, H+1, 24),
+``observation.task_id`` (B, H+1) int64, ``action`` (B, H+1, 7), ``next.reward`` (B, H+1), the ``*_is_pad``
+masks (B, H+1) and ``task`` (list of B instructions), plus LeRobot's index columns.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from limt_lerobot.online.buffer import OnlineBuffer
+
+# shares of (first half, third quarter, last quarter)
+QUARTER_SHARES = (0.25, 0.25, 0.5)
+
+
+def p_online(n_online: int, n_max: int, p_max: float) -> float:
+    """p_max * |D_online| / n_max, with |D_online| capped at n_max."""
+    if n_max < 1:
+        raise ValueError(f"n_max must be >= 1, got {n_max!r}")
+    if not 0.0 <= p_max <= 1.0:
+        raise ValueError(f"p_max must lie in [0, 1], got {p_max!r}")
+    return float(p_max) * min(max(int(n_online), 0), int(n_max)) / float(n_max)
+
+
+def quarter_groups(n: int) -> tuple[range, range, range]:
+    """Index ranges (first half, third quarter, last quarter) of ``n`` episodes ordered oldest first."""
+    half, three_q = n // 2, (3 * n) // 4
+    return range(0, half), range(half, three_q), range(three_q, n)
+
+
+def quarter_probabilities(n: int, shares=QUARTER_SHARES) -> np.ndarray:
+    """Per-episode sampling probabilities (n,) of the quarter priorities (oldest first); sums to 1."""
+    if n <= 0:
+        return np.zeros(0)
+    p = np.zeros(n)
+    groups = quarter_groups(n)
+    total = sum(s for s, g in zip(shares, groups) if len(g))
+    for s, g in zip(shares, groups):
+        if len(g):
+            p[g.start:g.stop] = s / total / len(g)
+    return p
+
+
+def stochastic_round(x: float, rng: np.random.Generator) -> int:
+    lo = int(np.floor(x))
+    return lo + int(rng.random() < x - lo)
+
+
+@dataclass
+class _Source:
+    """Episodes of one LeRobotDataset: (dataset, first frame index (n,), lengths (n,))."""
+
+    dataset: object
+    starts: np.ndarray
+    lengths: np.ndarray
+
+
+def _episode_table(dataset) -> tuple[np.ndarray, np.ndarray]:
+    eps = dataset.meta.episodes
+    starts = np.asarray(eps["dataset_from_index"], np.int64)
+    ends = np.asarray(eps["dataset_to_index"], np.int64)
+    if getattr(dataset, "episodes", None) is not None:
+        raise ValueError("MixtureSampler reads whole datasets; make an episode subset with `limt-dataset filter`")
+    return starts, ends - starts
+
+
+def open_offline_dataset(root: str | Path, policy_config, repo_id: str | None = None, video_backend: str = "pyav"):
+    """The offline (filtered) dataset with the policy's windows (LeRobot's ``resolve_delta_timestamps``)."""
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root).absolute()
+    if not (root / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"--dataset.root {root} is not a LeRobot dataset (no meta/info.json); "
+                                "make D_filtered with `limt-dataset filter --src ... --out ...`")
+    repo_id = repo_id or f"local/{root.name}"
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
+    delta = resolve_delta_timestamps(policy_config, meta)
+    return LeRobotDataset(repo_id, root=root, delta_timestamps=delta, video_backend=video_backend)
+
+
+def collate(items: list[dict]) -> dict:
+    """Stack LeRobot items into a batch (tensors stacked, strings listed); uint8 images become [0, 1] floats."""
+    batch: dict = {}
+    keys = [k for k in items[0] if all(k in it for it in items[1:])]  # sources may differ in extra columns
+    for k in keys:
+        v = [it[k] for it in items]
+        batch[k] = torch.stack(v) if isinstance(v[0], torch.Tensor) else v
+    for k, v in batch.items():
+        if k.startswith("observation.image") and isinstance(v, torch.Tensor) and v.dtype == torch.uint8:
+            batch[k] = v.float() / 255.0
+    return batch
+
+
+class MixtureSampler:
+    """Batches of windows from the offline dataset and the online buffer (see the module docstring).
+
+    Args:
+        offline: a ``LeRobotDataset`` with the policy's delta timestamps (``open_offline_dataset``).
+        buffer: the ``OnlineBuffer`` (None: offline only).
+        policy_config: the policy's ``PreTrainedConfig`` (its delta indices give the online windows).
+        p_max: maximum online share; ``n_max`` comes from the buffer.
+        seed: seed of the sampler's own generator (episode, start and mixture draws).
+    """
+
+    def __init__(self, offline, buffer: OnlineBuffer | None, policy_config, p_max: float, seed: int = 0):
+        self.offline = _Source(offline, *_episode_table(offline))
+        if len(self.offline.starts) == 0:
+            raise ValueError("the offline dataset has no episodes")
+        self.buffer = buffer
+        self.p_max = float(p_max)
+        self.rng = np.random.default_rng(seed)
+        self.policy_config = policy_config
+        self._online: list[_Source] = []
+        self._online_index = np.zeros((0, 2), np.int64)  # (source, episode) per live episode, oldest first
+        self._online_probs = np.zeros(0)
+        self._opened: dict[int, object] = {}
+        self.last_online = 0
+        self.refresh()
+
+    @property
+    def n_online(self) -> int:
+        return 0 if self.buffer is None else self.buffer.num_episodes
+
+    @property
+    def p_online(self) -> float:
+        return 0.0 if self.buffer is None else p_online(self.buffer.num_episodes, self.buffer.n_max, self.p_max)
+
+    def refresh(self) -> None:
+        """Re-read the buffer's live episodes (call after each ``append``)."""
+        if self.buffer is None:
+            return
+        live = self.buffer.live_chunks()
+        keep = {info.seq for info, _ in live}
+        self._opened = {s: d for s, d in self._opened.items() if s in keep}
+        sources, index = [], []
+        for info, first in live:
+            if info.seq not in self._opened:
+                self._opened[info.seq] = self.buffer.open_chunk(info.seq, policy_config=self.policy_config)
+            n = info.num_episodes - first
+            sources.append(_Source(self._opened[info.seq], np.asarray(info.starts[first:], np.int64),
+                                   np.asarray(info.lengths[first:], np.int64)))
+            index.extend((len(sources) - 1, e) for e in range(n))
+        self._online = sources
+        self._online_index = np.asarray(index, np.int64).reshape(-1, 2)
+        self._online_probs = quarter_probabilities(len(self._online_index))
+
+    def sample_online_episodes(self, n: int) -> np.ndarray:
+        """Indices (n,) into the live episodes (oldest first) drawn with the quarter priorities."""
+        if n == 0:
+            return np.zeros(0, np.int64)
+        if len(self._online_index) == 0:
+            raise ValueError("the online buffer is empty")
+        return self.rng.choice(len(self._online_index), size=n, p=self._online_probs)
+
+    def _window(self, source: _Source, episode: int) -> dict:
+        start = int(self.rng.integers(int(source.lengths[episode])))
+        return source.dataset[int(source.starts[episode]) + start]
+
+    def sample(self, batch_size: int) -> dict:
+        """One batch of ``batch_size`` windows; ``self.last_online`` says how many came from D_online."""
+        n_on = min(batch_size, stochastic_round(batch_size * self.p_online, self.rng)) if self._online else 0
+        items = []
+        for e in self.rng.integers(len(self.offline.starts), size=batch_size - n_on):
+            items.append(self._window(self.offline, int(e)))
+        for i in self.sample_online_episodes(n_on):
+            s, e = self._online_index[i]
+            items.append(self._window(self._online[s], int(e)))
+        self.last_online = n_on
+        return collate(items)
