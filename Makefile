@@ -3,7 +3,7 @@ SHELL := /bin/bash
 VENV := .venv
 STAMP := $(VENV)/.limt-setup-done
 
-.PHONY: test demo setup clean-outputs
+.PHONY: test test-all demo setup clean-outputs
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	@bash scripts/setup.sh
@@ -11,6 +11,9 @@ $(STAMP): pyproject.toml scripts/setup.sh
 setup: $(STAMP)
 
 test: $(STAMP)
+	$(VENV)/bin/python -m pytest -q -m "not slow" tests
+
+test-all: $(STAMP)
 	$(VENV)/bin/python -m pytest -q tests
 
 demo: $(STAMP)
