@@ -2,7 +2,7 @@
 
 Each annotated window of ``lang_annotations/auto_lang_ann.npy`` becomes one episode whose ``task`` is
 CALVIN's own instruction for it (training or validation split alike) and whose ``observation.task_id`` is
-its canonical task name's index. Rewards and success come from the task registry (``common``'s
+its canonical task name's index. Rewards and success come from the task registry (``limt_lerobot.dataset_contract``'s
 docstring). Images are area-resized to 64x64 unless ``--image-size native``. Block poses are reordered to
 scene D's red, blue, pink (scenes A and C store them in another order; ``scene_info.npy`` says which
 scene a frame is from; ``--scene`` overrides it, e.g. for old D splits whose scene_info wrongly said A).
@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from dataset_tools.calvin_format import CalvinSplit, Window, block_permutation, read_frame
-from dataset_tools.common import (
+from limt_lerobot.dataset_contract import (
     DEFAULT_IMAGE_SIZE,
     BadInputError,
     EpisodeData,

@@ -12,7 +12,7 @@ from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 
-from dataset_tools.common import (
+from limt_lerobot.dataset_contract import (
     VIDEO_BACKEND,
     BadInputError,
     Summary,

@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from dataset_tools.annotate import annotate
-from dataset_tools.common import (
+from limt_lerobot.dataset_contract import (
     DEFAULT_IMAGE_SIZE,
     BadInputError,
     DatasetToolError,

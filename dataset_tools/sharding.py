@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from dataset_tools.common import (
+from limt_lerobot.dataset_contract import (
     DatasetToolError,
     check_output,
     publish,

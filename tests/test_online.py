@@ -176,7 +176,7 @@ def test_buffer_cap_keeps_newest_and_survives_kills(tmp_path, rollouts):
     shutil.rmtree(root / "chunks" / "000007")
 
     # the live episodes as one LeRobot dataset (LeRobot's aggregate_datasets; the partly dead chunk trimmed)
-    from dataset_tools.common import episode_table, validate_dataset
+    from limt_lerobot.dataset_contract import episode_table, validate_dataset
 
     exported = buf.export(tmp_path / "exported")
     assert validate_dataset(exported, expect_episodes=6)["kind"] == "online"
@@ -197,7 +197,7 @@ def test_buffer_cap_keeps_newest_and_survives_kills(tmp_path, rollouts):
 
 
 def test_buffer_episodes_follow_the_data_contract(offline_root, rollouts):
-    from dataset_tools.common import read_columns, validate_dataset
+    from limt_lerobot.dataset_contract import read_columns, validate_dataset
 
     summary = validate_dataset(offline_root)
     assert summary["episodes"] == len(rollouts) and summary["kind"] == "online"

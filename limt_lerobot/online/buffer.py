@@ -25,11 +25,10 @@ and a kill before ``finalize`` leaves files without footers; deleting the oldest
 rewriting the whole dataset. Each chunk is a plain LeRobot dataset (``LeRobotDataset(root=...)`` loads
 it), and ``export()`` merges the live episodes into one with LeRobot's ``aggregate_datasets``.
 
-Episodes follow the data contract: ``dataset_tools.common.episode_frames`` computes ``next.reward`` with
+Episodes follow the data contract: ``limt_lerobot.dataset_contract.episode_frames`` computes ``next.reward`` with
 ``limt_lerobot.rewards`` (the paper's R_b / R_c of the episode's task), ``next.success`` with the task
 registry's rule from the episode's first frame, ``observation.task_id`` and the instruction as LeRobot's
-``task``. (That module is the contract's only implementation; importing it here is the one edge from
-``limt_lerobot`` to ``dataset_tools``.)
+``task`` (the contract's only implementation, shared with ``dataset_tools``).
 """
 
 from __future__ import annotations
@@ -189,7 +188,7 @@ class OnlineBuffer:
 
     @staticmethod
     def _read_chunk(seq: int, root: Path) -> ChunkInfo:
-        from dataset_tools.common import read_light_meta, read_limt_meta
+        from limt_lerobot.dataset_contract import read_light_meta, read_limt_meta
 
         meta = read_light_meta(root)
         limt = read_limt_meta(root) or {}
@@ -254,7 +253,7 @@ class OnlineBuffer:
     # ------------------------------------------------------------------ writing
     def append(self, episodes: list[OnlineEpisode], tag: dict | None = None, progress: bool = False) -> ChunkInfo:
         """Write ``episodes`` as one new chunk (atomic), then drop what falls outside the newest ``n_max``."""
-        from dataset_tools.common import EpisodeData, EpisodeWriter, validate_dataset
+        from limt_lerobot.dataset_contract import EpisodeData, EpisodeWriter, validate_dataset
 
         if not episodes:
             raise ValueError("append() needs at least one episode")
@@ -334,7 +333,7 @@ class OnlineBuffer:
         from lerobot.datasets.factory import resolve_delta_timestamps
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-        from dataset_tools.common import quiet_libraries, read_light_meta
+        from limt_lerobot.dataset_contract import quiet_libraries, read_light_meta
 
         quiet_libraries()
         root = self.chunk_root(seq)
@@ -353,7 +352,7 @@ class OnlineBuffer:
         """Merge the live episodes into one LeRobot dataset at ``out`` (which must not exist)."""
         from lerobot.datasets.aggregate import aggregate_datasets
 
-        from dataset_tools.common import LIMT_META, atomic_dataset, quiet_libraries, read_limt_meta, scratch_hf_cache
+        from limt_lerobot.dataset_contract import LIMT_META, atomic_dataset, quiet_libraries, read_limt_meta, scratch_hf_cache
 
         quiet_libraries()
         out = Path(out).absolute()
@@ -416,8 +415,8 @@ def _check_episode(ep: OnlineEpisode, i: int, image_size: int) -> None:
 def _write_chunk_meta(root: Path, seq: int, episodes: list[OnlineEpisode], tag: dict, repo_id: str,
                       image_size: int) -> None:
     """``meta/limt.json`` of a chunk: the common fields of every project dataset plus the episodes' tasks."""
-    from dataset_tools.common import FORMAT_VERSION as LIMT_FORMAT
-    from dataset_tools.common import FPS, IMAGE_KEY, LIMT_META, TASK_ID_KEY
+    from limt_lerobot.dataset_contract import FORMAT_VERSION as LIMT_FORMAT
+    from limt_lerobot.dataset_contract import FPS, IMAGE_KEY, LIMT_META, TASK_ID_KEY
     from limt_lerobot.tasks import ALL_TASKS
 
     per_task: dict[str, int] = {}

@@ -1,4 +1,4 @@
-"""What every dataset the tools write has in common: the data contract, episode building, ``meta/limt.json``,
+"""What every dataset the project writes has in common (the dataset tools and the online buffer): the data contract, episode building, ``meta/limt.json``,
 validation and atomic output.
 
 Data contract (DESIGN.md, "Data contract"); every key is per frame:
