@@ -314,7 +314,7 @@ def write_limt_meta(root: Path, kind: str, source: dict, image_hw: tuple[int, in
     }
     path = Path(root) / LIMT_META
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(meta, indent=2, default=_json_default) + "\n")
+    path.write_text(json.dumps(meta, indent=2, default=json_default) + "\n")
     return meta
 
 
@@ -325,7 +325,7 @@ def read_limt_meta(root: Path) -> dict | None:
     return json.loads(path.read_text())
 
 
-def _json_default(x):
+def json_default(x):
     if isinstance(x, (np.integer,)):
         return int(x)
     if isinstance(x, (np.floating,)):
@@ -525,7 +525,7 @@ def validate_dataset(root: Path, *, expect_episodes: int | None = None, expect_f
 
 
 # ------------------------------------------------------------------------------------------------ atomic output
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -541,7 +541,7 @@ def temp_sibling(out: Path, tag: str) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     for stale in out.parent.glob(f".{out.name}.{tag}-*"):
         with contextlib.suppress(ValueError):
-            if not _pid_alive(int(stale.name.rsplit("-", 1)[1])):
+            if not pid_alive(int(stale.name.rsplit("-", 1)[1])):
                 shutil.rmtree(stale, ignore_errors=True)
     tmp = out.parent / f".{out.name}.{tag}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)

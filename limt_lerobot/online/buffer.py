@@ -45,6 +45,7 @@ from typing import Iterator
 
 import numpy as np
 
+from limt_lerobot.dataset_contract import pid_alive
 from limt_lerobot.tasks import get_task, task_index
 
 log = logging.getLogger(__name__)
@@ -105,16 +106,6 @@ class EpisodeRef:
     task: str
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 def _atomic_write_json(path: Path, obj) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(obj, indent=2) + "\n")
@@ -164,7 +155,7 @@ class OnlineBuffer:
     def _clean_stale_temps(self) -> None:
         for tmp in self.root.glob(".tmp-*"):
             with contextlib.suppress(ValueError, IndexError):
-                if not _pid_alive(int(tmp.name.rsplit("-", 1)[1])):
+                if not pid_alive(int(tmp.name.rsplit("-", 1)[1])):
                     shutil.rmtree(tmp, ignore_errors=True)
 
     def _scan(self) -> None:

@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from limt_lerobot.dataset_contract import json_default
 from limt_lerobot.online.buffer import OnlineBuffer, OnlineEpisode
 from limt_lerobot.online.sampling import MixtureSampler, open_offline_dataset
 
@@ -176,20 +177,8 @@ def resolve(cfg: TrainOnlineConfig, policy_cfg) -> Resolved:
 def _atomic_json(path: Path, obj) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_json_default) + "\n")
+    tmp.write_text(json.dumps(obj, indent=2, default=json_default) + "\n")
     os.replace(tmp, path)
-
-
-def _json_default(x):
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.floating):
-        return float(x)
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, Path):
-        return str(x)
-    raise TypeError(f"not JSON serialisable: {type(x)}")
 
 
 def _complete(ckpt: Path) -> bool:
