@@ -47,6 +47,10 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--extra", nargs="*", default=[], help="extra lerobot-train overrides, e.g. --policy.bc_weight=0")
     ap.add_argument("--skip-train", action="store_true", help="only evaluate an existing run in --out")
+    ap.add_argument("--wm-extra-steps", type=int, default=0,
+                    help="after lerobot-train: this many more world-model updates on the frozen tokenizer's cached "
+                         "tokens (token_cache), then evaluate again")
+    ap.add_argument("--wm-extra-lr", type=float, default=1e-3)
     args = ap.parse_args(argv)
 
     data, out = Path(args.data), Path(args.out)
@@ -79,6 +83,21 @@ def main(argv=None) -> int:
     policy = LIMTPolicy.from_pretrained(train_dir / "checkpoints" / "last" / "pretrained_model")
     report = full_report(policy, heldout_root, n=96, png_path=out / "imagined_trajectory.png")
     c = policy.config
+    if args.wm_extra_steps > 0:
+        from lerobot_policy_limt.token_cache import TokenCache, train_world_model
+
+        report_lerobot_train = report
+        t1 = time.time()
+        cache = TokenCache.build(policy, train_root)
+        t_cache = time.time() - t1
+        log = train_world_model(policy, cache, args.wm_extra_steps, lr=args.wm_extra_lr)
+        policy.save_pretrained(out / "wm_extended")
+        torch.manual_seed(0)
+        report = full_report(policy, heldout_root, n=96, png_path=out / "imagined_trajectory.png")
+        report["after_lerobot_train_only"] = report_lerobot_train
+        report["wm_extra"] = {"steps": args.wm_extra_steps, "lr": args.wm_extra_lr, "batch_size": 32,
+                              "cache_frames": int(cache.tokens.shape[0]), "cache_build_s": round(t_cache, 1),
+                              "train_s": round(time.time() - t1 - t_cache, 1), "log": log}
     report["budget"] = {
         "train_wall_s": round(train_wall, 1), "steps": steps, "batch_size": cfg["batch_size"],
         "stage_boundaries": list(c.stage_boundaries), "config": str(Path(args.config).relative_to(ROOT)),
