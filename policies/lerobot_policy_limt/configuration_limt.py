@@ -121,6 +121,10 @@ class LIMTConfig(PreTrainedConfig):
     # (DreamerV3), and a behaviour-cloning term on offline data (the prototype's biggest lever).
     return_normalization: str = "none"
     bc_weight: float = 0.0
+    # Departure: standardise the actor-critic's instruction embedding per dimension with the statistics of
+    # the training paraphrases (never the held-out ones). Frozen MiniLM puts opposite instructions at cosine
+    # 0.9+, so without it the actor's input barely changes with the task.
+    ac_standardize_instructions: bool = False
 
     # ------------------------------------------------------------------ training (Table: General)
     tokenizer_steps: int = 200 * 200  # N_t epochs x 200 steps

@@ -27,7 +27,7 @@ from limt_lerobot.models.actor_critic import ActorCritic, BCBatch, ImaginedBatch
 from limt_lerobot.models.tokenizer import Tokenizer
 from limt_lerobot.models.world_model import WorldModel
 from limt_lerobot.rewards import reward_torch
-from limt_lerobot.tasks import ALL_TASKS, get_task, task_index, task_of_instruction
+from limt_lerobot.tasks import ALL_TASKS, PLAY_TASKS, get_task, task_index, task_of_instruction
 
 from .configuration_limt import IMAGE_KEY, SCENE_KEY, STAGES, STATE_KEY, TASK_ID_KEY, LIMTConfig
 
@@ -49,6 +49,7 @@ class LIMTPolicy(PreTrainedPolicy):
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
         self.register_buffer("proprio_mean", torch.zeros(7))
         self.register_buffer("proprio_std", torch.ones(7))
+        self.register_buffer("instruction_stats_set", torch.zeros((), dtype=torch.bool))
         if dataset_stats and STATE_KEY in dataset_stats:
             st = dataset_stats[STATE_KEY]
             self.proprio_mean.copy_(torch.as_tensor(st["mean"], dtype=torch.float32).reshape(7))
@@ -277,8 +278,17 @@ class LIMTPolicy(PreTrainedPolicy):
                 texts[i] = text
         return tid, texts
 
+    def _ensure_instruction_stats(self) -> None:
+        c = self.config
+        if not c.ac_standardize_instructions or bool(self.instruction_stats_set) or c.actor_critic_instruction != "minilm":
+            return
+        train = [text for name in PLAY_TASKS for text in get_task(name).train_instructions]  # no held-out ones
+        self.actor_critic.set_instruction_stats(self.embed_instructions(train, "minilm"))
+        self.instruction_stats_set.fill_(True)
+
     def _actor_critic_loss(self, batch, images, state, proprio_n, valid, metrics) -> Tensor:
         c = self.config
+        self._ensure_instruction_stats()
         b = images.shape[0]
         tokens = self._tokenize(images, proprio_n)
         # start states drawn uniformly among each window's valid frames
