@@ -132,7 +132,7 @@ def main(argv=None) -> int:
         "train_cpu_width": train_throughput(cpu, args.cpu_batch, args.steps, peak),
         "train_paper_width": train_throughput(paper, args.paper_batch, args.steps, peak),
         "imagination_cpu_width": imagination_speed(cpu, 64, 3),
-        "imagination_paper_width": imagination_speed(paper, 8, 2),
+        "imagination_paper_width": imagination_speed(paper, 4, 1),
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
