@@ -18,3 +18,17 @@ def play_dataset(tmp_path_factory):
     root = tmp_path_factory.mktemp("data") / "play"
     record_play(root, episodes=16, workers=1, seed=3, sequence_length=150, progress=False)
     return root
+
+
+@pytest.fixture(scope="session")
+def tiny_ckpt(tmp_path_factory):
+    """A saved tiny LIMT checkpoint (weights, config, processors) for the online and evaluation tests."""
+    from limt_lerobot.evaluation import make_policy_processors
+    from test_online import make_tiny_policy
+
+    policy = make_tiny_policy()
+    path = tmp_path_factory.mktemp("ckpt") / "pretrained_model"
+    policy.save_pretrained(path)
+    for proc in make_policy_processors(policy):
+        proc.save_pretrained(path)
+    return path

@@ -60,18 +60,6 @@ def env_cfg():
     return EnvConfig.get_choice_class("limt_playtable")()
 
 
-@pytest.fixture(scope="module")
-def tiny_ckpt(tmp_path_factory):
-    from limt_lerobot.evaluation import make_policy_processors
-
-    policy = make_tiny_policy()
-    path = tmp_path_factory.mktemp("ckpt") / "pretrained_model"
-    policy.save_pretrained(path)
-    for proc in make_policy_processors(policy):
-        proc.save_pretrained(path)
-    return path
-
-
 def test_success_detected_within_T_with_validation_instructions(env_cfg):
     from limt_lerobot.evaluation import RandomActor, TaskEnvs, evaluate
 

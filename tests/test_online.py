@@ -101,18 +101,6 @@ def offline_root(tmp_path_factory, rollouts):
     return buf.append(as_episodes(rollouts)).root
 
 
-@pytest.fixture(scope="module")
-def tiny_ckpt(tmp_path_factory):
-    from limt_lerobot.evaluation import make_policy_processors
-
-    policy = make_tiny_policy()
-    path = tmp_path_factory.mktemp("ckpt") / "pretrained_model"
-    policy.save_pretrained(path)
-    for proc in make_policy_processors(policy):
-        proc.save_pretrained(path)
-    return path
-
-
 # ------------------------------------------------------------------------------------------------ sampling math
 def test_p_online():
     assert p_online(0, 5000, 0.5) == 0.0
