@@ -93,12 +93,17 @@ def run_conversion(src: Path, out: Path, workers: int) -> dict:
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     peak_rss = peak_pss = hwm = 0
     cpu_seen: dict[int, float] = {}  # last CPU time (user + system) seen per process of the tree
+    roles: dict[int, str] = {}
     while proc.poll() is None:
         rss = pss = 0
         for p in _tree(proc.pid):
             try:
                 ct = p.cpu_times()
                 cpu_seen[p.pid] = ct.user + ct.system
+                if p.pid not in roles:  # workers are the forkserver's children; other helpers are ours
+                    cmd = " ".join(p.cmdline())
+                    roles[p.pid] = ("main" if p.pid == proc.pid else "worker" if p.ppid() != proc.pid
+                                    else "forkserver" if "forkserver" in cmd else "helper")
                 mi = p.memory_full_info()
                 rss += mi.rss
                 pss += getattr(mi, "pss", mi.rss)
@@ -118,6 +123,10 @@ def run_conversion(src: Path, out: Path, workers: int) -> dict:
     mb = 1024 * 1024
     cpu_tree = sum(cpu_seen.values())
     child["cpu_tree_s"] = round(cpu_tree, 2)  # sampled every 0.1 s: slightly under the true total
+    by_role: dict[str, float] = {}
+    for pid, cpu in cpu_seen.items():
+        by_role[roles.get(pid, "worker")] = by_role.get(roles.get(pid, "worker"), 0.0) + cpu
+    child["cpu_by_role_s"] = {k: round(v, 2) for k, v in sorted(by_role.items())}
     child["cpu_ms_per_frame"] = round(1e3 * cpu_tree / child["frames"], 3)
     child["capacity_fps_2_idle_cores"] = round(child["frames"] / (cpu_tree / min(2, max(1, workers))), 1)
     return {**child, "end_to_end_s": round(e2e, 2), "peak_rss_sum_mb": round(peak_rss / mb, 1),

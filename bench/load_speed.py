@@ -6,14 +6,14 @@
 
 Windows are what offline training reads: ``delta_timestamps`` of 8 frames (H = 8) for the image, the
 state, the scene state, the action and the reward, through ``LeRobotDataset`` and a shuffled
-``torch.utils.data.DataLoader`` with 0 and 2 worker processes. ``loader_s_per_batch`` is the time one
-batch takes to load; with 2 workers it overlaps training, so the loader keeps up while it is below the
-training step's time.
+``torch.utils.data.DataLoader`` with 0 and 2 worker processes (``loader``).
 
-The training step: ``--train-step-seconds`` gives it; otherwise, if ``lerobot_policy_limt`` imports,
-``measure_train_step`` times one step of the policy's cpu config on a batch of this loader. That
-measurement is the policy owner's to finish (see the function); until then the JSON says why it is
-missing instead of holding a made-up number.
+The training step: ``--train-step-seconds`` gives it; otherwise ``measure_train_step`` times steps of the
+LIMT policy of ``configs/cpu.json`` (built through LeRobot's registry, world-model stage, real batches of
+the config's batch size from this dataset with the policy's own H + 1-frame windows). ``comparison`` then
+sets the windows per second training needs (batch size / step time) beside what the loader provides for
+those same windows and batch size, per worker count: ``loading_starves_training`` says whether even the
+best loader setting falls short.
 """
 
 from __future__ import annotations
@@ -111,23 +111,95 @@ def grouped_query_patch():
     return lambda: setattr(dr.DatasetReader, "_query_hf_dataset", original)
 
 
-def measure_train_step(ds, batch_size: int) -> tuple[float | None, str]:
-    """Seconds per training step of the LIMT policy's cpu config on a batch of ``ds``, or (None, reason).
+POLICY_FEATURES = {"observation.images.static": ("VISUAL", (3, 64, 64)), "observation.state": ("STATE", (7,)),
+                   "observation.scene_state": ("STATE", (24,)), "observation.task_id": ("STATE", (1,))}
 
-    The explicit path for the policy's owner: build the policy from ``configs/cpu.json`` the way
-    lerobot-train does (config, pre-processor with the dataset stats, policy), then time
-    ``loss, _ = policy.forward(batch); loss.backward(); optimizer.step()`` over a few batches after a
-    warm-up. Until that is written this returns None with the reason.
+
+def cpu_policy(config_path: Path, dataset_stats: dict | None):
+    """The LIMT policy of ``config_path`` (``configs/cpu.json``) through LeRobot's registry, as lerobot-train
+    builds it: the config's policy fields (draccus-decoded), the dataset's image, state, scene-state and
+    task-id inputs, the dataset statistics. Returns (policy, config, top-level config dict)."""
+    import draccus
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.factory import get_policy_class
+
+    from limt_lerobot.evaluation import ensure_plugins
+
+    ensure_plugins()
+    top = json.loads(Path(config_path).read_text())
+    fields = {k: v for k, v in top["policy"].items() if k != "type"}
+    cfg = draccus.decode(PreTrainedConfig, {"type": top["policy"]["type"], **fields, "device": "cpu"})
+    cfg.input_features = {k: PolicyFeature(FeatureType[t], shape) for k, (t, shape) in POLICY_FEATURES.items()}
+    cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
+    return get_policy_class(cfg.type)(cfg, dataset_stats=dataset_stats), cfg, top
+
+
+def measure_train_step(root: Path, steps: int = 8, warmup: int = 1, config_path: Path | None = None,
+                       batch_size: int | None = None, seed: int = 0) -> tuple[float | None, dict]:
+    """Seconds per LIMT training step of ``configs/cpu.json`` in the world-model stage, on real batches.
+
+    The policy is built as ``cpu_policy`` does and put in stage 1 (``train_step`` = ``tokenizer_steps``:
+    tokenizer + world model + relabeling, the offline stage with the most work per step); batches of the
+    config's ``batch_size`` come from ``LeRobotDataset`` with the policy's own windows (LeRobot's
+    ``resolve_delta_timestamps``: H + 1 frames) and go through the policy's pre-processor. Each timed step
+    is lerobot-train's: forward, backward, gradient clipping, optimiser step, ``update()``. The batches
+    are loaded before the clock starts, so this is the step alone. ``steps`` should cover the perceptual
+    (LPIPS) loss's period (``perceptual_every``, 8 in the cpu config). Returns (seconds, details) or
+    (None, {"why": ...}) when the policy cannot be built here.
     """
+    config_path = Path(config_path or ROOT / "configs" / "cpu.json")
     try:
+        import torch
         import lerobot_policy_limt  # noqa: F401
+        from lerobot.datasets.factory import resolve_delta_timestamps
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        from limt_lerobot.evaluation import make_policy_processors
     except ImportError as exc:
-        return None, f"lerobot_policy_limt not importable ({exc})"
-    cfg = ROOT / "configs" / "cpu.json"
-    if not cfg.is_file():
-        return None, f"{cfg} not found"
-    return None, ("lerobot_policy_limt imports, but measure_train_step is not wired to the policy yet "
-                  "(bench/load_speed.py: build the cpu config's policy and time forward/backward/step)")
+        return None, {"why": f"the LIMT policy does not import ({exc})"}
+    if not config_path.is_file():
+        return None, {"why": f"{config_path} not found"}
+    torch.manual_seed(seed)
+    plain = LeRobotDataset(f"local/{root.name}", root=root, video_backend="pyav")
+    policy, cfg, top = cpu_policy(config_path, plain.meta.stats)
+    bs = int(batch_size or top.get("batch_size", 8))
+    delta = resolve_delta_timestamps(cfg, plain.meta)
+    ds = LeRobotDataset(f"local/{root.name}", root=root, delta_timestamps=delta, video_backend="pyav")
+    loader = torch.utils.data.DataLoader(ds, batch_size=bs, shuffle=True, drop_last=True, num_workers=0,
+                                         generator=torch.Generator().manual_seed(seed))
+    it = iter(loader)
+    batches = []
+    for _ in range(warmup + steps):
+        try:
+            batches.append(next(it))
+        except StopIteration:
+            it = iter(loader)
+            batches.append(next(it))
+    pre, _ = make_policy_processors(policy, dataset_stats=plain.meta.stats)
+    opt = cfg.get_optimizer_preset().build(policy.get_optim_params())
+    policy.train_step.fill_(cfg.tokenizer_steps)  # the world-model stage
+    policy.train()
+    times, stages = [], set()
+    for i, batch in enumerate(batches):
+        t0 = time.perf_counter()
+        loss, metrics = policy.forward(pre(batch))
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
+        opt.step()
+        policy.update()
+        if i >= warmup:
+            times.append(time.perf_counter() - t0)
+            stages.add(int(metrics["stage"]))
+    step = sum(times) / len(times)
+    frames = len(delta[next(iter(delta))]) if delta else 1
+    return step, {"source": f"measured: {config_path.relative_to(ROOT) if config_path.is_relative_to(ROOT) else config_path}, "
+                            "world-model stage, forward + backward + clip + optimiser step + update()",
+                  "batch_size": bs, "window_frames": frames, "steps_timed": len(times), "warmup_steps": warmup,
+                  "stages": sorted(stages), "step_s_min": round(min(times), 4), "step_s_max": round(max(times), 4),
+                  "torch_threads": torch.get_num_threads(),
+                  "windows_per_s_needed": round(bs / step, 2)}
 
 
 def main() -> None:
@@ -139,6 +211,9 @@ def main() -> None:
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 2])
     ap.add_argument("--train-step-seconds", type=float, default=None,
                     help="seconds per training step to compare with (default: measure it if the policy imports)")
+    ap.add_argument("--config", default=None, help="the lerobot-train config of the policy (default configs/cpu.json)")
+    ap.add_argument("--train-steps", type=int, default=8, help="training steps timed (after one warm-up step)")
+    ap.add_argument("--train-batch-size", type=int, default=None, help="default: the config's batch_size")
     ap.add_argument("--grouped-query", action=argparse.BooleanOptionalAction, default=True,
                     help="also measure a reader that fetches each window's rows once (see grouped_query_patch)")
     ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "load_speed.json"))
@@ -178,13 +253,17 @@ def main() -> None:
             finally:
                 undo()
         if args.train_step_seconds is not None:
-            step, why = args.train_step_seconds, "given by --train-step-seconds"
+            step, detail = args.train_step_seconds, {"source": "given by --train-step-seconds",
+                                                     "batch_size": args.train_batch_size or 8}
+            detail["windows_per_s_needed"] = round(detail["batch_size"] / step, 2)
         else:
-            step, why = measure_train_step(ds, args.batch_size)
-        result["train_step"] = {"seconds": step, "source": why}
+            step, detail = measure_train_step(root, steps=args.train_steps, config_path=args.config,
+                                              batch_size=args.train_batch_size)
+        result["train_step"] = {"seconds": None if step is None else round(step, 4), **detail}
         if step is not None:
-            for r in result["loader"]:
-                r["keeps_up_with_training"] = r["loader_s_per_batch"] <= step if r["num_workers"] > 0 else None
+            result["comparison"] = compare(root, result, args)
+            for row in result["comparison"]["rows"]:
+                print(json.dumps(row))
         result["machine"]["loadavg_end"] = list(os.getloadavg())
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -193,7 +272,44 @@ def main() -> None:
     print(json.dumps({"train_step": result["train_step"],
                       "windows_per_s": {r["num_workers"]: r["windows_per_s"] for r in result["loader"]},
                       "windows_per_s_grouped_query": {r["num_workers"]: r["windows_per_s"]
-                                                      for r in result.get("loader_grouped_query", [])}}, indent=2))
+                                                      for r in result.get("loader_grouped_query", [])},
+                      "comparison": result.get("comparison", {}).get("summary")}, indent=2))
+
+
+def compare(root: Path, result: dict, args) -> dict:
+    """Windows per second the training step needs against what the loader gives, for the loader as
+    lerobot-train runs it for this policy: the policy's own windows (H + 1 frames of every windowed key)
+    at the training batch size, with each ``--workers`` count. Measured with nothing else running, so a
+    loader with workers also competes with training for the same cores: headroom below ~2 on a 2-core
+    machine means loading will slow training down."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    needed = result["train_step"]["windows_per_s_needed"]
+    bs = result["train_step"]["batch_size"]
+    plain = LeRobotDataset(f"local/{root.name}", root=root, video_backend="pyav")
+    try:
+        _, cfg, _ = cpu_policy(Path(args.config or ROOT / "configs" / "cpu.json"), plain.meta.stats)
+        delta = resolve_delta_timestamps(cfg, plain.meta)
+    except Exception:  # noqa: BLE001 - a given step time without the policy: the bench's own windows
+        delta = {k: [i / plain.meta.fps for i in range(H)] for k in KEYS}
+    rows = []
+    for w in args.workers:
+        ds = LeRobotDataset(f"local/{root.name}", root=root, delta_timestamps=delta, video_backend="pyav")
+        r = measure_loader(ds, bs, max(args.batches, 10), w)
+        provided = r["windows_per_s"]
+        rows.append({"num_workers": w, "window_frames": len(next(iter(delta.values()))), "batch_size": bs,
+                     "windows_per_s_provided": provided, "windows_per_s_needed": needed,
+                     "headroom": round(provided / needed, 2),
+                     "keeps_up_with_training": provided >= needed})
+        del ds
+    best = max(rows, key=lambda r: r["windows_per_s_provided"])
+    return {"rows": rows, "summary": {
+        "train_step_s": result["train_step"]["seconds"], "windows_per_s_needed": needed,
+        "windows_per_s_provided": {r["num_workers"]: r["windows_per_s_provided"] for r in rows},
+        "loading_starves_training": not best["keeps_up_with_training"],
+        "note": "provided is measured alone; with loader workers and training sharing 2 cores, "
+                "a headroom near 1 still slows training"}}
 
 
 if __name__ == "__main__":

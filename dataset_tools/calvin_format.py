@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import re
+import struct
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -215,18 +216,20 @@ def read_frame(split_dir: Path, index: int, window: Window | None = None,
     (and the window)."""
     p = frame_path(split_dir, index)
     where = f"{p}" + (f" (window {window.index}, frame {index})" if window else "")
-    if not p.is_file():
-        raise BadInputError(f"{where}: frame file missing")
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            missing = [k for k in FRAME_KEYS if k not in z.files]
-            if missing:
-                raise BadInputError(f"{where}: keys {missing} missing (has {sorted(z.files)})")
-            out = {k: z[k] for k in FRAME_KEYS}
-    except BadInputError:
-        raise
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, zlib.error) as exc:
-        raise BadInputError(f"{where}: cannot read (truncated or corrupt npz: {type(exc).__name__}: {exc})") from None
+    out = read_npz_fast(p, FRAME_KEYS)
+    if out is None:  # anything unusual (or broken): numpy's reader decides, and its error is reported
+        if not p.is_file():
+            raise BadInputError(f"{where}: frame file missing")
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                missing = [k for k in FRAME_KEYS if k not in z.files]
+                if missing:
+                    raise BadInputError(f"{where}: keys {missing} missing (has {sorted(z.files)})")
+                out = {k: z[k] for k in FRAME_KEYS}
+        except BadInputError:
+            raise
+        except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, zlib.error) as exc:
+            raise BadInputError(f"{where}: cannot read (truncated or corrupt npz: {type(exc).__name__}: {exc})") from None
     rgb = out["rgb_static"]
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise BadInputError(f"{where}: rgb_static is {rgb.dtype}{rgb.shape}, expected uint8 (H, W, 3)")
@@ -239,6 +242,71 @@ def read_frame(split_dir: Path, index: int, window: Window | None = None,
         if not np.all(np.isfinite(a)):
             raise BadInputError(f"{where}: {key} holds non-finite values")
     return out
+
+
+_NPY_HEADER = re.compile(r"\{'descr': '([<>|=]?[a-z]\d+)', 'fortran_order': (False|True), 'shape': \(([\d, ]*)\), *\}")
+
+
+def read_npz_fast(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray] | None:
+    """``{key: array}`` of the ``keys`` of an ``np.savez[_compressed]`` file, read straight from its zip
+    structure (about half the CPU of ``np.load``, which the per-frame cost of a conversion is mostly).
+
+    Handles what numpy writes (stored or deflated members, npy format 1-3 headers of plain dtypes, CRC
+    checked); returns None for anything else or anything broken, so the caller falls back to ``np.load``.
+    """
+    try:
+        with open(path, "rb") as fh:
+            data = fh.read()
+        eocd = data.rfind(b"PK\x05\x06", max(0, len(data) - 65557))
+        if eocd < 0:
+            return None
+        n_entries, _, cd_offset = struct.unpack_from("<HII", data, eocd + 10)
+        want = {f"{k}.npy": k for k in keys}
+        out: dict[str, np.ndarray] = {}
+        pos = cd_offset
+        for _ in range(n_entries):
+            sig, method, crc, csize, usize, nlen, elen, clen, local = struct.unpack_from("<I6xH4xIIIHHH8xI", data, pos)
+            if sig != 0x02014B50 or 0xFFFFFFFF in (csize, usize, local):  # not a central record, or zip64
+                return None
+            name = data[pos + 46 : pos + 46 + nlen].decode("utf-8", "replace")
+            pos += 46 + nlen + elen + clen
+            key = want.get(name)
+            if key is None:
+                continue
+            lsig, lnlen, lelen = struct.unpack_from("<I22xHH", data, local)
+            if lsig != 0x04034B50:
+                return None
+            start = local + 30 + lnlen + lelen
+            raw = data[start : start + csize]
+            if method == 8:
+                buf = zlib.decompress(raw, -15, usize)
+            elif method == 0:
+                buf = raw
+            else:
+                return None
+            if len(buf) != usize or zlib.crc32(buf) != crc or buf[:6] != b"\x93NUMPY":
+                return None
+            if buf[6] == 1:
+                (hlen,), h0 = struct.unpack_from("<H", buf, 8), 10
+            elif buf[6] in (2, 3):
+                (hlen,), h0 = struct.unpack_from("<I", buf, 8), 12
+            else:
+                return None
+            m = _NPY_HEADER.fullmatch(buf[h0 : h0 + hlen].decode("latin1").rstrip())
+            if m is None:
+                return None
+            dtype = np.dtype(m.group(1))
+            if dtype.hasobject:
+                return None
+            shape = tuple(int(x) for x in m.group(3).split(",") if x.strip())
+            count = int(np.prod(shape, dtype=np.int64))
+            if len(buf) - (h0 + hlen) != count * dtype.itemsize:
+                return None
+            arr = np.frombuffer(buf, dtype, count=count, offset=h0 + hlen)
+            out[key] = arr.reshape(shape, order="F" if m.group(2) == "True" else "C")
+        return out if len(out) == len(keys) else None
+    except (OSError, struct.error, zlib.error, ValueError, TypeError):
+        return None
 
 
 # ------------------------------------------------------------------------------------------------ writing

@@ -7,7 +7,8 @@ docstring). Images are area-resized to 64x64 unless ``--image-size native``. Blo
 scene D's red, blue, pink (scenes A and C store them in another order; ``scene_info.npy`` says which
 scene a frame is from; ``--scene`` overrides it, e.g. for old D splits whose scene_info wrongly said A).
 
-The conversion streams window by window (memory bounded by one window and one shard's data file),
+The conversion streams window by window (memory bounded by one window), writes image datasets directly in
+LeRobot v3's layout (``dataset_contract.LeRobotV3Writer``; ``--video`` goes through LeRobot's writer),
 runs shards of windows in parallel processes, and is resumable and atomic (``sharding``).
 """
 
@@ -22,6 +23,7 @@ import numpy as np
 from dataset_tools.calvin_format import CalvinSplit, Window, block_permutation, read_frame
 from limt_lerobot.dataset_contract import (
     DEFAULT_IMAGE_SIZE,
+    WRITER_FORMAT,
     BadInputError,
     EpisodeData,
     EpisodeWriter,
@@ -32,7 +34,9 @@ from limt_lerobot.dataset_contract import (
 )
 from dataset_tools.sharding import ShardJob, run_sharded, split_evenly
 
-DEFAULT_SHARD_SIZE = 32  # windows per shard (~2k frames; the unit of parallelism and of resuming)
+# windows per shard (~500 frames): the unit of parallelism and of resuming; small shards keep the workers
+# evenly busy to the end, and the merge packs them into LeRobot-sized files anyway
+DEFAULT_SHARD_SIZE = 8
 
 
 def parse_image_size(value) -> int | None:
@@ -84,9 +88,9 @@ def convert_calvin(src: str | Path, out: str | Path, image_size: int | str | Non
     job = ShardJob(
         outputs={"": out}, repo_ids={"": repo_id},
         fingerprint={"cmd": "convert-calvin", **split.fingerprint(), "size": size, "video": video, "scene": scene,
-                     "shard_size": int(shard_size), "repo_id": repo_id},
+                     "shard_size": int(shard_size), "repo_id": repo_id, "writer": WRITER_FORMAT},
         shards=specs, worker=convert_shard, total=total, unit="frame", desc=f"convert {src.name}",
-        finalize=finalize,
+        finalize=finalize, uses_lerobot=video,
     )
     results = run_sharded(job, workers=workers, overwrite=overwrite, progress_bar=progress)
     frames = sum(r["counts"][""]["frames"] for r in results)

@@ -71,6 +71,6 @@ def filter_dataset(src: str | Path, out: str | Path, tasks: Sequence[str] | None
             episodes_per_task=dict(sorted(per_task.items())), source_episodes=keep,
             created_by="limt-dataset filter",
         )
-        summary = validate_dataset(tmp, expect_episodes=len(keep), full=True)
+        summary = validate_dataset(tmp, expect_episodes=len(keep), full=True, lerobot=bool(drop))
     return Summary(str(out), summary["episodes"], summary["frames"], {"episodes_per_task": dict(sorted(per_task.items())),
                                                                      "dropped": len(drop)})

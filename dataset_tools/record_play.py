@@ -38,6 +38,7 @@ from dataset_tools.annotate import annotate
 from limt_lerobot.dataset_contract import (
     DEFAULT_IMAGE_SIZE,
     BadInputError,
+    WRITER_FORMAT,
     DatasetToolError,
     EpisodeData,
     EpisodeWriter,
@@ -197,8 +198,9 @@ def record_play(out: str | Path, episodes: int, workers: int = 1, seed: int = 0,
     job = ShardJob(
         outputs={"play": play_out, "annotated": out}, repo_ids={"play": play_repo_id, "annotated": repo_id},
         fingerprint={"cmd": "record-play", "episodes": int(episodes), "seed": int(seed), "shards": n_shards,
-                     "repo_id": repo_id, **params},
+                     "repo_id": repo_id, **params, "writer": WRITER_FORMAT},
         shards=specs, worker=record_shard, total=int(episodes), unit="episode", desc="record-play", finalize=finalize,
+        uses_lerobot=bool(video),
     )
     results = run_sharded(job, workers=workers, overwrite=overwrite, progress_bar=progress)
     per_task = Counter()

@@ -8,7 +8,8 @@ The same ``--seed`` on the same source gives the same dataset.
 
 The source is copied and only the changed columns are rewritten (``observation.task_id``,
 ``next.reward``, ``next.success``, ``task_index``), so images are never decoded or re-encoded; LeRobot's
-task table, per-episode metadata (``tasks``, statistics) and ``meta/stats.json`` are updated to match.
+task table, per-episode metadata (``tasks``, statistics) and ``meta/stats.json`` are updated to match
+(with the contract's statistics helpers; no LeRobot import).
 """
 
 from __future__ import annotations
@@ -25,13 +26,19 @@ from limt_lerobot.dataset_contract import (
     TASK_ID_KEY,
     BadInputError,
     Summary,
+    aggregate_stats,
     atomic_dataset,
     compute_labels,
     default_repo_id,
     episode_table,
+    numeric_stats,
     read_limt_meta,
+    read_stats,
+    read_tasks,
     validate_dataset,
     write_limt_meta,
+    write_stats,
+    write_tasks,
 )
 from limt_lerobot.tasks import ALL_TASKS, TARGET_TASKS, get_task
 
@@ -94,24 +101,17 @@ def relabel_dataset(src: str | Path, out: str | Path, seed: int = 0, overwrite: 
 def _apply(root: Path, plan: dict[int, tuple[str, str, str]]) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
-    from lerobot.datasets.compute_stats import aggregate_stats, compute_episode_stats
-    from lerobot.datasets.io_utils import load_stats, load_tasks, write_stats, write_tasks
 
     info_path = root / "meta" / "info.json"
     info = json.loads(info_path.read_text())
-    features = info["features"]
 
     # 1. the task table: keep every existing string and index, append the new instructions
-    tasks = load_tasks(root)
-    new_texts = sorted({instr for _, _, instr in plan.values()} - set(tasks.index))
+    tasks = read_tasks(root)
+    new_texts = sorted({instr for _, _, instr in plan.values()} - set(tasks))
     if new_texts:
-        import pandas as pd
-
-        start = int(tasks["task_index"].max()) + 1 if len(tasks) else 0
-        add = pd.DataFrame({"task_index": range(start, start + len(new_texts))}, index=pd.Index(new_texts, name="task"))
-        tasks = pd.concat([tasks, add])
+        tasks = tasks + new_texts
         write_tasks(tasks, root)
-    text_index = {t: int(i) for t, i in zip(tasks.index, tasks["task_index"])}
+    text_index = {t: i for i, t in enumerate(tasks)}
 
     # 2. data files: recompute the changed columns of relabeled episodes (whole episodes live in one file)
     ep_stats: dict[int, dict] = {}
@@ -138,10 +138,8 @@ def _apply(root: Path, plan: dict[int, tuple[str, str, str]]) -> None:
             cols["next.reward"][sel] = labels["next.reward"]
             cols["next.success"][sel] = labels["next.success"]
             cols["task_index"][sel] = text_index[instr]
-            ep_stats[int(e)] = compute_episode_stats(
-                {TASK_ID_KEY: tid, "next.reward": labels["next.reward"], "next.success": labels["next.success"]},
-                {k: features[k] for k in CHANGED},
-            )
+            ep_stats[int(e)] = {TASK_ID_KEY: numeric_stats(tid), "next.reward": numeric_stats(labels["next.reward"]),
+                                "next.success": numeric_stats(labels["next.success"])}
         for k, v in cols.items():
             i = table.schema.get_field_index(k)
             table = table.set_column(i, table.schema.field(i), pa.array(v, type=table.schema.field(i).type))
@@ -155,7 +153,7 @@ def _apply(root: Path, plan: dict[int, tuple[str, str, str]]) -> None:
 
     # 3. per-episode metadata: tasks and the statistics of the changed features
     for f in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
-        table = pq.read_table(f)
+        table = pq.ParquetFile(f).read()
         eps = table.column("episode_index").to_pylist()
         if not any(e in plan for e in eps):
             continue
@@ -183,12 +181,12 @@ def _apply(root: Path, plan: dict[int, tuple[str, str, str]]) -> None:
     # 4. dataset statistics of the changed features, from every episode's (updated) statistics
     per_episode = []
     for f in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
-        t = pq.read_table(f).to_pylist()
+        t = pq.ParquetFile(f).read().to_pylist()
         for row in t:
             per_episode.append({key: {stat: np.asarray(row[f"stats/{key}/{stat}"])
                                       for stat in ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
                                       if row.get(f"stats/{key}/{stat}") is not None} for key in CHANGED})
-    stats = load_stats(root) or {}
+    stats = read_stats(root) or {}
     stats.update(aggregate_stats(per_episode))
     write_stats(stats, root)
     info["total_tasks"] = len(tasks)

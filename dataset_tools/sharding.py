@@ -3,9 +3,10 @@
 Work is split into shards (fixed by the job, not by the worker count). Each shard is written by one
 process into its own LeRobot dataset under ``.OUT.parts/shard-NNNNN/`` beside ``--out``; a shard that
 finished is validated and marked (``shard-NNNNN.done.json``), so a rerun of the same job (after a crash,
-a kill or Ctrl-C) skips it and redoes only the rest. When every shard is done, the shards are merged with
-``lerobot.datasets.aggregate.aggregate_datasets`` into a hidden temporary sibling of ``--out``, the
-project's ``meta/limt.json`` is written, the result is validated, and only then renamed to ``--out``.
+a kill or Ctrl-C) skips it and redoes only the rest. When every shard is done, the shards are merged
+(``merge_shards``: a row-group copy for image datasets, LeRobot's ``aggregate_datasets`` for video ones)
+into a hidden temporary sibling of ``--out``, the project's ``meta/limt.json`` is written, the result is
+validated, and only then renamed to ``--out``.
 ``--out`` is never a half-written dataset, and it is left untouched by a failed run.
 
 A job whose parameters or source changed (see ``fingerprint``) discards the old shards. A lock file
@@ -33,13 +34,22 @@ from typing import Any
 import numpy as np
 
 from limt_lerobot.dataset_contract import (
+    CHUNKS_SIZE,
+    DATA_FILES_SIZE_MB,
+    EPISODES_PATH,
     DatasetToolError,
+    aggregate_stats,
     check_output,
     publish,
     quiet_libraries,
+    read_stats,
+    read_tasks,
     scratch_hf_cache,
     temp_sibling,
     validate_dataset,
+    write_json,
+    write_stats,
+    write_tasks,
 )
 
 # progress(n): report n more units done
@@ -69,6 +79,8 @@ class ShardJob:
     finalize: Callable[[str, Path, list[dict]], None] | None = None
     parts_dir: Path | None = None
     extra: dict = field(default_factory=dict)
+    # the workers write through LeRobot (video): preload it in the forkserver, import it here for the merge
+    uses_lerobot: bool = False
 
 
 # ------------------------------------------------------------------------------------------------ workers
@@ -80,7 +92,7 @@ _QUEUE = None
 def _init_worker(main_pid: int, q) -> None:
     global _MAIN_PID, _PPID, _QUEUE
     _MAIN_PID, _PPID, _QUEUE = main_pid, os.getppid(), q
-    quiet_libraries()
+    quiet_libraries(load=False)
 
 
 def _main_gone() -> bool:
@@ -232,19 +244,22 @@ def run_sharded(job: ShardJob, workers: int = 1, overwrite: bool = False, progre
 
 
 def _run_pool(job: ShardJob, pending: list[int], parts: Path, names: list[str], workers: int, bar) -> dict[int, dict]:
-    # forkserver: workers fork from a clean server process that imported the worker's module (and
-    # LeRobot) once, instead of each paying the import (spawn) or inheriting our threads (fork).
+    # forkserver: workers fork from a clean server process that imported the worker's module and its
+    # writer's libraries once, instead of each paying the imports (spawn) or inheriting our threads
+    # (fork). pyarrow imports pandas on its first pa.array call, hence pandas.
     ctx = mp.get_context("forkserver")
+    preload = (["lerobot.datasets.lerobot_dataset"] if job.uses_lerobot
+               else ["pyarrow.parquet", "pandas", "PIL.PngImagePlugin"])
     with contextlib.suppress(Exception):
-        ctx.set_forkserver_preload([job.worker.__module__, "lerobot.datasets.lerobot_dataset"])
+        ctx.set_forkserver_preload([job.worker.__module__, *preload])
     q = ctx.Queue()
     results: dict[int, dict] = {}
     pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=ctx,
                                initializer=_init_worker, initargs=(os.getpid(), q))
     futures = {pool.submit(_run_shard, job.worker, job.shards[i], i, str(parts), names): i for i in pending}
-    # import LeRobot here while the workers run: the merge needs it, and it would otherwise cost
-    # seconds of wall time after the last shard
-    threading.Thread(target=_preimport, daemon=True).start()
+    # import what the merge needs while the workers run (it would otherwise add its import time after
+    # the last shard): LeRobot's aggregate_datasets for video, else pyarrow's compute and pandas shim
+    threading.Thread(target=_preimport, args=(job.uses_lerobot,), daemon=True).start()
     try:
         remaining = set(futures)
         while remaining:
@@ -262,10 +277,13 @@ def _run_pool(job: ShardJob, pending: list[int], parts: Path, names: list[str], 
     return results
 
 
-def _preimport() -> None:
+def _preimport(lerobot: bool) -> None:
     with contextlib.suppress(Exception):
-        import lerobot.datasets.compute_stats  # noqa: F401
-        import lerobot.datasets.io_utils  # noqa: F401
+        if lerobot:
+            import lerobot.datasets.aggregate  # noqa: F401
+        else:
+            import pandas  # noqa: F401
+            import pyarrow.compute  # noqa: F401
 
 
 def _drain(q, bar) -> None:
@@ -296,7 +314,11 @@ def merge_shards(shard_dirs: list[Path], dst: Path, repo_id: str, scratch: Path)
     through LeRobot's ``aggregate_datasets``, which knows how to concatenate the mp4 files.
     """
     if len(shard_dirs) == 1:
-        shutil.copytree(shard_dirs[0], dst)
+        try:  # hard links: the shard's files are never written again
+            shutil.copytree(shard_dirs[0], dst, copy_function=os.link)
+        except OSError:
+            shutil.rmtree(dst, ignore_errors=True)
+            shutil.copytree(shard_dirs[0], dst)
         return
     info = json.loads((Path(shard_dirs[0]) / "meta" / "info.json").read_text())
     if not any(f.get("dtype") == "video" for f in info["features"].values()):
@@ -314,22 +336,27 @@ def merge_shards(shard_dirs: list[Path], dst: Path, repo_id: str, scratch: Path)
         )
 
 
-def concat_image_shards(shard_dirs: list[Path], dst: Path) -> None:
-    """What ``lerobot.datasets.aggregate.aggregate_datasets(..., concatenate_data=False)`` produces for
-    datasets without videos, by copying parquet row groups with shifted indices.
+def _parquet_mb(path: Path) -> float:
+    """Uncompressed size of a parquet file's row groups in MB (LeRobot's measure for its file-size limit)."""
+    import pyarrow.parquet as pq
 
-    Each source data file becomes one destination data file (``data/chunk-CCC/file-FFF.parquet``, in
-    order, rotating chunks every ``chunks_size`` files); episode metadata rows get their episode, frame
-    and file indices shifted; tasks are unified (first-seen order) and ``task_index`` remapped;
-    ``meta/stats.json`` is LeRobot's ``aggregate_stats`` of the shards' statistics.
+    md = pq.read_metadata(path)
+    return sum(md.row_group(i).total_byte_size for i in range(md.num_row_groups)) / 2**20
+
+
+def concat_image_shards(shard_dirs: list[Path], dst: Path) -> None:
+    """What ``lerobot.datasets.aggregate.aggregate_datasets`` produces for datasets without videos, by
+    copying parquet row groups with shifted indices (no LeRobot import, no image decoded).
+
+    Data files are packed like LeRobot packs them: the source files, in order, are appended to one
+    destination file until it would reach ``data_files_size_in_mb`` (uncompressed), then the next file
+    (chunks rotate every ``chunks_size`` files); the episode metadata goes to files of the same limit.
+    Episode rows get their episode, frame and file indices shifted; tasks are unified (first-seen order)
+    and ``task_index`` remapped; ``meta/stats.json`` aggregates the shards' statistics as LeRobot does.
     """
-    import pandas as pd
     import pyarrow as pa
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
-    from lerobot.datasets.compute_stats import aggregate_stats
-    from lerobot.datasets.io_utils import load_stats, load_tasks, write_stats, write_tasks
-    from lerobot.datasets.utils import update_chunk_file_indices
 
     shard_dirs = [Path(d) for d in shard_dirs]
     infos = [json.loads((d / "meta" / "info.json").read_text()) for d in shard_dirs]
@@ -337,75 +364,102 @@ def concat_image_shards(shard_dirs: list[Path], dst: Path) -> None:
     for d, inf in zip(shard_dirs, infos):
         if inf["features"] != base["features"] or inf["fps"] != base["fps"]:
             raise DatasetToolError(f"shard {d} has other features or fps than {shard_dirs[0]}; cannot merge")
-    chunks_size = int(base.get("chunks_size", 1000))
+    chunks_size = int(base.get("chunks_size", CHUNKS_SIZE))
+    limit_mb = float(base.get("data_files_size_in_mb", DATA_FILES_SIZE_MB))
     dst = Path(dst)
     (dst / "meta").mkdir(parents=True)
+
+    def step(cf: tuple[int, int]) -> tuple[int, int]:
+        return (cf[0] + 1, 0) if cf[1] == chunks_size - 1 else (cf[0], cf[1] + 1)
 
     tasks: dict[str, int] = {}
     task_maps = []
     for d in shard_dirs:
-        t = load_tasks(d)
-        m = {}
-        for text, idx in zip(t.index, t["task_index"]):
-            m[int(idx)] = tasks.setdefault(str(text), len(tasks))
-        task_maps.append(m)
+        task_maps.append({i: tasks.setdefault(text, len(tasks)) for i, text in enumerate(read_tasks(d))})
 
     def shifted(table: pa.Table, name: str, delta: int) -> pa.Table:
         i = table.schema.get_field_index(name)
         col = pc.add(table.column(i), pa.scalar(delta, table.schema.field(i).type))
         return table.set_column(i, table.schema.field(i), col)
 
-    def mapped(table: pa.Table, name: str, mapping) -> pa.Table:
+    def put(table: pa.Table, name: str, values) -> pa.Table:
         i = table.schema.get_field_index(name)
-        vals = table.column(i).to_numpy()
-        new = np.asarray([mapping[int(v)] for v in vals], np.int64) if len(vals) else vals
-        return table.set_column(i, table.schema.field(i), pa.array(new, type=table.schema.field(i).type))
+        return table.set_column(i, table.schema.field(i), pa.array(values, type=table.schema.field(i).type))
 
-    data_cf = (0, 0)
-    meta_file = 0
+    def conform(table: pa.Table, schema: pa.Schema, where: Path) -> pa.Table:
+        if table.schema.equals(schema, check_metadata=False):
+            return table
+        try:
+            return table.select(schema.names).cast(schema)
+        except (KeyError, ValueError, pa.ArrowInvalid) as exc:
+            raise DatasetToolError(f"{where}: its columns differ from the first shard's; cannot merge "
+                                   f"({exc})") from None
+
+    class Packer:
+        """Appends tables to files at ``template`` (one open ParquetWriter), a new file at the size limit."""
+
+        def __init__(self, template: str):
+            self.template, self.cf, self.writer, self.schema, self.mb = template, (0, 0), None, None, 0.0
+
+        def start(self, size_mb: float, schema: pa.Schema) -> tuple[int, int]:
+            if self.writer is not None and self.mb + size_mb >= limit_mb:
+                self.writer.close()
+                self.writer, self.cf = None, step(self.cf)
+            if self.writer is None:
+                path = dst / self.template.format(chunk_index=self.cf[0], file_index=self.cf[1])
+                path.parent.mkdir(parents=True, exist_ok=True)
+                self.schema = self.schema or schema
+                self.writer = pq.ParquetWriter(path, self.schema, compression="snappy", use_dictionary=True)
+                self.mb = 0.0
+            self.mb += size_mb
+            return self.cf
+
+        def close(self) -> None:
+            if self.writer is not None:
+                self.writer.close()
+                self.writer = None
+
+    data, episodes = Packer(base["data_path"]), Packer(EPISODES_PATH)
     ep_off = fr_off = 0
-    first_data = True
-    for d, inf, tmap in zip(shard_dirs, infos, task_maps):
-        file_map = {}
-        for src in sorted((d / "data").glob("chunk-*/file-*.parquet")):
-            c, f = int(src.parent.name.split("-")[1]), int(src.stem.split("-")[1])
-            if not first_data:
-                data_cf = update_chunk_file_indices(*data_cf, chunks_size)
-            first_data = False
-            file_map[(c, f)] = data_cf
-            out = dst / base["data_path"].format(chunk_index=data_cf[0], file_index=data_cf[1])
-            out.parent.mkdir(parents=True, exist_ok=True)
-            pf = pq.ParquetFile(src)
-            with pq.ParquetWriter(out, pf.schema_arrow, compression="snappy", use_dictionary=True) as w:
+    try:
+        for d, inf, tmap in zip(shard_dirs, infos, task_maps):
+            lut = np.zeros(max(tmap, default=-1) + 1, np.int64)
+            for i, j in tmap.items():
+                lut[i] = j
+            file_map = {}
+            for src in sorted((d / "data").glob("chunk-*/file-*.parquet")):
+                c, f = int(src.parent.name.split("-")[1]), int(src.stem.split("-")[1])
+                pf = pq.ParquetFile(src)
+                file_map[(c, f)] = data.start(_parquet_mb(src), pf.schema_arrow)
                 for g in range(pf.metadata.num_row_groups):
-                    t = pf.read_row_group(g)
+                    t = conform(pf.read_row_group(g), data.schema, src)
                     t = shifted(shifted(t, "episode_index", ep_off), "index", fr_off)
-                    w.write_table(mapped(t, "task_index", tmap))
-        for src in sorted((d / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
-            t = pq.read_table(src)
-            t = shifted(t, "episode_index", ep_off)
-            t = shifted(shifted(t, "dataset_from_index", fr_off), "dataset_to_index", fr_off)
-            keys = list(zip(t.column("data/chunk_index").to_pylist(), t.column("data/file_index").to_pylist()))
-            for col, pos in (("data/chunk_index", 0), ("data/file_index", 1)):
-                i = t.schema.get_field_index(col)
-                t = t.set_column(i, t.schema.field(i), pa.array([file_map[k][pos] for k in keys], t.schema.field(i).type))
-            t = _shift_bookkeeping_stats(t, ep_off, fr_off, tasks)
-            mc, mf = divmod(meta_file, chunks_size)
-            for col, v in (("meta/episodes/chunk_index", mc), ("meta/episodes/file_index", mf)):
-                i = t.schema.get_field_index(col)
-                t = t.set_column(i, t.schema.field(i), pa.array([v] * len(t), t.schema.field(i).type))
-            out = dst / "meta" / "episodes" / f"chunk-{mc:03d}" / f"file-{mf:03d}.parquet"
-            out.parent.mkdir(parents=True, exist_ok=True)
-            pq.write_table(t, out)
-            meta_file += 1
-        ep_off += int(inf["total_episodes"])
-        fr_off += int(inf["total_frames"])
+                    t = put(t, "task_index", lut[t.column("task_index").to_numpy()])
+                    data.writer.write_table(t)
+            for src in sorted((d / "meta" / "episodes").glob("chunk-*/file-*.parquet")):
+                t = pq.ParquetFile(src).read()
+                t = shifted(t, "episode_index", ep_off)
+                t = shifted(shifted(t, "dataset_from_index", fr_off), "dataset_to_index", fr_off)
+                keys = list(zip(t.column("data/chunk_index").to_pylist(), t.column("data/file_index").to_pylist()))
+                t = put(t, "data/chunk_index", [file_map[k][0] for k in keys])
+                t = put(t, "data/file_index", [file_map[k][1] for k in keys])
+                t = _shift_bookkeeping_stats(t, ep_off, fr_off, tasks)
+                mc, mf = episodes.start(t.nbytes / 2**20, t.schema)
+                t = conform(t, episodes.schema, src)
+                t = put(put(t, "meta/episodes/chunk_index", [mc] * len(t)), "meta/episodes/file_index", [mf] * len(t))
+                episodes.writer.write_table(t)
+            ep_off += int(inf["total_episodes"])
+            fr_off += int(inf["total_frames"])
+    finally:
+        data.close()
+        episodes.close()
 
-    write_tasks(pd.DataFrame({"task_index": list(tasks.values())}, index=pd.Index(list(tasks), name="task")), dst)
-    write_stats(aggregate_stats([load_stats(d) for d in shard_dirs]), dst)
+    write_tasks(list(tasks), dst)
+    shard_stats = [st for st in (read_stats(d) for d in shard_dirs) if st]
+    write_stats(aggregate_stats(shard_stats) if shard_stats else {}, dst)
     info = dict(base)
     info.update(total_episodes=ep_off, total_frames=fr_off, total_tasks=len(tasks), splits={"train": f"0:{ep_off}"})
-    (dst / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+    write_json(dst / "meta" / "info.json", info)
 
 
 _SHIFT_STATS = ("min", "max", "mean", "q01", "q10", "q50", "q90", "q99")

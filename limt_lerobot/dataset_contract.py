@@ -1,4 +1,5 @@
-"""What every dataset the project writes has in common (the dataset tools and the online buffer): the data contract, episode building, ``meta/limt.json``,
+"""What every dataset the project writes has in common (the dataset tools and the online buffer): the data
+contract, episode building, writing LeRobot v3's files directly (``LeRobotV3Writer``), ``meta/limt.json``,
 validation and atomic output.
 
 Data contract (DESIGN.md, "Data contract"); every key is per frame:
@@ -40,6 +41,7 @@ import json
 import logging
 import os
 import shutil
+import sys
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -175,38 +177,48 @@ def compute_labels(robot_obs: np.ndarray, scene_obs: np.ndarray, task_ids: np.nd
     return {"next.reward": reward, "next.success": success, "next.done": done}
 
 
-def episode_frames(ep: EpisodeData) -> Iterator[dict[str, Any]]:
-    """Frames of ``ep`` in the exact form ``LeRobotDataset.add_frame`` wants."""
+def episode_columns(ep: EpisodeData) -> tuple[dict[str, np.ndarray], list[str]]:
+    """The contract's per-frame columns of ``ep`` (key -> array with T rows; ``(1,)`` features as (T,)) and
+    its per-frame instructions (LeRobot's ``task``)."""
     T = len(ep)
     if not (ep.images.shape[0] == ep.scene_obs.shape[0] == ep.actions.shape[0] == T == len(ep.task_names) == len(ep.instructions)):
         raise ValueError("episode arrays have different lengths")
-    tids = np.asarray([ALL_TASKS.index(get_task(n).name) for n in ep.task_names], np.int64)
+    index_of = {n: ALL_TASKS.index(get_task(n).name) for n in set(ep.task_names)}
+    tids = np.asarray([index_of[n] for n in ep.task_names], np.int64)
     robot_obs = np.asarray(ep.robot_obs, np.float32)
     scene = np.asarray(ep.scene_obs, np.float32)
-    actions = binarize_gripper(ep.actions)
     labels = compute_labels(robot_obs, scene, tids, ep.segment_start, ep.annotated)
-    for t in range(T):
-        yield {
-            IMAGE_KEY: ep.images[t],
-            "observation.state": robot_obs[t, : S.PROPRIO_DIM].copy(),
-            "observation.robot_obs": robot_obs[t],
-            "observation.scene_state": scene[t],
-            TASK_ID_KEY: tids[t : t + 1],
-            "action": actions[t],
-            "next.reward": labels["next.reward"][t : t + 1],
-            "next.done": labels["next.done"][t : t + 1],
-            "next.success": labels["next.success"][t : t + 1],
-            "task": ep.instructions[t],
-        }
+    columns = {
+        IMAGE_KEY: ep.images,
+        "observation.state": robot_obs[:, : S.PROPRIO_DIM],
+        "observation.robot_obs": robot_obs,
+        "observation.scene_state": scene,
+        TASK_ID_KEY: tids,
+        "action": binarize_gripper(ep.actions),
+        **labels,
+    }
+    return columns, list(ep.instructions)
 
 
-def quiet_libraries() -> None:
-    """Silence per-episode progress bars and chatter of ``datasets``/LeRobot (our own tqdm bar reports)."""
-    with contextlib.suppress(Exception):
-        import datasets
+def episode_frames(ep: EpisodeData) -> Iterator[dict[str, Any]]:
+    """Frames of ``ep`` in the exact form ``LeRobotDataset.add_frame`` wants."""
+    columns, instructions = episode_columns(ep)
+    for t in range(len(ep)):
+        frame = {k: (v[t] if k == IMAGE_KEY or v.ndim > 1 else v[t : t + 1]) for k, v in columns.items()}
+        frame["observation.state"] = frame["observation.state"].copy()
+        frame["task"] = instructions[t]
+        yield frame
 
-        datasets.disable_progress_bars()
-        datasets.logging.set_verbosity_error()
+
+def quiet_libraries(load: bool = True) -> None:
+    """Silence per-episode progress bars and chatter of ``datasets``/LeRobot (our own tqdm bar reports).
+    ``load=False`` leaves ``datasets`` alone unless it is already imported (it costs ~1.5 s to import)."""
+    if load or "datasets" in sys.modules:
+        with contextlib.suppress(Exception):
+            import datasets
+
+            datasets.disable_progress_bars()
+            datasets.logging.set_verbosity_error()
     for name in ("lerobot", "datasets", "huggingface_hub"):
         logging.getLogger(name).setLevel(logging.WARNING)
     # LeRobot logs a long traceback whenever it probes a torchcodec that cannot load (no system FFmpeg);
@@ -256,39 +268,465 @@ def use_batched_image_embedding() -> bool:
     return dw.embed_images is _embed_images_batched
 
 
-class EpisodeWriter:
-    """A LeRobot v3 dataset being written at ``root`` through LeRobot's own writer."""
+# ------------------------------------------------------------------------------------------------ LeRobot v3 layout
+# What LeRobot 0.6.1 writes (datasets/utils.py, dataset_metadata.py, dataset_writer.py), written here directly.
+CODEBASE_VERSION = "v3.0"
+CHUNKS_SIZE = 1000  # files per chunk directory
+DATA_FILES_SIZE_MB = 100
+VIDEO_FILES_SIZE_MB = 200
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+TASKS_PATH = "meta/tasks.parquet"
+STATS_PATH = "meta/stats.json"
+INFO_PATH = "meta/info.json"
+LEROBOT_DEFAULT_FEATURES = {
+    "timestamp": {"dtype": "float32", "shape": (1,), "names": None},
+    "frame_index": {"dtype": "int64", "shape": (1,), "names": None},
+    "episode_index": {"dtype": "int64", "shape": (1,), "names": None},
+    "index": {"dtype": "int64", "shape": (1,), "names": None},
+    "task_index": {"dtype": "int64", "shape": (1,), "names": None},
+}
+QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}
+STAT_NAMES = ("min", "max", "mean", "std", "count", *QUANTILES)
+PNG_COMPRESS_LEVEL = 1  # lossless either way; LeRobot's 6 took ~35 % longer at 64x64 for ~25 % smaller files
+WRITER_FORMAT = "limt-direct-v3-1"  # changes when the direct writer's output changes (sharded jobs' fingerprints)
+# The pandas metadata pandas' to_parquet writes for LeRobot's task table (index "task", column task_index),
+# so that pd.read_parquet (LeRobot's load_tasks) restores the index without pandas being needed here.
+_TASKS_PANDAS_META = {
+    "index_columns": ["task"],
+    "column_indexes": [{"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
+                        "metadata": {"encoding": "UTF-8"}}],
+    "columns": [{"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64",
+                 "metadata": None},
+                {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
+                 "metadata": None}],
+    "attributes": {}, "creator": {"library": "pyarrow", "version": "unknown"}, "pandas_version": "2.0.0",
+}
 
-    def __init__(self, root: Path, repo_id: str, image_hw: tuple[int, int], video: bool = False,
-                 image_writer_threads: int = 0):
-        quiet_libraries()
-        from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-        use_batched_image_embedding()
+def lerobot_features(features: dict[str, dict]) -> dict[str, dict]:
+    """``features`` plus LeRobot's automatic columns, as ``meta/info.json`` lists them."""
+    out = {}
+    for key, ft in {**features, **LEROBOT_DEFAULT_FEATURES}.items():
+        out[key] = {**ft, "shape": list(ft["shape"])}
+    return out
+
+
+def info_dict(features: dict[str, dict], total_episodes: int, total_frames: int, total_tasks: int,
+              robot_type: str | None) -> dict:
+    """``meta/info.json`` of an image dataset with ``features`` (including LeRobot's automatic ones)."""
+    return {
+        "codebase_version": CODEBASE_VERSION, "fps": FPS, "features": features,
+        "total_episodes": int(total_episodes), "total_frames": int(total_frames), "total_tasks": int(total_tasks),
+        "chunks_size": CHUNKS_SIZE, "data_files_size_in_mb": DATA_FILES_SIZE_MB,
+        "video_files_size_in_mb": VIDEO_FILES_SIZE_MB, "data_path": DATA_PATH,
+        "video_path": None,
+        "robot_type": robot_type, "splits": {"train": f"0:{int(total_episodes)}"},
+    }
+
+
+def write_json(path: Path, data: Any) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=4, ensure_ascii=False, default=json_default))
+
+
+def next_chunk_file(chunk: int, file: int) -> tuple[int, int]:
+    """The (chunk, file) index after ``(chunk, file)`` (a chunk holds ``CHUNKS_SIZE`` files)."""
+    return (chunk + 1, 0) if file == CHUNKS_SIZE - 1 else (chunk, file + 1)
+
+
+_ARROW_SCALARS = ("bool", "int8", "int16", "int32", "int64", "uint8", "uint16", "uint32", "uint64",
+                  "float16", "float32", "float64")
+
+
+def data_schema(features: dict[str, dict]):
+    """Arrow schema of LeRobot's data files for ``features`` (images as ``{"bytes", "path"}`` structs), with
+    the ``huggingface`` schema metadata that ``datasets`` writes."""
+    import pyarrow as pa
+
+    fields, hf = [], {}
+    for key, ft in features.items():
+        dtype, shape = ft["dtype"], tuple(ft["shape"])
+        if dtype == "image":
+            fields.append(pa.field(key, pa.struct([("bytes", pa.binary()), ("path", pa.string())])))
+            hf[key] = {"_type": "Image"}
+        elif dtype not in _ARROW_SCALARS or len(shape) != 1:
+            raise ValueError(f"feature {key}: {dtype}{shape} is not written directly (images and 1-d arrays only)")
+        elif shape == (1,):
+            fields.append(pa.field(key, pa.from_numpy_dtype(np.dtype(dtype))))
+            hf[key] = {"dtype": dtype, "_type": "Value"}
+        else:
+            fields.append(pa.field(key, pa.list_(pa.from_numpy_dtype(np.dtype(dtype)), shape[0])))
+            hf[key] = {"feature": {"dtype": dtype, "_type": "Value"}, "length": shape[0], "_type": "List"}
+    return pa.schema(fields, metadata={"huggingface": json.dumps({"info": {"features": hf}})})
+
+
+def episodes_schema(features: dict[str, dict]):
+    """Arrow schema of LeRobot's per-episode metadata (``meta/episodes/...``) for an image dataset."""
+    import pyarrow as pa
+
+    f64, i64 = pa.float64(), pa.int64()
+    fields = [("episode_index", i64), ("tasks", pa.list_(pa.string())), ("length", i64), ("data/chunk_index", i64),
+              ("data/file_index", i64), ("dataset_from_index", i64), ("dataset_to_index", i64)]
+    for key, ft in features.items():
+        if ft["dtype"] == "string":
+            continue
+        value = pa.list_(pa.list_(pa.list_(f64))) if ft["dtype"] == "image" else pa.list_(f64)
+        fields += [(f"stats/{key}/{s}", pa.list_(i64) if s == "count" else value) for s in STAT_NAMES]
+    fields += [("meta/episodes/chunk_index", i64), ("meta/episodes/file_index", i64)]
+    return pa.schema(fields)
+
+
+# ------------------------------------------------------------------------------------------------ statistics
+def numeric_stats(values: np.ndarray) -> dict[str, np.ndarray]:
+    """LeRobot's per-feature statistics of (T,) or (T, D) values: min, max, mean, std (population), count and
+    the quantiles (exact, linear interpolation; LeRobot approximates them with histograms)."""
+    a = np.asarray(values, np.float64)
+    a = a.reshape(a.shape[0], -1)
+    q = np.quantile(a, list(QUANTILES.values()), axis=0)
+    out = {"min": a.min(0), "max": a.max(0), "mean": a.mean(0), "std": a.std(0), "count": np.array([a.shape[0]])}
+    out.update({name: q[i] for i, name in enumerate(QUANTILES)})
+    return out
+
+
+def image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-channel statistics of uint8 images (T, H, W, C) in [0, 1], shaped (C, 1, 1) like LeRobot's; from
+    the exact histogram of every pixel of every frame (LeRobot samples up to ~100 frames). count = T."""
+    images = np.asarray(images)
+    if images.dtype != np.uint8 or images.ndim != 4:
+        raise ValueError(f"images must be uint8 (T, H, W, C), got {images.dtype}{images.shape}")
+    T, C = images.shape[0], images.shape[3]
+    offsets = (np.arange(C, dtype=np.intp) * 256)
+    hist = np.zeros(256 * C, np.int64)
+    step = max(1, (1 << 20) // max(1, images[0].size))  # about 1M pixels (8 MB of indices) at a time
+    for s in range(0, T, step):
+        idx = images[s:s + step].reshape(-1, C).astype(np.intp)
+        idx += offsets
+        hist += np.bincount(idx.ravel(), minlength=256 * C)
+    hist = hist.reshape(C, 256)
+    levels = np.arange(256, dtype=np.float64)
+    n = hist.sum(1).astype(np.float64)
+    mean = hist @ levels / n
+    std = np.sqrt(np.maximum(hist @ (levels**2) / n - mean**2, 0.0))
+    present = hist > 0
+    mn = present.argmax(1).astype(np.float64)
+    mx = 255.0 - present[:, ::-1].argmax(1)
+    cum = np.cumsum(hist, axis=1)
+    out = {"min": mn, "max": mx, "mean": mean, "std": std}
+    for name, q in QUANTILES.items():
+        vals = np.empty(C)
+        for c in range(C):
+            pos = q * (n[c] - 1)
+            lo = int(np.floor(pos))
+            v = np.searchsorted(cum[c], [lo, min(lo + 1, n[c] - 1)], side="right").astype(np.float64)
+            vals[c] = v[0] + (pos - lo) * (v[1] - v[0])
+        out[name] = vals
+    out = {k: (v / 255.0).reshape(C, 1, 1) for k, v in out.items()}
+    out["count"] = np.array([T])
+    return out
+
+
+def aggregate_stats(stats_list: list[dict[str, dict[str, np.ndarray]]]) -> dict[str, dict[str, np.ndarray]]:
+    """Statistics of the union of the data behind ``stats_list``, combined as LeRobot's ``aggregate_stats``
+    does: count-weighted means and quantiles, the parallel variance formula, min of mins, max of maxes."""
+    keys: dict[str, None] = {}
+    for st in stats_list:
+        keys.update(dict.fromkeys(st))
+    out = {}
+    for key in keys:
+        parts = [st[key] for st in stats_list if key in st]
+        counts = np.stack([np.asarray(p["count"], np.float64) for p in parts])  # (n, 1)
+        means = np.stack([np.asarray(p["mean"], np.float64) for p in parts])
+        w = counts.reshape(counts.shape[0], *([1] * (means.ndim - 1)))
+        total = counts.sum(0)
+        tw = w.sum(0)
+        mean = (means * w).sum(0) / tw
+        var = ((np.stack([np.asarray(p["std"], np.float64) ** 2 for p in parts]) + (means - mean) ** 2) * w).sum(0) / tw
+        agg = {"min": np.min(np.stack([np.asarray(p["min"], np.float64) for p in parts]), 0),
+               "max": np.max(np.stack([np.asarray(p["max"], np.float64) for p in parts]), 0),
+               "mean": mean, "std": np.sqrt(var), "count": total.astype(np.int64)}
+        for q in QUANTILES:
+            if all(q in p for p in parts):
+                agg[q] = (np.stack([np.asarray(p[q], np.float64) for p in parts]) * w).sum(0) / tw
+        out[key] = agg
+    return out
+
+
+def stats_to_json(stats: dict[str, dict[str, np.ndarray]]) -> dict:
+    return {k: {s: np.asarray(v).tolist() for s, v in st.items()} for k, st in stats.items()}
+
+
+def read_stats(root: Path) -> dict[str, dict[str, np.ndarray]] | None:
+    """``meta/stats.json`` as arrays (what LeRobot's ``load_stats`` gives), None if absent."""
+    path = Path(root) / STATS_PATH
+    if not path.is_file():
+        return None
+    raw = json.loads(path.read_text())
+    return {k: {s: np.atleast_1d(np.asarray(v)) for s, v in st.items()} for k, st in raw.items()}
+
+
+def write_stats(stats: dict[str, dict[str, np.ndarray]], root: Path) -> None:
+    write_json(Path(root) / STATS_PATH, stats_to_json(stats))
+
+
+# ------------------------------------------------------------------------------------------------ tasks
+def write_tasks(tasks: list[str], root: Path) -> None:
+    """LeRobot's ``meta/tasks.parquet``: task ``i`` of ``tasks`` has task_index ``i``."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())})
+    table = table.replace_schema_metadata({"pandas": json.dumps(_TASKS_PANDAS_META)})
+    path = Path(root) / TASKS_PATH
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, path)
+
+
+def read_tasks(root: Path) -> list[str]:
+    """The task strings of ``meta/tasks.parquet`` in task_index order (their indices must be 0..n-1)."""
+    import pyarrow.parquet as pq
+
+    path = Path(root) / TASKS_PATH
+    table = pq.ParquetFile(path).read(columns=["task", "task_index"])
+    texts = [str(t) for t in table.column("task").to_pylist()]
+    idx = [int(i) for i in table.column("task_index").to_pylist()]
+    if sorted(idx) != list(range(len(idx))):
+        raise DatasetToolError(f"{path}: task_index values are not 0..{len(idx) - 1}")
+    out = [""] * len(idx)
+    for t, i in zip(texts, idx):
+        out[i] = t
+    return out
+
+
+# ------------------------------------------------------------------------------------------------ writing
+def encode_png(image: np.ndarray, compress_level: int = PNG_COMPRESS_LEVEL) -> bytes:
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG", compress_level=compress_level)
+    return buf.getvalue()
+
+
+class LeRobotV3Writer:
+    """Writes an image dataset straight in LeRobot v3's on-disk layout, without LeRobot.
+
+    The files are what ``LeRobotDataset.create`` + ``add_frame``/``save_episode`` + ``finalize`` write:
+    ``data/chunk-CCC/file-FFF.parquet`` (one row group per episode, images embedded as PNG in
+    ``{"bytes", "path"}`` structs, a new file when one reaches ``DATA_FILES_SIZE_MB``), ``meta/episodes/...``
+    (LeRobot's columns, per-episode statistics included), ``meta/tasks.parquet``, ``meta/stats.json`` and,
+    written last by ``finalize``, ``meta/info.json``. Differences, all within the format: PNGs at
+    ``PNG_COMPRESS_LEVEL``, exact statistics (see ``numeric_stats``/``image_stats``), tasks numbered in
+    first-seen order. Memory holds one episode.
+    """
+
+    META_BATCH = 256  # episode metadata rows per row group
+
+    def __init__(self, root: Path, features: dict[str, dict], robot_type: str | None = None):
+        import pyarrow as pa  # noqa: F401 - fail early if missing
 
         self.root = Path(root)
-        self.ds = LeRobotDataset.create(
-            repo_id, fps=FPS, features=contract_features(image_hw, video), root=self.root, robot_type="franka_panda",
-            use_videos=video, image_writer_threads=image_writer_threads, video_backend=VIDEO_BACKEND,
-        )
+        self.root.mkdir(parents=True, exist_ok=False)
+        self.features = lerobot_features(features)
+        self.robot_type = robot_type
+        self.schema = data_schema(self.features)
+        self.meta_schema = episodes_schema(self.features)
+        self.tasks: dict[str, int] = {}
         self.episodes = 0
         self.frames = 0
+        self.stats: dict | None = None
+        self._data = None  # open ParquetWriter of the current data file
+        self._data_cf = (0, 0)
+        self._data_bytes = 0
+        self._meta = None
+        self._meta_cf = (0, 0)
+        self._meta_bytes = 0
+        self._meta_rows: list[dict] = []
+        self._finalized = False
+
+    def add_episode(self, columns: dict[str, np.ndarray], tasks: list[str]) -> int:
+        """Append one episode: ``columns`` holds every declared feature (T rows each; images uint8
+        (T, H, W, 3), ``(1,)`` features as (T,)), ``tasks`` its T per-frame task strings."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        T = len(tasks)
+        if T == 0:
+            raise ValueError("an episode needs at least one frame")
+        want = [k for k in self.features if k not in LEROBOT_DEFAULT_FEATURES]
+        if set(columns) != set(want):
+            raise ValueError(f"episode columns {sorted(columns)} differ from the features {sorted(want)}")
+        cols = dict(columns)
+        task_ids = dict(self.tasks)  # committed once the episode is written
+        for t in dict.fromkeys(tasks):
+            task_ids.setdefault(t, len(task_ids))
+        frame_index = np.arange(T, dtype=np.int64)
+        cols["timestamp"] = (frame_index / FPS).astype(np.float32)
+        cols["frame_index"] = frame_index
+        cols["episode_index"] = np.full(T, self.episodes, np.int64)
+        cols["index"] = np.arange(self.frames, self.frames + T, dtype=np.int64)
+        cols["task_index"] = np.asarray([task_ids[t] for t in tasks], np.int64)
+
+        arrays, stats = [], {}
+        for field in self.schema:
+            key, ft = field.name, self.features[field.name]
+            shape = tuple(ft["shape"])
+            v = np.asarray(cols[key])
+            if ft["dtype"] == "image":
+                if v.dtype != np.uint8 or v.shape != (T, *shape):
+                    raise ValueError(f"{key}: images are {v.dtype}{v.shape}, expected uint8 {(T, *shape)}")
+                png = [encode_png(img) for img in v]
+                paths = [f"frame-{t:06d}.png" for t in range(T)]
+                arrays.append(pa.StructArray.from_arrays([pa.array(png, pa.binary()), pa.array(paths, pa.string())],
+                                                         fields=list(field.type)))
+                stats[key] = image_stats(v)
+                continue
+            v = v.astype(ft["dtype"], copy=False)
+            if shape == (1,):
+                v = v.reshape(T)
+                arrays.append(pa.array(v, type=field.type))
+            else:
+                if v.shape != (T, *shape):
+                    raise ValueError(f"{key}: values are {v.shape}, expected {(T, *shape)}")
+                flat = pa.array(np.ascontiguousarray(v).reshape(-1))
+                arrays.append(pa.FixedSizeListArray.from_arrays(flat, shape[0]))
+            stats[key] = numeric_stats(v)
+        table = pa.Table.from_arrays(arrays, schema=self.schema)
+
+        size = table.nbytes
+        if self._data is not None and self._data_bytes + size >= DATA_FILES_SIZE_MB * 2**20:
+            self._data.close()
+            self._data = None
+            self._data_cf = next_chunk_file(*self._data_cf)
+        if self._data is None:
+            path = self.root / DATA_PATH.format(chunk_index=self._data_cf[0], file_index=self._data_cf[1])
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._data = pq.ParquetWriter(path, self.schema, compression="snappy", use_dictionary=True)
+            self._data_bytes = 0
+        self._data.write_table(table, row_group_size=T)
+        self._data_bytes += size
+
+        row = {"episode_index": self.episodes, "tasks": list(dict.fromkeys(tasks)), "length": T,
+               "data/chunk_index": self._data_cf[0], "data/file_index": self._data_cf[1],
+               "dataset_from_index": self.frames, "dataset_to_index": self.frames + T}
+        for key, st in stats.items():
+            for s in STAT_NAMES:
+                row[f"stats/{key}/{s}"] = st[s].tolist()
+        self._meta_rows.append(row)
+        if len(self._meta_rows) >= self.META_BATCH:
+            self._flush_meta()
+        self.stats = stats if self.stats is None else aggregate_stats([self.stats, stats])
+        self.tasks = task_ids
+        self.episodes += 1
+        self.frames += T
+        return T
+
+    def _flush_meta(self) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        if not self._meta_rows:
+            return
+        table = pa.Table.from_pylist(self._meta_rows, schema=pa.schema(list(self.meta_schema)[:-2]))
+        self._meta_rows = []
+        if self._meta is not None and self._meta_bytes + table.nbytes >= DATA_FILES_SIZE_MB * 2**20:
+            self._meta.close()
+            self._meta = None
+            self._meta_cf = next_chunk_file(*self._meta_cf)
+        n = table.num_rows
+        table = table.append_column("meta/episodes/chunk_index", pa.array([self._meta_cf[0]] * n, pa.int64()))
+        table = table.append_column("meta/episodes/file_index", pa.array([self._meta_cf[1]] * n, pa.int64()))
+        if self._meta is None:
+            path = self.root / EPISODES_PATH.format(chunk_index=self._meta_cf[0], file_index=self._meta_cf[1])
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._meta = pq.ParquetWriter(path, self.meta_schema, compression="snappy", use_dictionary=True)
+            self._meta_bytes = 0
+        self._meta.write_table(table)
+        self._meta_bytes += table.nbytes
+
+    def finalize(self) -> None:
+        """Close the files and write tasks, statistics and, last, ``meta/info.json``."""
+        if self._finalized:
+            return
+        if self._data is not None:
+            self._data.close()
+            self._data = None
+        self._flush_meta()
+        if self._meta is not None:
+            self._meta.close()
+            self._meta = None
+        write_tasks(list(self.tasks), self.root)
+        write_stats(self.stats or {}, self.root)
+        write_json(self.root / INFO_PATH, info_dict(self.features, self.episodes, self.frames, len(self.tasks),
+                                                    self.robot_type))
+        self._finalized = True
+
+    def abort(self) -> None:
+        """Close open files without completing the dataset (no info.json is written)."""
+        for w in (self._data, self._meta):
+            with contextlib.suppress(Exception):
+                if w is not None:
+                    w.close()
+        self._data = self._meta = None
+        self._finalized = True
+
+
+class EpisodeWriter:
+    """Contract episodes written as a LeRobot v3 dataset at ``root`` (which must not exist).
+
+    Image datasets are written directly in LeRobot's layout (``LeRobotV3Writer``: no per-frame LeRobot
+    calls, no LeRobot import); video datasets, and image datasets with ``through_lerobot`` (the tests'
+    reference), go through LeRobot's own writer (``LeRobotDataset.create``/``add_frame``/``save_episode``).
+    """
+
+    def __init__(self, root: Path, repo_id: str, image_hw: tuple[int, int], video: bool = False,
+                 image_writer_threads: int = 0, through_lerobot: bool = False):
+        self.root = Path(root)
+        self.video = bool(video)
+        self.episodes = 0
+        self.frames = 0
+        features = contract_features(image_hw, video)
+        self.ds = None
+        self.direct = None
+        if not (self.video or through_lerobot):
+            self.direct = LeRobotV3Writer(self.root, features, robot_type="franka_panda")
+            return
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        quiet_libraries()
+        use_batched_image_embedding()
+        self.ds = LeRobotDataset.create(
+            repo_id, fps=FPS, features=features, root=self.root, robot_type="franka_panda",
+            use_videos=self.video, image_writer_threads=image_writer_threads, video_backend=VIDEO_BACKEND,
+        )
 
     def add_episode(self, ep: EpisodeData) -> int:
-        for frame in episode_frames(ep):
-            self.ds.add_frame(frame)
-        self.ds.save_episode()
+        if self.direct is not None:
+            columns, instructions = episode_columns(ep)
+            self.direct.add_episode(columns, instructions)
+        else:
+            for frame in episode_frames(ep):
+                self.ds.add_frame(frame)
+            self.ds.save_episode()
         self.episodes += 1
         self.frames += len(ep)
         return len(ep)
 
     def finalize(self) -> None:
+        if self.direct is not None:
+            self.direct.finalize()
+            return
         self.ds.finalize()
         # drop the writer now: its __del__ at interpreter shutdown prints a spurious AttributeError
         self.ds.writer = None
         self.ds = None
 
     def abort(self) -> None:
+        if self.direct is not None:
+            self.direct.abort()
+            return
         with contextlib.suppress(Exception):
             if self.ds is not None:
                 self.ds.finalize()
@@ -354,7 +792,7 @@ def read_columns(root: Path, columns: list[str]) -> dict[str, np.ndarray]:
 
     parts: dict[str, list[np.ndarray]] = {c: [] for c in columns}
     for f in data_files(root):
-        table = pq.read_table(f, columns=columns)
+        table = pq.ParquetFile(f).read(columns=columns)
         for c in columns:
             col = table.column(c).combine_chunks()
             arr = col.to_numpy(zero_copy_only=False)
@@ -416,7 +854,7 @@ def read_light_meta(root: Path) -> LightMeta:
         raise DatasetToolError(f"{info_path}: not valid JSON ({exc})") from None
     rows: list[dict] = []
     for f in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
-        t = pq.read_table(f, columns=EPISODE_COLUMNS).to_pylist()
+        t = pq.ParquetFile(f).read(columns=EPISODE_COLUMNS).to_pylist()
         rows.extend(t)
     rows.sort(key=lambda r: r["episode_index"])
     return LightMeta(root, info, rows)
@@ -452,13 +890,15 @@ def episode_table(root: Path) -> list[dict]:
 
 # ------------------------------------------------------------------------------------------------ validation
 def validate_dataset(root: Path, *, expect_episodes: int | None = None, expect_frames: int | None = None,
-                     require_limt: bool = True, full: bool = False) -> dict:
+                     require_limt: bool = True, full: bool = False, lerobot: bool = False) -> dict:
     """Check a written dataset without decoding every image; raises DatasetToolError on a problem.
 
     Checks: info.json and the episode metadata are readable; the contract's features are declared with
     their dtypes; the data files hold exactly the frames and episodes the metadata says, contiguous and in
     order; task ids are valid; one image decodes to the declared shape; ``meta/limt.json`` exists
-    (``require_limt``). ``full`` also loads LeRobot's own metadata object (tasks, stats).
+    (``require_limt``). ``full`` also checks what LeRobot's loader needs beyond that (``_check_lerobot_meta``:
+    the task table, the statistics, the episodes' file columns and files); ``lerobot`` also builds LeRobot's
+    own metadata object (seconds of LeRobot import in a process that has not loaded it).
     Returns a summary dict (episodes, frames, image_size, kind).
     """
     import io
@@ -469,6 +909,8 @@ def validate_dataset(root: Path, *, expect_episodes: int | None = None, expect_f
     try:
         meta = read_light_meta(root)
         if full:
+            _check_lerobot_meta(root, meta)
+        if lerobot:
             load_meta(root)
     except DatasetToolError:
         raise
@@ -522,6 +964,50 @@ def validate_dataset(root: Path, *, expect_episodes: int | None = None, expect_f
     if require_limt and limt is None:
         raise DatasetToolError(f"{root}: {LIMT_META} missing")
     return {"episodes": n_ep, "frames": n_fr, "image_size": list(image_hw), "kind": (limt or {}).get("kind")}
+
+
+_EPISODE_FILE_COLUMNS = ("data/chunk_index", "data/file_index", "meta/episodes/chunk_index", "meta/episodes/file_index")
+
+
+def _check_lerobot_meta(root: Path, meta: LightMeta) -> None:
+    """What ``LeRobotDataset(repo_id, root=...)`` reads besides the data: the task table (indices 0..n-1,
+    as many as info.json says, covering the data's task_index), ``meta/stats.json`` (every non-string
+    feature with min/max/mean/std/count), and the episodes' file columns (every file they name exists)."""
+    import pyarrow.parquet as pq
+
+    tasks = read_tasks(root)
+    if len(tasks) != int(meta.info.get("total_tasks", -1)):
+        raise DatasetToolError(f"{root}: {len(tasks)} tasks in {TASKS_PATH}, "
+                               f"info.json says {meta.info.get('total_tasks')}")
+    ti = read_columns(root, ["task_index"])["task_index"]
+    if len(ti) and (ti.min() < 0 or ti.max() >= len(tasks)):
+        raise DatasetToolError(f"{root}: task_index outside the {len(tasks)} tasks of {TASKS_PATH}")
+    stats = read_stats(root)
+    if stats is None:
+        raise DatasetToolError(f"{root}: {STATS_PATH} missing")
+    for key, ft in meta.features.items():
+        if ft["dtype"] in ("string", "language"):
+            continue
+        missing = [s for s in ("min", "max", "mean", "std", "count") if s not in stats.get(key, {})]
+        if missing:
+            raise DatasetToolError(f"{root}: {STATS_PATH} lacks {missing} of {key}")
+    video_keys = [k for k, ft in meta.features.items() if ft["dtype"] == "video"]
+    need = [*_EPISODE_FILE_COLUMNS, *(f"videos/{k}/{c}" for k in video_keys for c in ("chunk_index", "file_index"))]
+    files = set()
+    for f in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+        names = pq.read_schema(f).names
+        lacking = [c for c in need if c not in names]
+        if lacking:
+            raise DatasetToolError(f"{f}: episode metadata lacks the columns {lacking}")
+        t = pq.ParquetFile(f).read(columns=need)
+        cols = [t.column(c).to_pylist() for c in need]
+        files.update((meta.info["data_path"].format(chunk_index=c, file_index=i)) for c, i in zip(cols[0], cols[1]))
+        for j, k in enumerate(video_keys):
+            files.update(meta.info["video_path"].format(video_key=k, chunk_index=c, file_index=i)
+                         for c, i in zip(cols[4 + 2 * j], cols[5 + 2 * j]))
+    absent = sorted(p for p in files if not (root / p).is_file())
+    if absent:
+        raise DatasetToolError(f"{root}: the episode metadata names files that do not exist: {absent[:3]}")
 
 
 # ------------------------------------------------------------------------------------------------ atomic output

@@ -292,7 +292,8 @@ def test_kill_and_resume(tmp_path, monkeypatch):
 
 
 def test_fast_merge_matches_lerobot_aggregate(tiny_split, tmp_path):
-    """Merging image shards by copying row groups gives what LeRobot's aggregate_datasets gives."""
+    """Merging image shards by copying row groups gives what LeRobot's aggregate_datasets gives (both pack
+    the shards' small data files into one)."""
     import dataclasses
 
     import pyarrow.parquet as pq
@@ -313,7 +314,7 @@ def test_fast_merge_matches_lerobot_aggregate(tiny_split, tmp_path):
     ours, theirs = tmp_path / "ours", tmp_path / "theirs"
     concat_image_shards(shards, ours)
     with scratch_hf_cache(tmp_path / "cache"):
-        aggregate_datasets(["local/s0", "local/s1"], "local/agg", roots=shards, aggr_root=theirs, concatenate_data=False)
+        aggregate_datasets(["local/s0", "local/s1"], "local/agg", roots=shards, aggr_root=theirs)
     cols = ["index", "episode_index", "frame_index", "task_index", "timestamp", "observation.task_id", "next.reward",
             "next.success", "next.done", "observation.state", "observation.scene_state", "action"]
     a, b = data_columns(ours, cols), data_columns(theirs, cols)
