@@ -16,8 +16,12 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(VENV)/bin/python -m pytest -q tests
 
+# The whole pipeline (record play, pretrain, train online, evaluate) -> outputs/demo/report.md; a rerun
+# resumes. `make demo DEMO_PRESET=tiny DEMO_OUT=outputs/demo_tiny`: the test's seconds-sized preset.
+DEMO_PRESET ?= default
+DEMO_OUT ?= outputs/demo
 demo: $(STAMP)
-	$(VENV)/bin/limt demo --out outputs/demo
+	$(VENV)/bin/limt demo --preset $(DEMO_PRESET) --out $(DEMO_OUT)
 
 clean-outputs:
 	rm -rf outputs

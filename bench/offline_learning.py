@@ -51,6 +51,16 @@ def main(argv=None) -> int:
                     help="after lerobot-train: this many more world-model updates on the frozen tokenizer's cached "
                          "tokens (token_cache), then evaluate again")
     ap.add_argument("--wm-extra-lr", type=float, default=1e-3)
+    ap.add_argument("--tok-extra-steps", type=int, default=0,
+                    help="then N tokenizer updates on cached decoded frames of the -play dataset (before the world model)")
+    ap.add_argument("--tok-extra-batch", type=int, default=32)
+    ap.add_argument("--tok-final-lr-fraction", type=float, default=0.1, help="cosine decay of the tokenizer lr to this")
+    ap.add_argument("--tok-reinit", action="store_true",
+                    help="start the cached tokenizer updates from a fresh tokenizer built with --config's options")
+    ap.add_argument("--ac-reinit", action="store_true",
+                    help="start the cached actor-critic updates from a fresh actor-critic built with --config's options")
+    ap.add_argument("--ac-extra-steps", type=int, default=0,
+                    help="last, N actor-critic updates on cached tokens (tokenizer and world model frozen)")
     args = ap.parse_args(argv)
 
     data, out = Path(args.data), Path(args.out)
@@ -83,26 +93,70 @@ def main(argv=None) -> int:
     policy = LIMTPolicy.from_pretrained(train_dir / "checkpoints" / "last" / "pretrained_model")
     report = full_report(policy, heldout_root, n=96, png_path=out / "imagined_trajectory.png")
     c = policy.config
-    if args.wm_extra_steps > 0:
-        from lerobot_policy_limt.token_cache import TokenCache, train_world_model
+    extra = {}
+    if args.tok_extra_steps or args.wm_extra_steps or args.ac_extra_steps:
+        # CPU-budget continuation of the same three losses from in-memory caches (token_cache.py)
+        from lerobot_policy_limt.token_cache import FrameCache, TokenCache, train_actor_critic, train_tokenizer, train_world_model
 
         report_lerobot_train = report
-        t1 = time.time()
-        cache = TokenCache.build(policy, train_root)
-        t_cache = time.time() - t1
-        log = train_world_model(policy, cache, args.wm_extra_steps, lr=args.wm_extra_lr)
-        policy.save_pretrained(out / "wm_extended")
+        if args.tok_extra_steps:
+            t1 = time.time()
+            play_root = train_root.with_name(train_root.name + "-play")
+            frames = FrameCache.build(play_root if play_root.is_dir() else train_root)
+            t_build = time.time() - t1
+            if args.tok_reinit:
+                # a fresh tokenizer with --config's tokenizer options (the checkpoint may predate them)
+                from limt_lerobot.models.tokenizer import Tokenizer
+
+                for k, v in cfg["policy"].items():
+                    if k.startswith("tokenizer_") or k in ("foreground_weight", "perceptual_every", "dead_code_reinit"):
+                        setattr(c, k, tuple(v) if isinstance(v, list) else v)
+                torch.manual_seed(0)
+                policy.tokenizer = Tokenizer(c.tokenizer_config())
+            log = train_tokenizer(policy, frames, args.tok_extra_steps, batch_size=args.tok_extra_batch,
+                                  final_lr_fraction=args.tok_final_lr_fraction)
+            extra["tokenizer"] = {"steps": args.tok_extra_steps, "batch_size": args.tok_extra_batch, "reinit": args.tok_reinit,
+                                  "final_lr_fraction": args.tok_final_lr_fraction,
+                                  "frames": int(frames.images.shape[0]), "cache_build_s": round(t_build, 1),
+                                  "train_s": round(time.time() - t1 - t_build, 1), "log": log}
+            del frames
+        if args.wm_extra_steps or args.ac_extra_steps:
+            t1 = time.time()
+            cache = TokenCache.build(policy, train_root)
+            t_cache = time.time() - t1
+        if args.wm_extra_steps:
+            t1 = time.time()
+            log = train_world_model(policy, cache, args.wm_extra_steps, lr=args.wm_extra_lr)
+            extra["world_model"] = {"steps": args.wm_extra_steps, "lr": args.wm_extra_lr, "batch_size": 32,
+                                    "cache_frames": int(cache.tokens.shape[0]), "cache_build_s": round(t_cache, 1),
+                                    "train_s": round(time.time() - t1, 1), "log": log}
+        if args.ac_extra_steps:
+            t1 = time.time()
+            if args.ac_reinit:
+                # a fresh actor-critic with the --config's actor-critic options (the checkpoint may predate them)
+                from limt_lerobot.models.actor_critic import ActorCritic
+
+                for k, v in cfg["policy"].items():
+                    if (k.startswith("ac_") or k in ("bc_weight", "return_normalization", "entropy_weight", "lam",
+                                                     "gamma", "critic_update_interval", "proprio_repeats")):
+                        setattr(c, k, tuple(v) if isinstance(v, list) else v)
+                torch.manual_seed(0)
+                policy.actor_critic = ActorCritic(c.actor_critic_config())
+                policy.instruction_stats_set.fill_(False)
+            log = train_actor_critic(policy, cache, args.ac_extra_steps)
+            extra["actor_critic"] = {"steps": args.ac_extra_steps, "batch_size": c.ac_batch_size, "reinit": args.ac_reinit,
+                                     "train_s": round(time.time() - t1, 1), "log": log}
+        policy.save_pretrained(out / "cached_extended")
         torch.manual_seed(0)
         report = full_report(policy, heldout_root, n=96, png_path=out / "imagined_trajectory.png")
         report["after_lerobot_train_only"] = report_lerobot_train
-        report["wm_extra"] = {"steps": args.wm_extra_steps, "lr": args.wm_extra_lr, "batch_size": 32,
-                              "cache_frames": int(cache.tokens.shape[0]), "cache_build_s": round(t_cache, 1),
-                              "train_s": round(time.time() - t1 - t_cache, 1), "log": log}
+        report["cached_extra"] = extra
     report["budget"] = {
         "train_wall_s": round(train_wall, 1), "steps": steps, "batch_size": cfg["batch_size"],
         "stage_boundaries": list(c.stage_boundaries), "config": str(Path(args.config).relative_to(ROOT)),
         "machine_cpus": os.cpu_count(), "train_episodes": args.episodes, "heldout_episodes": args.heldout_episodes,
         "overrides": args.extra,
+        "cached_extra_train_s": {k: v["train_s"] for k, v in extra.items()},
     }
     tok, wm = report["tokenizer"], report["world_model"]
     report["checks"] = {

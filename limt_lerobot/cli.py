@@ -11,7 +11,11 @@
     limt eval --policy.path=CKPT/pretrained_model --env.type=limt_playtable [--episodes_per_task=20] \\
         [--steps=50] [--random_baseline=true] [--task_switching='[turn_on_lightbulb,move_slider_left,move_slider_right]'] \\
         [--output_dir=outputs/eval]
-    limt demo [--out outputs/demo] [--trials 20]     (the scripted controller on the target tasks)
+    limt experiment CONFIG.json [--output-dir DIR] [--results-only]
+        (methods x seeds under one budget: pretrain, train online, evaluate; results.md; reruns skip finished runs)
+    limt demo [--preset default|tiny|PATH.json] [--out outputs/demo] [--set KEY=VALUE ...]
+        (the whole pipeline: record play, pretrain, train online, evaluate, report.md; reruns resume)
+    limt demo --scripted [--out outputs/scripted] [--trials 20]     (the scripted controller on the target tasks)
 
 Every flag of a subcommand is listed by ``limt <subcommand> --help``.
 """
@@ -144,6 +148,16 @@ def _draccus(fn, config_cls, prog: str, args: list[str]):
 
 
 def main(argv: list[str] | None = None) -> int:
+    from limt_lerobot.envs.calvin import CalvinNotInstalledError
+
+    try:
+        return _main(argv)
+    except CalvinNotInstalledError as exc:  # an install instruction, not a traceback
+        print(f"limt: {exc}", file=sys.stderr)
+        return 2
+
+
+def _main(argv: list[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] in ("-h", "--help", "help"):
         print(__doc__)
@@ -157,12 +171,20 @@ def main(argv: list[str] | None = None) -> int:
     if cmd == "eval":
         _draccus(run_eval, EvalCommandConfig, "limt eval", rest)
         return 0
-    if cmd == "demo":
-        from limt_lerobot.envs import scripted_demo
+    if cmd == "experiment":
+        from limt_lerobot import experiment
 
-        scripted_demo.main(rest)
-        return 0
-    print(f"limt: unknown command {cmd!r}; commands: train-online, eval, demo (limt --help)", file=sys.stderr)
+        return experiment.main(rest)
+    if cmd == "demo":
+        if "--scripted" in rest:  # the scripted-controller demo
+            from limt_lerobot.envs import scripted_demo
+
+            scripted_demo.main([a for a in rest if a != "--scripted"])
+            return 0
+        from limt_lerobot import demo
+
+        return demo.main(rest)
+    print(f"limt: unknown command {cmd!r}; commands: train-online, eval, experiment, demo (limt --help)", file=sys.stderr)
     return 2
 
 

@@ -1,4 +1,5 @@
-"""Figures: success curves of the online phase, task-switching strips / GIFs, instruction-embedding t-SNE.
+"""Figures: success curves of the online phase (one run, or methods x seeds), task-switching strips / GIFs,
+instruction-embedding t-SNE, imagined trajectories.
 
 All functions write a file and return its path; matplotlib runs headless (Agg).
 """
@@ -58,32 +59,159 @@ def plot_success_curves(history: Sequence[dict], out: str | Path, baseline: dict
     return out
 
 
+def tsne_2d(x: np.ndarray, perplexity: float = 5.0, seed: int = 0, iterations: int = 750) -> np.ndarray:
+    """2-d t-SNE of (N, D) points: scikit-learn's when it is installed, else ``_tsne_numpy`` (exact, small N)."""
+    x = np.asarray(x, np.float64)
+    perp = min(perplexity, max(1.0, (len(x) - 1) / 3))
+    try:
+        from sklearn.manifold import TSNE
+    except ImportError:
+        return _tsne_numpy(x, perp, seed, iterations)
+    return TSNE(n_components=2, perplexity=perp, random_state=seed, init="pca").fit_transform(x)
+
+
+def _tsne_numpy(x: np.ndarray, perplexity: float, seed: int = 0, iterations: int = 750) -> np.ndarray:
+    """Exact t-SNE (van der Maaten & Hinton 2008): binary-searched Gaussian affinities at ``perplexity``,
+    symmetrised; Student-t similarities in 2-d; gradient descent with momentum and early exaggeration."""
+    n = len(x)
+    d2 = np.square(x[:, None] - x[None]).sum(-1)
+    p = np.zeros((n, n))
+    target = np.log(perplexity)
+    for i in range(n):
+        lo, hi, beta = 0.0, np.inf, 1.0
+        di = np.delete(d2[i], i)
+        for _ in range(64):  # beta = 1 / (2 sigma^2) such that the row's entropy is log(perplexity)
+            w = np.exp(-(di - di.min()) * beta)
+            row = w / w.sum()
+            h = -(row * np.log(np.maximum(row, 1e-12))).sum()
+            if abs(h - target) < 1e-5:
+                break
+            if h > target:
+                lo, beta = beta, beta * 2 if hi == np.inf else (beta + hi) / 2
+            else:
+                hi, beta = beta, (beta + lo) / 2
+        p[i, np.arange(n) != i] = row
+    p = np.maximum((p + p.T) / (2 * n), 1e-12)
+    rng = np.random.default_rng(seed)
+    y = rng.normal(0, 1e-4, (n, 2))
+    vel = np.zeros_like(y)
+    for it in range(iterations):
+        num = 1.0 / (1.0 + np.square(y[:, None] - y[None]).sum(-1))
+        np.fill_diagonal(num, 0.0)
+        q = np.maximum(num / num.sum(), 1e-12)
+        pe = p * (12.0 if it < 100 else 1.0)
+        grad = 4.0 * (((pe - q) * num)[:, :, None] * (y[:, None] - y[None])).sum(1)
+        vel = (0.5 if it < 250 else 0.8) * vel - 100.0 * grad
+        y = y + vel
+        y -= y.mean(0)
+    return y
+
+
 def plot_instruction_tsne(embeddings: np.ndarray, labels: Sequence[str], out: str | Path,
                           markers: Sequence[bool] | None = None, perplexity: float = 5.0, seed: int = 0,
                           title: str = "instruction embeddings (t-SNE)") -> Path:
-    """t-SNE of instruction embeddings (N, D) coloured by task ``labels``; ``markers`` (N,) True draws a
-    star (e.g. the validation instruction)."""
-    from sklearn.manifold import TSNE
-
+    """t-SNE of instruction embeddings (N, D) coloured by task ``labels``; ``markers`` (N,) True marks a held-out
+    (validation) instruction: circles are training instructions, triangles validation ones (the paper's figure)."""
     plt = _plt()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    x = np.asarray(embeddings, np.float64)
-    perp = min(perplexity, max(1.0, (len(x) - 1) / 3))
-    y = TSNE(n_components=2, perplexity=perp, random_state=seed, init="pca").fit_transform(x)
+    y = tsne_2d(embeddings, perplexity, seed)
     fig, ax = plt.subplots(figsize=(6.5, 5), dpi=110)
     names = list(dict.fromkeys(labels))
     cmap = plt.get_cmap("tab10" if len(names) <= 10 else "tab20")
-    star = np.zeros(len(x), bool) if markers is None else np.asarray(markers, bool)
+    held = np.zeros(len(y), bool) if markers is None else np.asarray(markers, bool)
     for k, name in enumerate(names):
         sel = np.asarray([lab == name for lab in labels])
-        ax.scatter(y[sel & ~star, 0], y[sel & ~star, 1], s=18, color=cmap(k), label=name)
-        if (sel & star).any():
-            ax.scatter(y[sel & star, 0], y[sel & star, 1], s=120, marker="*", color=cmap(k), edgecolor="black")
+        ax.scatter(y[sel & ~held, 0], y[sel & ~held, 1], s=22, marker="o", color=cmap(k), label=name)
+        if (sel & held).any():
+            ax.scatter(y[sel & held, 0], y[sel & held, 1], s=90, marker="^", color=cmap(k), edgecolor="black")
+    if held.any():
+        ax.scatter([], [], s=22, marker="o", color="grey", label="training instruction")
+        ax.scatter([], [], s=90, marker="^", color="grey", edgecolor="black", label="validation instruction")
     ax.set_title(title, fontsize=10)
     ax.set_xticks([])
     ax.set_yticks([])
-    ax.legend(fontsize=7, loc="best")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def plot_method_curves(curves: dict[str, dict[str, list]], tasks: Sequence[str], out: str | Path,
+                       baseline: dict | None = None, title: str = "success with the validation instructions") -> Path:
+    """Success over epochs per task (one panel each, plus the multi-task mean), one line per method.
+
+    ``curves[method] = {"epochs": [e...], "mean": {task or "multi_task": [rate...]}, "std": {...}}`` (rates in
+    [0, 1], mean and std over seeds; std drawn as a band); ``baseline``: per-task rates of a random policy.
+    """
+    plt = _plt()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    panels = [*tasks, "multi_task"]
+    cols = min(4, len(panels))
+    rows = int(np.ceil(len(panels) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.8 * rows), dpi=110, squeeze=False)
+    cmap = plt.get_cmap("tab10")
+    for i, panel in enumerate(panels):
+        ax = axes[i // cols, i % cols]
+        for k, (method, c) in enumerate(curves.items()):
+            if panel not in c["mean"] or not c["epochs"]:
+                continue
+            x = np.asarray(c["epochs"])
+            m = 100 * np.asarray(c["mean"][panel], float)
+            sd = 100 * np.asarray(c["std"].get(panel, np.zeros_like(m)), float)
+            ax.plot(x, m, marker="o", ms=2.5, lw=1.4, color=cmap(k % 10), label=method)
+            ax.fill_between(x, m - sd, m + sd, color=cmap(k % 10), alpha=0.15, lw=0)
+        if baseline is not None:
+            v = baseline.get("multi_task") if panel == "multi_task" else baseline.get("per_task", {}).get(panel)
+            if v is not None:
+                ax.axhline(100 * v, color="grey", ls="--", lw=1.0, label="random policy")
+        ax.set_title("multi-task (mean)" if panel == "multi_task" else panel, fontsize=9)
+        from matplotlib.ticker import MaxNLocator
+
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_ylim(-3, 103)
+        ax.grid(alpha=0.3)
+        ax.set_xlabel("epoch", fontsize=8)
+        ax.set_ylabel("success (%)", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for j in range(len(panels), rows * cols):
+        axes[j // cols, j % cols].axis("off")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=min(6, max(1, len(labels))),
+               bbox_to_anchor=(0.5, 0.0))
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout(rect=(0, 0.07, 1, 0.96))
+    fig.savefig(out)
+    plt.close(fig)
+    return out
+
+
+def save_imagined_rows(rows: Sequence[tuple[str, Sequence[np.ndarray], Sequence[float] | None]], out: str | Path,
+                       title: str = "imagined trajectories (decoded by the tokenizer)") -> Path:
+    """One row per trajectory: ``(label, frames (H, W, 3) uint8 or float in [0, 1], rewards or None)``; the first
+    frame is the real start, the others the world model's imagination decoded to images."""
+    plt = _plt()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    n, t = len(rows), max(len(r[1]) for r in rows)
+    fig, axes = plt.subplots(n, t, figsize=(max(1.25 * t, 6.0), 1.45 * n + 0.5), dpi=110, squeeze=False)
+    for i, (label, frames, rewards) in enumerate(rows):
+        for j in range(t):
+            ax = axes[i, j]
+            ax.set_xticks([]), ax.set_yticks([])
+            if j >= len(frames):
+                ax.axis("off")
+                continue
+            img = np.asarray(frames[j])
+            ax.imshow(img if img.dtype == np.uint8 else np.clip(img, 0, 1))
+            if j == 0:
+                ax.set_ylabel(label, fontsize=6)
+                ax.set_title("real start", fontsize=6)
+            elif rewards is not None and j - 1 < len(rewards):
+                ax.set_title(f"t={j}  r={rewards[j - 1]:.2f}", fontsize=6)
+    fig.suptitle(title, fontsize=7, wrap=True)
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)

@@ -168,6 +168,6 @@ def test_limt_command_dispatch(capsys):
 
     assert cli.main(["--help"]) == 0 and "train-online" in capsys.readouterr().out
     assert cli.main(["no-such-command"]) == 2
-    with pytest.raises(SystemExit) as exc:  # demo is the scripted-controller demo's own argparse
+    with pytest.raises(SystemExit) as exc:  # demo: the pipeline's argparse (its help names the --scripted form)
         cli.main(["demo", "--help"])
     assert exc.value.code == 0 and "--trials" in capsys.readouterr().out

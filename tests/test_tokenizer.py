@@ -208,3 +208,32 @@ def test_longer_training_approaches_a_third_of_the_mean_image_error():
     out = _train(1000, reinit=True, num_res_blocks=1, attn=(8,))
     assert out["ratio"] <= 0.45
     assert out["image_usage"] >= 0.6 and out["proprio_mse"] < 0.6
+
+
+def test_background_residual_paints_over_the_static_scene():
+    """With background_residual the encoder reads image - background and the decoder composites over it:
+    a frame with one changed patch is learned quickly, and the unchanged pixels stay near-exact."""
+    torch.manual_seed(0)
+    bg = torch.rand(3, 64, 64)
+    frames = bg.expand(8, 3, 64, 64).clone()
+    for i in range(8):  # a coloured block at 8 positions
+        frames[i, :, 8 * i : 8 * i + 8, 20:28] = torch.tensor([1.0, 0.1, 0.1])[:, None, None]
+    proprio = torch.zeros(8, 7)
+    errors = {}
+    for residual in (False, True):
+        torch.manual_seed(0)
+        tok = _tiny(background_residual=residual, foreground_weight=3.0)
+        tok.set_background(bg)
+        opt = torch.optim.Adam(tok.parameters(), 2e-3)
+        for _ in range(60):
+            loss, _ = tok.compute_loss(frames, proprio)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        tok.eval()
+        rec = tok.decode_tokens(tok.encode(frames, proprio).tokens).images
+        static = (frames - bg).abs().amax(1, keepdim=True).expand_as(frames) == 0
+        errors[residual] = ((rec - frames).abs()[static].mean().item(), (rec - frames).abs().mean().item())
+    # a random-texture background is hard to paint from 16 codes, trivial to keep
+    assert errors[True][0] < 0.3 * errors[False][0], errors
+    assert errors[True][1] < 0.5 * errors[False][1], errors

@@ -67,6 +67,10 @@ class TokenizerConfig:
     """Weight of the L1 on pixels that differ from the static background (see ``set_background``); 1 is
     plain L1 (paper). Small moving parts (the slider: <1% of pixels) vanish under plain L1; the prototype
     needed 11 to keep them. Values != 1 require ``set_background`` before training."""
+    background_residual: bool = False
+    """Code each frame relative to the static background (``set_background``): the encoder reads image -
+    background and the decoder paints colour and alpha over the background (paper: off, the image itself).
+    The static desk then costs neither codes nor decoder capacity; the moving parts get both."""
     foreground_threshold: float = 0.05
     """A pixel is foreground when some channel differs from the background by more than this ([0, 1] scale)."""
     dead_code_reinit: bool = False
@@ -265,7 +269,9 @@ class Decoder(nn.Module):
             if i > 0:
                 self.ups.append(nn.Conv2d(c, c, 3, padding=1))
                 res *= 2
-        self.out = nn.Sequential(_norm(c), nn.SiLU(), nn.Conv2d(c, cfg.image_channels, 3, padding=1))
+        # with background_residual a 4th channel is the alpha of the composite over the background
+        out_ch = cfg.image_channels + (1 if cfg.background_residual else 0)
+        self.out = nn.Sequential(_norm(c), nn.SiLU(), nn.Conv2d(c, out_ch, 3, padding=1))
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         h = self.mid(self.conv_in(self.post_quant(z)))
@@ -406,7 +412,8 @@ class Tokenizer(nn.Module):
         """images (B, 3, S, S) in [0, 1], proprio (B, P) -> tokens (B, K), z and z_q (B, K, d_enc)."""
         self._check_inputs(images, proprio)
         b = images.shape[0]
-        z_img = self.encoder(images * 2.0 - 1.0).flatten(2).transpose(1, 2)  # (B, K_x, d)
+        x = images - self.background[None] if self.config.background_residual else images * 2.0 - 1.0
+        z_img = self.encoder(x).flatten(2).transpose(1, 2)  # (B, K_x, d)
         z_pro = self.proprio_in(proprio)[:, None]  # (B, 1, d)
         img_ids = self.image_vq.lookup(z_img.reshape(-1, z_img.shape[-1]).detach()).view(b, -1)
         pro_ids = self.proprio_vq.lookup(z_pro.reshape(-1, z_pro.shape[-1]).detach()).view(b, 1)
@@ -429,7 +436,15 @@ class Tokenizer(nn.Module):
             raise ValueError(f"z_q must be (B, {self.num_tokens}, {self.config.embed_dim}), got {tuple(z_q.shape)}")
         h = w = self.config.latent_size
         grid = z_q[:, :-1].transpose(1, 2).reshape(b, d, h, w)
-        images = self.decoder(grid) * 0.5 + 0.5
+        out = self.decoder(grid)
+        if self.config.background_residual:
+            # composite over the static scene: alpha starts low (sigmoid(-2) = 0.12), so the untrained
+            # decoder already shows the background and learns to paint only where the scene changed
+            bg = self.background[None]
+            alpha = torch.sigmoid(out[:, 3:4] - 2.0)
+            images = bg + alpha * (out[:, :3] * 0.5 + 0.5 - bg)
+        else:
+            images = out * 0.5 + 0.5
         proprio = self.proprio_out(z_q[:, -1])
         return TokenizerDecoderOutput(images=images, proprio=proprio)
 

@@ -27,6 +27,16 @@ the epoch in progress: if its rollouts had reached the buffer (its newest chunk 
 they are kept and not collected again; the training steps of that epoch are redone from the checkpoint.
 ``OUTPUT/progress.json`` says what the run is doing (epoch, phase, step).
 
+**Learners.** The loop trains any LeRobot policy through a small ``Learner`` (``update(batch)``, ``act(batch)``
+and ``actor(env_cfg)`` for rollouts, ``save(ckpt_dir, step)`` / ``load(ckpt_dir)``):
+the default one runs the policy's ``forward`` loss with one Adam over ``get_optim_params()`` (the policy
+preset's learning rates), clips gradients at the preset's norm and calls ``policy.update()`` after every step,
+which is LIMT's training and also that of the baselines in ``limt_lerobot.baselines`` (MT-SAC, MBRL-ST,
+LC-BC). A policy may bring its own learner (``policy.make_learner(policy_cfg)``). Its config may set
+``uses_online_data = False`` (LC-BC: nothing is collected, the updates use the offline dataset only) and
+``online_ratio`` (MT-SAC: a fixed online share of each batch once the buffer holds episodes, instead of
+``p_online``).
+
 Everything is read through LeRobot's registries: the policy (``PreTrainedConfig`` / ``get_policy_class``,
 after ``register_third_party_plugins``), its processors, the env (``EnvConfig.create_envs``), the
 dataset (``LeRobotDataset`` with ``resolve_delta_timestamps``); ``limt_lerobot`` never imports the plugin.
@@ -202,8 +212,10 @@ def read_loop_state(ckpt: Path) -> dict:
 
 
 def save_checkpoint(output_dir: Path, step: int, policy, optimizer, preprocessor, postprocessor,
-                    loop_state: dict, train_config: TrainOnlineConfig | None = None) -> Path:
-    """Write ``checkpoints/<step>`` (LeRobot layout + loop_state.json) atomically and point ``last`` at it."""
+                    loop_state: dict, train_config: TrainOnlineConfig | None = None, learner: Learner | None = None
+                    ) -> Path:
+    """Write ``checkpoints/<step>`` (LeRobot layout + loop_state.json) atomically and point ``last`` at it.
+    With ``learner`` its ``save`` writes the policy and training state (``policy`` / ``optimizer`` unused)."""
     from lerobot.common.train_utils import save_training_state
 
     ckdir = Path(output_dir) / "checkpoints"
@@ -220,14 +232,17 @@ def save_checkpoint(output_dir: Path, step: int, policy, optimizer, preprocessor
     tmp = ckdir / f".tmp-{name}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     pm = tmp / "pretrained_model"
-    policy.save_pretrained(pm)
+    if learner is not None:
+        learner.save(tmp, int(step))
+    else:
+        policy.save_pretrained(pm)
+        save_training_state(tmp, int(step), optimizer)
     if preprocessor is not None:
         preprocessor.save_pretrained(pm)
     if postprocessor is not None:
         postprocessor.save_pretrained(pm)
     if train_config is not None:
         _dump_config(train_config, pm / CONFIG_FILE)
-    save_training_state(tmp, int(step), optimizer)
     _atomic_json(tmp / "training_state" / LOOP_STATE, loop_state)
     final = ckdir / name
     if final.exists():
@@ -263,6 +278,109 @@ def _dump_config(cfg: TrainOnlineConfig, path: Path) -> None:
         log.warning("could not write %s (%s: %s)", path, type(exc).__name__, exc)
 
 
+# ------------------------------------------------------------------------------------------------ learners
+class Learner:
+    """How the loop trains and runs one method: a LeRobot policy, its optimiser and one update.
+
+    ``update(batch)`` runs one optimiser step on a preprocessed batch and returns its metrics (floats, with
+    ``loss`` and ``grad_norm``); ``act(batch)`` gives actions for an observation batch with instructions;
+    ``actor(env_cfg, ...)`` gives the ``act(raw_obs, instructions)`` object the rollouts and the evaluation
+    use; ``save(ckpt_dir, step)`` / ``load(ckpt_dir)`` write and restore the training state (optimizer, rng,
+    step) beside ``policy.save_pretrained`` in LeRobot's layout.
+    """
+
+    def __init__(self, policy, policy_cfg):
+        import torch
+
+        self.policy, self.config = policy, policy_cfg
+        preset = policy_cfg.get_optimizer_preset()
+        self.optimizer = preset.build(policy.get_optim_params())
+        self.clip = float(getattr(preset, "grad_clip_norm", None) or getattr(policy_cfg, "max_grad_norm", 10.0))
+        self._torch = torch
+
+    @property
+    def uses_online_data(self) -> bool:
+        """False: the method learns from the offline dataset only, so the loop collects no rollouts."""
+        return bool(getattr(self.config, "uses_online_data", True))
+
+    @property
+    def online_ratio(self) -> float | None:
+        """A fixed share of online samples per batch once the buffer holds episodes; None: the paper's p_online."""
+        v = getattr(self.config, "online_ratio", None)
+        return None if v is None else float(v)
+
+    def update(self, batch: dict) -> dict:
+        torch = self._torch
+        self.policy.train()
+        loss, metrics = self.policy.forward(batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.clip)
+        self.optimizer.step()
+        if hasattr(self.policy, "update"):
+            self.policy.update()
+        row = {k: float(v) for k, v in (metrics or {}).items() if isinstance(v, (int, float))}
+        row["loss"], row["grad_norm"] = float(loss.item()), float(grad_norm)
+        return row
+
+    def act(self, batch: dict, sample: bool = False):
+        """Actions (B, 7) for a preprocessed observation batch (``task`` = the instructions); the mode unless
+        ``sample``. Rollouts go through ``actor``, which adds the env's and the checkpoint's processors."""
+        torch = self._torch
+        was_training = self.policy.training
+        self.policy.eval()
+        try:
+            with torch.inference_mode():
+                return self.policy.select_action(batch, sample=True) if sample else self.policy.select_action(batch)
+        finally:
+            self.policy.train(was_training)
+
+    def actor(self, env_cfg, preprocessor=None, postprocessor=None, sample: bool = False):
+        """An ``act(raw_obs, instructions) -> (N, 7)`` actor on the policy (``sample``: draw actions)."""
+        from limt_lerobot.evaluation import PolicyActor
+
+        return PolicyActor(self.policy, env_cfg, preprocessor, postprocessor, sample=sample)
+
+    def save(self, ckpt_dir: Path, step: int) -> None:
+        """``ckpt_dir/pretrained_model`` (config + weights) and ``ckpt_dir/training_state`` (LeRobot's)."""
+        from lerobot.common.train_utils import save_training_state
+
+        self.policy.save_pretrained(Path(ckpt_dir) / "pretrained_model")
+        save_training_state(Path(ckpt_dir), int(step), self.optimizer)
+
+    def load(self, ckpt_dir: Path) -> int:
+        """Restore optimizer and rng state from ``ckpt_dir``; returns the step (the policy loads separately)."""
+        from lerobot.common.train_utils import load_training_state
+
+        step, self.optimizer, _ = load_training_state(Path(ckpt_dir), self.optimizer, None)
+        return int(step)
+
+
+def make_learner(policy, policy_cfg) -> Learner:
+    """The policy's own learner (``policy.make_learner(policy_cfg)``) if it has one, else the default."""
+    factory = getattr(policy, "make_learner", None)
+    return factory(policy_cfg) if callable(factory) else Learner(policy, policy_cfg)
+
+
+def make_sampler(offline, buffer, policy_cfg, p_max: float, seed: int, online_ratio: float | None):
+    """The mixture sampler; with ``online_ratio`` the online share is fixed once the buffer holds episodes."""
+    if online_ratio is None:
+        return MixtureSampler(offline, buffer, policy_cfg, p_max, seed=seed)
+    return FixedRatioSampler(offline, buffer, policy_cfg, p_max, seed=seed, online_ratio=online_ratio)
+
+
+class FixedRatioSampler(MixtureSampler):
+    """``MixtureSampler`` with a constant online share (RLPD's symmetric sampling for off-policy learners)."""
+
+    def __init__(self, *args, online_ratio: float = 0.5, **kwargs):
+        self.online_ratio = float(online_ratio)
+        super().__init__(*args, **kwargs)
+
+    @property
+    def p_online(self) -> float:
+        return self.online_ratio if self.n_online > 0 else 0.0
+
+
 # ------------------------------------------------------------------------------------------------ the loop
 class _Progress:
     def __init__(self, output_dir: Path):
@@ -285,11 +403,9 @@ def _mean_metrics(rows: list[dict]) -> dict:
 def train_online(cfg: TrainOnlineConfig) -> dict:
     """Run (or resume) the online phase; returns the metrics document written to ``OUTPUT/metrics.json``."""
     import torch
-    from lerobot.common.train_utils import load_training_state
     from lerobot.utils.random_utils import set_seed
 
     from limt_lerobot.evaluation import (
-        PolicyActor,
         RandomActor,
         TaskEnvs,
         ensure_plugins,
@@ -347,25 +463,24 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
     set_seed(cfg.seed)
     policy = load_policy(policy_path, config=policy_cfg)
     preprocessor, postprocessor = make_policy_processors(policy)
-    preset = policy_cfg.get_optimizer_preset()
-    optimizer = preset.build(policy.get_optim_params())
-    clip = float(getattr(preset, "grad_clip_norm", None) or getattr(policy_cfg, "max_grad_norm", 10.0))
+    learner = make_learner(policy, policy_cfg)
     step = 0
     if ckpt is not None:
-        step, optimizer, _ = load_training_state(ckpt, optimizer, None)  # also restores the rng state
+        step = learner.load(ckpt)  # optimizer and rng state
         log.info("resuming from %s: epoch %d, step %d", ckpt, state["epoch"], step)
 
     offline = open_offline_dataset(cfg.dataset.root, policy_cfg, cfg.dataset.repo_id, cfg.dataset.video_backend)
     image_size = int(offline.meta.features["observation.images.static"]["shape"][0]) \
         if "observation.images.static" in offline.meta.features else 64
     buffer = OnlineBuffer(out / BUFFER_DIR, res.n_max, image_size=image_size)
-    sampler = MixtureSampler(offline, buffer, policy_cfg, res.p_max, seed=cfg.seed + 7 + step)
+    sampler = make_sampler(offline, buffer, policy_cfg, res.p_max, cfg.seed + 7 + step, learner.online_ratio)
 
     history: list[dict] = list(state["history"]) if state else []
     baseline = state.get("random_baseline") if state else None
     doc_config = {"resolved": dataclasses.asdict(res), "policy_path": str(cfg.policy.pretrained_path)
                   if cfg.policy is not None and cfg.policy.pretrained_path else str(policy_path),
-                  "policy_type": policy_cfg.type, "dataset": str(cfg.dataset.root), "seed": cfg.seed}
+                  "policy_type": policy_cfg.type, "dataset": str(cfg.dataset.root), "seed": cfg.seed,
+                  "uses_online_data": learner.uses_online_data, "online_ratio": learner.online_ratio}
 
     def write_metrics():
         doc = {"config": doc_config, "random_baseline": baseline, "history": history}
@@ -384,8 +499,8 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
                               max_steps=res.episode_steps, use_async_envs=cfg.use_async_envs)
         eval_envs = TaskEnvs(cfg.env, res.tasks, min(cfg.eval_envs_per_task or cfg.envs_per_task, cfg.eval_episodes),
                              split="val", max_steps=res.eval_steps, use_async_envs=cfg.use_async_envs)
-        collector = PolicyActor(policy, train_envs.env_cfg, preprocessor, postprocessor, sample=cfg.rollout_sampling)
-        evaluator = PolicyActor(policy, eval_envs.env_cfg, preprocessor, postprocessor)
+        collector = learner.actor(train_envs.env_cfg, preprocessor, postprocessor, sample=cfg.rollout_sampling)
+        evaluator = learner.actor(eval_envs.env_cfg, preprocessor, postprocessor)
         eval_seed = cfg.seed + EVAL_SEED_OFFSET
 
         def run_eval(actor, desc):
@@ -404,8 +519,9 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
                 log.info("random policy: multi-task success %.3f %s", baseline["multi_task"], _fmt(baseline["per_task"]))
             history.append(entry)
             progress(epoch=0, phase="checkpoint", step=step)
-            save_checkpoint(out, step, policy, optimizer, preprocessor, postprocessor,
-                            {"epoch": 0, "step": step, "history": history, "random_baseline": baseline}, cfg)
+            save_checkpoint(out, step, policy, learner.optimizer, preprocessor, postprocessor,
+                            {"epoch": 0, "step": step, "history": history, "random_baseline": baseline}, cfg,
+                            learner=learner)
             write_metrics()
         else:
             write_metrics()  # the history as of the checkpoint (drops what an interrupted epoch wrote)
@@ -416,7 +532,10 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
             # ---- 1. collect
             t0 = time.perf_counter()
             tag = buffer.latest_tag() or {}
-            if tag.get("epoch") == epoch:
+            rollout_success = None
+            if not learner.uses_online_data:
+                pass  # the method learns from the offline dataset only (LC-BC): nothing to collect
+            elif tag.get("epoch") == epoch:
                 log.info("epoch %d: its %d rollouts reached the buffer before the interruption; keeping them",
                          epoch, buffer.chunks()[-1].num_episodes)
                 chunk = buffer.chunks()[-1]
@@ -437,7 +556,6 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
             # ---- 2. train
             progress(epoch=epoch, phase="train", step=step, epoch_step=0)
             t0 = time.perf_counter()
-            policy.train()
             rows, n_online = [], 0
             bar = None
             if cfg.progress:
@@ -447,16 +565,8 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
             for i in range(res.steps_per_epoch):
                 batch = preprocessor(sampler.sample(res.batch_size))
                 n_online += sampler.last_online
-                loss, metrics = policy.forward(batch)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), clip)
-                optimizer.step()
-                if hasattr(policy, "update"):
-                    policy.update()
+                row = learner.update(batch)
                 step += 1
-                row = {k: float(v) for k, v in (metrics or {}).items() if isinstance(v, (int, float))}
-                row["loss"], row["grad_norm"] = float(loss.item()), float(grad_norm)
                 rows.append(row)
                 if bar is not None:
                     bar.update(1)
@@ -482,8 +592,9 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
                      entry["train"].get("loss", float("nan")), times["update_s"])
             # ---- 4. checkpoint, then the metrics files
             progress(epoch=epoch, phase="checkpoint", step=step)
-            save_checkpoint(out, step, policy, optimizer, preprocessor, postprocessor,
-                            {"epoch": epoch, "step": step, "history": history, "random_baseline": baseline}, cfg)
+            save_checkpoint(out, step, policy, learner.optimizer, preprocessor, postprocessor,
+                            {"epoch": epoch, "step": step, "history": history, "random_baseline": baseline}, cfg,
+                            learner=learner)
             _prune_checkpoints(out, cfg.keep_checkpoints)
             write_metrics()
         progress(epoch=cfg.epochs, phase="done", step=step)

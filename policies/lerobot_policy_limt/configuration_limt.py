@@ -72,6 +72,9 @@ class LIMTConfig(PreTrainedConfig):
     # Extra L1 weight on pixels that differ from the static scene (small moving parts, e.g. the
     # slider, vanished under plain L1 in the prototype). 1.0 = the paper's plain L1.
     foreground_weight: float = 1.0
+    # Code each frame as its difference from the static scene (needs the background the tokenizer
+    # stage sets from its first batch). False = the paper: the image itself.
+    tokenizer_background_residual: bool = False
 
     # ------------------------------------------------------------------ language
     # "minilm": frozen all-MiniLM-L6-v2 (the paper). "task_id": integer task ids repeated to the
@@ -234,7 +237,7 @@ class LIMTConfig(PreTrainedConfig):
             ch_mult=tuple(self.tokenizer_ch_mult), num_res_blocks=self.tokenizer_res_blocks,
             attn_resolutions=tuple(self.tokenizer_attn_resolutions), image_size=self.image_size,
             perceptual_weight=self.perceptual_weight, foreground_weight=self.foreground_weight,
-            dead_code_reinit=self.dead_code_reinit,
+            dead_code_reinit=self.dead_code_reinit, background_residual=self.tokenizer_background_residual,
         )
 
     def world_model_config(self):

@@ -286,15 +286,18 @@ class LIMTPolicy(PreTrainedPolicy):
         self.actor_critic.set_instruction_stats(self.embed_instructions(train, "minilm"))
         self.instruction_stats_set.fill_(True)
 
-    def _actor_critic_loss(self, batch, images, state, proprio_n, valid, metrics) -> Tensor:
+    def _actor_critic_loss(self, batch, images, state, proprio_n, valid, metrics, tokens: Tensor | None = None) -> Tensor:
+        """Imagination from start states of the batch's windows (+ behaviour cloning). ``tokens`` (B, T, K)
+        skips tokenizing ``images`` (cached-token training passes them; ``images`` may then be None)."""
         c = self.config
         self._ensure_instruction_stats()
-        b = images.shape[0]
-        tokens = self._tokenize(images, proprio_n)
+        b, dev = proprio_n.shape[0], proprio_n.device
+        if tokens is None:
+            tokens = self._tokenize(images, proprio_n)
         # start states drawn uniformly among each window's valid frames
         n_valid = valid.long().sum(1).clamp(min=1)
-        t0 = (torch.rand(b, device=images.device) * n_valid).long()
-        ar = torch.arange(b, device=images.device)
+        t0 = (torch.rand(b, device=dev) * n_valid).long()
+        ar = torch.arange(b, device=dev)
         start_tokens, start_pro = tokens[ar, t0], proprio_n[ar, t0]
         scene = batch.get(SCENE_KEY)
         task_ids, texts = self._goal_instructions(self._task_ids(batch), list(batch["task"]))

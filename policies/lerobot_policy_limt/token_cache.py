@@ -1,23 +1,105 @@
-"""World-model training on a frozen tokenizer's cached tokens (a CPU-budget tool).
+"""Offline training from in-memory caches: decoded frames, then a frozen tokenizer's tokens (a CPU-budget tool).
 
-Inside ``lerobot-train`` every world-model update decodes H + 1 PNG frames per window and runs the
-tokenizer's encoder over them, which on 2 CPU cores costs more than the world-model update itself.
-With the tokenizer frozen, each frame only needs tokenizing once: ``TokenCache`` encodes a dataset's
-frames a single time and serves the policy's windows (H + 1 frames, pads at episode ends) as tensors,
-and ``train_world_model`` runs the world-model loss of the filtered stage (target and non-target
-episodes with their own rewards) on them. Used by bench/offline_learning.py (``--wm-extra-steps``).
+Inside ``lerobot-train`` every update decodes H + 1 PNG frames per window for every windowed key and
+runs the tokenizer's encoder over them, which on 2 CPU cores costs more than the update itself. The
+same three offline losses can be trained from caches instead, stage after stage:
+
+* ``FrameCache`` decodes a dataset's frames once (uint8) and ``train_tokenizer`` runs the tokenizer's
+  loss (foreground-weighted L1, LPIPS every ``perceptual_every`` updates, dead-code re-init) on them;
+* ``TokenCache`` encodes each frame once with the then-frozen tokenizer and serves the policy's windows
+  (H + 1 steps, pads at episode ends); ``train_world_model`` runs the world-model loss on them and
+  ``train_actor_critic`` the actor-critic loss (imagination + behaviour cloning, directive relabeling)
+  of ``LIMTPolicy._actor_critic_loss``, so the objective is the policy's own.
+
+Used by bench/offline_learning.py (``--tok-extra-steps``, ``--wm-extra-steps``, ``--ac-extra-steps``).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from .configuration_limt import IMAGE_KEY, STATE_KEY
+from .configuration_limt import IMAGE_KEY, STATE_KEY, TASK_ID_KEY
 from .modeling_limt import REWARD_KEY, LIMTPolicy
+
+
+def _log_line(tag: str, step: int, steps: int, m: dict, keys: tuple[str, ...]) -> None:
+    vals = " ".join(f"{k} {m[k]:.4f}" for k in keys if k in m)
+    print(f"[{tag}] step {step}/{steps} {vals} ({m['elapsed_s']} s)", flush=True)
+
+
+@dataclass
+class FrameCache:
+    images: torch.Tensor  # (N, 3, S, S) uint8
+    state: torch.Tensor  # (N, 7) raw
+
+    @classmethod
+    @torch.no_grad()
+    def build(cls, root, repo_id: str | None = None, chunk: int = 512) -> "FrameCache":
+        """Every frame of the dataset at ``root`` (e.g. a record-play ``-play`` dataset), decoded once."""
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        from tqdm.auto import tqdm
+
+        ds = LeRobotDataset(repo_id or f"local/{root.name}", root=root, video_backend="pyav")
+        cols = ds.hf_dataset.select_columns([IMAGE_KEY, STATE_KEY])
+        images, states = [], []
+        for a in tqdm(range(0, len(cols), chunk), desc="decoding frames", leave=False):
+            part = cols[a : a + chunk]
+            img = torch.stack(part[IMAGE_KEY])
+            if img.dtype != torch.uint8:
+                img = (img.clamp(0, 1) * 255).round().to(torch.uint8)
+            images.append(img)
+            states.append(torch.stack(part[STATE_KEY]).float())
+        return cls(torch.cat(images), torch.cat(states))
+
+
+def train_tokenizer(policy: LIMTPolicy, frames: FrameCache, steps: int, batch_size: int | None = None,
+                    lr: float | None = None, seed: int = 0, log_every: int = 100, final_lr_fraction: float = 1.0
+                    ) -> list[dict]:
+    """``steps`` tokenizer updates on random cached frames, with the policy's own tokenizer loss. With
+    ``final_lr_fraction`` < 1 the learning rate follows a cosine from ``lr`` down to that fraction of it
+    (reconstruction plateaus at a constant rate; the decay settles it)."""
+    c = policy.config
+    gen = torch.Generator().manual_seed(seed)
+    tok = policy.tokenizer
+    if c.foreground_weight != 1.0 and not bool(tok.has_background):
+        tok.set_background(frames.images[torch.randperm(len(frames.images), generator=gen)[:512]].float() / 255)
+    lr0 = lr or c.tokenizer_lr
+    opt = torch.optim.Adam(tok.parameters(), lr=lr0, betas=tuple(c.adam_betas))
+    bs = batch_size or c.tokenizer_batch_size
+    n = frames.images.shape[0]
+    sample = frames.images[torch.randperm(n, generator=gen)[:1024]].float() / 255
+    mean_l1 = float((sample - sample.mean(0, keepdim=True)).abs().mean())  # the predict-the-mean-image baseline
+    tok.train()
+    log, t0 = [], time.time()
+    for step in range(1, steps + 1):
+        frac = final_lr_fraction + (1 - final_lr_fraction) * 0.5 * (1 + math.cos(math.pi * (step - 1) / max(1, steps - 1)))
+        for g in opt.param_groups:
+            g["lr"] = lr0 * frac
+        idx = torch.randint(n, (bs,), generator=gen)
+        img = frames.images[idx].float() / 255
+        pro = policy.normalize_proprio(frames.state[idx])
+        use_lpips = c.perceptual_weight > 0 and step % max(1, c.perceptual_every) == 0
+        loss, m = tok.compute_loss(img, pro, policy.lpips if use_lpips else None)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"tokenizer loss became {loss.item()} at cached-frame step {step}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(tok.parameters(), c.max_grad_norm)
+        opt.step()
+        if step % log_every == 0 or step == steps:
+            m = {"step": step, "elapsed_s": round(time.time() - t0, 1), **{k: round(float(v), 5) for k, v in m.items()},
+                 "l1_ratio_to_mean_image": round(float(m["image_l1"]) / max(mean_l1, 1e-9), 4)}
+            log.append(m)
+            _log_line("frame_cache", step, steps, m, ("image_l1", "l1_ratio_to_mean_image", "foreground_l1",
+                                                      "perceptual", "image_codes_alive"))
+    tok.eval()
+    return log
 
 
 @dataclass
@@ -28,6 +110,8 @@ class TokenCache:
     rewards: torch.Tensor  # (N,)
     lang: torch.Tensor  # (N, lang_dim) world-model instruction embedding of the frame's episode
     episode_end: np.ndarray  # (N,) exclusive end index of each frame's episode
+    task_ids: torch.Tensor | None = None  # (N,) canonical task id of the frame's episode
+    texts: list[str] | None = None  # (N,) the frame's instruction
 
     @classmethod
     @torch.no_grad()
@@ -41,7 +125,7 @@ class TokenCache:
         for e in np.unique(ep):
             idx = np.nonzero(ep == e)[0]
             ends[idx] = idx[-1] + 1
-        tokens, states, actions, rewards, texts = [], [], [], [], []
+        tokens, states, actions, rewards, texts, task_ids = [], [], [], [], [], []
         policy.eval()
         for a in range(0, n, batch):
             items = [ds[i] for i in range(a, min(n, a + batch))]
@@ -54,10 +138,13 @@ class TokenCache:
             actions.append(torch.stack([it["action"] for it in items]).float())
             rewards.append(torch.stack([it[REWARD_KEY].reshape(()) for it in items]).float())
             texts += [it["task"] for it in items]
+            if TASK_ID_KEY in items[0]:
+                task_ids += [int(it[TASK_ID_KEY].reshape(-1)[0]) for it in items]
         uniq = sorted(set(texts))
         emb = policy.embed_instructions(uniq)
         lang = emb[torch.tensor([uniq.index(t) for t in texts])]
-        return cls(torch.cat(tokens), torch.cat(states), torch.cat(actions), torch.cat(rewards), lang, ends)
+        return cls(torch.cat(tokens), torch.cat(states), torch.cat(actions), torch.cat(rewards), lang, ends,
+                   torch.tensor(task_ids) if task_ids else None, texts)
 
     def windows(self, starts: np.ndarray, horizon: int):
         """Windows of H + 1 steps from frame indices ``starts``: tokens, state, actions, rewards, valid, lang."""
@@ -102,7 +189,43 @@ def train_world_model(policy: LIMTPolicy, cache: TokenCache, steps: int, batch_s
         if step % log_every == 0 or step == steps:
             m = {"step": step, "elapsed_s": round(time.time() - t0, 1), **{k: round(v, 4) for k, v in m.items()}}
             log.append(m)
-            print(f"[token_cache] step {step}/{steps} token_acc {m['token_acc']:.3f} copy {m['copy_acc']:.3f} "
-                  f"changed {m['changed_acc']:.3f} reward_mse {m['reward_mse']:.3f} ({m['elapsed_s']} s)", flush=True)
+            _log_line("token_cache", step, steps, m, ("token_acc", "copy_acc", "changed_acc", "reward_mse", "proprio_mse"))
     wm.eval()
+    return log
+
+
+def train_actor_critic(policy: LIMTPolicy, cache: TokenCache, steps: int, batch_size: int | None = None,
+                       lr: float | None = None, seed: int = 0, log_every: int = 50) -> list[dict]:
+    """``steps`` actor-critic updates from cached windows (tokenizer and world model frozen), with the
+    policy's own loss: imagination from uniform start states, directive relabeling, behaviour cloning."""
+    c = policy.config
+    if cache.texts is None:
+        raise ValueError("the token cache has no instructions; rebuild it with TokenCache.build")
+    rng = np.random.default_rng(seed)
+    torch.manual_seed(seed)
+    ac = policy.actor_critic
+    opt = torch.optim.Adam(ac.trainable_parameters(), lr=lr or c.ac_lr, betas=tuple(c.adam_betas))
+    policy.world_model.eval()
+    policy.tokenizer.eval()
+    bs = batch_size or c.ac_batch_size
+    log, t0, n = [], time.time(), cache.tokens.shape[0]
+    for step in range(1, steps + 1):
+        starts = rng.integers(0, n, size=bs)
+        tok, st, act, rew, valid, _ = cache.windows(starts, c.horizon)
+        batch = {"task": [cache.texts[i] for i in starts], "action": act}
+        if cache.task_ids is not None:
+            batch[TASK_ID_KEY] = cache.task_ids[torch.as_tensor(starts)][:, None]
+        metrics: dict = {}
+        loss = policy._actor_critic_loss(batch, None, st, policy.normalize_proprio(st), valid, metrics, tokens=tok)
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"actor-critic loss became {loss.item()} at cached-token step {step}")
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(ac.trainable_parameters(), c.max_grad_norm)
+        opt.step()
+        ac.after_update()
+        if step % log_every == 0 or step == steps:
+            m = {"step": step, "elapsed_s": round(time.time() - t0, 1), **{k: round(float(v), 4) for k, v in metrics.items()}}
+            log.append(m)
+            _log_line("token_cache", step, steps, m, tuple(k for k in m if k.startswith("ac_"))[:6])
     return log

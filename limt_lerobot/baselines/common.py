@@ -1,0 +1,241 @@
+"""Pieces the baselines share: observation encoders, the LIMT-shaped MLP input, instructions, relabeling.
+
+The MLPs are LIMT's actor-critic networks (``limt_lerobot.models.actor_critic.ResidualMLP``: ELU, skip
+connections of stride 2, pre-LayerNorm) fed the way LIMT feeds them: K observation vectors of width d, each
+through a LayerNorm and flattened, the instruction through a learned linear projection, and the normalised
+proprioception repeated b times (the critic of SAC also gets the action, repeated the same way).
+"""
+
+from __future__ import annotations
+
+import random
+import threading
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from torch import Tensor
+
+from limt_lerobot.dataset_contract import IMAGE_KEY, TASK_ID_KEY
+from limt_lerobot.models.actor_critic import ResidualMLP
+from limt_lerobot.tasks import ALL_TASKS, PLAY_TASKS, get_task, task_index, task_of_instruction
+
+STATE_KEY = "observation.state"
+SCENE_KEY = "observation.scene_state"
+REWARD_KEY = "next.reward"
+
+__all__ = ["ConvEncoder", "InputMLP", "ProprioNorm", "InstructionInput", "check_features", "observation_inputs",
+           "shared_encoder", "batch_task_ids", "relabel_goals", "binarize_gripper",
+           "straight_through_gripper", "random_shift", "train_instruction_embeddings", "IMAGE_KEY", "STATE_KEY",
+           "SCENE_KEY", "REWARD_KEY", "TASK_ID_KEY"]
+
+# ------------------------------------------------------------------------------------------------ instructions
+_ENCODERS: dict[str, object] = {}
+_LOCK = threading.Lock()
+
+
+def _strict_task_of(text: str) -> str:
+    name = task_of_instruction(text)
+    if name is None:
+        raise ValueError(f"instruction {text!r} is not in the task registry; integer task ids need a known task")
+    return name
+
+
+def shared_encoder(kind: str):
+    """One instruction encoder per kind for the whole process ("minilm" loads MiniLM once; "task_id": integer
+    ids repeated to 384, LIMT's encoding for the nl / nlac ablations)."""
+    from limt_lerobot.language import InstructionEncoder, TaskIdEncoder
+
+    if kind not in ("minilm", "task_id"):
+        raise ValueError(f"instruction encoder must be 'minilm' or 'task_id', got {kind!r}")
+    with _LOCK:
+        if kind not in _ENCODERS:
+            _ENCODERS[kind] = InstructionEncoder() if kind == "minilm" else TaskIdEncoder(ALL_TASKS, _strict_task_of)
+        return _ENCODERS[kind]
+
+
+def train_instruction_embeddings(kind: str) -> Tensor:
+    """Embeddings of every training paraphrase of the play tasks (never a held-out instruction), (M, 384)."""
+    texts = [t for name in PLAY_TASKS for t in get_task(name).train_instructions]
+    return shared_encoder(kind).encode(texts)
+
+
+def batch_task_ids(batch: dict, device=None) -> Tensor:
+    """(B,) canonical task ids from ``observation.task_id`` or, failing that, from the instructions."""
+    if TASK_ID_KEY in batch:
+        t = batch[TASK_ID_KEY]
+        return t.reshape(t.shape[0], -1)[:, 0].long()
+    ids = []
+    for text in batch["task"]:
+        name = task_of_instruction(text)
+        if name is None:
+            raise KeyError(f"instruction {text!r} is not in the task registry and the batch has no {TASK_ID_KEY}")
+        ids.append(task_index(name))
+    return torch.tensor(ids, device=device)
+
+
+def relabel_goals(task_ids: Tensor, texts: list[str], targets: Tensor, weights: Tensor, probability: float
+                  ) -> tuple[Tensor, list[str], Tensor]:
+    """LIMT's directive relabeling: non-target samples always, the others with ``probability``, get a target
+    task drawn with ``weights`` and one of its training instructions. Returns (task ids, texts, swapped (B,))."""
+    tid = task_ids.clone()
+    texts = list(texts)
+    targets = targets.to(tid.device)
+    swap = ~torch.isin(tid, targets) | (torch.rand(tid.shape, device=tid.device) < probability)
+    if bool(swap.any()):
+        draw = torch.multinomial(weights.float(), int(swap.sum()), replacement=True).to(tid.device)
+        tid[swap] = targets[draw]
+        for i in swap.nonzero().flatten().tolist():
+            texts[i] = random.choice(get_task(ALL_TASKS[int(tid[i])]).train_instructions)
+    return tid, texts, swap
+
+
+# ------------------------------------------------------------------------------------------------ actions
+def binarize_gripper(action: Tensor) -> Tensor:
+    """The env boundary's rule: gripper >= 0 -> +1 (open), else -1 (close)."""
+    a = action.clone()
+    a[..., -1] = torch.where(a[..., -1] >= 0, 1.0, -1.0)
+    return a
+
+
+def straight_through_gripper(action: Tensor) -> Tensor:
+    """The binarised gripper in the forward pass, the identity's gradient in the backward pass: the critic sees
+    the gripper command the env executes (replayed actions are exactly +-1), the actor still gets a gradient."""
+    return action + (binarize_gripper(action) - action).detach()
+
+
+# ------------------------------------------------------------------------------------------------ images
+def random_shift(images: Tensor, pad: int) -> Tensor:
+    """DrQ's augmentation: pad by replication, crop back at a random offset per image. (B, C, S, S)."""
+    if pad <= 0:
+        return images
+    b, _, h, w = images.shape
+    padded = F.pad(images, (pad, pad, pad, pad), mode="replicate")
+    ox = torch.randint(0, 2 * pad + 1, (b,), device=images.device)
+    oy = torch.randint(0, 2 * pad + 1, (b,), device=images.device)
+    rows = (oy[:, None] + torch.arange(h, device=images.device)[None])  # (B, H)
+    cols = (ox[:, None] + torch.arange(w, device=images.device)[None])  # (B, W)
+    idx_b = torch.arange(b, device=images.device)[:, None, None]
+    return padded.permute(0, 2, 3, 1)[idx_b, rows[:, :, None], cols[:, None, :]].permute(0, 3, 1, 2)
+
+
+class ConvEncoder(nn.Module):
+    """A small conv net for raw frames: stride-2 4x4 convs with ELU, 64x64 -> a 4x4 grid, so a frame becomes
+    16 vectors of width ``channels[-1]`` (the shape of LIMT's 16 image tokens). (B, 3, S, S) -> (B, K, d)."""
+
+    def __init__(self, channels: tuple[int, ...] = (32, 64, 128, 256), image_size: int = 64):
+        super().__init__()
+        layers, c_in = [], 3
+        for i, c in enumerate(channels):
+            layers.append(nn.Conv2d(c_in, c, 4, stride=2, padding=1))
+            if i < len(channels) - 1:
+                layers.append(nn.ELU())
+            c_in = c
+        self.net = nn.Sequential(*layers)
+        side = image_size // 2 ** len(channels)
+        if side < 1:
+            raise ValueError(f"{len(channels)} stride-2 convs leave nothing of a {image_size}px image")
+        self.num_vectors = side * side
+        self.dim = int(channels[-1])
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.net(images * 2.0 - 1.0).flatten(2).transpose(1, 2)
+
+
+# ------------------------------------------------------------------------------------------------ the MLP
+class InputMLP(nn.Module):
+    """LIMT's actor-critic network shape: [LayerNorm(obs vectors) flattened, Linear(instruction), proprio x b,
+    (action x b)] -> ResidualMLP -> ``out_dim``."""
+
+    def __init__(self, num_vectors: int, vector_dim: int, out_dim: int, lang_dim: int = 384, lang_proj_dim: int = 256,
+                 proprio_dim: int = 7, proprio_repeats: int = 10, action_dim: int = 0, action_repeats: int = 10,
+                 hidden_dim: int = 2048, hidden_layers: int = 9):
+        super().__init__()
+        self.proprio_repeats, self.action_repeats = proprio_repeats, action_repeats
+        self.action_dim = action_dim
+        self.obs_norm = nn.LayerNorm(vector_dim)
+        self.lang_proj = nn.Linear(lang_dim, lang_proj_dim)
+        in_dim = num_vectors * vector_dim + lang_proj_dim + proprio_dim * proprio_repeats + action_dim * action_repeats
+        self.mlp = ResidualMLP(in_dim, hidden_dim, hidden_layers, out_dim)
+
+    def forward(self, obs: Tensor, lang: Tensor, proprio: Tensor, action: Tensor | None = None) -> Tensor:
+        """obs (B, K, d), lang (B, L), proprio (B, P), action (B, A) -> (B, out_dim)."""
+        parts = [self.obs_norm(obs).flatten(1), self.lang_proj(lang), proprio.repeat(1, self.proprio_repeats)]
+        if self.action_dim:
+            parts.append(action.repeat(1, self.action_repeats))
+        return self.mlp(torch.cat(parts, -1))
+
+
+# ------------------------------------------------------------------------------------------------ input modules
+class ProprioNorm(nn.Module):
+    """Proprioception standardised with the dataset's statistics (kept as buffers, so they are in the checkpoint)."""
+
+    def __init__(self, dataset_stats: dict | None = None, dim: int = 7):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+        if dataset_stats and STATE_KEY in dataset_stats:
+            st = dataset_stats[STATE_KEY]
+            self.mean.copy_(torch.as_tensor(st["mean"], dtype=torch.float32).reshape(dim))
+            self.std.copy_(torch.as_tensor(st["std"], dtype=torch.float32).reshape(dim).clamp(min=1e-3))
+
+    def forward(self, state: Tensor) -> Tensor:
+        return (state.float() - self.mean) / self.std
+
+
+class InstructionInput(nn.Module):
+    """Instruction strings -> (B, 384) embeddings of ``kind``; with ``standardize`` each dimension is standardised
+    with the statistics of the training paraphrases (LIMT's ``ac_standardize_instructions``), set on first use.
+    For "task_id" this turns the raw ids (up to 30, repeated) into z-scores: unscaled ids kept a small critic
+    from fitting a two-task reward (MSE 2.3 after 1000 steps, against 0.07 with a one-hot code)."""
+
+    def __init__(self, kind: str = "minilm", standardize: bool = False, dim: int = 384):
+        super().__init__()
+        self.kind, self.standardize = kind, bool(standardize)
+        if kind not in ("minilm", "task_id"):
+            raise ValueError(f"instruction encoder must be 'minilm' or 'task_id', got {kind!r}")
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("scale", torch.ones(dim))
+        self.register_buffer("stats_set", torch.zeros((), dtype=torch.bool))
+
+    @torch.no_grad()
+    def forward(self, texts: list[str]) -> Tensor:
+        if isinstance(texts, str):
+            texts = [texts]
+        emb = shared_encoder(self.kind).encode(list(texts)).to(self.mean.device)
+        if self.standardize:
+            if not bool(self.stats_set):
+                e = train_instruction_embeddings(self.kind).to(self.mean.device)
+                self.mean.copy_(e.mean(0))
+                self.scale.copy_(e.std(0).clamp(min=1e-3))
+                self.stats_set.fill_(True)
+            emb = (emb - self.mean) / self.scale
+        return emb
+
+
+def check_features(config, name: str) -> None:
+    """The inputs every baseline reads: the static camera image (S x S) and the 7-d proprioception."""
+    missing = [k for k in (IMAGE_KEY, STATE_KEY) if k not in config.input_features]
+    if missing or config.action_feature is None:
+        have = ", ".join(sorted(config.input_features)) or "none"
+        raise ValueError(f"{name} needs {IMAGE_KEY} (static camera), {STATE_KEY} (7-d proprioception) and action; "
+                         f"missing {missing or ['action']}. Features present: {have}.")
+    img = config.input_features[IMAGE_KEY]
+    if tuple(img.shape[-2:]) != (config.image_size, config.image_size):
+        raise ValueError(f"{name}: {IMAGE_KEY} must be {config.image_size}x{config.image_size}, got {tuple(img.shape)}")
+
+
+def observation_inputs(batch: dict) -> tuple[Tensor, Tensor, list[str]]:
+    """images (B, 3, S, S), state (B, 7) and B instructions from an acting batch (the last frame of a window)."""
+    for k in (IMAGE_KEY, STATE_KEY, "task"):
+        if k not in batch:
+            raise KeyError(f"the batch lacks {k!r}; acting needs {IMAGE_KEY}, {STATE_KEY} and task (the instruction)")
+    images, state = batch[IMAGE_KEY], batch[STATE_KEY]
+    if images.dim() == 5:
+        images, state = images[:, -1], state[:, -1]
+    texts = batch["task"]
+    if isinstance(texts, str):
+        texts = [texts] * images.shape[0]
+    if len(texts) != images.shape[0] or any(not t for t in texts):
+        raise ValueError(f"select_action needs one non-empty instruction per observation in batch['task'], got {texts!r}")
+    return images.float(), state.float(), list(texts)

@@ -1,0 +1,78 @@
+"""LCBCConfig: language-conditioned behaviour cloning, ``--policy.type=lcbc`` (LC-BC).
+
+The policy of MT-SAC:raw without the critics: a small conv net over the 64x64 frame, the projected
+instruction (MiniLM by default) and the proprioception repeated b times into LIMT's actor network (ELU MLP
+with stride-2 skips), a tanh-squashed Gaussian trained by the log-likelihood of the recorded actions (LIMT's
+behaviour-cloning term on its own). It learns from the offline play data only: ``lerobot-train`` on the
+play dataset is its pretraining; in ``limt train-online`` it collects nothing (``uses_online_data`` False)
+and keeps cloning D_filtered for the same number of updates, so its curve shares the others' axis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from lerobot.configs import NormalizationMode, PreTrainedConfig
+from lerobot.optim import AdamConfig
+
+from limt_lerobot.tasks import TARGET_TASKS
+
+
+@PreTrainedConfig.register_subclass("lcbc")
+@dataclass
+class LCBCConfig(PreTrainedConfig):
+    uses_online_data = False  # class attribute (not a field): the online loop skips collection for LC-BC
+
+    n_obs_steps: int = 1
+    n_action_steps: int = 1
+    image_size: int = 64
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.IDENTITY,
+                                 "ENV": NormalizationMode.IDENTITY, "ACTION": NormalizationMode.IDENTITY})
+    conv_channels: tuple[int, ...] = (32, 64, 128, 512)
+    random_shift: int = 4
+    instruction_encoder: str = "minilm"
+    lang_dim: int = 384
+    lang_proj_dim: int = 256
+    standardize_instructions: bool = False
+    hidden_layers: int = 9
+    hidden_dim: int = 2048
+    proprio_repeats: int = 10
+    lr: float = 3e-4
+    max_grad_norm: float = 10.0
+    adam_betas: tuple[float, float] = (0.9, 0.999)
+    action_clip: float = 0.98  # recorded actions (gripper exactly +-1) are clipped before atanh
+    log_std_min: float = -5.0
+    log_std_max: float = 2.0
+    mean_limit: float = 4.0
+    target_tasks: tuple[str, ...] = TARGET_TASKS  # the tasks it is evaluated on (it clones every task's data)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.instruction_encoder not in ("minilm", "task_id"):
+            raise ValueError(f"instruction_encoder must be 'minilm' or 'task_id', got {self.instruction_encoder!r}")
+        if not 0 < self.action_clip < 1:
+            raise ValueError(f"action_clip must be in (0, 1), got {self.action_clip}")
+
+    @property
+    def observation_delta_indices(self) -> None:
+        return None  # single frames
+
+    @property
+    def action_delta_indices(self) -> None:
+        return None
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    def get_optimizer_preset(self) -> AdamConfig:
+        return AdamConfig(lr=self.lr, betas=self.adam_betas, grad_clip_norm=self.max_grad_norm)
+
+    def get_scheduler_preset(self):
+        return None
+
+    def validate_features(self) -> None:
+        from limt_lerobot.baselines.common import check_features
+
+        check_features(self, "LC-BC")

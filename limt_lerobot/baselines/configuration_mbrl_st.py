@@ -1,0 +1,35 @@
+"""MBRLSTConfig: MBRL-ST, one single-task LIMT per target task, ``--policy.type=mbrl_st``.
+
+Every LIMT field applies to each member; a member's config is this one with ``target_tasks=(its task,)``
+and ``task_weights=(1,)`` (``member_config``). No sharing: each member has its own tokenizer, world model and
+actor-critic, and a sample trains only the member of its task (a sample of a non-target play task goes to a
+member drawn uniformly, which relabels it to its task: LIMT's relabeling, "a task chosen from T with equal
+probability"). The budget is split evenly: one update of MBRL-ST is one update of every member on its share
+of the batch (about B / N samples, the share of its task that LIMT's multi-task model sees too; each member's
+tokenizer trains on ``ceil(tokenizer_batch_size / N)`` frames), so updates, samples and env steps (the online
+loop spreads rollouts evenly over the tasks) equal LIMT's in total.
+
+This config subclasses the LIMT plugin's ``LIMTConfig``, so the baselines package depends on the plugin here
+(and only here and in ``modeling_mbrl_st``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+from lerobot.configs import PreTrainedConfig
+from lerobot_policy_limt.configuration_limt import LIMTConfig
+
+
+@PreTrainedConfig.register_subclass("mbrl_st")
+@dataclass
+class MBRLSTConfig(LIMTConfig):
+    def member_config(self, task: str) -> LIMTConfig:
+        """The LIMT config of the member for ``task`` (the same fields, one target task)."""
+        kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(LIMTConfig) if f.init}
+        n = len(self.target_tasks)
+        kw.update(target_tasks=(task,), task_weights=(1.0,), push_to_hub=False, repo_id=None,
+                  tokenizer_batch_size=max(1, math.ceil(self.tokenizer_batch_size / n)))
+        return LIMTConfig(**kw)

@@ -1,0 +1,103 @@
+"""LCBCPolicy: language-conditioned behaviour cloning (see ``configuration_lcbc``)."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import torch
+import torch.nn as nn
+from lerobot.policies.pretrained import PreTrainedPolicy
+from torch import Tensor
+
+from limt_lerobot.models.actor_critic import TanhNormal
+
+from .common import (
+    IMAGE_KEY,
+    STATE_KEY,
+    ConvEncoder,
+    InputMLP,
+    InstructionInput,
+    ProprioNorm,
+    binarize_gripper,
+    observation_inputs,
+    random_shift,
+)
+from .configuration_lcbc import LCBCConfig
+
+ACTION_DIM = 7
+
+
+class LCBCPolicy(PreTrainedPolicy):
+    config_class = LCBCConfig
+    name = "lcbc"
+
+    def __init__(self, config: LCBCConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
+        super().__init__(config)
+        config.validate_features()
+        self.config = c = config
+        self.proprio = ProprioNorm(dataset_stats)
+        self.instructions = InstructionInput(c.instruction_encoder, c.standardize_instructions, c.lang_dim)
+        self.encoder = ConvEncoder(tuple(c.conv_channels), c.image_size)
+        self.actor = InputMLP(self.encoder.num_vectors, self.encoder.dim, 2 * ACTION_DIM, c.lang_dim,
+                              c.lang_proj_dim, proprio_repeats=c.proprio_repeats, hidden_dim=c.hidden_dim,
+                              hidden_layers=c.hidden_layers)
+        nn.init.zeros_(self.actor.mlp.out.weight)
+        nn.init.zeros_(self.actor.mlp.out.bias)
+        self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
+        self.reset()
+
+    def get_optim_params(self):
+        return [{"params": list(self.encoder.parameters()) + list(self.actor.parameters()), "lr": self.config.lr}]
+
+    def reset(self):
+        self._action_queue = deque(maxlen=self.config.n_action_steps)
+
+    def update(self):
+        self.train_step += 1
+
+    def dist(self, images: Tensor, proprio_n: Tensor, lang: Tensor) -> TanhNormal:
+        c = self.config
+        mean, log_std = self.actor(self.encoder(images), lang, proprio_n).chunk(2, -1)
+        mean = c.mean_limit * torch.tanh(mean / c.mean_limit)
+        log_std = c.log_std_min + 0.5 * (c.log_std_max - c.log_std_min) * (torch.tanh(log_std) + 1)
+        return TanhNormal(mean, log_std.exp())
+
+    def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
+        c = self.config
+        for k in (IMAGE_KEY, STATE_KEY, "action", "task"):
+            if k not in batch:
+                raise KeyError(f"LC-BC: the batch lacks {k!r}; keys: {sorted(batch)}")
+        images, state, action = batch[IMAGE_KEY].float(), batch[STATE_KEY].float(), batch["action"].float()
+        if images.dim() == 5:  # windows (another policy's delta indices): every valid frame is a sample
+            valid = ~batch.get(f"{STATE_KEY}_is_pad", torch.zeros(images.shape[:2], dtype=torch.bool,
+                                                                    device=images.device))
+            k = images.shape[1]
+            texts = [t for t in batch["task"] for _ in range(k)]
+            keep = valid.flatten().tolist()
+            texts = [t for t, ok in zip(texts, keep) if ok]
+            images, state, action = images[valid], state[valid], action[:, :k][valid]
+        else:
+            texts = list(batch["task"])
+        if self.training:
+            images = random_shift(images, c.random_shift)
+        d = self.dist(images, self.proprio(state), self.instructions(texts))
+        target = action.reshape(-1, ACTION_DIM).clamp(-c.action_clip, c.action_clip)
+        nll = -d.log_prob(target, clip=c.action_clip).mean()
+        if not torch.isfinite(nll):
+            raise FloatingPointError(f"LC-BC: the loss became {nll.item()} at update {int(self.train_step)}")
+        mse = ((d.mode().detach() - action.reshape(-1, ACTION_DIM)) ** 2).mean()
+        return nll, {"loss": nll.item(), "bc_nll": nll.item(), "bc_mode_mse": mse.item(),
+                     "train_step": float(int(self.train_step))}
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        images, state, texts = observation_inputs(batch)
+        d = self.dist(images, self.proprio(state), self.instructions(texts))
+        action = d.sample() if kwargs.get("sample", False) else d.mode()
+        return binarize_gripper(action)[:, None]
+
+    @torch.no_grad()
+    def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
+        if not self._action_queue:
+            self._action_queue.extend(self.predict_action_chunk(batch, **kwargs).transpose(0, 1))
+        return self._action_queue.popleft()

@@ -1,0 +1,15 @@
+"""Pre/post-processors for LC-BC: LeRobot's default pipeline (rename, batch, device, normalise).
+
+The normalisation mapping is IDENTITY throughout (as LIMT's): actions are already in [-1, 1] and the policy
+standardises proprioception itself with the dataset statistics it keeps as buffers.
+"""
+
+from __future__ import annotations
+
+from lerobot.processor import make_default_pre_post_processors
+
+from .configuration_lcbc import LCBCConfig
+
+
+def make_lcbc_pre_post_processors(config: LCBCConfig, dataset_stats: dict | None = None, **kwargs):
+    return make_default_pre_post_processors(config, dataset_stats)

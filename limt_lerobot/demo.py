@@ -1,0 +1,563 @@
+"""``limt demo``: the whole pipeline on the built-in play table, ending in ``OUT/report.md``.
+
+Phases (each a command a user can run by hand; the report lists them as run):
+
+1. ``record``: play data with the scripted expert (``limt-dataset record-play``): annotated windows in
+   ``OUT/data/play`` and the unsegmented play beside it;
+2. ``filter``: D_filtered, the target-task episodes (``limt-dataset filter``), for the online phase;
+3. ``pretrain``: LeRobot's trainer through LIMT's offline stages (``lerobot-train --config_path=configs/cpu.json``
+   with the preset's step counts) into ``OUT/pretrain``;
+4. ``online``: ``limt train-online`` from the pretrained checkpoint into ``OUT/online``;
+5. ``evaluate``: the random policy, the pretrained and the final checkpoint, each with the held-out
+   validation instructions from the same start states (``limt_lerobot.evaluation.evaluate_policy``):
+   ``OUT/eval/{random,pretrained,final}.json``;
+6. ``report``: ``OUT/report.md`` (success per task and multi-task, wall time per phase, the commands) and
+   ``OUT/success_curves.png`` (``limt_lerobot.viz``).
+
+The budget knobs (episodes, steps, epochs, rollouts) are one ``DemoPreset``: ``configs/demo.json`` (the
+default, sized for about 30 minutes on 2 cores) or ``configs/demo_<name>.json`` (``tiny``: the test's).
+
+Resuming: ``OUT/demo_state.json`` records a fingerprint of each phase's settings and inputs. A phase whose
+output is complete and whose fingerprint matches is skipped; an interrupted one continues (record-play's
+finished shards, lerobot-train's and train-online's last checkpoints); a phase whose settings changed is
+redone from scratch, and so is everything after it. Rerunning the same command after a kill resumes.
+
+Command line: ``limt demo [--preset default|tiny|PATH.json] [--out outputs/demo] [--set key=value ...]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+CONFIG_DIR = REPO_ROOT / "configs"
+STATE_FILE = "demo_state.json"
+REPORT_FILE = "report.md"
+CURVES_FILE = "success_curves.png"
+PHASES = ("record", "filter", "pretrain", "online", "evaluate")
+POLICIES = ("random", "pretrained", "final")
+EVAL_SEED_OFFSET = 10_000
+
+
+class DemoError(RuntimeError):
+    """A phase failed or the demo was misconfigured; the message says what to do."""
+
+
+# ------------------------------------------------------------------------------------------------ preset
+@dataclass
+class DemoPreset:
+    """Every budget knob of the demo. ``configs/demo.json`` is the default, ``configs/demo_tiny.json`` the test's."""
+
+    name: str
+    # 1. record-play
+    episodes: int  # annotated episodes (about four per 360-frame play sequence)
+    sequence_length: int  # frames per play sequence
+    record_workers: int
+    # 3. lerobot-train (stage boundaries: tokenizer, + world model, + filtered; the rest is the actor-critic)
+    train_steps: int
+    tokenizer_steps: int
+    world_model_steps: int
+    filtered_steps: int
+    train_batch_size: int
+    # 4. train-online
+    epochs: int
+    n_rollout: int  # rollouts per epoch, spread over the tasks
+    episode_steps: int  # T of a rollout
+    steps_per_epoch: int  # updates per epoch
+    online_batch_size: int  # windows per update
+    online_eval_episodes: int  # per task, for the success curves
+    envs_per_task: int
+    # 5. evaluation (the paper: 20 rollouts per task, T = 50)
+    eval_episodes: int
+    eval_steps: int
+    train_config: str = "configs/cpu.json"  # relative to the repository root
+    train_overrides: list[str] = field(default_factory=list)  # extra lerobot-train flags
+    tasks: list[str] | None = None  # default: the six target tasks
+    seed: int = 0
+    torch_threads: int = 0  # torch intra-op threads in every phase (0: torch's default)
+    description: str = ""
+
+    def __post_init__(self):
+        from limt_lerobot.tasks import get_task
+
+        for name in ("episodes", "sequence_length", "record_workers", "train_steps", "train_batch_size",
+                     "n_rollout", "episode_steps", "steps_per_epoch", "online_batch_size", "online_eval_episodes",
+                     "envs_per_task", "eval_episodes", "eval_steps"):
+            if int(getattr(self, name)) < 1:
+                raise DemoError(f"preset {self.name!r}: {name} must be >= 1, got {getattr(self, name)!r}")
+        if self.epochs < 0 or min(self.tokenizer_steps, self.world_model_steps, self.filtered_steps) < 0:
+            raise DemoError(f"preset {self.name!r}: epochs and stage steps must be >= 0")
+        for t in self.tasks or ():
+            get_task(t)
+
+    @property
+    def task_list(self) -> tuple[str, ...]:
+        from limt_lerobot.tasks import TARGET_TASKS
+
+        return tuple(self.tasks or TARGET_TASKS)
+
+    def train_config_path(self) -> Path:
+        p = Path(self.train_config)
+        return p if p.is_absolute() else REPO_ROOT / p
+
+
+def preset_path(name_or_path: str) -> Path:
+    """``default`` -> configs/demo.json, ``NAME`` -> configs/demo_NAME.json, else a JSON file path."""
+    p = Path(name_or_path)
+    if p.suffix == ".json" or p.exists():
+        return p
+    return CONFIG_DIR / ("demo.json" if name_or_path == "default" else f"demo_{name_or_path}.json")
+
+
+def load_preset(name_or_path: str = "default", overrides: dict | None = None) -> DemoPreset:
+    path = preset_path(name_or_path)
+    if not path.is_file():
+        known = sorted(p.stem.replace("demo_", "").replace("demo", "default") for p in CONFIG_DIR.glob("demo*.json"))
+        raise DemoError(f"no demo preset {name_or_path!r} ({path} does not exist); known presets: {', '.join(known)}")
+    data = json.loads(path.read_text())
+    data.update(overrides or {})
+    names = {f.name for f in dataclasses.fields(DemoPreset)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise DemoError(f"{path}: unknown preset keys {unknown}; known: {', '.join(sorted(names))}")
+    try:
+        return DemoPreset(**data)
+    except TypeError as exc:
+        raise DemoError(f"{path}: {exc}") from None
+
+
+# ------------------------------------------------------------------------------------------------ state
+def _fingerprint(*parts) -> str:
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _write_json(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def _fmt_seconds(s: float | None) -> str:
+    if s is None:
+        return "-"
+    m, sec = divmod(int(round(s)), 60)
+    return f"{m}m{sec:02d}s" if m else f"{sec}s"
+
+
+class Demo:
+    """One demo run in ``out`` with ``preset``; ``run()`` does the phases that are not complete."""
+
+    def __init__(self, preset: DemoPreset, out: str | Path, verbose: bool = True):
+        self.preset = preset
+        self.out = Path(out).absolute()
+        self.verbose = verbose  # the commands' own output on the terminal too (always in OUT/logs/)
+        self.bin = Path(sys.executable).parent
+        self.data = self.out / "data" / "play"
+        self.filtered = self.out / "data" / "play_filtered"
+        self.pretrain_dir = self.out / "pretrain"
+        self.online_dir = self.out / "online"
+        self.eval_dir = self.out / "eval"
+        self.logs = self.out / "logs"
+        self.state_path = self.out / STATE_FILE
+        self.state = json.loads(self.state_path.read_text()) if self.state_path.is_file() else {}
+        self.state.setdefault("phases", {})
+        self.fingerprints = self._fingerprints()
+
+    # ------------------------------------------------------------ fingerprints: a phase's settings + its inputs'
+    def _fingerprints(self) -> dict[str, str]:
+        p = self.preset
+        cfg_text = p.train_config_path().read_text() if p.train_config_path().is_file() else p.train_config
+        fp = {"record": _fingerprint("record", p.episodes, p.sequence_length, p.seed)}
+        fp["filter"] = _fingerprint("filter", fp["record"])
+        fp["pretrain"] = _fingerprint("pretrain", fp["record"], cfg_text, p.train_steps, p.tokenizer_steps,
+                                      p.world_model_steps, p.filtered_steps, p.train_batch_size,
+                                      p.train_overrides, p.seed)
+        fp["online"] = _fingerprint("online", fp["pretrain"], fp["filter"], p.epochs, p.n_rollout, p.episode_steps,
+                                    p.steps_per_epoch, p.online_batch_size, p.online_eval_episodes,
+                                    p.envs_per_task, p.task_list, p.seed)
+        fp["evaluate"] = _fingerprint("evaluate", fp["online"], p.eval_episodes, p.eval_steps, p.task_list, p.seed)
+        return fp
+
+    def _save_state(self) -> None:
+        self.state["preset"] = dataclasses.asdict(self.preset)
+        _write_json(self.state_path, self.state)
+
+    def _phase_outputs(self, name: str) -> list[Path]:
+        return {"record": [self.out / "data"], "filter": [self.filtered], "pretrain": [self.pretrain_dir],
+                "online": [self.online_dir], "evaluate": [self.eval_dir]}[name]
+
+    # ------------------------------------------------------------ the run
+    def run(self) -> Path:
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.logs.mkdir(exist_ok=True)
+        t_start = time.perf_counter()
+        steps = [("record", self._record, self._record_done), ("filter", self._filter, self._filter_done),
+                 ("pretrain", self._pretrain, self._pretrain_done), ("online", self._online, self._online_done),
+                 ("evaluate", self._evaluate, self._evaluate_done)]
+        for i, (name, fn, done) in enumerate(steps, 1):
+            entry = self.state["phases"].get(name, {})
+            fresh = entry.get("fingerprint") == self.fingerprints[name]
+            if fresh and done():  # complete with these settings (maybe killed just before it was marked so)
+                if not entry.get("done"):
+                    entry.update(done=True, seconds=entry.get("seconds_so_far"))
+                    self._save_state()
+                self._say(f"[{i}/{len(steps)}] {name}: complete, skipped (ran in {_fmt_seconds(entry.get('seconds'))})")
+                continue
+            if not fresh:
+                for path in self._phase_outputs(name):
+                    if path.exists():
+                        self._say(f"[{i}/{len(steps)}] {name}: settings changed since {path} was written; redoing it")
+                        shutil.rmtree(path)
+            self.state["phases"][name] = {"fingerprint": self.fingerprints[name], "done": False,
+                                          "seconds_before": entry.get("seconds_so_far", 0.0) if fresh else 0.0,
+                                          "commands": entry.get("commands", []) if fresh else []}
+            self._save_state()
+            self._say(f"[{i}/{len(steps)}] {name}: {self._describe(name)}")
+            t0 = time.perf_counter()
+            try:
+                fn()
+            finally:
+                spent = time.perf_counter() - t0
+                ph = self.state["phases"][name]
+                ph["seconds_so_far"] = ph.get("seconds_before", 0.0) + spent
+                self._save_state()
+            if not done():
+                raise DemoError(f"phase {name} finished but its output is incomplete; see {self.logs}")
+            ph = self.state["phases"][name]
+            ph.update(done=True, seconds=ph["seconds_so_far"], finished=time.strftime("%Y-%m-%d %H:%M:%S"))
+            self._save_state()
+            self._say(f"[{i}/{len(steps)}] {name}: done in {_fmt_seconds(ph['seconds'])}")
+        report = self._report()
+        self._say(f"demo finished in {_fmt_seconds(time.perf_counter() - t_start)} (this run); report: {report}")
+        return report
+
+    def _describe(self, name: str) -> str:
+        p = self.preset
+        return {
+            "record": f"record-play, {p.episodes} annotated episodes of the scripted expert "
+                      f"(workers: {p.record_workers})",
+            "filter": "the target-task episodes (D_filtered)",
+            "pretrain": f"lerobot-train {p.train_config}, {p.train_steps} updates (tokenizer {p.tokenizer_steps}, "
+                        f"world model {p.world_model_steps}, filtered {p.filtered_steps}, then actor-critic)",
+            "online": f"train-online, {p.epochs} epochs x ({p.n_rollout} rollouts of {p.episode_steps} steps, "
+                      f"{p.steps_per_epoch} updates)",
+            "evaluate": f"random / pretrained / final, {p.eval_episodes} rollouts per task x {p.eval_steps} steps, "
+                        "validation instructions",
+        }[name]
+
+    def _say(self, text: str) -> None:
+        print(f"limt demo: {text}", flush=True)
+
+    # ------------------------------------------------------------ subprocesses
+    def _env(self) -> dict:
+        env = dict(os.environ)
+        env.setdefault("HF_HUB_OFFLINE", "1")  # nothing from a hub at run time
+        env.setdefault("TRANSFORMERS_OFFLINE", "1")
+        if self.preset.torch_threads > 0:
+            n = str(self.preset.torch_threads)
+            env.update(OMP_NUM_THREADS=n, MKL_NUM_THREADS=n)
+        return env
+
+    def _tool(self, script: str, module: str) -> list[str]:
+        exe = self.bin / script
+        return [str(exe)] if exe.is_file() else [sys.executable, "-m", module]
+
+    def _run(self, phase: str, script: str, module: str, args: list[str]) -> None:
+        """Run ``script args`` (the venv's console script, else ``python -m module``), its output to the
+        terminal and ``OUT/logs/<phase>.log``."""
+        argv = self._tool(script, module) + list(args)
+        command = " ".join([script, *args])
+        if not self.state["phases"][phase]["commands"]:  # the first command of the phase (a resume keeps it)
+            self.state["phases"][phase]["commands"].append(command)
+        log = self.logs / f"{phase}.log"
+        with open(log, "ab") as f:
+            f.write(f"\n$ {' '.join(argv)}\n".encode())
+            proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=self._env(),
+                                    cwd=REPO_ROOT)
+            try:
+                for chunk in iter(lambda: proc.stdout.read1(65536), b""):
+                    f.write(chunk)
+                    if self.verbose:
+                        sys.stdout.write(chunk.decode(errors="replace"))
+                        sys.stdout.flush()
+                rc = proc.wait()
+            except BaseException:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                raise
+        if rc != 0:
+            tail = log.read_text(errors="replace").splitlines()[-25:]
+            raise DemoError(f"phase {phase} failed (exit {rc}): {script} ...\n" + "\n".join(tail)
+                            + f"\nFull log: {log}. Rerun the same `limt demo` command to resume.")
+
+    # ------------------------------------------------------------ 1. record
+    def _record_done(self) -> bool:
+        play = self.data.parent / "play-play"  # record-play publishes it first, the annotated set last
+        return (play / "meta" / "info.json").is_file() and (self.data / "meta" / "info.json").is_file()
+
+    def _record(self) -> None:
+        p = self.preset
+        self._run("record", "limt-dataset", "dataset_tools.cli", [
+            "record-play", "--out", str(self.data), "--episodes", str(p.episodes), "--workers", str(p.record_workers),
+            "--seed", str(p.seed), "--sequence-length", str(p.sequence_length)])
+
+    # ------------------------------------------------------------ 2. filter
+    def _filter_done(self) -> bool:
+        return (self.filtered / "meta" / "info.json").is_file()
+
+    def _filter(self) -> None:
+        self._run("filter", "limt-dataset", "dataset_tools.cli",
+                  ["filter", "--src", str(self.data), "--out", str(self.filtered)])
+
+    # ------------------------------------------------------------ 3. pretrain
+    @property
+    def pretrained_model(self) -> Path:
+        return self.pretrain_dir / "checkpoints" / "last" / "pretrained_model"
+
+    def _pretrain_step(self) -> int | None:
+        f = self.pretrain_dir / "checkpoints" / "last" / "training_state" / "training_step.json"
+        try:
+            return int(json.loads(f.read_text())["step"])
+        except (OSError, ValueError, KeyError):
+            return None
+
+    def _pretrain_done(self) -> bool:
+        return (self._pretrain_step() == self.preset.train_steps
+                and (self.pretrained_model / "model.safetensors").is_file())
+
+    def _pretrain(self) -> None:
+        p = self.preset
+        if self._pretrain_step() is not None:  # interrupted: continue from the last checkpoint
+            cfg = self.pretrained_model / "train_config.json"
+            self._say(f"pretrain: resuming from step {self._pretrain_step()}")
+            self._run("pretrain", "lerobot-train", "lerobot.scripts.lerobot_train",
+                      [f"--config_path={cfg}", "--resume=true"])
+            return
+        if self.pretrain_dir.exists():  # started but no checkpoint yet: lerobot-train needs a fresh folder
+            shutil.rmtree(self.pretrain_dir)
+        self._run("pretrain", "lerobot-train", "lerobot.scripts.lerobot_train", [
+            f"--config_path={p.train_config_path()}", "--dataset.repo_id=local/play", f"--dataset.root={self.data}",
+            "--dataset.video_backend=pyav",  # the demo's datasets hold images; this skips the torchcodec probe
+            f"--output_dir={self.pretrain_dir}", f"--steps={p.train_steps}", f"--batch_size={p.train_batch_size}",
+            f"--save_freq={max(1, p.train_steps // 4)}", f"--seed={p.seed}", "--wandb.enable=false",
+            f"--policy.tokenizer_steps={p.tokenizer_steps}", f"--policy.world_model_steps={p.world_model_steps}",
+            f"--policy.filtered_steps={p.filtered_steps}", *p.train_overrides])
+
+    # ------------------------------------------------------------ 4. online
+    @property
+    def final_model(self) -> Path:
+        return self.online_dir / "checkpoints" / "last" / "pretrained_model"
+
+    def _online_epoch(self) -> int | None:
+        from limt_lerobot.online.loop import find_last_checkpoint, read_loop_state
+
+        ckpt = find_last_checkpoint(self.online_dir)
+        return None if ckpt is None else int(read_loop_state(ckpt)["epoch"])
+
+    def _online_done(self) -> bool:
+        return self._online_epoch() == self.preset.epochs and (self.online_dir / "metrics.json").is_file()
+
+    def _online(self) -> None:
+        p = self.preset
+        resume = self._online_epoch() is not None
+        if not resume and self.online_dir.exists():  # no complete checkpoint: start over
+            shutil.rmtree(self.online_dir)
+        self._run("online", "limt", "limt_lerobot.cli", [
+            "train-online", f"--policy.path={self.pretrained_model}", "--env.type=limt_playtable",
+            f"--dataset.root={self.filtered}", f"--output_dir={self.online_dir}", f"--epochs={p.epochs}",
+            f"--n_rollout={p.n_rollout}", f"--episode_steps={p.episode_steps}",
+            f"--steps_per_epoch={p.steps_per_epoch}",
+            f"--batch_size={p.online_batch_size}", f"--eval_episodes={p.online_eval_episodes}",
+            f"--envs_per_task={p.envs_per_task}", f"--tasks=[{','.join(p.task_list)}]", f"--seed={p.seed}",
+            "--random_baseline=false",  # the evaluate phase measures it, with more rollouts
+            f"--torch_threads={p.torch_threads}", *(["--resume=true"] if resume else [])])
+
+    # ------------------------------------------------------------ 5. evaluate (in process: one code path, three actors)
+    def _eval_file(self, name: str) -> Path:
+        return self.eval_dir / f"{name}.json"
+
+    def _evaluate_done(self) -> bool:
+        return all(self._eval_file(n).is_file() for n in POLICIES)
+
+    def _evaluate(self) -> None:
+        import torch
+        from lerobot.envs.configs import EnvConfig
+
+        from limt_lerobot.evaluation import PolicyActor, RandomActor, ensure_plugins, evaluate_policy, load_policy
+
+        p = self.preset
+        ensure_plugins()
+        env_cfg = EnvConfig.get_choice_class("limt_playtable")()
+        threads = torch.get_num_threads()
+        if p.torch_threads > 0:
+            torch.set_num_threads(p.torch_threads)
+        seed = p.seed + EVAL_SEED_OFFSET
+        try:
+            for name, path in (("random", None), ("pretrained", self.pretrained_model), ("final", self.final_model)):
+                if self._eval_file(name).is_file():
+                    continue
+                if path is None:
+                    actor = RandomActor(seed)
+                else:
+                    actor = PolicyActor(load_policy(path), env_cfg)
+                res = evaluate_policy(actor, env_cfg, tasks=p.task_list, episodes_per_task=p.eval_episodes,
+                                      steps=p.eval_steps, seed=seed, n_envs=min(4, p.eval_episodes),
+                                      progress=self.verbose, desc=f"eval {name}")
+                _write_json(self._eval_file(name), {"policy": name, "path": str(path) if path else None,
+                                                    "seed": seed, **res.as_dict()})
+                self._say(f"evaluate {name}: multi-task success {res.multi_task:.3f}")
+        finally:
+            torch.set_num_threads(threads)
+        self.state["phases"]["evaluate"]["commands"] = [
+            "# evaluate: the demo runs this in process, the same way for the final model; equivalent to",
+            f"limt eval --policy.path={self.pretrained_model} --env.type=limt_playtable --random_baseline=true "
+            f"--episodes_per_task={p.eval_episodes} --steps={p.eval_steps} --seed={seed} "
+            f"--tasks=[{','.join(p.task_list)}]"]
+
+    # ------------------------------------------------------------ 6. report
+    def _report(self) -> Path:
+        from limt_lerobot.viz import plot_success_curves
+
+        p = self.preset
+        evals = {n: json.loads(self._eval_file(n).read_text()) for n in POLICIES}
+        metrics_path = self.online_dir / "metrics.json"
+        history = json.loads(metrics_path.read_text()).get("history", []) if metrics_path.is_file() else []
+        curves = plot_success_curves(history, self.out / CURVES_FILE, baseline=evals["random"],
+                                     title="LIMT demo: online fine-tuning, success with validation instructions")
+        phases = self.state["phases"]
+        total = sum(float(phases.get(n, {}).get("seconds") or 0.0) for n in PHASES)
+        lines = [
+            "# LIMT demo: the whole pipeline on the built-in play table",
+            "",
+            f"Preset `{p.name}` ({p.description or 'see the settings below'}). Machine: {os.cpu_count()} CPUs"
+            f"{', CUDA' if _cuda() else ''}. Wall time of the phases: **{_fmt_seconds(total)}**. "
+            f"Written {time.strftime('%Y-%m-%d %H:%M:%S')}.",
+            "",
+            "## Success with the held-out validation instructions",
+            "",
+            f"{p.eval_episodes} rollouts per task of at most {p.eval_steps} steps from feasible start states, the same "
+            f"start states for every policy (seed {p.seed + EVAL_SEED_OFFSET}); a rollout succeeds if the task's "
+            "success rule holds at any step. Multi-task success is the mean over the tasks.",
+            "",
+            "| task | random policy | pretrained (offline) | final (after online) |",
+            "|---|---|---|---|",
+        ]
+        for t in p.task_list:
+            rates = " | ".join(f"{evals[n]['per_task'].get(t, float('nan')):.2f}" for n in POLICIES)
+            lines.append(f"| {t} | {rates} |")
+        lines.append("| **multi-task** | " + " | ".join(f"**{evals[n]['multi_task']:.3f}**" for n in POLICIES) + " |")
+        lines += ["", "## Online fine-tuning", "",
+                  f"![success curves]({curves.name})", "",
+                  f"Per epoch: {p.online_eval_episodes} validation rollouts per task (epoch 0 = the pretrained "
+                  "policy; the dashed line is the random policy above).", ""]
+        if history:
+            lines += ["| epoch | updates | online episodes | multi-task success |", "|---|---|---|---|"]
+            for h in history:
+                if h.get("eval"):
+                    lines.append(f"| {h['epoch']} | {h.get('step', 0)} | {h.get('buffer_episodes', 0)} | "
+                                 f"{h['eval']['multi_task']:.3f} |")
+            lines.append("")
+        lines += ["## Data", "", f"Play data: {_counts(self.data)} (annotated windows), "
+                  f"{_counts(self.data.parent / 'play-play')} (the unsegmented play); "
+                  f"D_filtered: {_counts(self.filtered)}.", ""]
+        lines += ["## Phases", "", "| phase | what | wall time | output |", "|---|---|---|---|"]
+        outputs = {"record": self.data, "filter": self.filtered, "pretrain": self.pretrained_model,
+                   "online": self.final_model, "evaluate": self.eval_dir}
+        for n in PHASES:
+            ph = phases.get(n, {})
+            lines.append(f"| {n} | {self._describe(n)} | {_fmt_seconds(ph.get('seconds'))} | "
+                         f"`{_rel(outputs[n], self.out)}` |")
+        lines += ["", f"Total: {_fmt_seconds(total)} (a phase skipped on a rerun keeps the time it took when it ran).",
+                  "", "## Commands", "", "```bash"]
+        for n in PHASES:
+            lines += phases.get(n, {}).get("commands", [])
+        lines += ["```", "", "## Preset", "", "```json", json.dumps(dataclasses.asdict(p), indent=2), "```", ""]
+        path = self.out / REPORT_FILE
+        path.write_text("\n".join(lines))
+        return path
+
+
+def _counts(root: Path) -> str:
+    try:
+        info = json.loads((root / "meta" / "info.json").read_text())
+        return f"{info['total_episodes']} episodes, {info['total_frames']} frames"
+    except (OSError, ValueError, KeyError):
+        return "(missing)"
+
+
+def _rel(path: Path, root: Path) -> str:
+    try:
+        return str(path.relative_to(root))
+    except ValueError:
+        return str(path)
+
+
+def _cuda() -> bool:
+    try:
+        import torch
+
+        return torch.cuda.is_available()
+    except ImportError:  # pragma: no cover
+        return False
+
+
+def run_demo(preset: DemoPreset | str = "default", out: str | Path = "outputs/demo", verbose: bool = True) -> Path:
+    """Run (or resume) the demo; returns the report's path."""
+    if isinstance(preset, str):
+        preset = load_preset(preset)
+    return Demo(preset, out, verbose=verbose).run()
+
+
+def _parse_set(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise DemoError(f"--set {item!r}: expected key=value, e.g. --set epochs=2")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="limt demo", description="The whole LIMT pipeline on the built-in play table: "
+                                 "record play, pretrain, train online, evaluate, report. Reruns resume.",
+                                 epilog="The scripted-controller demo: limt demo --scripted [--out outputs/scripted] "
+                                 "[--trials 20] [--seed 0] [--noise 0.0].")
+    ap.add_argument("--preset", default="default", help="default (configs/demo.json), tiny, or a JSON file")
+    ap.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder (default outputs/demo)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override preset fields, e.g. epochs=2")
+    ap.add_argument("--quiet", action="store_true", help="only the phase lines (commands log to OUT/logs/)")
+    args = ap.parse_args(argv)
+    try:
+        report = run_demo(load_preset(args.preset, _parse_set(args.set)), args.out, verbose=not args.quiet)
+    except DemoError as exc:
+        print(f"limt demo: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("limt demo: interrupted; rerun the same command to resume.", file=sys.stderr)
+        return 130
+    sections = report.read_text().split("\n## ")
+    print("\n## ".join(sections[:2]).strip())  # the title and the success table; the rest is in the file
+    print(f"\nfull report: {report}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

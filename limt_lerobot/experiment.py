@@ -1,0 +1,770 @@
+"""``limt experiment CONFIG``: methods x seeds under one budget, the paper's results table and figures.
+
+For every seed, then every method (so that a partial experiment already compares all methods on seed 0):
+
+1. **start checkpoint**: ``pretrain`` runs ``lerobot-train`` on the offline dataset (LIMT and its ablations,
+   MBRL-ST, LC-BC), resumed with ``--resume`` after a kill; without it the policy is initialised fresh from
+   the dataset's features (MT-SAC); ``tokenizer_from`` copies the frozen tokenizer of another method's
+   pretrained LIMT of the same seed (MT-SAC:token); ``pretrained`` names an existing checkpoint instead;
+2. **online phase**: ``limt train-online`` in-process (``limt_lerobot.online.loop.train_online``) with the
+   experiment's budget, the same for every method: epochs x (``n_rollout`` rollouts of ``episode_steps``
+   steps, ``steps_per_epoch`` updates of ``batch_size``), evaluating every epoch with the held-out validation
+   instructions (``eval_episodes`` per task) from start states fixed per seed (the same for every method);
+   it resumes from its last epoch checkpoint after a kill;
+3. **done**: ``runs/<method>/seed<k>/DONE.json`` is written atomically with the final evaluation and the
+   history; a run that has it is skipped on the next call.
+
+After each run ``results.md`` / ``results.json`` are rewritten (methods x tasks + multi-task success of the
+final epoch, mean +- std over the finished seeds, with the budget), with ``success_by_task.png`` (success over
+epochs per task, mean and std over seeds), ``tsne_instructions.png`` (MiniLM embeddings of the training and
+validation instructions) and ``imagined_trajectories.png`` (a LIMT checkpoint's imagination under its actor,
+decoded to images; ``imagined_open_loop.png`` beside it: open loop with recorded actions, from
+``lerobot_policy_limt.diagnostics``).
+
+The config (JSON; relative paths are relative to the config file) -- see ``configs/experiments/cpu.json``::
+
+    {"name": ..., "output_dir": ..., "seeds": [0, 1, 2], "tasks": [...],
+     "data": {"offline": DIR, "filtered": DIR},      # the play data and D_filtered (limt-dataset record-play / filter)
+     "env": {"type": "limt_playtable", ...},
+     "budget": {"epochs", "n_rollout", "episode_steps", "steps_per_epoch", "batch_size", "n_max", "p_max",
+                "eval_episodes", "eval_steps", "envs_per_task"},
+     "run": {"torch_threads", "progress", "keep_checkpoints"},
+     "figures": {"tsne": true, "imagined": METHOD or null},
+     "methods": [{"name", "type", "base", "policy": FILE or {fields}, "overrides": {fields},
+                  "pretrain": {"steps", "batch_size", "dataset": "offline"|"filtered", "save_freq"} or null,
+                  "pretrained": CKPT, "tokenizer_from": METHOD}, ...]}    # tokenizer_from: type mtsac, encoder
+                                                                           # "token" with that LIMT's tokenizer
+
+``base`` inherits another method's type, policy, overrides and pretraining; ``policy`` as a file takes its
+``policy`` block (a lerobot-train config such as ``configs/cpu.json``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import json
+import logging
+import math
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("limt.experiment")
+
+DONE_FILE = "DONE.json"
+PRETRAIN_DONE = "PRETRAIN_DONE.json"
+RESULTS_MD = "results.md"
+RESULTS_JSON = "results.json"
+CURVES_PNG = "success_by_task.png"
+TSNE_PNG = "tsne_instructions.png"
+IMAGINED_PNG = "imagined_trajectories.png"
+OPEN_LOOP_PNG = "imagined_open_loop.png"
+BUDGET_KEYS = ("epochs", "n_rollout", "episode_steps", "steps_per_epoch", "batch_size", "n_max", "p_max",
+               "eval_episodes", "eval_steps", "envs_per_task", "eval_envs_per_task", "rollout_sampling")
+RUN_KEYS = ("torch_threads", "progress", "keep_checkpoints", "log_freq", "use_async_envs")
+TOP_KEYS = {"name", "note", "output_dir", "seeds", "tasks", "data", "env", "budget", "run", "figures", "methods"}
+METHOD_KEYS = {"name", "type", "base", "policy", "overrides", "pretrain", "pretrained", "tokenizer_from", "note"}
+# policy fields that come from the dataset or the run, never from a method's config
+_DROP_FIELDS = ("type", "input_features", "output_features", "pretrained_path", "repo_id", "push_to_hub")
+
+
+# ------------------------------------------------------------------------------------------------ config
+@dataclass
+class Method:
+    name: str
+    type: str
+    policy: dict
+    pretrain: dict | None = None
+    pretrained: Path | None = None
+    tokenizer_from: str | None = None
+    note: str | None = None
+
+    @property
+    def slug(self) -> str:
+        return re.sub(r"[^A-Za-z0-9_.-]+", "_", self.name).strip("_") or "method"
+
+
+@dataclass
+class Experiment:
+    name: str
+    output_dir: Path
+    seeds: list[int]
+    tasks: tuple[str, ...]
+    offline: Path
+    filtered: Path
+    env: dict
+    budget: dict
+    run: dict
+    methods: list[Method]
+    figures: dict = field(default_factory=dict)
+    source: Path | None = None
+
+    def method(self, name: str) -> Method:
+        for m in self.methods:
+            if m.name == name:
+                return m
+        raise KeyError(f"no method {name!r} in the experiment; methods: {[m.name for m in self.methods]}")
+
+    @property
+    def env_steps_per_run(self) -> int:
+        return int(self.budget["epochs"]) * int(self.budget["n_rollout"]) * int(self.budget["episode_steps"])
+
+    @property
+    def updates_per_run(self) -> int:
+        return int(self.budget["epochs"]) * int(self.budget["steps_per_epoch"])
+
+
+def _resolve_path(value: str | None, base: Path) -> Path | None:
+    if value is None:
+        return None
+    p = Path(os.path.expanduser(str(value)))
+    return p if p.is_absolute() else (base / p).resolve()
+
+
+def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> Experiment:
+    """Read and check an experiment config; errors name the field and what to write instead."""
+    from limt_lerobot.tasks import TARGET_TASKS, get_task
+
+    path = Path(path).absolute()
+    try:
+        raw = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"experiment config {path} does not exist (see configs/experiments/cpu.json)") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"experiment config {path} is not valid JSON: {exc}") from None
+    base = path.parent
+    where = f"experiment config {path}"
+    bad = set(raw) - TOP_KEYS
+    if bad:
+        raise KeyError(f"{where}: unknown fields {sorted(bad)}; known: {sorted(TOP_KEYS)}")
+
+    def need(d, key, ctx=where):
+        if key not in d:
+            raise KeyError(f"{ctx}: the field {key!r} is missing")
+        return d[key]
+
+    tasks = tuple(raw.get("tasks") or TARGET_TASKS)
+    for t in tasks:
+        get_task(t)
+    data = need(raw, "data")
+    budget = dict(need(raw, "budget"))
+    for k in budget:
+        if k not in BUDGET_KEYS:
+            raise KeyError(f"{where}: unknown budget field {k!r}; known: {', '.join(BUDGET_KEYS)}")
+    for k in ("epochs", "n_rollout", "episode_steps", "steps_per_epoch", "batch_size", "eval_episodes"):
+        need(budget, k, f"{where}, budget")
+    run = dict(raw.get("run") or {})
+    for k in run:
+        if k not in RUN_KEYS:
+            raise KeyError(f"{where}: unknown run field {k!r}; known: {', '.join(RUN_KEYS)}")
+    seeds = [int(s) for s in need(raw, "seeds")]
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise ValueError(f"{where}: seeds must be a non-empty list of distinct integers, got {seeds}")
+
+    specs = need(raw, "methods")
+    by_name: dict[str, dict] = {}
+    for i, spec in enumerate(specs):
+        name = need(spec, "name", f"{where}, methods[{i}]")
+        bad = set(spec) - METHOD_KEYS
+        if bad:
+            raise KeyError(f"{where}, method {name!r}: unknown fields {sorted(bad)}; known: {sorted(METHOD_KEYS)}")
+        if name in by_name:
+            raise ValueError(f"{where}: two methods are called {name!r}")
+        by_name[name] = spec
+
+    def resolve(name: str, seen: tuple[str, ...] = ()) -> dict:
+        if name in seen:
+            raise ValueError(f"{where}: methods inherit in a circle: {' -> '.join((*seen, name))}")
+        if name not in by_name:
+            raise KeyError(f"{where}: method {seen[-1] if seen else name!r} has base {name!r}, which is not a method")
+        spec = by_name[name]
+        out = resolve(spec["base"], (*seen, name)) if spec.get("base") else {"policy": {}, "overrides": {}}
+        out = copy.deepcopy(out)
+        if "policy" in spec:
+            pol = spec["policy"]
+            if isinstance(pol, str):
+                file = _resolve_path(pol, base)
+                block = json.loads(file.read_text())
+                pol = block.get("policy", block)
+            out["policy"] = dict(pol)
+            out["overrides"] = {}
+        out["overrides"] = {**out.get("overrides", {}), **(spec.get("overrides") or {})}
+        for k in ("type", "pretrain", "pretrained", "tokenizer_from", "note"):
+            if k in spec:
+                out[k] = spec[k]
+        return out
+
+    methods = []
+    for name in by_name:
+        r = resolve(name)
+        fields = {**r["policy"], **r["overrides"]}
+        mtype = r.get("type") or fields.get("type") or "limt"
+        fields = {k: v for k, v in fields.items() if k not in _DROP_FIELDS}
+        pre = r.get("pretrain")
+        if pre is not None:
+            pre = dict(pre)
+            need(pre, "steps", f"{where}, method {name!r}, pretrain")
+            if pre.setdefault("dataset", "offline") not in ("offline", "filtered"):
+                raise ValueError(f"{where}, method {name!r}: pretrain.dataset must be 'offline' or 'filtered'")
+        methods.append(Method(name=name, type=mtype, policy=fields, pretrain=pre,
+                              pretrained=_resolve_path(r.get("pretrained"), base),
+                              tokenizer_from=r.get("tokenizer_from"), note=r.get("note")))
+    names = [m.name for m in methods]
+    for m in methods:
+        if m.tokenizer_from is not None and m.tokenizer_from not in names:
+            raise KeyError(f"{where}, method {m.name!r}: tokenizer_from {m.tokenizer_from!r} is not a method")
+        if m.tokenizer_from is not None and m.type != "mtsac":
+            raise ValueError(f"{where}, method {m.name!r}: tokenizer_from applies to type 'mtsac' only")
+    out = _resolve_path(output_dir, Path.cwd()) if output_dir else _resolve_path(
+        raw.get("output_dir") or f"outputs/experiments/{raw.get('name') or path.stem}", base)
+    return Experiment(name=str(raw.get("name") or path.stem), output_dir=out, seeds=seeds, tasks=tasks,
+                      offline=_resolve_path(need(data, "offline", f"{where}, data"), base),
+                      filtered=_resolve_path(data.get("filtered") or data["offline"], base),
+                      env=dict(raw.get("env") or {"type": "limt_playtable"}), budget=budget, run=run,
+                      methods=methods, figures=dict(raw.get("figures") or {}), source=path)
+
+
+# ------------------------------------------------------------------------------------------------ files
+def _atomic_json(path: Path, obj) -> None:
+    from limt_lerobot.dataset_contract import json_default
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=json_default) + "\n")
+    os.replace(tmp, path)
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(Path(path).read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def _check_dataset(root: Path, what: str) -> None:
+    if not (root / "meta" / "info.json").is_file():
+        raise FileNotFoundError(
+            f"the experiment's {what} dataset {root} is not a LeRobot dataset (no meta/info.json). Make it first: "
+            "`limt-dataset record-play --out DIR --episodes 600` (the play data), then "
+            "`limt-dataset filter --src DIR --out DIR_filtered` (D_filtered), and name them under data.offline / "
+            "data.filtered")
+
+
+# ------------------------------------------------------------------------------------------------ policies
+def _policy_config(method: Method, exp: Experiment, seed: int, **extra):
+    """The method's PreTrainedConfig (draccus-decoded, so lists become the declared tuples), target tasks set;
+    ``extra`` fields override the method's."""
+    import dataclasses
+
+    import draccus
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from limt_lerobot.evaluation import ensure_plugins
+    from limt_lerobot.tasks import TARGET_TASKS, TASK_WEIGHTS
+
+    ensure_plugins()
+    fields = {**method.policy, **extra}
+    cls = PreTrainedConfig.get_choice_class(method.type)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(fields) - names)
+    if unknown:
+        raise KeyError(f"method {method.name!r}: {method.type} has no fields {unknown}")
+    if "target_tasks" in names:
+        fields["target_tasks"] = list(exp.tasks)
+    if "task_weights" in names:
+        w = dict(zip(TARGET_TASKS, TASK_WEIGHTS))
+        fields["task_weights"] = [float(w.get(t, 1.0)) for t in exp.tasks]
+    fields.setdefault("device", "cpu")
+    return draccus.decode(PreTrainedConfig, {"type": method.type, "push_to_hub": False, **fields})
+
+
+def _dataset_meta(root: Path):
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    return LeRobotDatasetMetadata(f"local/{root.name}", root=root)
+
+
+def _save_start(policy, dest: Path, dataset_stats) -> None:
+    """Weights, config and processors of a start checkpoint, written to ``dest`` atomically."""
+    from limt_lerobot.evaluation import make_policy_processors
+
+    tmp = dest.with_name(f".{dest.name}.{os.getpid()}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    policy.save_pretrained(tmp)
+    for proc in make_policy_processors(policy, dataset_stats=dataset_stats):
+        proc.save_pretrained(tmp)
+    if dest.exists():
+        shutil.rmtree(dest)
+    os.rename(tmp, dest)
+
+
+def fresh_checkpoint(method: Method, exp: Experiment, seed: int, dest: Path, tokenizer_ckpt: Path | None = None) -> Path:
+    """A freshly initialised policy of ``method`` (features and statistics from the offline dataset), with the
+    frozen tokenizer of ``tokenizer_ckpt`` for MT-SAC:token."""
+    import torch
+    from lerobot.policies.factory import make_policy
+
+    from limt_lerobot.evaluation import load_policy
+
+    limt = None
+    extra = {}
+    if tokenizer_ckpt is not None:
+        from limt_lerobot.baselines.configuration_mtsac import tokenizer_spec_of
+
+        limt = load_policy(tokenizer_ckpt, device="cpu")
+        extra = dict(encoder="token", tokenizer_spec=tokenizer_spec_of(limt.config),
+                     tokenizer_source=str(tokenizer_ckpt), image_size=int(limt.config.image_size))
+    cfg = _policy_config(method, exp, seed, **extra)
+    meta = _dataset_meta(exp.offline)
+    torch.manual_seed(seed)
+    policy = make_policy(cfg, ds_meta=meta)
+    if limt is not None:
+        policy.copy_tokenizer_from(limt)
+    _save_start(policy, dest, meta.stats)
+    return dest
+
+
+def _lerobot_train(method: Method, exp: Experiment, seed: int, root: Path) -> Path:
+    """Pretrain with ``lerobot-train`` into ``root/train`` (resumed after a kill); returns the last checkpoint."""
+    pre = method.pretrain
+    data = exp.offline if pre.get("dataset", "offline") == "offline" else exp.filtered
+    out = root / "train"
+    last = out / "checkpoints" / "last" / "pretrained_model"
+    steps = int(pre["steps"])
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "TQDM_DISABLE": "1"}
+    threads = int(exp.run.get("torch_threads", 0) or 0)
+    if threads > 0:
+        env["OMP_NUM_THREADS"] = str(threads)
+    if (last / "train_config.json").is_file():
+        cmd = [f"--config_path={last / 'train_config.json'}", "--resume=true"]
+    else:
+        shutil.rmtree(out, ignore_errors=True)  # lerobot-train refuses an existing output dir without a checkpoint
+        cfg = _policy_config(method, exp, seed)
+        policy_block = {k: v for k, v in _encode_policy(cfg).items() if k not in ("input_features", "output_features")}
+        train_cfg = {
+            "dataset": {"repo_id": f"local/{data.name}", "root": str(data)},
+            "policy": policy_block,
+            "output_dir": str(out), "job_name": f"{method.slug}_seed{seed}", "seed": int(seed),
+            "steps": steps, "batch_size": int(pre.get("batch_size", 8)), "num_workers": int(pre.get("num_workers", 0)),
+            "save_freq": int(pre.get("save_freq") or max(1, steps // 5)), "log_freq": int(pre.get("log_freq", 25)),
+            "env_eval_freq": 0, "wandb": {"enable": False},
+        }
+        _atomic_json(root / "train_config.json", train_cfg)
+        cmd = [f"--config_path={root / 'train_config.json'}"]
+    exe = Path(sys.executable).parent / "lerobot-train"
+    argv = [str(exe)] if exe.is_file() else [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
+    log.info("%s seed %d: pretraining (%d updates) -> %s", method.name, seed, steps, out)
+    with open(root / "train.log", "a") as logf:
+        logf.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv + cmd)}\n")
+        logf.flush()
+        p = subprocess.run(argv + cmd, stdout=logf, stderr=subprocess.STDOUT, env=env, cwd=str(root))
+    if p.returncode != 0:
+        tail = (root / "train.log").read_text()[-4000:]
+        raise RuntimeError(f"{method.name} seed {seed}: lerobot-train failed (exit {p.returncode}); "
+                           f"log {root / 'train.log'}:\n{tail}")
+    if not (last / "model.safetensors").is_file():
+        raise RuntimeError(f"{method.name} seed {seed}: lerobot-train finished without {last}")
+    return last
+
+
+def _encode_policy(cfg) -> dict:
+    """A policy config as the JSON block of a lerobot-train config (with its ``type``)."""
+    import draccus
+    from lerobot.configs.policies import PreTrainedConfig
+
+    return json.loads(json.dumps(draccus.encode(cfg, PreTrainedConfig)))
+
+
+# ------------------------------------------------------------------------------------------------ runs
+class Runner:
+    """Runs an experiment's methods x seeds (resumable) and writes its results."""
+
+    def __init__(self, exp: Experiment):
+        self.exp = exp
+        self.out = exp.output_dir
+
+    def run_dir(self, method: Method, seed: int) -> Path:
+        return self.out / "runs" / method.slug / f"seed{seed}"
+
+    def done(self, method: Method, seed: int) -> dict | None:
+        """The finished run's record, or None. A run finished under another budget is an error (results would mix
+        budgets): rerun it into another output_dir or delete its folder."""
+        d = _read_json(self.run_dir(method, seed) / DONE_FILE)
+        if d is not None and d.get("budget") not in (None, self.exp.budget):
+            raise ValueError(f"{self.run_dir(method, seed)} finished under the budget {d['budget']}, but the config now "
+                             f"says {self.exp.budget}; use another output_dir, or delete that run folder to redo it")
+        return d
+
+    # -------------------------------------------------------------------------------------- stages
+    def start_checkpoint(self, method: Method, seed: int) -> Path:
+        """The checkpoint the online phase starts from (pretraining / initialising it if needed)."""
+        if method.pretrained is not None:
+            if not (method.pretrained / "config.json").is_file():
+                raise FileNotFoundError(f"method {method.name!r}: pretrained {method.pretrained} has no config.json")
+            return method.pretrained
+        root = self.run_dir(method, seed) / "pretrain"
+        marker = _read_json(root / PRETRAIN_DONE)
+        if marker is not None and (root / marker["checkpoint"] / "model.safetensors").is_file():
+            return root / marker["checkpoint"]
+        root.mkdir(parents=True, exist_ok=True)
+        t0 = time.time()
+        if method.pretrain is not None:
+            ckpt = _lerobot_train(method, self.exp, seed, root)
+            kind = "lerobot-train"
+        else:
+            tok = None
+            if method.tokenizer_from is not None:
+                tok = self.start_checkpoint(self.exp.method(method.tokenizer_from), seed)
+            ckpt = fresh_checkpoint(method, self.exp, seed, root / "init", tokenizer_ckpt=tok)
+            kind = "fresh" if tok is None else f"fresh + tokenizer of {method.tokenizer_from}"
+        _atomic_json(root / PRETRAIN_DONE, {"checkpoint": str(ckpt.relative_to(root)), "kind": kind,
+                                            "seconds": time.time() - t0,
+                                            "updates": int(method.pretrain["steps"]) if method.pretrain else 0})
+        return ckpt
+
+    def online(self, method: Method, seed: int, start: Path, random_baseline: bool) -> dict:
+        from lerobot.envs.configs import EnvConfig
+
+        from limt_lerobot.evaluation import ensure_plugins, load_policy_config
+        from limt_lerobot.online.loop import OfflineDatasetConfig, TrainOnlineConfig, train_online
+
+        exp = self.exp
+        ensure_plugins()  # the env and policy registries (limt_playtable, limt, the baselines)
+        env_fields = dict(exp.env)
+        env_cfg = EnvConfig.get_choice_class(env_fields.pop("type", "limt_playtable"))(**env_fields)
+        policy_cfg = load_policy_config(start)
+        b, r = exp.budget, exp.run
+        cfg = TrainOnlineConfig(
+            env=env_cfg, dataset=OfflineDatasetConfig(root=str(exp.filtered)), policy=policy_cfg,
+            output_dir=self.run_dir(method, seed) / "online", resume=True, seed=int(seed),
+            epochs=int(b["epochs"]), n_rollout=int(b["n_rollout"]), episode_steps=int(b["episode_steps"]),
+            steps_per_epoch=int(b["steps_per_epoch"]), batch_size=int(b["batch_size"]),
+            n_max=int(b.get("n_max", 5000)), p_max=float(b.get("p_max", 0.5)), tasks=list(exp.tasks),
+            eval_episodes=int(b["eval_episodes"]), eval_steps=b.get("eval_steps"),
+            envs_per_task=int(b.get("envs_per_task", 2)), eval_envs_per_task=b.get("eval_envs_per_task"),
+            rollout_sampling=bool(b.get("rollout_sampling", True)), random_baseline=random_baseline,
+            torch_threads=int(r.get("torch_threads", 0)), progress=bool(r.get("progress", False)),
+            keep_checkpoints=int(r.get("keep_checkpoints", 1)), log_freq=int(r.get("log_freq", 0)),
+            use_async_envs=bool(r.get("use_async_envs", False)),
+        )
+        return train_online(cfg)
+
+    def run_one(self, method: Method, seed: int, random_baseline: bool) -> dict:
+        t0 = time.time()
+        start = self.start_checkpoint(method, seed)
+        t1 = time.time()
+        doc = self.online(method, seed, start, random_baseline)
+        hist = doc["history"]
+        pre = _read_json(self.run_dir(method, seed) / "pretrain" / PRETRAIN_DONE) or {}
+        train_rows = [h for h in hist if h.get("times")]
+        done = {
+            "method": method.name, "type": method.type, "seed": seed, "budget": self.exp.budget,
+            "final": hist[-1].get("eval"),
+            "epochs": hist[-1]["epoch"], "updates": hist[-1]["step"],
+            "env_steps": int(sum(h["times"].get("rollout_env_steps", 0) for h in train_rows)),
+            "history": [{"epoch": h["epoch"], "step": h["step"], "eval": h.get("eval")} for h in hist],
+            "random_baseline": doc.get("random_baseline"),
+            "pretrain": {"kind": pre.get("kind", "pretrained checkpoint"), "updates": pre.get("updates", 0),
+                         "checkpoint": str(start), "seconds": pre.get("seconds")},
+            "update_s": float(np.mean([h["times"]["update_s"] for h in train_rows])) if train_rows else None,
+            "online_seconds": time.time() - t1, "seconds": time.time() - t0,
+            "checkpoint": str(self.run_dir(method, seed) / "online" / "checkpoints" / "last" / "pretrained_model"),
+        }
+        _atomic_json(self.run_dir(method, seed) / DONE_FILE, done)
+        return done
+
+    def run(self) -> dict:
+        exp = self.exp
+        for root, what in ((exp.offline, "offline"), (exp.filtered, "filtered")):
+            _check_dataset(root, what)
+        self.out.mkdir(parents=True, exist_ok=True)
+        if exp.source is not None:
+            shutil.copyfile(exp.source, self.out / "experiment.json")
+        first = exp.methods[0]
+        for seed in exp.seeds:
+            for method in exp.methods:
+                if self.done(method, seed) is not None:
+                    log.info("%s seed %d: done, skipped", method.name, seed)
+                    continue
+                log.info("%s seed %d: running", method.name, seed)
+                self.run_one(method, seed, random_baseline=method is first)
+                self.write_results(figures=False)
+        return self.write_results(figures=True)
+
+    # -------------------------------------------------------------------------------------- results
+    def collect(self) -> dict:
+        exp = self.exp
+        methods, randoms = {}, []
+        for m in exp.methods:
+            runs = [d for s in exp.seeds if (d := self.done(m, s)) is not None]
+            methods[m.name] = runs
+            randoms += [d["random_baseline"] for d in runs if d.get("random_baseline")]
+        return {"methods": methods, "random": randoms}
+
+    def write_results(self, figures: bool = True) -> dict:
+        exp = self.exp
+        got = self.collect()
+        table = {}
+        for name, runs in got["methods"].items():
+            if runs:
+                table[name] = _summarise([d["final"] for d in runs], exp.tasks)
+                table[name]["seeds"] = [d["seed"] for d in runs]
+        random_row = _summarise(got["random"], exp.tasks) if got["random"] else None
+        curves = {name: _curves(runs, exp.tasks) for name, runs in got["methods"].items() if runs}
+        doc = {"name": exp.name, "tasks": list(exp.tasks), "seeds": exp.seeds, "budget": exp.budget,
+               "env_steps_per_run": exp.env_steps_per_run, "updates_per_run": exp.updates_per_run,
+               "table": table, "random_policy": random_row, "curves": curves,
+               "runs": {n: [{k: d.get(k) for k in ("seed", "epochs", "updates", "env_steps", "seconds", "update_s",
+                                                   "pretrain")} for d in runs] for n, runs in got["methods"].items()}}
+        figs = {}
+        if figures:
+            figs = self.figures(got, curves, random_row)
+        doc["figures"] = figs or (_read_json(self.out / RESULTS_JSON) or {}).get("figures", {})
+        _atomic_json(self.out / RESULTS_JSON, doc)
+        _atomic_text(self.out / RESULTS_MD, _results_markdown(exp, doc))
+        return doc
+
+    def figures(self, got: dict, curves: dict, random_row: dict | None) -> dict:
+        from limt_lerobot import viz
+
+        exp, figs = self.exp, {}
+        if curves:
+            base = {"per_task": {t: v["mean"] for t, v in random_row["per_task"].items()},
+                    "multi_task": random_row["multi_task"]["mean"]} if random_row else None
+            figs["curves"] = str(viz.plot_method_curves(curves, exp.tasks, self.out / CURVES_PNG, baseline=base,
+                                                        title=f"{exp.name}: success with the validation instructions "
+                                                              f"(mean +- std over seeds)").name)
+        if exp.figures.get("tsne", True):
+            try:
+                figs["tsne"] = str(tsne_figure(exp.tasks, self.out / TSNE_PNG).name)
+            except Exception as exc:  # noqa: BLE001 - a figure must never lose the results
+                log.warning("t-SNE figure failed (%s: %s)", type(exc).__name__, exc)
+        name = exp.figures.get("imagined", next((m.name for m in exp.methods if m.type == "limt"), None))
+        if name:
+            runs = got["methods"].get(name) or []
+            if runs:
+                try:
+                    ckpt = self.run_dir(exp.method(name), int(runs[0]["seed"])) / "online" / "checkpoints" / "last"
+                    figs.update(imagined_figures(ckpt / "pretrained_model", exp.filtered, exp.tasks,
+                                                 self.out / IMAGINED_PNG, self.out / OPEN_LOOP_PNG,
+                                                 seed=int(runs[0]["seed"]), label=f"{name}, seed {runs[0]['seed']}"))
+                except Exception as exc:  # noqa: BLE001
+                    log.warning("imagined-trajectory figure failed (%s: %s)", type(exc).__name__, exc)
+        return figs
+
+
+def _summarise(evals: list[dict], tasks) -> dict:
+    """Mean and std (over seeds, ddof 1 when there are two or more) of per-task and multi-task success."""
+    def stat(values):
+        v = np.asarray(values, float)
+        return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0, "n": int(len(v))}
+
+    return {"per_task": {t: stat([e["per_task"].get(t, np.nan) for e in evals]) for t in tasks},
+            "multi_task": stat([e["multi_task"] for e in evals])}
+
+
+def _curves(runs: list[dict], tasks) -> dict:
+    """Per epoch (those every seed reached), mean and std over seeds of each task's and the multi-task success."""
+    per_seed = [{h["epoch"]: h["eval"] for h in d["history"] if h.get("eval")} for d in runs]
+    epochs = sorted(set.intersection(*(set(p) for p in per_seed))) if per_seed else []
+    mean, std = {}, {}
+    for key in (*tasks, "multi_task"):
+        vals = np.asarray([[p[e]["multi_task"] if key == "multi_task" else p[e]["per_task"].get(key, np.nan)
+                            for e in epochs] for p in per_seed], float)
+        mean[key] = vals.mean(0).tolist() if len(epochs) else []
+        std[key] = (vals.std(0, ddof=1) if len(per_seed) > 1 else np.zeros(len(epochs))).tolist()
+    return {"epochs": epochs, "mean": mean, "std": std, "seeds": len(per_seed)}
+
+
+def _n(k, word: str) -> str:
+    return f"{k} {word}{'' if str(k) == '1' else 's'}"
+
+
+def _pct(s: dict | None) -> str:
+    if s is None or not math.isfinite(s["mean"]):
+        return "-"
+    return f"{100 * s['mean']:.1f} ± {100 * s['std']:.1f}"
+
+
+def _results_markdown(exp: Experiment, doc: dict) -> str:
+    b = exp.budget
+    short = {"open_drawer": "open drawer", "close_drawer": "close drawer", "move_slider_left": "slider left",
+             "move_slider_right": "slider right", "turn_on_lightbulb": "lightbulb on", "turn_on_led": "LED on"}
+    lines = [f"# Experiment `{exp.name}`", ""]
+    n_done = sum(len(v) for v in doc["runs"].values())
+    n_all = len(exp.methods) * len(exp.seeds)
+    lines += [f"{n_done} of {n_all} runs finished ({len(exp.methods)} methods x seeds {exp.seeds}).", ""]
+    offline_only = [n for n, runs in doc["runs"].items() if runs and all(d.get("env_steps") == 0 for d in runs)]
+    lines += ["## Budget (the same for every method and seed)", "",
+              f"- online phase: {_n(b['epochs'], 'epoch')} x ({_n(b['n_rollout'], 'rollout')} of {b['episode_steps']} "
+              f"steps, spread evenly over the {len(exp.tasks)} tasks; {_n(b['steps_per_epoch'], 'update')} of batch "
+              f"{b['batch_size']}) = "
+              f"**{exp.env_steps_per_run:,} env steps and {_n(f'{exp.updates_per_run:,}', 'update')} per run**; online "
+              f"buffer cap "
+              f"{b.get('n_max', 5000)} episodes, p_max {b.get('p_max', 0.5)}",
+              *([f"- {', '.join(offline_only)}: no env steps (learns from the offline data only; the same updates)"]
+                if offline_only else []),
+              f"- evaluation after every epoch: {_n(b['eval_episodes'], 'rollout')} per task of "
+              f"{b.get('eval_steps') or b['episode_steps']} steps with the held-out validation instruction, from start "
+              "states fixed per seed (the same for every method); the table is the final epoch",
+              f"- offline data: `{exp.offline}`; D_filtered (mixed with the online buffer): `{exp.filtered}`", ""]
+    lines += ["| method | type | start of the online phase |", "|---|---|---|"]
+    for m in exp.methods:
+        if m.pretrained is not None:
+            start = f"checkpoint `{m.pretrained}`"
+        elif m.pretrain is not None:
+            start = (f"lerobot-train, {m.pretrain['steps']} updates of batch {m.pretrain.get('batch_size', 8)} on the "
+                     f"{m.pretrain.get('dataset', 'offline')} data")
+        elif m.tokenizer_from:
+            start = f"fresh, with the frozen pretrained tokenizer of {m.tokenizer_from}"
+        else:
+            start = "fresh (no pretraining)"
+        note = f" ({m.note})" if m.note else ""
+        lines.append(f"| {m.name} | `{m.type}` | {start}{note} |")
+    lines += ["", "## Multi-task success (%), final epoch, mean ± std over seeds", ""]
+    head = "| method | " + " | ".join(short.get(t, t) for t in exp.tasks) + " | **multi-task** | seeds |"
+    lines += [head, "|" + "---|" * (len(exp.tasks) + 3)]
+    if doc.get("random_policy"):
+        r = doc["random_policy"]
+        lines.append("| random policy | " + " | ".join(_pct(r["per_task"][t]) for t in exp.tasks)
+                     + f" | {_pct(r['multi_task'])} | {r['multi_task']['n']} |")
+    for m in exp.methods:
+        row = doc["table"].get(m.name)
+        if row is None:
+            lines.append(f"| {m.name} | " + " | ".join("-" for _ in exp.tasks) + " | - | 0 |")
+            continue
+        lines.append(f"| {m.name} | " + " | ".join(_pct(row["per_task"][t]) for t in exp.tasks)
+                     + f" | **{_pct(row['multi_task'])}** | {row['multi_task']['n']} |")
+    lines += ["", "Std is the sample standard deviation over seeds (0 with one seed).", ""]
+    lines += ["## Runs", "", "| method | seed | epochs | updates | env steps | s / update | pretraining | wall (min) |",
+              "|---|---|---|---|---|---|---|---|"]
+    for name, runs in doc["runs"].items():
+        for d in runs:
+            pre = d.get("pretrain") or {}
+            us = d.get("update_s")
+            lines.append(f"| {name} | {d['seed']} | {d['epochs']} | {d['updates']} | {d['env_steps']} | "
+                         f"{'-' if us is None else f'{us:.3f}'} | {pre.get('kind', '-')}, {pre.get('updates', 0)} updates"
+                         f" | {(d.get('seconds') or 0) / 60:.1f} |")
+    figs = doc.get("figures") or {}
+    if figs:
+        lines += ["", "## Figures", ""]
+        for key, title in (("curves", "success over epochs per task"), ("tsne", "t-SNE of the instruction embeddings "
+                           "(circles: training, triangles: validation)"), ("imagined", "imagined trajectories under "
+                           "the actor, decoded to images"), ("open_loop", "open-loop imagination with recorded actions")):
+            if key in figs:
+                lines.append(f"- {title}: ![{key}]({figs[key]})")
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------------------------------ figures
+def tsne_figure(tasks, out: Path, seed: int = 0) -> Path:
+    """MiniLM embeddings of every training and the validation instruction of ``tasks``, in 2-d."""
+    from limt_lerobot import viz
+    from limt_lerobot.baselines.common import shared_encoder
+    from limt_lerobot.tasks import get_task
+
+    texts, labels, held = [], [], []
+    for t in tasks:
+        task = get_task(t)
+        for s in task.train_instructions:
+            texts.append(s), labels.append(t), held.append(False)
+        if task.val_instruction:
+            texts.append(task.val_instruction), labels.append(t), held.append(True)
+    emb = shared_encoder("minilm").encode(texts).numpy()
+    return viz.plot_instruction_tsne(emb, labels, out, markers=held, seed=seed,
+                                     title="all-MiniLM-L6-v2 instruction embeddings (t-SNE)")
+
+
+def imagined_figures(ckpt: Path, dataset_root: Path, tasks, out: Path, open_loop_out: Path | None = None,
+                     seed: int = 0, label: str = "", max_tasks: int = 6) -> dict:
+    """Imagined trajectories of a LIMT checkpoint: from real start frames of ``dataset_root``, the actor with
+    each task's validation instruction drives the world model for H steps; frames decoded by the tokenizer.
+    With ``open_loop_out`` also the diagnostics' open-loop figure (recorded actions, recorded frames beside)."""
+    import torch
+
+    from limt_lerobot import viz
+    from limt_lerobot.baselines.common import IMAGE_KEY, STATE_KEY, batch_task_ids, binarize_gripper
+    from limt_lerobot.evaluation import load_policy
+    from limt_lerobot.imagination import imagine
+    from limt_lerobot.tasks import get_task, task_index
+
+    from lerobot_policy_limt.diagnostics import held_out_batch, world_model_report  # the LIMT plugin's own checks
+
+    policy = load_policy(ckpt, device="cpu")
+    policy.eval()
+    h = int(policy.config.horizon)
+    torch.manual_seed(seed)
+    batch = held_out_batch(dataset_root, h, n=32, seed=seed)
+    tasks = list(tasks)[:max_tasks]
+    k = min(len(tasks), batch[IMAGE_KEY].shape[0])
+    # each task starts from a window of its own episodes where there is one (a state where it is feasible)
+    tid = batch_task_ids(batch).tolist()
+    rows_idx = [next((j for j, v in enumerate(tid) if v == task_index(t)), i) for i, t in enumerate(tasks[:k])]
+    images, state = batch[IMAGE_KEY][rows_idx, 0].float(), batch[STATE_KEY][rows_idx, 0].float()
+    texts = [get_task(t).val_instruction for t in tasks[:k]]
+    with torch.no_grad():
+        pro = policy.normalize_proprio(state)
+        tokens = policy.tokenizer.encode(images, pro).tokens
+        lang_wm = policy.embed_instructions(texts)
+        lang_ac = policy.embed_instructions(texts, policy.config.actor_critic_instruction)
+        decoder = None if policy.world_model.config.has_proprio_head else policy._decode_proprio
+        im = imagine(policy.world_model, policy._imagination_policy(lang_ac), tokens, lang_wm, h, start_proprio=pro,
+                     proprio_decoder=decoder, action_transform=binarize_gripper, deterministic_policy=True)
+        dec = policy.tokenizer.decode_tokens(im.tokens.flatten(0, 1)).images.view(k, h + 1, *images.shape[1:])
+    rows = []
+    for i in range(k):
+        frames = [images[i].permute(1, 2, 0).numpy()] + [dec[i, j].permute(1, 2, 0).numpy() for j in range(1, h + 1)]
+        rows.append((f"{tasks[i]}", frames, im.rewards[i].tolist()))
+    figs = {"imagined": str(viz.save_imagined_rows(
+        rows, out, title=f"imagined under the actor with the validation instruction ({label}); r: predicted reward").name)}
+    if open_loop_out is not None:
+        world_model_report(policy, batch, seed=seed, png_path=open_loop_out)
+        if Path(open_loop_out).is_file():
+            figs["open_loop"] = Path(open_loop_out).name
+    return figs
+
+
+# ------------------------------------------------------------------------------------------------ entry
+def run_experiment(config: str | Path, output_dir: str | Path | None = None, results_only: bool = False) -> dict:
+    """Run (or resume) the experiment of ``config``; with ``results_only`` just rewrite results and figures."""
+    exp = load_experiment(config, output_dir)
+    runner = Runner(exp)
+    if results_only:
+        return runner.write_results(figures=True)
+    return runner.run()
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="limt experiment", description=__doc__.split("\n\n")[0])
+    ap.add_argument("config", help="experiment config (JSON), e.g. configs/experiments/cpu.json")
+    ap.add_argument("--output-dir", default=None, help="override the config's output_dir")
+    ap.add_argument("--results-only", action="store_true", help="only rewrite results.md and the figures")
+    args = ap.parse_args(argv)
+    with contextlib.suppress(Exception):
+        from lerobot.utils.utils import init_logging
+
+        init_logging()
+    doc = run_experiment(args.config, args.output_dir, args.results_only)
+    out = load_experiment(args.config, args.output_dir).output_dir
+    print(f"wrote {out / RESULTS_MD} ({sum(len(v) for v in doc['runs'].values())} runs)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,221 @@
+"""``limt experiment``: 2 methods x 2 seeds end to end (LIMT pretrained with lerobot-train, MT-SAC:raw from scratch),
+killed after its first finished run and resumed; finished runs are skipped; the results table and figures.
+
+Tiny sizes: a dataset of 4 random rollouts of 6 steps, one epoch of 1 update per run, evaluation rollouts of 3 steps.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+TASKS = ["open_drawer", "turn_on_led"]
+TINY_LIMT = dict(horizon=2, vocab_size=16, tokenizer_embed_dim=8, tokenizer_channels=4, tokenizer_res_blocks=1,
+                 tokenizer_attn_resolutions=[], tokenizer_batch_size=8, wm_embed_dim=16, wm_layers=1, wm_heads=2,
+                 ac_hidden_layers=1, ac_width=16, perceptual_weight=0.0, instruction_encoder="task_id",
+                 actor_critic_instruction="task_id", tokenizer_steps=1, world_model_steps=1, filtered_steps=0)
+TINY_SAC = dict(conv_channels=[4, 4, 4, 8], hidden_layers=1, hidden_dim=16, instruction_encoder="task_id")
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory):
+    """4 random rollouts of the two tasks as a LeRobot dataset in the data contract (offline = filtered here)."""
+    from test_online import as_episodes, random_rollouts
+
+    from limt_lerobot.online.buffer import OnlineBuffer
+
+    buf = OnlineBuffer(tmp_path_factory.mktemp("exp_data") / "buf", n_max=100)
+    return buf.append(as_episodes(random_rollouts())).root
+
+
+def write_config(path: Path, data: Path, methods=None, **top) -> Path:
+    cfg = {
+        "name": "tiny", "output_dir": "out", "seeds": [0, 1], "tasks": TASKS,
+        "data": {"offline": str(data), "filtered": str(data)},
+        "env": {"type": "limt_playtable"},
+        "budget": {"epochs": 1, "n_rollout": 2, "episode_steps": 4, "steps_per_epoch": 1, "batch_size": 4,
+                   "eval_episodes": 1, "eval_steps": 3, "envs_per_task": 1},
+        "run": {"torch_threads": 1, "progress": False},
+        "figures": {"tsne": True, "imagined": "LIMT"},
+        "methods": methods or [
+            {"name": "LIMT", "type": "limt", "policy": TINY_LIMT, "pretrain": {"steps": 2, "batch_size": 2}},
+            {"name": "MT-SAC:raw", "type": "mtsac", "policy": TINY_SAC},
+        ],
+        **top,
+    }
+    path.write_text(json.dumps(cfg, indent=1))
+    return path
+
+
+def _stamp(path: Path) -> tuple[int, bytes]:
+    return path.stat().st_mtime_ns, path.read_bytes()
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory, data_root):
+    """The experiment started in a subprocess, SIGKILLed once its first run is done, then resumed in-process."""
+    from limt_lerobot import cli
+
+    root = tmp_path_factory.mktemp("experiment")
+    cfg = write_config(root / "tiny.json", data_root)
+    out = root / "out"
+    first = out / "runs" / "LIMT" / "seed0" / "DONE.json"
+    t0 = time.perf_counter()
+    env = {**os.environ, "TQDM_DISABLE": "1", "HF_HUB_OFFLINE": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "limt_lerobot.cli", "experiment", str(cfg)], cwd=root, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        while not first.is_file():
+            if proc.poll() is not None:
+                raise AssertionError("limt experiment exited before its first run finished:\n"
+                                     + proc.stdout.read().decode(errors="replace")[-4000:])
+            if time.perf_counter() - t0 > 240:
+                raise AssertionError("the first run did not finish within 240 s")
+            time.sleep(0.05)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    killed_first = _stamp(first)
+    others_at_kill = sorted(p.relative_to(out).as_posix() for p in out.glob("runs/*/*/DONE.json"))
+    assert cli.main(["experiment", str(cfg)]) == 0
+    return cfg, out, killed_first, others_at_kill, time.perf_counter() - t0
+
+
+def test_experiment_end_to_end_with_kill_and_resume(finished):
+    cfg, out, killed_first, others_at_kill, seconds = finished
+    assert others_at_kill == ["runs/LIMT/seed0/DONE.json"]  # killed right after the first run
+    done = sorted(p.relative_to(out).as_posix() for p in out.glob("runs/*/*/DONE.json"))
+    assert done == ["runs/LIMT/seed0/DONE.json", "runs/LIMT/seed1/DONE.json", "runs/MT-SAC_raw/seed0/DONE.json",
+                    "runs/MT-SAC_raw/seed1/DONE.json"]
+    assert _stamp(out / "runs" / "LIMT" / "seed0" / "DONE.json") == killed_first  # not redone after the kill
+
+    for name in ("LIMT", "MT-SAC_raw"):
+        for seed in (0, 1):
+            d = json.loads((out / "runs" / name / f"seed{seed}" / "DONE.json").read_text())
+            assert d["seed"] == seed and d["epochs"] == 1 and d["updates"] == 1 and d["env_steps"] == 2 * 4
+            assert set(d["final"]["per_task"]) == set(TASKS) and d["final"]["split"] == "val"
+            assert [h["epoch"] for h in d["history"]] == [0, 1]
+            assert (Path(d["checkpoint"]) / "model.safetensors").is_file()
+    limt = json.loads((out / "runs" / "LIMT" / "seed0" / "DONE.json").read_text())
+    assert limt["pretrain"]["kind"] == "lerobot-train" and limt["pretrain"]["updates"] == 2
+    assert limt["random_baseline"] is not None  # the first method's runs also evaluate a random policy
+    sac = json.loads((out / "runs" / "MT-SAC_raw" / "seed0" / "DONE.json").read_text())
+    assert sac["pretrain"]["kind"] == "fresh"
+    # the pretraining is LeRobot's: its checkpoint layout, its step count
+    pre = out / "runs" / "LIMT" / "seed0" / "pretrain" / "train" / "checkpoints" / "last" / "pretrained_model"
+    assert {"config.json", "model.safetensors", "train_config.json"} <= {p.name for p in pre.iterdir()}
+
+    # results: the paper's table (methods x tasks + multi-task, mean +- std over the seeds) and the budget
+    md = (out / "results.md").read_text()
+    assert "| method | open drawer | LED on | **multi-task** | seeds |" in md
+    for name in ("LIMT", "MT-SAC:raw", "random policy"):
+        row = next(line for line in md.splitlines() if line.startswith(f"| {name} |") and "±" in line)
+        assert row.rstrip().endswith("| 2 |"), row
+    assert "**8 env steps and 1 update per run**" in md
+    doc = json.loads((out / "results.json").read_text())
+    row = doc["table"]["LIMT"]
+    finals = [json.loads((out / "runs" / "LIMT" / f"seed{s}" / "DONE.json").read_text())["final"] for s in (0, 1)]
+    assert row["multi_task"]["mean"] == pytest.approx(np.mean([f["multi_task"] for f in finals]))
+    assert row["multi_task"]["std"] == pytest.approx(np.std([f["multi_task"] for f in finals], ddof=1))
+    assert doc["curves"]["MT-SAC:raw"]["epochs"] == [0, 1]
+    for fig in ("success_by_task.png", "tsne_instructions.png", "imagined_trajectories.png", "imagined_open_loop.png"):
+        assert (out / fig).stat().st_size > 5000, fig
+        assert f"]({fig})" in md
+    print(f"2 methods x 2 seeds, killed and resumed: {seconds:.0f}s")
+    assert seconds < 180
+
+
+def test_finished_runs_are_skipped(finished):
+    from limt_lerobot import cli
+
+    cfg, out, *_ = finished
+    stamps = {p: _stamp(p) for p in out.glob("runs/**/*") if p.is_file()}
+    t0 = time.perf_counter()
+    assert cli.main(["experiment", str(cfg)]) == 0
+    assert time.perf_counter() - t0 < 60
+    assert {p: _stamp(p) for p in stamps} == stamps  # nothing under runs/ was touched: no run was redone
+    assert "4 of 4 runs finished" in (out / "results.md").read_text()
+
+
+def test_a_changed_budget_is_refused(finished, tmp_path):
+    from limt_lerobot.experiment import run_experiment
+
+    cfg, out, *_ = finished
+    raw = json.loads(Path(cfg).read_text())
+    raw["budget"]["steps_per_epoch"] = 2
+    raw["output_dir"] = str(out)
+    changed = tmp_path / "changed.json"
+    changed.write_text(json.dumps(raw))
+    with pytest.raises(ValueError, match="finished under the budget"):
+        run_experiment(changed)
+
+
+def test_config_errors_say_what_is_wrong(tmp_path, data_root):
+    from limt_lerobot.experiment import load_experiment, run_experiment
+
+    with pytest.raises(KeyError, match="unknown fields"):
+        load_experiment(write_config(tmp_path / "a.json", data_root, methods=[{"name": "X", "typo": 1}]))
+    with pytest.raises(KeyError, match="base 'nope'"):
+        load_experiment(write_config(tmp_path / "b.json", data_root, methods=[{"name": "X", "base": "nope"}]))
+    with pytest.raises(KeyError, match="tokenizer_from"):
+        load_experiment(write_config(tmp_path / "c.json", data_root,
+                                     methods=[{"name": "S", "type": "mtsac", "tokenizer_from": "LIMT"}]))
+    missing = write_config(tmp_path / "d.json", tmp_path / "no_such_dataset")
+    with pytest.raises(FileNotFoundError, match="limt-dataset record-play"):
+        run_experiment(missing)
+    # inheritance: LIMT:nlac is LIMT with the actor-critic on task ids
+    exp = load_experiment(write_config(tmp_path / "e.json", data_root, methods=[
+        {"name": "LIMT", "type": "limt", "policy": {**TINY_LIMT, "instruction_encoder": "minilm"},
+         "pretrain": {"steps": 2}},
+        {"name": "LIMT:nlac", "base": "LIMT", "overrides": {"actor_critic_instruction": "task_id"}},
+        {"name": "MBRL-ST", "base": "LIMT", "type": "mbrl_st"}]))
+    nlac, st = exp.method("LIMT:nlac"), exp.method("MBRL-ST")
+    assert nlac.type == "limt" and nlac.policy["actor_critic_instruction"] == "task_id"
+    assert nlac.policy["instruction_encoder"] == "minilm" and nlac.pretrain == {"steps": 2, "dataset": "offline"}
+    assert st.type == "mbrl_st" and st.policy["ac_width"] == TINY_LIMT["ac_width"]
+
+
+def test_shipped_experiment_configs_load():
+    from limt_lerobot.experiment import _policy_config, load_experiment
+
+    root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
+    for name in ("cpu.json", "paper.json"):
+        exp = load_experiment(root / name)
+        assert {m.name for m in exp.methods} >= {"LIMT", "LIMT:nl", "LIMT:nlac", "MBRL-ST", "MT-SAC:raw",
+                                                 "MT-SAC:token", "LC-BC"}, name
+        assert len(exp.seeds) >= 3
+        for m in exp.methods:
+            cfg = _policy_config(m, exp, exp.seeds[0])
+            assert cfg.type == m.type and tuple(cfg.target_tasks) == exp.tasks
+
+
+def test_tsne_without_sklearn_separates_clusters(monkeypatch, tmp_path):
+    import builtins
+
+    from limt_lerobot import viz
+
+    real_import = builtins.__import__
+
+    def no_sklearn(name, *args, **kwargs):
+        if name.startswith("sklearn"):
+            raise ImportError("no sklearn here")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_sklearn)
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(3 * c, 0.3, (12, 16)) for c in range(4)])
+    labels = np.repeat(np.arange(4), 12)
+    y = viz.tsne_2d(x, perplexity=5.0)
+    d = ((y[:, None] - y[None]) ** 2).sum(-1)
+    np.fill_diagonal(d, np.inf)
+    assert (labels[d.argmin(1)] == labels).mean() > 0.95  # nearest neighbours in 2-d share the cluster
+    out = viz.plot_instruction_tsne(x, [str(v) for v in labels], tmp_path / "t.png", markers=labels == 0)
+    assert out.stat().st_size > 5000
