@@ -72,13 +72,20 @@ def test_making_it_without_calvin_env_says_how_to_install(no_calvin):
         calvin_mod.make_calvin_env(task="open_drawer")
 
 
-def test_limt_eval_routes_calvin_like_the_play_table(no_calvin, tmp_path):
+def test_limt_eval_routes_calvin_like_the_play_table(no_calvin, tmp_path, capsys):
     from limt_lerobot import cli
 
     with pytest.raises(CalvinNotInstalledError) as info:
-        cli.main(["eval", "--env.type=calvin", "--episodes_per_task=1", "--steps=2", "--progress=false",
-                  f"--output_dir={tmp_path}"])
+        cli._main(["eval", "--env.type=calvin", "--episodes_per_task=1", "--steps=2", "--progress=false",
+                   f"--output_dir={tmp_path}"])
     _check_install_message(info.value)
+    # the command itself prints the instructions and exits 2, without a traceback
+    rc = cli.main(["eval", "--env.type=calvin", "--episodes_per_task=1", "--steps=2", "--progress=false",
+                   f"--output_dir={tmp_path}"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err
+    for phrase in INSTALL_PHRASES:
+        assert phrase in err, phrase
 
 
 # ------------------------------------------------------------------------------------------------ the wrapper

@@ -126,7 +126,8 @@ class LIMTConfig(PreTrainedConfig):
     bc_weight: float = 0.0
     # Departure: standardise the actor-critic's instruction embedding per dimension with the statistics of
     # the training paraphrases (never the held-out ones). Frozen MiniLM puts opposite instructions at cosine
-    # 0.9+, so without it the actor's input barely changes with the task.
+    # 0.9+, so without it the actor's input barely changes with the task. With task ids (LIMT:nl/nlac)
+    # it standardises the repeated ids the same way.
     ac_standardize_instructions: bool = False
 
     # ------------------------------------------------------------------ training (Table: General)

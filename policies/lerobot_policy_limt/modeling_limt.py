@@ -280,10 +280,11 @@ class LIMTPolicy(PreTrainedPolicy):
 
     def _ensure_instruction_stats(self) -> None:
         c = self.config
-        if not c.ac_standardize_instructions or bool(self.instruction_stats_set) or c.actor_critic_instruction != "minilm":
+        if not c.ac_standardize_instructions or bool(self.instruction_stats_set):
             return
-        train = [text for name in PLAY_TASKS for text in get_task(name).train_instructions]  # no held-out ones
-        self.actor_critic.set_instruction_stats(self.embed_instructions(train, "minilm"))
+        # no held-out instructions; for task ids the same standardisation keeps raw ids (up to ~30) in range
+        train = [text for name in PLAY_TASKS for text in get_task(name).train_instructions]
+        self.actor_critic.set_instruction_stats(self.embed_instructions(train, c.actor_critic_instruction))
         self.instruction_stats_set.fill_(True)
 
     def _actor_critic_loss(self, batch, images, state, proprio_n, valid, metrics, tokens: Tensor | None = None) -> Tensor:
