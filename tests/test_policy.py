@@ -225,3 +225,36 @@ def test_push_without_network_is_a_clear_message(trained, monkeypatch):
     with pytest.raises(HubUnreachableError, match="cannot reach the Hub"):
         push_checkpoint(out / "checkpoints" / "last" / "pretrained_model", "someone/limt-test")
 
+
+
+def test_planning_improves_on_the_actor_under_the_world_model(play_dataset):
+    """CEM planning (plan_samples > 0): the chosen sequence scores at least the actor's own sequence under the
+    world model (strictly better for some start), its score is reproducible, and select_action replans
+    every plan_execute_steps actions."""
+    torch.manual_seed(0)
+    cfg = tiny_config(plan_samples=16, plan_elites=4, plan_iterations=2, plan_execute_steps=2)
+    policy = LIMTPolicy(cfg).eval()
+    ds = window_dataset(play_dataset, cfg.horizon)
+    batch = collate(ds, [0, 5, 9])
+    images, state = batch["observation.images.static"][:, 0], batch["observation.state"][:, 0]
+    texts = ["open the drawer", "push the sliding door to the left", "turn on the led light"]
+    proprio_n = policy.normalize_proprio(state.float())
+    tokens = policy.tokenizer.encode(images.float(), proprio_n).tokens
+    lang_ac = policy.embed_instructions(texts, cfg.actor_critic_instruction)
+    best, best_score, actor_score = policy.plan_sequence(tokens, proprio_n, texts, lang_ac)
+    assert best.shape == (3, cfg.horizon, 7) and best.abs().max() <= 1
+    assert (best_score >= actor_score).all() and (best_score > actor_score).any(), (best_score, actor_score)
+    again = policy.plan_scores(tokens, proprio_n, policy.embed_instructions(texts), lang_ac, best[:, None])[:, 0]
+    torch.testing.assert_close(again, best_score, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="plan_elites"):
+        tiny_config(plan_samples=4, plan_elites=8)
+
+    # acting: two planned actions are queued, so the policy plans on every second call
+    calls = []
+    orig = policy.plan
+    policy.plan = lambda *a, **k: (calls.append(1), orig(*a, **k))[1]
+    policy.reset()
+    obs = {"observation.images.static": images[:1], "observation.state": state[:1], "task": texts[:1]}
+    for _ in range(4):
+        assert policy.select_action(obs).shape == (1, 7)
+    assert len(calls) == 2

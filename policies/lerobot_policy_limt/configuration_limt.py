@@ -152,14 +152,22 @@ class LIMTConfig(PreTrainedConfig):
     n_max: int = 5000
 
     # ------------------------------------------------------------------ acting
-    # Departure: plan with the world model at inference (CEM over action sequences), the paper's
-    # own stated limitation. 0 samples = act with the actor.
+    # Departure: plan with the world model at inference (CEM over H-step action sequences around the
+    # actor's own imagined sequence, scored by imagined discounted reward + gamma^H critic value), the
+    # paper's own stated limitation. 0 samples = act with the actor.
     plan_samples: int = 0
     plan_iterations: int = 2
     plan_elites: int = 8
+    plan_std: float = 0.5  # initial std of the sampled actions around the actor's sequence
+    plan_execute_steps: int = 4  # actions of the plan executed before replanning
 
     def __post_init__(self):
         super().__post_init__()
+        if self.plan_samples and not (0 < self.plan_elites <= self.plan_samples and self.plan_iterations >= 1
+                                      and 1 <= self.plan_execute_steps <= self.horizon and self.plan_std > 0):
+            raise ValueError(f"planning needs 0 < plan_elites ({self.plan_elites}) <= plan_samples ({self.plan_samples}), "
+                             f"plan_iterations >= 1, 1 <= plan_execute_steps ({self.plan_execute_steps}) <= horizon "
+                             f"({self.horizon}) and plan_std > 0")
         if self.instruction_encoder not in ("minilm", "task_id"):
             raise ValueError(f"instruction_encoder must be 'minilm' or 'task_id', got {self.instruction_encoder!r}")
         if self.actor_critic_instruction not in ("minilm", "task_id"):

@@ -21,7 +21,7 @@ import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
-from limt_lerobot.imagination import imagine
+from limt_lerobot.imagination import imagine, open_loop_policy
 from limt_lerobot.language import InstructionEncoder, TaskIdEncoder
 from limt_lerobot.models.actor_critic import ActorCritic, BCBatch, ImaginedBatch
 from limt_lerobot.models.tokenizer import Tokenizer
@@ -76,7 +76,8 @@ class LIMTPolicy(PreTrainedPolicy):
         ]
 
     def reset(self):
-        self._action_queue = deque(maxlen=self.config.n_action_steps)
+        c = self.config
+        self._action_queue = deque(maxlen=max(c.n_action_steps, c.plan_execute_steps if c.plan_samples else 1))
 
     @property
     def stage(self) -> int:
@@ -362,9 +363,63 @@ class LIMTPolicy(PreTrainedPolicy):
         tokens = self.tokenizer.encode(images.float(), proprio_n).tokens
         emb = self.tokenizer.embed(tokens)
         lang = self.embed_instructions(list(texts), self.config.actor_critic_instruction)
+        if self.config.plan_samples > 0 and not kwargs.get("sample", False):
+            return binarize_gripper(self.plan(tokens, proprio_n, list(texts), lang))
         # ``sample=True`` (the online loop's data collection) draws from the actor's distribution; default: its mode
         action = self.actor_critic.act(emb, lang, proprio_n, deterministic=not kwargs.get("sample", False))
         return binarize_gripper(action)[:, None]
+
+    @torch.no_grad()
+    def plan(self, tokens: Tensor, proprio_n: Tensor, texts: list[str], lang_ac: Tensor) -> Tensor:
+        """CEM with the world model: (B, K) start tokens -> (B, plan_execute_steps, A) actions to execute."""
+        return self.plan_sequence(tokens, proprio_n, texts, lang_ac)[0][:, : self.config.plan_execute_steps]
+
+    @torch.no_grad()
+    def plan_sequence(self, tokens: Tensor, proprio_n: Tensor, texts: list[str], lang_ac: Tensor
+                      ) -> tuple[Tensor, Tensor, Tensor]:
+        """CEM with the world model: the best (B, H, A) sequence, its score (B,) and the actor's score (B,).
+
+        Candidates are H-step sequences around the actor's own imagined sequence (kept as one candidate, so
+        the plan can only improve on the actor as the world model judges it); each is scored by its imagined
+        discounted reward plus gamma^H times the critic's value of the last imagined state."""
+        c = self.config
+        b, h, n, e = tokens.shape[0], c.horizon, c.plan_samples, c.plan_elites
+        lang_wm = self.embed_instructions(texts)
+        decoder = None if self.world_model.config.has_proprio_head else self._decode_proprio
+        guide = imagine(self.world_model, self._imagination_policy(lang_ac), tokens, lang_wm, h, start_proprio=proprio_n,
+                        proprio_decoder=decoder, greedy=True, deterministic_policy=True, action_transform=binarize_gripper)
+        mean = guide.actions.clamp(-1, 1)  # (B, H, A)
+        std = torch.full_like(mean, c.plan_std)
+        best, best_score, actor_score = mean, None, None
+        for _ in range(c.plan_iterations):
+            cand = (mean[:, None] + std[:, None] * torch.randn(b, n, *mean.shape[1:], device=mean.device)).clamp(-1, 1)
+            cand[:, 0] = best  # the actor's sequence first, then the best so far
+            score = self.plan_scores(tokens, proprio_n, lang_wm, lang_ac, cand)
+            top = score.argmax(1)
+            if best_score is None:
+                best_score = score.new_full((b,), -float("inf"))
+            better = score[torch.arange(b), top] > best_score
+            best = torch.where(better[:, None, None], cand[torch.arange(b), top], best)
+            best_score = torch.maximum(best_score, score[torch.arange(b), top])
+            if actor_score is None:
+                actor_score = score[:, 0]
+            elite = cand.gather(1, score.topk(e, dim=1).indices[..., None, None].expand(-1, -1, *mean.shape[1:]))
+            mean, std = elite.mean(1), elite.std(1).clamp(min=0.05)
+        return best, best_score, actor_score
+
+    @torch.no_grad()
+    def plan_scores(self, tokens: Tensor, proprio_n: Tensor, lang_wm: Tensor, lang_ac: Tensor, cand: Tensor) -> Tensor:
+        """(B, N) imagined discounted reward + gamma^H critic value of candidate sequences (B, N, H, A)."""
+        c = self.config
+        b, n, h = cand.shape[:3]
+        rep = lambda x: x.repeat_interleave(n, 0)  # noqa: E731  (B, ...) -> (B * n, ...)
+        decoder = None if self.world_model.config.has_proprio_head else self._decode_proprio
+        out = imagine(self.world_model, open_loop_policy(binarize_gripper(cand.reshape(b * n, h, -1))), rep(tokens),
+                      rep(lang_wm), h, start_proprio=rep(proprio_n), proprio_decoder=decoder, greedy=True)
+        last_pro = None if out.proprio is None else out.proprio[:, -1]
+        value = self.actor_critic.value(self.tokenizer.embed(out.tokens[:, -1]), rep(lang_ac), last_pro)
+        disc = c.gamma ** torch.arange(h, dtype=cand.dtype, device=cand.device)
+        return ((out.rewards * disc).sum(1) + c.gamma**h * value).reshape(b, n)
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
