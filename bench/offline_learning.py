@@ -183,15 +183,14 @@ def main(argv=None) -> int:
             t1 = time.time()
             if args.ac_reinit:
                 # a fresh actor-critic with the --config's actor-critic options (the checkpoint may predate them)
-                from limt_lerobot.models.actor_critic import ActorCritic
-
                 for k, v in cfg["policy"].items():
                     if (k.startswith("ac_") or k in ("bc_weight", "return_normalization", "entropy_weight", "lam",
-                                                     "gamma", "critic_update_interval", "proprio_repeats")):
+                                                     "gamma", "critic_update_interval", "proprio_repeats",
+                                                     "scene_probe_weight")):
                         setattr(c, k, tuple(v) if isinstance(v, list) else v)
                 torch.manual_seed(0)
-                policy.actor_critic = ActorCritic(c.actor_critic_config())
-                policy.instruction_stats_set.fill_(False)
+                stats = None if cache.scene is None else {"mean": cache.scene.mean(0), "std": cache.scene.std(0)}
+                policy.reset_actor_critic(scene_stats=stats)
             log = train_actor_critic(policy, cache, args.ac_extra_steps)
             extra["actor_critic"] = {"steps": args.ac_extra_steps, "batch_size": c.ac_batch_size, "reinit": args.ac_reinit,
                                      "train_s": round(time.time() - t1, 1), "log": log}

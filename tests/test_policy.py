@@ -258,3 +258,39 @@ def test_planning_improves_on_the_actor_under_the_world_model(play_dataset):
     for _ in range(4):
         assert policy.select_action(obs).shape == (1, 7)
     assert len(calls) == 2
+
+
+def test_scene_input_probe_learns_and_round_trips(play_dataset, tmp_path):
+    """ac_scene_input: the probe decoding the articulated scene from tokens learns from the recorded scene
+    state, the actor reads its estimate, and the checkpoint keeps it."""
+    torch.manual_seed(0)
+    cfg = tiny_config(tokenizer_steps=0, world_model_steps=0, filtered_steps=0, ac_scene_input=True, ac_lr=1e-3)
+    ds = window_dataset(play_dataset, cfg.horizon)
+    policy = LIMTPolicy(cfg, dataset_stats=ds.meta.stats)
+    assert policy.actor_critic.config.proprio_dim == 13
+    opt = torch.optim.Adam(policy.get_optim_params())
+    policy.train()
+    rng = np.random.default_rng(0)
+    mses = []
+    for _ in range(120):
+        loss, m = policy.forward(collate(ds, rng.choice(len(ds), 8, replace=False)))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        policy.update()
+        mses.append(m["scene_probe_mse"])
+    assert np.mean(mses[-10:]) < 0.75 * np.mean(mses[:5]), mses  # (an untrained tokenizer's codes)
+    batch = collate(ds, [0])
+    obs = {"observation.images.static": batch["observation.images.static"][:, 0],
+           "observation.state": batch["observation.state"][:, 0], "task": ["open the drawer"]}
+    policy.eval().reset()
+    a = policy.select_action(obs)
+    policy.save_pretrained(tmp_path / "ckpt")
+    loaded = LIMTPolicy.from_pretrained(tmp_path / "ckpt").eval()
+    torch.testing.assert_close(loaded.select_action(obs), a)
+    torch.testing.assert_close(loaded.scene_std, policy.scene_std)
+    # the probe needs the recorded scene state in the batch
+    del batch["observation.scene_state"]
+    policy.train()
+    with pytest.raises(KeyError, match="scene_state"):
+        policy.forward(batch)

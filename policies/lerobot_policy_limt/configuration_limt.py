@@ -31,6 +31,7 @@ from limt_lerobot.tasks import TARGET_TASKS, TASK_WEIGHTS
 IMAGE_KEY = "observation.images.static"
 STATE_KEY = "observation.state"
 SCENE_KEY = "observation.scene_state"
+SCENE_PROBE_DIMS = 6  # the articulated part of scene_state: drawer, slider, button, switch, lightbulb, LED
 TASK_ID_KEY = "observation.task_id"
 STAGES = ("tokenizer", "world_model", "filtered", "actor_critic", "online")
 
@@ -129,6 +130,12 @@ class LIMTConfig(PreTrainedConfig):
     # 0.9+, so without it the actor's input barely changes with the task. With task ids (LIMT:nl/nlac)
     # it standardises the repeated ids the same way.
     ac_standardize_instructions: bool = False
+    # Departure: the actor-critic also reads an estimate of the articulated scene (drawer, slider, button,
+    # switch, lightbulb, LED) decoded from the observation tokens by a probe trained on the recorded
+    # ``observation.scene_state`` (a training-time label only: acting needs the image alone). A cloner given
+    # that state solves the tasks from the play data (bench/bc_probe.py) where image cloners do not.
+    ac_scene_input: bool = False
+    scene_probe_weight: float = 1.0
 
     # ------------------------------------------------------------------ training (Table: General)
     tokenizer_steps: int = 200 * 200  # N_t epochs x 200 steps
@@ -273,6 +280,7 @@ class LIMTConfig(PreTrainedConfig):
             lang_dim=self.lang_dim, proprio_repeats=self.proprio_repeats, hidden_layers=self.ac_hidden_layers,
             hidden_dim=self.ac_width, gamma=self.gamma, lam=self.lam, learning_rate=self.ac_lr,
             target_update_interval=self.critic_update_interval, entropy_weight=self.entropy_weight,
+            proprio_dim=7 + (SCENE_PROBE_DIMS if self.ac_scene_input else 0),
             return_normalization=self.return_normalization, bc_weight=self.bc_weight,
             max_grad_norm=self.max_grad_norm,
         )

@@ -12,6 +12,7 @@ sample gets another target task, one of its training instructions, and rewards r
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import random
 from collections import deque
@@ -29,7 +30,7 @@ from limt_lerobot.models.world_model import WorldModel
 from limt_lerobot.rewards import reward_torch
 from limt_lerobot.tasks import ALL_TASKS, PLAY_TASKS, get_task, task_index, task_of_instruction
 
-from .configuration_limt import IMAGE_KEY, SCENE_KEY, STAGES, STATE_KEY, TASK_ID_KEY, LIMTConfig
+from .configuration_limt import IMAGE_KEY, SCENE_KEY, SCENE_PROBE_DIMS, STAGES, STATE_KEY, TASK_ID_KEY, LIMTConfig
 
 log = logging.getLogger(__name__)
 REWARD_KEY = "next.reward"
@@ -54,6 +55,8 @@ class LIMTPolicy(PreTrainedPolicy):
             st = dataset_stats[STATE_KEY]
             self.proprio_mean.copy_(torch.as_tensor(st["mean"], dtype=torch.float32).reshape(7))
             self.proprio_std.copy_(torch.as_tensor(st["std"], dtype=torch.float32).reshape(7).clamp(min=1e-3))
+        if config.ac_scene_input:
+            self._build_scene_probe(dataset_stats.get(SCENE_KEY) if dataset_stats else None)
         # Frozen helpers that are not part of the checkpoint (kept out of the module tree on purpose).
         self.__dict__["_lpips"] = None
         self.__dict__["_encoders"] = {}
@@ -72,8 +75,47 @@ class LIMTPolicy(PreTrainedPolicy):
             {"params": list(self.tokenizer.parameters()), "lr": c.tokenizer_lr},
             {"params": decay, "lr": c.wm_lr, "weight_decay": c.wm_weight_decay},
             {"params": no_decay, "lr": c.wm_lr, "weight_decay": 0.0},
-            {"params": self.actor_critic.trainable_parameters(), "lr": c.ac_lr},
+            {"params": self.actor_critic_parameters(), "lr": c.ac_lr},
         ]
+
+    def _build_scene_probe(self, scene_stats: dict | None = None) -> None:
+        c = self.config
+        k = c.image_tokens + c.proprio_tokens
+        self.scene_probe = torch.nn.Sequential(
+            torch.nn.Flatten(-2), torch.nn.Linear(k * c.tokenizer_embed_dim, 256), torch.nn.ELU(),
+            torch.nn.Linear(256, SCENE_PROBE_DIMS)).to(self.proprio_mean.device)
+        mean, std = torch.zeros(SCENE_PROBE_DIMS), torch.ones(SCENE_PROBE_DIMS)
+        if scene_stats is not None:
+            mean = torch.as_tensor(scene_stats["mean"], dtype=torch.float32).flatten()[:SCENE_PROBE_DIMS]
+            std = torch.as_tensor(scene_stats["std"], dtype=torch.float32).flatten()[:SCENE_PROBE_DIMS].clamp(min=1e-2)
+        self.register_buffer("scene_mean", mean.clone().to(self.proprio_mean.device))
+        self.register_buffer("scene_std", std.clone().to(self.proprio_mean.device))
+
+    def reset_actor_critic(self, scene_stats: dict | None = None) -> None:
+        """A fresh actor-critic (and scene probe) built from the current config, e.g. after changing its options."""
+        self.actor_critic = ActorCritic(self.config.actor_critic_config()).to(self.proprio_mean.device)
+        if self.config.ac_scene_input:
+            self._build_scene_probe(scene_stats)
+        self.instruction_stats_set.fill_(False)
+
+    def actor_critic_parameters(self) -> list:
+        """What the actor-critic stage trains: the actor-critic (and the scene probe it reads, if any)."""
+        extra = list(self.scene_probe.parameters()) if self.config.ac_scene_input else []
+        return list(self.actor_critic.trainable_parameters()) + extra
+
+    def ac_proprio(self, tokens: Tensor, proprio_n: Tensor | None) -> Tensor | None:
+        """The actor-critic's proprio input: the normalised proprio, with ``ac_scene_input`` followed by the
+        scene probe's estimate from the tokens (detached: the actor-critic does not train the probe)."""
+        if not self.config.ac_scene_input or proprio_n is None:
+            return proprio_n
+        with torch.no_grad():
+            scene = self.scene_probe(self._embed_any(tokens))
+        return torch.cat([proprio_n, scene], -1)
+
+    def _embed_any(self, tokens: Tensor) -> Tensor:
+        """(..., K) token ids -> (..., K, d_enc)."""
+        flat = self.tokenizer.embed(tokens.reshape(-1, tokens.shape[-1]))
+        return flat.reshape(*tokens.shape, flat.shape[-1])
 
     def reset(self):
         c = self.config
@@ -318,6 +360,7 @@ class LIMTPolicy(PreTrainedPolicy):
         )
         imagined = ImaginedBatch.from_imagine(out, self.tokenizer.embed)
         imagined.lang = lang_ac
+        imagined.proprio = self.ac_proprio(out.tokens, imagined.proprio)
         if c.reward_from_state and out.scene is not None and out.proprio is not None:
             raw = self.unnormalize_proprio(out.proprio)
             imagined.rewards = reward_torch(task_ids[:, None].expand(-1, c.horizon), raw[:, 1:], out.scene[:, 1:], out.scene[:, :-1])
@@ -330,16 +373,34 @@ class LIMTPolicy(PreTrainedPolicy):
             sel = valid & ~batch.get("action_is_pad", torch.zeros_like(valid))[:, :k]
             with torch.no_grad():
                 emb = self.tokenizer.embed(tokens[sel])
-            bc = BCBatch(obs_emb=emb, lang=lang_real[:, None].expand(-1, k, -1)[sel], proprio=proprio_n[sel], actions=acts[sel])
+            bc = BCBatch(obs_emb=emb, lang=lang_real[:, None].expand(-1, k, -1)[sel],
+                         proprio=self.ac_proprio(tokens[sel], proprio_n[sel]), actions=acts[sel])
         loss, m = self.actor_critic.compute_loss(imagined, bc)
         metrics.update({f"ac_{k}": v for k, v in m.items()})
+        if c.ac_scene_input:
+            loss = loss + c.scene_probe_weight * self._scene_probe_loss(tokens, scene, valid, metrics)
         return loss
+
+    def _scene_probe_loss(self, tokens: Tensor, scene: Tensor | None, valid: Tensor, metrics: dict) -> Tensor:
+        """MSE of the scene probe on the real frames' recorded articulated scene state (normalised)."""
+        if scene is None:
+            raise KeyError(f"ac_scene_input needs {SCENE_KEY!r} in the training batch (the recorded scene state)")
+        k = valid.shape[1]
+        target = (scene[:, :k, :SCENE_PROBE_DIMS].float() - self.scene_mean) / self.scene_std
+        with torch.no_grad():
+            emb = self._embed_any(tokens[:, :k][valid])
+        pred = self.scene_probe(emb)
+        mse = ((pred - target[valid]) ** 2).mean()
+        metrics["scene_probe_mse"] = mse.item()
+        return mse
 
     def _imagination_policy(self, lang_ac: Tensor):
         fn = self.actor_critic.policy_fn(self.tokenizer.embed)
 
         def policy(inp):
             inp.lang = lang_ac  # the actor-critic may read another instruction encoding (LIMT:nlac)
+            if self.config.ac_scene_input:
+                inp = dataclasses.replace(inp, proprio=self.ac_proprio(inp.tokens, inp.proprio))
             return fn(inp)
 
         return policy
@@ -366,7 +427,8 @@ class LIMTPolicy(PreTrainedPolicy):
         if self.config.plan_samples > 0 and not kwargs.get("sample", False):
             return binarize_gripper(self.plan(tokens, proprio_n, list(texts), lang))
         # ``sample=True`` (the online loop's data collection) draws from the actor's distribution; default: its mode
-        action = self.actor_critic.act(emb, lang, proprio_n, deterministic=not kwargs.get("sample", False))
+        action = self.actor_critic.act(emb, lang, self.ac_proprio(tokens, proprio_n),
+                                       deterministic=not kwargs.get("sample", False))
         return binarize_gripper(action)[:, None]
 
     @torch.no_grad()
@@ -416,7 +478,7 @@ class LIMTPolicy(PreTrainedPolicy):
         decoder = None if self.world_model.config.has_proprio_head else self._decode_proprio
         out = imagine(self.world_model, open_loop_policy(binarize_gripper(cand.reshape(b * n, h, -1))), rep(tokens),
                       rep(lang_wm), h, start_proprio=rep(proprio_n), proprio_decoder=decoder, greedy=True)
-        last_pro = None if out.proprio is None else out.proprio[:, -1]
+        last_pro = None if out.proprio is None else self.ac_proprio(out.tokens[:, -1], out.proprio[:, -1])
         value = self.actor_critic.value(self.tokenizer.embed(out.tokens[:, -1]), rep(lang_ac), last_pro)
         disc = c.gamma ** torch.arange(h, dtype=cand.dtype, device=cand.device)
         return ((out.rewards * disc).sum(1) + c.gamma**h * value).reshape(b, n)

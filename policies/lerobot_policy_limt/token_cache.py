@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .configuration_limt import IMAGE_KEY, STATE_KEY, TASK_ID_KEY
+from .configuration_limt import IMAGE_KEY, SCENE_KEY, STATE_KEY, TASK_ID_KEY
 from .modeling_limt import REWARD_KEY, LIMTPolicy
 
 
@@ -112,6 +112,7 @@ class TokenCache:
     episode_end: np.ndarray  # (N,) exclusive end index of each frame's episode
     task_ids: torch.Tensor | None = None  # (N,) canonical task id of the frame's episode
     texts: list[str] | None = None  # (N,) the frame's instruction
+    scene: torch.Tensor | None = None  # (N, S) recorded scene state, when the dataset has it
 
     @classmethod
     @torch.no_grad()
@@ -125,7 +126,7 @@ class TokenCache:
         for e in np.unique(ep):
             idx = np.nonzero(ep == e)[0]
             ends[idx] = idx[-1] + 1
-        tokens, states, actions, rewards, texts, task_ids = [], [], [], [], [], []
+        tokens, states, actions, rewards, texts, task_ids, scenes = [], [], [], [], [], [], []
         policy.eval()
         for a in range(0, n, batch):
             items = [ds[i] for i in range(a, min(n, a + batch))]
@@ -138,13 +139,21 @@ class TokenCache:
             actions.append(torch.stack([it["action"] for it in items]).float())
             rewards.append(torch.stack([it[REWARD_KEY].reshape(()) for it in items]).float())
             texts += [it["task"] for it in items]
+            if SCENE_KEY in items[0]:
+                scenes.append(torch.stack([it[SCENE_KEY] for it in items]).float())
             if TASK_ID_KEY in items[0]:
                 task_ids += [int(it[TASK_ID_KEY].reshape(-1)[0]) for it in items]
         uniq = sorted(set(texts))
         emb = policy.embed_instructions(uniq)
         lang = emb[torch.tensor([uniq.index(t) for t in texts])]
         return cls(torch.cat(tokens), torch.cat(states), torch.cat(actions), torch.cat(rewards), lang, ends,
-                   torch.tensor(task_ids) if task_ids else None, texts)
+                   torch.tensor(task_ids) if task_ids else None, texts, torch.cat(scenes) if scenes else None)
+
+    def scene_windows(self, starts: np.ndarray, horizon: int) -> torch.Tensor | None:
+        if self.scene is None:
+            return None
+        raw = starts[:, None] + np.arange(horizon + 1)[None]
+        return self.scene[torch.as_tensor(np.minimum(raw, self.episode_end[starts][:, None] - 1))]
 
     def windows(self, starts: np.ndarray, horizon: int):
         """Windows of H + 1 steps from frame indices ``starts``: tokens, state, actions, rewards, valid, lang."""
@@ -204,7 +213,8 @@ def train_actor_critic(policy: LIMTPolicy, cache: TokenCache, steps: int, batch_
     rng = np.random.default_rng(seed)
     torch.manual_seed(seed)
     ac = policy.actor_critic
-    opt = torch.optim.Adam(ac.trainable_parameters(), lr=lr or c.ac_lr, betas=tuple(c.adam_betas))
+    params = policy.actor_critic_parameters()
+    opt = torch.optim.Adam(params, lr=lr or c.ac_lr, betas=tuple(c.adam_betas))
     policy.world_model.eval()
     policy.tokenizer.eval()
     bs = batch_size or c.ac_batch_size
@@ -215,13 +225,16 @@ def train_actor_critic(policy: LIMTPolicy, cache: TokenCache, steps: int, batch_
         batch = {"task": [cache.texts[i] for i in starts], "action": act}
         if cache.task_ids is not None:
             batch[TASK_ID_KEY] = cache.task_ids[torch.as_tensor(starts)][:, None]
+        scene = cache.scene_windows(starts, c.horizon)
+        if scene is not None:
+            batch[SCENE_KEY] = scene
         metrics: dict = {}
         loss = policy._actor_critic_loss(batch, None, st, policy.normalize_proprio(st), valid, metrics, tokens=tok)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"actor-critic loss became {loss.item()} at cached-token step {step}")
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(ac.trainable_parameters(), c.max_grad_norm)
+        torch.nn.utils.clip_grad_norm_(params, c.max_grad_norm)
         opt.step()
         ac.after_update()
         if step % log_every == 0 or step == steps:

@@ -1,0 +1,116 @@
+"""What each actor-side departure buys, measured in the play table (issue 5's ablation).
+
+From one pretrained checkpoint (tokenizer and world model frozen; default: the one
+bench/offline_learning.py leaves in ``outputs/bench/ol_cached/cached_extended``), a fresh actor-critic is
+trained on cached tokens of the training play data (``token_cache.train_actor_critic``: imagination from
+uniform start states, directive relabeling, behaviour cloning) with each variant's options, then evaluated
+with the held-out validation instructions (and, for reference, the training ones) on the six target tasks:
+
+    base        the checkpoint's actor-critic options (cpu config: BC term, percentile returns, standardised
+                instructions)
+    scene       + ``ac_scene_input`` (the actor-critic reads a scene estimate decoded from the tokens)
+    nobc        base without the behaviour-cloning term (the paper's objective)
+
+``--plan N`` also evaluates each trained variant acting by CEM planning with N samples.
+
+    .venv/bin/python bench/actor_levers.py --variants base scene [--steps 600] [--episodes 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+VARIANTS = {
+    "base": {},
+    "scene": {"ac_scene_input": True},
+    "nobc": {"bc_weight": 0.0},
+}
+
+
+def evaluate(policy, episodes: int, split: str, seed: int = 10_000) -> dict:
+    from lerobot.envs.configs import EnvConfig
+
+    from limt_lerobot.evaluation import PolicyActor, TaskEnvs, evaluate as run_eval
+    from limt_lerobot.tasks import TARGET_TASKS
+
+    env_cfg = EnvConfig.get_choice_class("limt_playtable")()
+    actor = PolicyActor(policy, env_cfg)
+    with TaskEnvs(env_cfg, TARGET_TASKS, min(episodes, 5), split=split, max_steps=50) as envs:
+        r = run_eval(actor, envs, episodes, 50, seed=seed, progress=False)
+    return {"multi_task": round(r.multi_task, 4), "per_task": {k: round(v, 3) for k, v in r.per_task.items()},
+            "episodes_per_task": episodes, "split": split, "seconds": round(r.seconds, 1)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--policy-path", default=str(ROOT / "outputs" / "bench" / "ol_cached" / "cached_extended"))
+    ap.add_argument("--train-data", default=str(ROOT / "outputs" / "bench" / "data" / "play_train"))
+    ap.add_argument("--variants", nargs="+", default=["base", "scene"], choices=sorted(VARIANTS))
+    ap.add_argument("--steps", type=int, default=600, help="actor-critic updates per variant")
+    ap.add_argument("--batch-size", type=int, default=None, help="default: the checkpoint's ac_batch_size")
+    ap.add_argument("--episodes", type=int, default=10, help="evaluation rollouts per task and split")
+    ap.add_argument("--plan", type=int, default=0, help="also evaluate acting by CEM planning with this many samples")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "actor_levers"))
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+
+    import lerobot_policy_limt  # noqa: F401
+    from lerobot_policy_limt import LIMTPolicy
+    from lerobot_policy_limt.token_cache import TokenCache, train_actor_critic
+    from limt_lerobot.evaluation import ensure_plugins
+
+    ensure_plugins()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    policy = LIMTPolicy.from_pretrained(args.policy_path)
+    t0 = time.time()
+    cache = TokenCache.build(policy, Path(args.train_data))
+    cache_s = time.time() - t0
+    scene_stats = None if cache.scene is None else {"mean": cache.scene.mean(0), "std": cache.scene.std(0)}
+    results = {}
+    for name in args.variants:
+        path = out / f"{name}.json"
+        if path.is_file():  # resumable: a finished variant is kept
+            results[name] = json.loads(path.read_text())
+            continue
+        policy = LIMTPolicy.from_pretrained(args.policy_path)
+        for k, v in VARIANTS[name].items():
+            setattr(policy.config, k, v)
+        torch.manual_seed(0)
+        policy.reset_actor_critic(scene_stats=scene_stats)
+        t1 = time.time()
+        log = train_actor_critic(policy, cache, args.steps, batch_size=args.batch_size)
+        train_s = time.time() - t1
+        policy.eval()
+        res = {"variant": name, "options": VARIANTS[name], "steps": args.steps, "train_s": round(train_s, 1),
+               "last_log": log[-1] if log else None,
+               "val": evaluate(policy, args.episodes, "val"), "train": evaluate(policy, args.episodes, "train")}
+        if args.plan:
+            policy.config.plan_samples = args.plan
+            policy.reset()
+            res["val_planning"] = {"plan_samples": args.plan, **evaluate(policy, args.episodes, "val")}
+            policy.config.plan_samples = 0
+        policy.save_pretrained(out / f"{name}_model")
+        path.write_text(json.dumps(res, indent=2))
+        results[name] = res
+        print(f"[actor_levers] {name}: val {res['val']['multi_task']:.3f} train {res['train']['multi_task']:.3f} "
+              f"({train_s:.0f} s training)", flush=True)
+    summary = {"policy_path": args.policy_path, "cache_build_s": round(cache_s, 1), "machine_cpus": os.cpu_count(),
+               "threads": args.threads, "results": results}
+    (out / "actor_levers.json").write_text(json.dumps(summary, indent=2))
+    print(json.dumps({k: {s: v[s]["multi_task"] for s in ("val", "train", "val_planning") if s in v}
+                      for k, v in results.items()}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
