@@ -294,3 +294,24 @@ def test_scene_input_probe_learns_and_round_trips(play_dataset, tmp_path):
     policy.train()
     with pytest.raises(KeyError, match="scene_state"):
         policy.forward(batch)
+
+
+def test_instruction_snap_maps_to_training_paraphrases():
+    """instruction_snap: training paraphrases map to themselves; held-out instructions map to some training
+    paraphrase, of the right task for at least 5 of the 6 target tasks (measured: all but close_drawer)."""
+    from limt_lerobot.tasks import PLAY_TASKS, TARGET_TASKS, get_task, task_of_instruction
+
+    policy = LIMTPolicy(tiny_config(instruction_snap=True))
+    plain = LIMTPolicy(tiny_config())
+    train = [t for name in PLAY_TASKS for t in get_task(name).train_instructions]
+    torch.testing.assert_close(policy.embed_instructions(train[:12]), plain.embed_instructions(train[:12]))
+    bank = plain.embed_instructions(train)
+    right = 0
+    for name in TARGET_TASKS:
+        task = get_task(name)
+        held = list(getattr(task, "val_instructions", None) or [task.val_instruction])
+        snapped = policy.embed_instructions(held)
+        idx = [int(((bank - e) ** 2).sum(-1).argmin()) for e in snapped]
+        assert all(float(((bank[i] - e) ** 2).sum()) < 1e-8 for i, e in zip(idx, snapped))
+        right += all(task_of_instruction(train[i]) == name for i in idx)
+    assert right >= 5, right

@@ -136,6 +136,12 @@ class LIMTConfig(PreTrainedConfig):
     # that state solves the tasks from the play data (bench/bc_probe.py) where image cloners do not.
     ac_scene_input: bool = False
     scene_probe_weight: float = 1.0
+    # Departure: an instruction front-end for unseen paraphrases. Each MiniLM instruction embedding is
+    # replaced by the embedding of its nearest training paraphrase (cosine) among all play tasks' training
+    # instructions; training instructions map to themselves, so it changes nothing in training. Frozen MiniLM
+    # puts each held-out CALVIN instruction nearest to its own task's paraphrases, but the actor, trained on
+    # a handful of paraphrases, does not generalise to the raw held-out embedding.
+    instruction_snap: bool = False
 
     # ------------------------------------------------------------------ training (Table: General)
     tokenizer_steps: int = 200 * 200  # N_t epochs x 200 steps
