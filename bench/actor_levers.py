@@ -11,7 +11,8 @@ with the held-out validation instructions (and, for reference, the training ones
     scene       + ``ac_scene_input`` (the actor-critic reads a scene estimate decoded from the tokens)
     nobc        base without the behaviour-cloning term (the paper's objective)
 
-``--plan N`` also evaluates each trained variant acting by CEM planning with N samples.
+Each trained variant is also evaluated with ``instruction_snap`` (held-out instructions mapped to a training
+paraphrase; no retraining), and with ``--plan N`` acting by CEM planning with N samples.
 
     .venv/bin/python bench/actor_levers.py --variants base scene [--steps 600] [--episodes 10]
 """
@@ -94,6 +95,10 @@ def main(argv=None) -> int:
         res = {"variant": name, "options": VARIANTS[name], "steps": args.steps, "train_s": round(train_s, 1),
                "last_log": log[-1] if log else None,
                "val": evaluate(policy, args.episodes, "val"), "train": evaluate(policy, args.episodes, "train")}
+        # the instruction front-end (``instruction_snap``) needs no retraining: training paraphrases map to themselves
+        policy.config.instruction_snap = True
+        res["val_snap"] = evaluate(policy, args.episodes, "val")
+        policy.config.instruction_snap = VARIANTS[name].get("instruction_snap", False)
         if args.plan:
             policy.config.plan_samples = args.plan
             policy.reset()
@@ -107,7 +112,7 @@ def main(argv=None) -> int:
     summary = {"policy_path": args.policy_path, "cache_build_s": round(cache_s, 1), "machine_cpus": os.cpu_count(),
                "threads": args.threads, "results": results}
     (out / "actor_levers.json").write_text(json.dumps(summary, indent=2))
-    print(json.dumps({k: {s: v[s]["multi_task"] for s in ("val", "train", "val_planning") if s in v}
+    print(json.dumps({k: {s: v[s]["multi_task"] for s in ("val", "train", "val_snap", "val_planning") if s in v}
                       for k, v in results.items()}, indent=2))
     return 0
 
