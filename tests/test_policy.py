@@ -114,6 +114,22 @@ def test_from_pretrained_and_policy_path(trained, play_dataset):
     assert a.shape == (2, 7) and torch.isfinite(a).all() and set(a[:, -1].tolist()) <= {-1.0, 1.0}
 
 
+def train_steps(policy: LIMTPolicy, ds, steps: int, batch: int = 8) -> list[dict]:
+    """``steps`` lerobot-train-style updates (policy.forward + Adam) on random windows; returns the metrics."""
+    opt = torch.optim.Adam(policy.get_optim_params())
+    policy.train()
+    rng = np.random.default_rng(0)
+    out = []
+    for _ in range(steps):
+        loss, m = policy.forward(collate(ds, rng.choice(len(ds), batch, replace=False)))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        policy.update()
+        out.append(m)
+    return out
+
+
 def test_select_action_depends_on_the_instruction(play_dataset):
     """Behaviour cloning (the actor's BC term) on recorded play makes actions task dependent."""
     torch.manual_seed(0)
@@ -121,15 +137,7 @@ def test_select_action_depends_on_the_instruction(play_dataset):
     policy = LIMTPolicy(cfg)
     ds = window_dataset(play_dataset, cfg.horizon)
     before = action_by_instruction(policy, collate(ds, [0]))["mean_pairwise_max_abs_diff"]
-    opt = torch.optim.Adam(policy.get_optim_params())
-    policy.train()
-    rng = np.random.default_rng(0)
-    for _ in range(60):
-        loss, m = policy.forward(collate(ds, rng.choice(len(ds), 8, replace=False)))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        policy.update()
+    train_steps(policy, ds, 60)
     after = action_by_instruction(policy, collate(ds, [0]))
     # one state, six instructions: the untrained actor barely separates them, the trained one does
     assert after["mean_pairwise_max_abs_diff"] > max(10 * before, 1e-2), (before, after)
@@ -268,17 +276,7 @@ def test_scene_input_probe_learns_and_round_trips(play_dataset, tmp_path):
     ds = window_dataset(play_dataset, cfg.horizon)
     policy = LIMTPolicy(cfg, dataset_stats=ds.meta.stats)
     assert policy.actor_critic.config.proprio_dim == 13
-    opt = torch.optim.Adam(policy.get_optim_params())
-    policy.train()
-    rng = np.random.default_rng(0)
-    mses = []
-    for _ in range(120):
-        loss, m = policy.forward(collate(ds, rng.choice(len(ds), 8, replace=False)))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        policy.update()
-        mses.append(m["scene_probe_mse"])
+    mses = [m["scene_probe_mse"] for m in train_steps(policy, ds, 120)]
     assert np.mean(mses[-10:]) < 0.75 * np.mean(mses[:5]), mses  # (an untrained tokenizer's codes)
     batch = collate(ds, [0])
     obs = {"observation.images.static": batch["observation.images.static"][:, 0],

@@ -103,13 +103,14 @@ class LIMTPolicy(PreTrainedPolicy):
         extra = list(self.scene_probe.parameters()) if self.config.ac_scene_input else []
         return list(self.actor_critic.trainable_parameters()) + extra
 
-    def ac_proprio(self, tokens: Tensor, proprio_n: Tensor | None) -> Tensor | None:
+    def ac_proprio(self, tokens: Tensor, proprio_n: Tensor | None, emb: Tensor | None = None) -> Tensor | None:
         """The actor-critic's proprio input: the normalised proprio, with ``ac_scene_input`` followed by the
-        scene probe's estimate from the tokens (detached: the actor-critic does not train the probe)."""
+        scene probe's estimate from the tokens (detached: the actor-critic does not train the probe).
+        ``emb``: the tokens' embeddings when the caller already has them."""
         if not self.config.ac_scene_input or proprio_n is None:
             return proprio_n
         with torch.no_grad():
-            scene = self.scene_probe(self._embed_any(tokens))
+            scene = self.scene_probe(self._embed_any(tokens) if emb is None else emb)
         return torch.cat([proprio_n, scene], -1)
 
     def _embed_any(self, tokens: Tensor) -> Tensor:
@@ -399,7 +400,7 @@ class LIMTPolicy(PreTrainedPolicy):
             with torch.no_grad():
                 emb = self.tokenizer.embed(tokens[sel])
             bc = BCBatch(obs_emb=emb, lang=lang_real[:, None].expand(-1, k, -1)[sel],
-                         proprio=self.ac_proprio(tokens[sel], proprio_n[sel]), actions=acts[sel])
+                         proprio=self.ac_proprio(tokens[sel], proprio_n[sel], emb), actions=acts[sel])
         loss, m = self.actor_critic.compute_loss(imagined, bc)
         metrics.update({f"ac_{k}": v for k, v in m.items()})
         if c.ac_scene_input:
@@ -452,7 +453,7 @@ class LIMTPolicy(PreTrainedPolicy):
         if self.config.plan_samples > 0 and not kwargs.get("sample", False):
             return binarize_gripper(self.plan(tokens, proprio_n, list(texts), lang))
         # ``sample=True`` (the online loop's data collection) draws from the actor's distribution; default: its mode
-        action = self.actor_critic.act(emb, lang, self.ac_proprio(tokens, proprio_n),
+        action = self.actor_critic.act(emb, lang, self.ac_proprio(tokens, proprio_n, emb),
                                        deterministic=not kwargs.get("sample", False))
         return binarize_gripper(action)[:, None]
 
