@@ -57,6 +57,9 @@ FPS = S.CONTROL_HZ  # 30
 IMAGE_KEY = "observation.images.static"
 TASK_ID_KEY = "observation.task_id"
 LIMT_META = "meta/limt.json"
+# Not stored: added to each window by the online sampler. (H + 1,) bool, whether the recorded action of a
+# frame is worth imitating (offline play: always; an online rollout: only before its success).
+IMITATE_KEY = "limt.imitate"
 FORMAT_VERSION = 1
 KINDS = ("annotated", "play", "filtered", "relabeled")
 DEFAULT_IMAGE_SIZE = 64

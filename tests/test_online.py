@@ -399,3 +399,44 @@ def test_kill_and_resume(tmp_path, one_epoch_run, tiny_ckpt, offline_root):
     leftovers = [p for p in (out / "online_buffer").glob(".tmp-*")] + [p for p in (out / "checkpoints").glob(".tmp-*")]
     assert leftovers == []
     assert doc["history"][2]["buffer_episodes"] == 4 and np.isfinite(doc["history"][2]["train"]["loss"])
+
+
+def test_online_imitation_mask_and_frozen_modules(tmp_path, offline_root, rollouts):
+    """Online rollouts are imitated only before their success; online_frozen keeps tokenizer and world model fixed."""
+    from limt_lerobot.dataset_contract import IMITATE_KEY
+    from limt_lerobot.evaluation import make_policy_processors
+
+    policy = make_tiny_policy(bc_weight=1.0, online_frozen=("tokenizer", "world_model"))
+    cfg = policy.config
+    cfg.online = True
+    eps = as_episodes(rollouts)
+    eps[0].success, eps[0].info["success_step"] = True, 5  # its task held after 5 actions
+    for e in eps[1:]:
+        e.success = False
+    buf = OnlineBuffer(tmp_path / "buf", n_max=8)
+    buf.append(eps, tag={"epoch": 1})
+    sampler = MixtureSampler(open_offline_dataset(offline_root, cfg), buf, cfg, p_max=0.5, seed=0)
+    src = sampler._online[0]
+    assert src.imitate_until.tolist() == [5] + [0] * (len(eps) - 1)
+    for _ in range(20):
+        item = sampler._window(src, 0)
+        first = int(item["frame_index"])
+        assert item[IMITATE_KEY].tolist() == [first + j < 5 for j in range(HORIZON + 1)]
+        assert not sampler._window(src, 1)[IMITATE_KEY].any()
+        assert sampler._window(sampler.offline, 0)[IMITATE_KEY].all()
+
+    # a batch of failed rollouts only: nothing to imitate, and only the actor-critic gets gradients
+    pre, _ = make_policy_processors(policy)
+    from limt_lerobot.online.sampling import collate, with_sampler_keys
+    batch = collate([sampler._window(src, 1) for _ in range(3)])
+    policy.train()
+    loss, metrics = policy.forward(with_sampler_keys(pre(batch), batch))
+    assert metrics["bc_frames"] == 0.0 and "tok_loss" not in metrics and "wm_loss" not in metrics
+    loss.backward()
+    assert all(p.grad is None for p in policy.tokenizer.parameters())
+    assert all(p.grad is None for p in policy.world_model.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.actor_critic.parameters())
+    policy.zero_grad(set_to_none=True)
+    batch = collate([sampler._window(src, 0) for _ in range(3)])
+    _, metrics = policy.forward(with_sampler_keys(pre(batch), batch))
+    assert metrics["bc_frames"] == float(batch[IMITATE_KEY].sum()) > 0

@@ -294,12 +294,14 @@ def test_scene_input_probe_learns_and_round_trips(play_dataset, tmp_path):
         policy.forward(batch)
 
 
-def test_instruction_snap_maps_to_training_paraphrases():
+@pytest.mark.parametrize("snap_by, need", [("mean_cosine", 5), ("classifier", 6)])
+def test_instruction_snap_maps_to_training_paraphrases(snap_by, need):
     """instruction_snap: training paraphrases map to themselves; held-out instructions map to some training
-    paraphrase, of the right task for at least 5 of the 6 target tasks (measured: all but close_drawer)."""
+    paraphrase, of the right task for at least 5 of the 6 target tasks by mean cosine (measured: all but
+    close_drawer) and for all 6 with the classifier."""
     from limt_lerobot.tasks import PLAY_TASKS, TARGET_TASKS, get_task, task_of_instruction
 
-    policy = LIMTPolicy(tiny_config(instruction_snap=True))
+    policy = LIMTPolicy(tiny_config(instruction_snap=True, instruction_snap_by=snap_by))
     plain = LIMTPolicy(tiny_config())
     train = [t for name in PLAY_TASKS for t in get_task(name).train_instructions]
     torch.testing.assert_close(policy.embed_instructions(train[:12]), plain.embed_instructions(train[:12]))
@@ -312,4 +314,4 @@ def test_instruction_snap_maps_to_training_paraphrases():
         idx = [int(((bank - e) ** 2).sum(-1).argmin()) for e in snapped]
         assert all(float(((bank[i] - e) ** 2).sum()) < 1e-8 for i, e in zip(idx, snapped))
         right += all(task_of_instruction(train[i]) == name for i in idx)
-    assert right >= 5, right
+    assert right >= need, right

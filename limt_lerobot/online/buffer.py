@@ -89,6 +89,7 @@ class ChunkInfo:
     tasks: tuple[str, ...]
     successes: tuple[bool, ...]
     tag: dict
+    success_steps: tuple[int | None, ...] = ()  # per episode: actions taken when its task first held
 
     @property
     def num_episodes(self) -> int:
@@ -193,6 +194,7 @@ class OnlineBuffer:
             tasks=tuple(str(e["task"]) for e in eps),
             successes=tuple(bool(e.get("success", False)) for e in eps),
             tag=dict(limt.get("tag") or {}),
+            success_steps=tuple(None if e.get("success_step") is None else int(e["success_step"]) for e in eps),
         )
 
     def chunks(self) -> list[ChunkInfo]:

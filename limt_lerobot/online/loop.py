@@ -59,7 +59,7 @@ import numpy as np
 
 from limt_lerobot.dataset_contract import json_default
 from limt_lerobot.online.buffer import OnlineBuffer, OnlineEpisode
-from limt_lerobot.online.sampling import MixtureSampler, open_offline_dataset
+from limt_lerobot.online.sampling import MixtureSampler, open_offline_dataset, with_sampler_keys
 
 log = logging.getLogger("limt.train_online")
 
@@ -563,7 +563,8 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
 
                 bar = tqdm(total=res.steps_per_epoch, desc=f"train epoch {epoch}", unit="update", leave=False)
             for i in range(res.steps_per_epoch):
-                batch = preprocessor(sampler.sample(res.batch_size))
+                raw = sampler.sample(res.batch_size)
+                batch = with_sampler_keys(preprocessor(raw), raw)
                 n_online += sampler.last_online
                 row = learner.update(batch)
                 step += 1

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from limt_lerobot.dataset_contract import IMITATE_KEY
 from limt_lerobot.online.buffer import OnlineBuffer
 
 # shares of (first half, third quarter, last quarter)
@@ -75,6 +76,8 @@ class _Source:
     dataset: object
     starts: np.ndarray
     lengths: np.ndarray
+    # per episode: frames before this index have actions worth imitating (None: every frame)
+    imitate_until: np.ndarray | None = None
 
 
 def _episode_table(dataset) -> tuple[np.ndarray, np.ndarray]:
@@ -84,6 +87,13 @@ def _episode_table(dataset) -> tuple[np.ndarray, np.ndarray]:
     if getattr(dataset, "episodes", None) is not None:
         raise ValueError("MixtureSampler reads whole datasets; make an episode subset with `limt-dataset filter`")
     return starts, ends - starts
+
+
+def _imitate_until(info) -> np.ndarray:
+    """Per episode of a chunk: its success step if it succeeded (no steps of a failed rollout are imitated)."""
+    steps = info.success_steps or (None,) * info.num_episodes
+    return np.asarray([(s if s is not None else length) if ok else 0
+                       for ok, s, length in zip(info.successes, steps, info.lengths)], np.int64)
 
 
 def open_offline_dataset(root: str | Path, policy_config, repo_id: str | None = None, video_backend: str = "pyav"):
@@ -113,6 +123,16 @@ def collate(items: list[dict]) -> dict:
         if k.startswith("observation.image") and isinstance(v, torch.Tensor) and v.dtype == torch.uint8:
             batch[k] = v.float() / 255.0
     return batch
+
+
+def with_sampler_keys(processed: dict, raw: dict) -> dict:
+    """``processed`` (a LeRobot preprocessor's output) with the keys the sampler adds (``IMITATE_KEY``) put back:
+    LeRobot's pipeline keeps only the keys it knows (observations, action, reward, padding, task)."""
+    dev = processed["action"].device if isinstance(processed.get("action"), torch.Tensor) else None
+    for k in (IMITATE_KEY,):
+        if k in raw and k not in processed:
+            processed[k] = raw[k].to(dev) if dev is not None else raw[k]
+    return processed
 
 
 class MixtureSampler:
@@ -162,7 +182,7 @@ class MixtureSampler:
                 self._opened[info.seq] = self.buffer.open_chunk(info.seq, policy_config=self.policy_config)
             n = info.num_episodes - first
             sources.append(_Source(self._opened[info.seq], np.asarray(info.starts[first:], np.int64),
-                                   np.asarray(info.lengths[first:], np.int64)))
+                                   np.asarray(info.lengths[first:], np.int64), _imitate_until(info)[first:]))
             index.extend((len(sources) - 1, e) for e in range(n))
         self._online = sources
         self._online_index = np.asarray(index, np.int64).reshape(-1, 2)
@@ -178,7 +198,13 @@ class MixtureSampler:
 
     def _window(self, source: _Source, episode: int) -> dict:
         start = int(self.rng.integers(int(source.lengths[episode])))
-        return source.dataset[int(source.starts[episode]) + start]
+        item = source.dataset[int(source.starts[episode]) + start]
+        n = item["action"].shape[0] if item["action"].dim() > 1 else 1
+        if source.imitate_until is None:  # offline play: every recorded action (padding is flagged apart)
+            item[IMITATE_KEY] = torch.ones(n, dtype=torch.bool)
+        else:
+            item[IMITATE_KEY] = torch.arange(start, start + n) < int(source.imitate_until[episode])
+        return item
 
     def sample(self, batch_size: int) -> dict:
         """One batch of ``batch_size`` windows; ``self.last_online`` says how many came from D_online."""

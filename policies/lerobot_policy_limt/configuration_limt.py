@@ -142,6 +142,11 @@ class LIMTConfig(PreTrainedConfig):
     # puts each held-out CALVIN instruction nearest to its own task's paraphrases, but the actor, trained on
     # a handful of paraphrases, does not generalise to the raw held-out embedding.
     instruction_snap: bool = False
+    # How the snap picks the task: "mean_cosine" (the task whose paraphrases are closest on average) or
+    # "classifier" (logistic regression on the standardised embeddings of the training paraphrases; leave-one-
+    # paraphrase-out accuracy on the training instructions 0.905 vs 0.863 for mean cosine). The chosen task's
+    # nearest training paraphrase replaces the embedding in both cases.
+    instruction_snap_by: str = "mean_cosine"
 
     # ------------------------------------------------------------------ training (Table: General)
     tokenizer_steps: int = 200 * 200  # N_t epochs x 200 steps
@@ -163,6 +168,13 @@ class LIMTConfig(PreTrainedConfig):
     n_rollout: int = 120
     episode_steps: int = 50  # T
     n_max: int = 5000
+    # Departure: parts kept fixed in the online phase ("tokenizer", "world_model"); the paper trains all
+    # three. At small batches every tokenizer update moves the codes the actor reads and the pretrained
+    # policy unlearns (measured: bench/online_learning.py).
+    online_frozen: tuple[str, ...] = ()
+    # With bc_weight > 0, online rollouts are imitated only where they are worth it: the actions of a
+    # successful episode up to its success (self-imitation); False imitates every recorded online action.
+    bc_online_successes_only: bool = True
 
     # ------------------------------------------------------------------ acting
     # Departure: plan with the world model at inference (CEM over H-step action sequences around the
@@ -175,6 +187,12 @@ class LIMTConfig(PreTrainedConfig):
     plan_execute_steps: int = 4  # actions of the plan executed before replanning
 
     def __post_init__(self):
+        if self.instruction_snap_by not in ("mean_cosine", "classifier"):
+            raise ValueError(f"instruction_snap_by must be 'mean_cosine' or 'classifier', got {self.instruction_snap_by!r}")
+        bad = sorted(set(self.online_frozen) - {"tokenizer", "world_model"})
+        if bad:
+            raise ValueError(f"online_frozen may name 'tokenizer' and 'world_model', got {list(self.online_frozen)} "
+                             "(on the command line as JSON: --policy.online_frozen='[\"tokenizer\",\"world_model\"]')")
         super().__post_init__()
         if self.plan_samples and not (0 < self.plan_elites <= self.plan_samples and self.plan_iterations >= 1
                                       and 1 <= self.plan_execute_steps <= self.horizon and self.plan_std > 0):

@@ -22,6 +22,7 @@ import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
+from limt_lerobot.dataset_contract import IMITATE_KEY
 from limt_lerobot.imagination import imagine, open_loop_policy
 from limt_lerobot.language import InstructionEncoder, TaskIdEncoder
 from limt_lerobot.models.actor_critic import ActorCritic, BCBatch, ImaginedBatch
@@ -168,22 +169,26 @@ class LIMTPolicy(PreTrainedPolicy):
         return emb
 
     def _snap_to_training_paraphrases(self, emb: Tensor) -> Tensor:
-        """Each embedding -> a training paraphrase's embedding (``instruction_snap``): the task whose training
-        paraphrases are closest on average (mean cosine), then that task's nearest paraphrase. A training
-        paraphrase maps to itself. (On the play table's held-out instructions the single nearest paraphrase
-        picks the right task for 4 of the 6 target tasks, the per-task mean for 5: close_drawer's still lands
-        on open_drawer.)"""
+        """Each embedding -> a training paraphrase's embedding (``instruction_snap``): the task chosen by
+        ``instruction_snap_by`` (mean cosine to its training paraphrases, or a classifier fitted on them), then
+        that task's nearest paraphrase. A training paraphrase maps to itself. (On the play table's held-out
+        instructions of the six target tasks: mean cosine picks 5 of 6 -- close_drawer's lands on open_drawer --
+        the classifier all 6.)"""
         bank = self.__dict__.get("_paraphrase_bank")
         if bank is None:
             pairs = [(i, text) for i, name in enumerate(PLAY_TASKS) for text in get_task(name).train_instructions]
-            raw = self._encoder("minilm").encode([t for _, t in pairs])
+            raw = self._encoder("minilm").encode([t for _, t in pairs]).float().cpu()
             owner = torch.tensor([i for i, _ in pairs])
             onehot = torch.nn.functional.one_hot(owner, len(PLAY_TASKS)).float()
-            bank = (raw, torch.nn.functional.normalize(raw.float(), dim=-1), owner, onehot / onehot.sum(0).clamp(min=1))
+            bank = (raw, torch.nn.functional.normalize(raw, dim=-1), owner, onehot / onehot.sum(0).clamp(min=1),
+                    *_fit_instruction_classifier(raw, owner, len(PLAY_TASKS)))
             self.__dict__["_paraphrase_bank"] = bank
-        raw, vecs, owner, avg = (t.to(emb.device) for t in bank)
+        raw, vecs, owner, avg, mean, std, w, b = (t.to(emb.device) for t in bank)
         sim = torch.nn.functional.normalize(emb.float(), dim=-1) @ vecs.T  # (B, P)
-        task = (sim @ avg).argmax(-1)  # (B,) mean cosine per task
+        if self.config.instruction_snap_by == "classifier":
+            task = (((emb.float() - mean) / std) @ w + b).argmax(-1)
+        else:
+            task = (sim @ avg).argmax(-1)  # (B,) mean cosine per task
         masked = sim.masked_fill(owner[None] != task[:, None], -2.0)
         exact = sim.max(-1).values > 0.9999
         pick = torch.where(exact, sim.argmax(-1), masked.argmax(-1))
@@ -238,7 +243,8 @@ class LIMTPolicy(PreTrainedPolicy):
         proprio_n = self.normalize_proprio(state)
         metrics: dict[str, float] = {"stage": float(stage), "train_step": float(int(self.train_step))}
 
-        loss = self._tokenizer_loss(images, proprio_n, valid, metrics)
+        frozen = set(self.config.online_frozen) if stage == 4 else set()
+        loss = images.new_zeros(()) if "tokenizer" in frozen else self._tokenizer_loss(images, proprio_n, valid, metrics)
         if stage in (1, 2):
             if images.shape[1] < 2:
                 raise ValueError("LIMT world-model stages need windows of frames: train with lerobot-train, "
@@ -247,7 +253,8 @@ class LIMTPolicy(PreTrainedPolicy):
         elif stage == 3:
             loss = self._actor_critic_loss(batch, images, state, proprio_n, valid, metrics)
         elif stage == 4:
-            loss = loss + self._world_model_loss(batch, images, state, proprio_n, valid, 2, metrics)
+            if "world_model" not in frozen:
+                loss = loss + self._world_model_loss(batch, images, state, proprio_n, valid, 2, metrics)
             loss = loss + self._actor_critic_loss(batch, images, state, proprio_n, valid, metrics)
 
         if not torch.isfinite(loss):
@@ -397,10 +404,14 @@ class LIMTPolicy(PreTrainedPolicy):
             k = valid.shape[1]
             acts = batch["action"][:, :k]
             sel = valid & ~batch.get("action_is_pad", torch.zeros_like(valid))[:, :k]
-            with torch.no_grad():
-                emb = self.tokenizer.embed(tokens[sel])
-            bc = BCBatch(obs_emb=emb, lang=lang_real[:, None].expand(-1, k, -1)[sel],
-                         proprio=self.ac_proprio(tokens[sel], proprio_n[sel], emb), actions=acts[sel])
+            if c.bc_online_successes_only and IMITATE_KEY in batch:
+                sel = sel & batch[IMITATE_KEY][:, :k].bool()  # online rollouts: only up to their success
+            metrics["bc_frames"] = float(sel.sum())
+            if bool(sel.any()):
+                with torch.no_grad():
+                    emb = self.tokenizer.embed(tokens[sel])
+                bc = BCBatch(obs_emb=emb, lang=lang_real[:, None].expand(-1, k, -1)[sel],
+                             proprio=self.ac_proprio(tokens[sel], proprio_n[sel], emb), actions=acts[sel])
         loss, m = self.actor_critic.compute_loss(imagined, bc)
         metrics.update({f"ac_{k}": v for k, v in m.items()})
         if c.ac_scene_input:
@@ -526,6 +537,26 @@ class LIMTPolicy(PreTrainedPolicy):
 
         with hub_errors_as_messages(self.config.repo_id):
             return super().push_model_to_hub(cfg, peft_model=peft_model, state_dict=state_dict, dataset_meta=dataset_meta)
+
+
+def _fit_instruction_classifier(x: Tensor, y: Tensor, n_classes: int, weight_decay: float = 0.1):
+    """Multinomial logistic regression on standardised embeddings (deterministic: zero init, L-BFGS).
+    Returns (mean, std, W, b). Fitted on the training paraphrases only, in well under a second."""
+    mean, std = x.mean(0), x.std(0) + 1e-6
+    z = (x - mean) / std
+    w = torch.zeros(x.shape[1], n_classes, requires_grad=True)
+    b = torch.zeros(n_classes, requires_grad=True)
+    opt = torch.optim.LBFGS([w, b], max_iter=300)
+
+    def closure():
+        opt.zero_grad()
+        loss = torch.nn.functional.cross_entropy(z @ w + b, y) + weight_decay * (w ** 2).sum()
+        loss.backward()
+        return loss
+
+    with torch.enable_grad():
+        opt.step(closure)
+    return mean, std, w.detach(), b.detach()
 
 
 def binarize_gripper(action: Tensor) -> Tensor:

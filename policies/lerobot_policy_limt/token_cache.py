@@ -242,3 +242,120 @@ def train_actor_critic(policy: LIMTPolicy, cache: TokenCache, steps: int, batch_
             log.append(m)
             _log_line("token_cache", step, steps, m, tuple(k for k in m if k.startswith("ac_"))[:6])
     return log
+
+
+# ------------------------------------------------------------------------------------------------ command
+STAGE_ORDER = ("tokenizer", "world_model", "actor_critic")
+
+
+def _save_stage(policy: LIMTPolicy, src: "Path", dst: "Path") -> None:
+    """``dst``: the checkpoint ``src`` with this policy's weights and config (processors kept), written
+    next to it and renamed into place, so ``dst`` exists only complete."""
+    import os
+    import shutil
+    from pathlib import Path
+
+    dst = Path(dst)
+    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp, ignore=shutil.ignore_patterns("model.safetensors", "config.json"))
+    policy.save_pretrained(tmp)
+    if dst.exists():
+        shutil.rmtree(dst)
+    os.replace(tmp, dst)
+
+
+def train_from_caches(policy_path, dataset, out, tokenizer_steps: int = 0, world_model_steps: int = 0,
+                      actor_critic_steps: int = 0, frames=None, tokenizer_batch_size: int = 16,
+                      tokenizer_final_lr_fraction: float = 0.1, world_model_batch_size: int = 32,
+                      actor_critic_batch_size: int | None = None, reset_actor_critic: bool = True,
+                      seed: int = 0) -> "Path":
+    """Continue a lerobot-train checkpoint with the cached stages, in order: tokenizer (on the decoded frames
+    of ``frames``, default ``dataset`` + ``-play`` when it exists), world model and actor-critic (on the
+    tokens of ``dataset``; a fresh actor-critic and scene probe unless ``reset_actor_critic`` is False).
+    Each finished stage is saved under ``out/stages/<stage>`` and skipped when the command is rerun;
+    the result is ``out/pretrained_model`` (a LeRobot checkpoint: ``--policy.path`` of train-online / eval).
+    ``out/cached_train.json`` records each stage's steps, seconds and logged metrics."""
+    import json
+    from pathlib import Path
+
+    out, dataset = Path(out), Path(dataset)
+    steps = {"tokenizer": tokenizer_steps, "world_model": world_model_steps, "actor_critic": actor_critic_steps}
+    if min(steps.values()) < 0:
+        raise ValueError(f"stage steps must be >= 0, got {steps}")
+    if not (dataset / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"--dataset {dataset} is not a LeRobot dataset (no meta/info.json)")
+    frames = Path(frames) if frames else dataset.with_name(dataset.name + "-play")
+    if not (frames / "meta" / "info.json").is_file():
+        frames = dataset
+    (out / "stages").mkdir(parents=True, exist_ok=True)
+    record_path = out / "cached_train.json"
+    record = json.loads(record_path.read_text()) if record_path.is_file() else {"source": str(policy_path), "stages": {}}
+    src = Path(policy_path)
+    todo = [s for s in STAGE_ORDER if steps[s] > 0]
+    for s in todo:  # resume after the last finished stage
+        if (out / "stages" / s / "model.safetensors").is_file() and s in record["stages"]:
+            src = out / "stages" / s
+    policy = LIMTPolicy.from_pretrained(src)
+    policy.eval()
+    cache = None
+    for stage in todo:
+        if (out / "stages" / stage / "model.safetensors").is_file() and stage in record["stages"]:
+            print(f"[cached] {stage}: done earlier, skipped", flush=True)
+            continue
+        torch.manual_seed(seed)
+        t0 = time.time()
+        if stage == "tokenizer":
+            log = train_tokenizer(policy, FrameCache.build(frames), steps[stage], batch_size=tokenizer_batch_size,
+                                  seed=seed, final_lr_fraction=tokenizer_final_lr_fraction)
+        else:
+            if cache is None:
+                cache = TokenCache.build(policy, dataset)
+            if stage == "world_model":
+                log = train_world_model(policy, cache, steps[stage], batch_size=world_model_batch_size, seed=seed)
+            else:
+                if reset_actor_critic:
+                    stats = None if cache.scene is None else {"mean": cache.scene.mean(0), "std": cache.scene.std(0)}
+                    policy.reset_actor_critic(scene_stats=stats)
+                log = train_actor_critic(policy, cache, steps[stage], batch_size=actor_critic_batch_size, seed=seed)
+        _save_stage(policy, src, out / "stages" / stage)
+        src = out / "stages" / stage
+        record["stages"][stage] = {"steps": steps[stage], "seconds": round(time.time() - t0, 1), "log": log}
+        record_path.write_text(json.dumps(record, indent=2))
+    _save_stage(policy, src, out / "pretrained_model")
+    return out / "pretrained_model"
+
+
+def main(argv=None) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(
+        prog="limt-cached-train",
+        description="Continue a LIMT lerobot-train checkpoint with the cached tokenizer / world-model / "
+                    "actor-critic stages (CPU budgets); writes OUT/pretrained_model. Reruns skip finished stages.")
+    ap.add_argument("--policy-path", required=True, help="a LIMT checkpoint (.../checkpoints/last/pretrained_model)")
+    ap.add_argument("--dataset", required=True, help="the annotated play dataset the checkpoint was trained on")
+    ap.add_argument("--frames", default=None, help="dataset whose frames train the tokenizer (default: DATASET-play)")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--tokenizer-steps", type=int, default=0)
+    ap.add_argument("--tokenizer-batch-size", type=int, default=16)
+    ap.add_argument("--tokenizer-final-lr-fraction", type=float, default=0.1)
+    ap.add_argument("--world-model-steps", type=int, default=0)
+    ap.add_argument("--world-model-batch-size", type=int, default=32)
+    ap.add_argument("--actor-critic-steps", type=int, default=0)
+    ap.add_argument("--actor-critic-batch-size", type=int, default=None)
+    ap.add_argument("--keep-actor-critic", action="store_true", help="continue the checkpoint's actor-critic")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args(argv)
+    path = train_from_caches(a.policy_path, a.dataset, a.out, a.tokenizer_steps, a.world_model_steps,
+                             a.actor_critic_steps, frames=a.frames, tokenizer_batch_size=a.tokenizer_batch_size,
+                             tokenizer_final_lr_fraction=a.tokenizer_final_lr_fraction,
+                             world_model_batch_size=a.world_model_batch_size,
+                             actor_critic_batch_size=a.actor_critic_batch_size,
+                             reset_actor_critic=not a.keep_actor_critic, seed=a.seed)
+    print(f"[cached] wrote {path}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
