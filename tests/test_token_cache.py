@@ -42,3 +42,36 @@ def test_cached_stages_learn(play_dataset):
     assert ac_log[-1]["ac_bc_nll"] < ac_log[0]["ac_bc_nll"], ac_log
     after = action_by_instruction(policy, state)["mean_pairwise_max_abs_diff"]
     assert after > max(10 * before, 3e-3), (before, after)
+
+
+def test_train_from_caches_writes_a_checkpoint_and_resumes_by_stage(play_dataset, tmp_path, capsys):
+    """limt-cached-train: stages in order, each saved; a rerun with a new stage skips the finished ones."""
+    import json
+
+    from limt_lerobot.evaluation import make_policy_processors
+    from lerobot_policy_limt.token_cache import main
+
+    policy = LIMTPolicy(tiny_config(perceptual_weight=0.0))
+    src = tmp_path / "src"
+    policy.save_pretrained(src)
+    for proc in make_policy_processors(policy):
+        proc.save_pretrained(src)
+    out = tmp_path / "cached"
+    base = ["--policy-path", str(src), "--dataset", str(play_dataset), "--out", str(out),
+            "--tokenizer-steps", "3", "--world-model-steps", "3", "--world-model-batch-size", "4"]
+    assert main(base) == 0
+    rec = json.loads((out / "cached_train.json").read_text())
+    assert list(rec["stages"]) == ["tokenizer", "world_model"]
+    wm_mtime = (out / "stages" / "world_model" / "model.safetensors").stat().st_mtime
+    capsys.readouterr()
+    assert main(base + ["--actor-critic-steps", "2", "--actor-critic-batch-size", "4"]) == 0
+    said = capsys.readouterr().out
+    assert "tokenizer: done earlier, skipped" in said and "world_model: done earlier, skipped" in said
+    assert (out / "stages" / "world_model" / "model.safetensors").stat().st_mtime == wm_mtime
+    assert list(json.loads((out / "cached_train.json").read_text())["stages"]) == ["tokenizer", "world_model", "actor_critic"]
+    final = LIMTPolicy.from_pretrained(out / "pretrained_model")  # a complete LeRobot checkpoint, processors kept
+    assert (out / "pretrained_model" / "policy_preprocessor.json").is_file()
+    trained = LIMTPolicy.from_pretrained(out / "stages" / "actor_critic")
+    for a, b in zip(final.state_dict().values(), trained.state_dict().values()):
+        assert torch.equal(a, b)
+    assert not list(out.glob(".*.tmp"))  # no half-written checkpoint left behind

@@ -293,14 +293,21 @@ def train_from_caches(policy_path, dataset, out, tokenizer_steps: int = 0, world
     record = json.loads(record_path.read_text()) if record_path.is_file() else {"source": str(policy_path), "stages": {}}
     src = Path(policy_path)
     todo = [s for s in STAGE_ORDER if steps[s] > 0]
-    for s in todo:  # resume after the last finished stage
-        if (out / "stages" / s / "model.safetensors").is_file() and s in record["stages"]:
+    done = []  # the finished prefix of the stages (same steps, same source): resumed after it
+    for s in todo:
+        prev = record["stages"].get(s)
+        if (record.get("source") == str(policy_path) and prev and prev.get("steps") == steps[s]
+                and (out / "stages" / s / "model.safetensors").is_file()):
+            done.append(s)
             src = out / "stages" / s
+        else:
+            break
+    record = {"source": str(policy_path), "stages": {s: record["stages"][s] for s in done}}
     policy = LIMTPolicy.from_pretrained(src)
     policy.eval()
     cache = None
     for stage in todo:
-        if (out / "stages" / stage / "model.safetensors").is_file() and stage in record["stages"]:
+        if stage in done:
             print(f"[cached] {stage}: done earlier, skipped", flush=True)
             continue
         torch.manual_seed(seed)
