@@ -304,7 +304,9 @@ def test_instruction_snap_maps_to_training_paraphrases(snap_by, need):
     policy = LIMTPolicy(tiny_config(instruction_snap=True, instruction_snap_by=snap_by))
     plain = LIMTPolicy(tiny_config())
     train = [t for name in PLAY_TASKS for t in get_task(name).train_instructions]
-    torch.testing.assert_close(policy.embed_instructions(train[:12]), plain.embed_instructions(train[:12]))
+    with torch.inference_mode():  # as in evaluation (the snap's classifier is fitted on first use)
+        first = policy.embed_instructions(train[:12])
+    torch.testing.assert_close(first, plain.embed_instructions(train[:12]))
     bank = plain.embed_instructions(train)
     right = 0
     for name in TARGET_TASKS:

@@ -542,19 +542,21 @@ class LIMTPolicy(PreTrainedPolicy):
 def _fit_instruction_classifier(x: Tensor, y: Tensor, n_classes: int, weight_decay: float = 0.1):
     """Multinomial logistic regression on standardised embeddings (deterministic: zero init, L-BFGS).
     Returns (mean, std, W, b). Fitted on the training paraphrases only, in well under a second."""
-    mean, std = x.mean(0), x.std(0) + 1e-6
-    z = (x - mean) / std
-    w = torch.zeros(x.shape[1], n_classes, requires_grad=True)
-    b = torch.zeros(n_classes, requires_grad=True)
-    opt = torch.optim.LBFGS([w, b], max_iter=300)
+    # evaluation may run under torch.inference_mode: fit outside it, on plain copies of the inputs
+    with torch.inference_mode(False), torch.enable_grad():
+        x, y = x.detach().clone(), y.detach().clone()
+        mean, std = x.mean(0), x.std(0) + 1e-6
+        z = (x - mean) / std
+        w = torch.zeros(x.shape[1], n_classes, requires_grad=True)
+        b = torch.zeros(n_classes, requires_grad=True)
+        opt = torch.optim.LBFGS([w, b], max_iter=300)
 
-    def closure():
-        opt.zero_grad()
-        loss = torch.nn.functional.cross_entropy(z @ w + b, y) + weight_decay * (w ** 2).sum()
-        loss.backward()
-        return loss
+        def closure():
+            opt.zero_grad()
+            loss = torch.nn.functional.cross_entropy(z @ w + b, y) + weight_decay * (w ** 2).sum()
+            loss.backward()
+            return loss
 
-    with torch.enable_grad():
         opt.step(closure)
     return mean, std, w.detach(), b.detach()
 
