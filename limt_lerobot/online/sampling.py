@@ -18,7 +18,10 @@
 The batch is what lerobot-train gives a policy: ``observation.images.static`` (B, H+1, 3, S, S) float in
 [0, 1], ``observation.state`` (B, H+1, 7), ``observation.scene_state`` (B, H+1, 24),
 ``observation.task_id`` (B, H+1) int64, ``action`` (B, H+1, 7), ``next.reward`` (B, H+1), the ``*_is_pad``
-masks (B, H+1) and ``task`` (list of B instructions), plus LeRobot's index columns.
+masks (B, H+1) and ``task`` (list of B instructions), plus LeRobot's index columns, and one key of the sampler's
+own: ``limt.imitate`` (B, H+1) bool, whether a frame's recorded action is worth imitating (offline play: every
+frame; an online rollout: only a successful one, before its ``success_step``). LeRobot's preprocessor drops keys
+it does not know, so the loop puts it back with ``with_sampler_keys``.
 """
 
 from __future__ import annotations
