@@ -237,3 +237,14 @@ def test_background_residual_paints_over_the_static_scene():
     # a random-texture background is hard to paint from 16 codes, trivial to keep
     assert errors[True][0] < 0.3 * errors[False][0], errors
     assert errors[True][1] < 0.5 * errors[False][1], errors
+
+
+def test_reinit_from_a_pool_of_one_vector_stays_finite():
+    """A training batch of one frame (MBRL-ST routes few samples to a task's model) must not put NaN codes in."""
+    from limt_lerobot.models.tokenizer import VectorQuantizer
+
+    vq = VectorQuantizer(8, 4, pool_size=16)
+    z = torch.randn(1, 4)
+    vq.track(z, vq.lookup(z), decay=0.99)
+    assert vq.reinit_dead(threshold=0.5, restart=1.0, generator=torch.Generator().manual_seed(0)) >= 7
+    assert torch.isfinite(vq.codebook.weight).all()

@@ -330,7 +330,9 @@ class VectorQuantizer(nn.Module):
             idx = torch.randint(p, (dead.numel(),), generator=generator, device="cpu").to(self.pool.device)
         new = self.pool[idx]
         # A little noise so codes drawn from near-identical outputs do not coincide exactly.
-        scale = self.pool.std(dim=0, keepdim=True).clamp_min(1e-6) * 0.01
+        # (A pool of one vector has no sample std: a batch of one frame, e.g. MBRL-ST's share of a task.)
+        spread = self.pool.std(dim=0, keepdim=True) if p > 1 else torch.zeros_like(self.pool[:1])
+        scale = spread.clamp_min(1e-6) * 0.01
         noise = torch.randn(new.shape, generator=generator, device="cpu").to(new.device)
         self.codebook.weight.data[dead] = new + noise * scale
         self.usage_ema[dead] = restart
