@@ -364,7 +364,9 @@ def test_kill_and_resume(tmp_path, one_epoch_run, tiny_ckpt, offline_root):
     delay = rng.uniform(0.0, 0.3)
     print(f"killing during epoch 2, phase {phase!r}, {delay:.2f}s in")
     env = {**os.environ, "TQDM_DISABLE": "1", "HF_DATASETS_DISABLE_PROGRESS_BARS": "1"}
-    args = _cli_args(tiny_ckpt, offline_root, out, epochs=2, steps=2, extra=["--resume=true"])
+    # enough updates that the kill lands inside the train phase (2 tiny updates could end within the delay)
+    steps = 25
+    args = _cli_args(tiny_ckpt, offline_root, out, epochs=2, steps=steps, extra=["--resume=true"])
     proc = subprocess.Popen([sys.executable, "-m", "limt_lerobot.cli", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, env=env)
     try:
@@ -381,13 +383,13 @@ def test_kill_and_resume(tmp_path, one_epoch_run, tiny_ckpt, offline_root):
     assert (out / "checkpoints" / "last").resolve().name == "000001"  # epoch 2 never reached its checkpoint
 
     # resume: the same command
-    assert cli.main(_cli_args(tiny_ckpt, offline_root, out, epochs=2, steps=2, extra=["--resume=true"])) == 0
+    assert cli.main(_cli_args(tiny_ckpt, offline_root, out, epochs=2, steps=steps, extra=["--resume=true"])) == 0
     doc = json.loads((out / "metrics.json").read_text())
     assert [h["epoch"] for h in doc["history"]] == [0, 1, 2]
     assert doc["history"][:2] == before  # epochs 0 and 1 were not redone
     last = (out / "checkpoints" / "last").resolve()
-    assert last.name == "000003"
-    assert json.loads((last / "training_state" / "training_step.json").read_text())["step"] == 3
+    assert last.name == f"{1 + steps:06d}"  # checkpoints are named by update
+    assert json.loads((last / "training_state" / "training_step.json").read_text())["step"] == 1 + steps
     assert json.loads((last / "training_state" / "loop_state.json").read_text())["epoch"] == 2
     # no episode lost, none collected twice: epoch 1's chunk untouched, exactly one chunk of epoch 2
     buf = OnlineBuffer(out / "online_buffer", n_max=5000)
