@@ -180,12 +180,14 @@ class LIMTPolicy(PreTrainedPolicy):
             raw = self._encoder("minilm").encode([t for _, t in pairs]).float().cpu()
             owner = torch.tensor([i for i, _ in pairs])
             onehot = torch.nn.functional.one_hot(owner, len(PLAY_TASKS)).float()
-            bank = (raw, torch.nn.functional.normalize(raw, dim=-1), owner, onehot / onehot.sum(0).clamp(min=1),
-                    *_fit_instruction_classifier(raw, owner, len(PLAY_TASKS)))
+            bank = (raw, torch.nn.functional.normalize(raw, dim=-1), owner, onehot / onehot.sum(0).clamp(min=1))
             self.__dict__["_paraphrase_bank"] = bank
-        raw, vecs, owner, avg, mean, std, w, b = (t.to(emb.device) for t in bank)
+        raw, vecs, owner, avg = (t.to(emb.device) for t in bank)
         sim = torch.nn.functional.normalize(emb.float(), dim=-1) @ vecs.T  # (B, P)
         if self.config.instruction_snap_by == "classifier":
+            if self.__dict__.get("_snap_classifier") is None:  # fitted once, on first use
+                self.__dict__["_snap_classifier"] = _fit_instruction_classifier(bank[0], bank[2], len(PLAY_TASKS))
+            mean, std, w, b = (t.to(emb.device) for t in self.__dict__["_snap_classifier"])
             task = (((emb.float() - mean) / std) @ w + b).argmax(-1)
         else:
             task = (sim @ avg).argmax(-1)  # (B,) mean cosine per task
