@@ -10,6 +10,8 @@ with the held-out validation instructions (and, for reference, the training ones
                 instructions)
     scene       + ``ac_scene_input`` (the actor-critic reads a scene estimate decoded from the tokens)
     nobc        base without the behaviour-cloning term (the paper's objective)
+    prototype   scene + ``ac_instruction_prototype`` (one instruction vector per task for the actor-critic,
+                held-out instructions mapped to it by the snap classifier)
 
 Each trained variant is also evaluated with ``instruction_snap`` (held-out instructions mapped to a training
 paraphrase; no retraining), and with ``--plan N`` acting by CEM planning with N samples.
@@ -33,6 +35,9 @@ VARIANTS = {
     "base": {},
     "scene": {"ac_scene_input": True},
     "nobc": {"bc_weight": 0.0},
+    # scene + the actor-critic reads one prototype vector per task; held-out instructions reach it through
+    # the classifier of the instruction snap
+    "prototype": {"ac_scene_input": True, "ac_instruction_prototype": True, "instruction_snap_by": "classifier"},
 }
 
 

@@ -720,7 +720,7 @@ def imagined_figures(ckpt: Path, dataset_root: Path, tasks, out: Path, open_loop
         pro = policy.normalize_proprio(state)
         tokens = policy.tokenizer.encode(images, pro).tokens
         lang_wm = policy.embed_instructions(texts)
-        lang_ac = policy.embed_instructions(texts, policy.config.actor_critic_instruction)
+        lang_ac = policy.embed_ac_instructions(texts)
         decoder = None if policy.world_model.config.has_proprio_head else policy._decode_proprio
         im = imagine(policy.world_model, policy._imagination_policy(lang_ac), tokens, lang_wm, h, start_proprio=pro,
                      proprio_decoder=decoder, action_transform=binarize_gripper, deterministic_policy=True)

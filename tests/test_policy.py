@@ -317,3 +317,26 @@ def test_instruction_snap_maps_to_training_paraphrases(snap_by, need):
         assert all(float(((bank[i] - e) ** 2).sum()) < 1e-8 for i, e in zip(idx, snapped))
         right += all(task_of_instruction(train[i]) == name for i in idx)
     assert right >= need, right
+
+
+def test_ac_instruction_prototype_one_vector_per_task():
+    """ac_instruction_prototype: every training paraphrase of a task, and its held-out instruction (through the
+    classifier), give the actor-critic the same vector, the mean of the task's paraphrase embeddings; tasks
+    get different vectors; the world model's embedding is untouched; off, the actor-critic reads MiniLM."""
+    from limt_lerobot.tasks import TARGET_TASKS, get_task
+
+    policy = LIMTPolicy(tiny_config(ac_instruction_prototype=True, instruction_snap_by="classifier"))
+    plain = LIMTPolicy(tiny_config())
+    protos = []
+    for name in TARGET_TASKS:
+        task = get_task(name)
+        texts = list(task.train_instructions) + [task.val_instruction]
+        with torch.inference_mode():
+            ac = policy.embed_ac_instructions(texts)
+        raw = plain.embed_instructions(list(task.train_instructions))
+        torch.testing.assert_close(ac, raw.mean(0, keepdim=True).expand_as(ac), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(policy.embed_instructions(texts), plain.embed_instructions(texts))
+        protos.append(ac[0])
+    assert torch.cdist(torch.stack(protos), torch.stack(protos)).add(torch.eye(len(protos))).min() > 1e-3
+    texts = list(get_task("open_drawer").train_instructions[:3])
+    torch.testing.assert_close(plain.embed_ac_instructions(texts), plain.embed_instructions(texts))

@@ -147,6 +147,13 @@ class LIMTConfig(PreTrainedConfig):
     # paraphrase-out accuracy on the training instructions 0.905 vs 0.863 for mean cosine). The chosen task's
     # nearest training paraphrase replaces the embedding in both cases.
     instruction_snap_by: str = "mean_cosine"
+    # Departure: the actor-critic reads one vector per task, the prototype (mean MiniLM embedding) of the task's
+    # training paraphrases, for the task each instruction names (its own for a training paraphrase, else the
+    # ``instruction_snap_by`` choice); the world model keeps the instruction's own embedding. An actor trained
+    # on individual paraphrases succeeded from 0% to 100% on the same task depending on the wording of a
+    # *training* paraphrase (outputs of bench/actor_levers.py, variant "prototype"), so snapping a held-out
+    # instruction to its nearest paraphrase inherits that paraphrase's luck. MiniLM only (task ids need none).
+    ac_instruction_prototype: bool = False
 
     # ------------------------------------------------------------------ training (Table: General)
     tokenizer_steps: int = 200 * 200  # N_t epochs x 200 steps

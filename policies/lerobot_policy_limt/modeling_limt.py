@@ -168,32 +168,56 @@ class LIMTPolicy(PreTrainedPolicy):
             emb = self._snap_to_training_paraphrases(emb)
         return emb
 
-    def _snap_to_training_paraphrases(self, emb: Tensor) -> Tensor:
-        """Each embedding -> a training paraphrase's embedding (``instruction_snap``): the task chosen by
-        ``instruction_snap_by`` (mean cosine to its training paraphrases, or a classifier fitted on them), then
-        that task's nearest paraphrase. A training paraphrase maps to itself. (On the play table's held-out
-        instructions of the six target tasks: mean cosine picks 5 of 6 -- close_drawer's lands on open_drawer --
-        the classifier all 6.)"""
-        bank = self.__dict__.get("_paraphrase_bank")
+    def embed_ac_instructions(self, texts: list[str]) -> Tensor:
+        """The actor-critic's instruction input: ``embed_instructions`` with ``actor_critic_instruction``, or
+        with ``ac_instruction_prototype`` (MiniLM only) the prototype of the task each instruction names."""
+        c = self.config
+        if not (c.ac_instruction_prototype and c.actor_critic_instruction == "minilm"):
+            return self.embed_instructions(texts, c.actor_critic_instruction)
+        emb = self._encoder("minilm").encode(list(texts)).to(self.proprio_mean.device)
+        task, _ = self._instruction_tasks(emb)
+        protos = self._paraphrase_bank()[4].to(emb.device)
+        return protos[task].to(emb.dtype)
+
+    def _paraphrase_bank(self) -> tuple[Tensor, ...]:
+        """The play tasks' training paraphrases under MiniLM, computed once: raw embeddings (P, D), unit
+        vectors, owning task (P,), per-task averaging weights (P, N) and task prototypes (N, D), the mean
+        raw embedding of each task's paraphrases."""
+        bank = self.__dict__.get("_paraphrase_bank_cache")
         if bank is None:
             pairs = [(i, text) for i, name in enumerate(PLAY_TASKS) for text in get_task(name).train_instructions]
             raw = self._encoder("minilm").encode([t for _, t in pairs]).float().cpu()
             owner = torch.tensor([i for i, _ in pairs])
             onehot = torch.nn.functional.one_hot(owner, len(PLAY_TASKS)).float()
-            bank = (raw, torch.nn.functional.normalize(raw, dim=-1), owner, onehot / onehot.sum(0).clamp(min=1))
-            self.__dict__["_paraphrase_bank"] = bank
-        raw, vecs, owner, avg = (t.to(emb.device) for t in bank)
+            avg = onehot / onehot.sum(0).clamp(min=1)
+            bank = (raw, torch.nn.functional.normalize(raw, dim=-1), owner, avg, avg.T @ raw)
+            self.__dict__["_paraphrase_bank_cache"] = bank
+        return bank
+
+    def _instruction_tasks(self, emb: Tensor) -> tuple[Tensor, Tensor]:
+        """(B,) play-task index named by each MiniLM embedding, and (B, P) cosines to the training paraphrases.
+        A training paraphrase names its own task; any other instruction the task ``instruction_snap_by``
+        picks (mean cosine to the task's paraphrases, or a classifier fitted on them)."""
+        raw, vecs, owner, avg, _ = (t.to(emb.device) for t in self._paraphrase_bank())
         sim = torch.nn.functional.normalize(emb.float(), dim=-1) @ vecs.T  # (B, P)
         if self.config.instruction_snap_by == "classifier":
             if self.__dict__.get("_snap_classifier") is None:  # fitted once, on first use
-                self.__dict__["_snap_classifier"] = _fit_instruction_classifier(bank[0], bank[2], len(PLAY_TASKS))
+                self.__dict__["_snap_classifier"] = _fit_instruction_classifier(raw.cpu(), owner.cpu(), len(PLAY_TASKS))
             mean, std, w, b = (t.to(emb.device) for t in self.__dict__["_snap_classifier"])
             task = (((emb.float() - mean) / std) @ w + b).argmax(-1)
         else:
             task = (sim @ avg).argmax(-1)  # (B,) mean cosine per task
-        masked = sim.masked_fill(owner[None] != task[:, None], -2.0)
         exact = sim.max(-1).values > 0.9999
-        pick = torch.where(exact, sim.argmax(-1), masked.argmax(-1))
+        return torch.where(exact, owner[sim.argmax(-1)], task), sim
+
+    def _snap_to_training_paraphrases(self, emb: Tensor) -> Tensor:
+        """Each embedding -> a training paraphrase's embedding (``instruction_snap``): the task chosen by
+        ``_instruction_tasks``, then that task's nearest paraphrase. A training paraphrase maps to itself. (On
+        the play table's held-out instructions of the six target tasks: mean cosine picks 5 of 6 --
+        close_drawer's lands on open_drawer -- the classifier all 6.)"""
+        raw, _, owner = (t.to(emb.device) for t in self._paraphrase_bank()[:3])
+        task, sim = self._instruction_tasks(emb)
+        pick = sim.masked_fill(owner[None] != task[:, None], -2.0).argmax(-1)
         return raw[pick].to(emb.dtype)
 
     def _check_batch(self, batch: dict, keys: list[str]) -> None:
@@ -362,7 +386,7 @@ class LIMTPolicy(PreTrainedPolicy):
             return
         # no held-out instructions; for task ids the same standardisation keeps raw ids (up to ~30) in range
         train = [text for name in PLAY_TASKS for text in get_task(name).train_instructions]
-        self.actor_critic.set_instruction_stats(self.embed_instructions(train, c.actor_critic_instruction))
+        self.actor_critic.set_instruction_stats(self.embed_ac_instructions(train))
         self.instruction_stats_set.fill_(True)
 
     def _actor_critic_loss(self, batch, images, state, proprio_n, valid, metrics, tokens: Tensor | None = None) -> Tensor:
@@ -381,7 +405,7 @@ class LIMTPolicy(PreTrainedPolicy):
         scene = batch.get(SCENE_KEY)
         task_ids, texts = self._goal_instructions(self._task_ids(batch), list(batch["task"]))
         lang_wm = self.embed_instructions(texts)
-        lang_ac = self.embed_instructions(texts, c.actor_critic_instruction)
+        lang_ac = self.embed_ac_instructions(texts)
         out = imagine(
             self.world_model,
             self._imagination_policy(lang_ac),
@@ -402,7 +426,7 @@ class LIMTPolicy(PreTrainedPolicy):
         bc = None
         if c.bc_weight > 0:
             # behaviour cloning on the recorded (observation, instruction, action) pairs
-            lang_real = self.embed_instructions(list(batch["task"]), c.actor_critic_instruction)
+            lang_real = self.embed_ac_instructions(list(batch["task"]))
             k = valid.shape[1]
             acts = batch["action"][:, :k]
             sel = valid & ~batch.get("action_is_pad", torch.zeros_like(valid))[:, :k]
@@ -462,7 +486,7 @@ class LIMTPolicy(PreTrainedPolicy):
         proprio_n = self.normalize_proprio(state.float())
         tokens = self.tokenizer.encode(images.float(), proprio_n).tokens
         emb = self.tokenizer.embed(tokens)
-        lang = self.embed_instructions(list(texts), self.config.actor_critic_instruction)
+        lang = self.embed_ac_instructions(list(texts))
         if self.config.plan_samples > 0 and not kwargs.get("sample", False):
             return binarize_gripper(self.plan(tokens, proprio_n, list(texts), lang))
         # ``sample=True`` (the online loop's data collection) draws from the actor's distribution; default: its mode
