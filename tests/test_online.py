@@ -442,3 +442,21 @@ def test_online_imitation_mask_and_frozen_modules(tmp_path, offline_root, rollou
     batch = collate([sampler._window(src, 0) for _ in range(3)])
     _, metrics = policy.forward(with_sampler_keys(pre(batch), batch))
     assert metrics["bc_frames"] == float(batch[IMITATE_KEY].sum()) > 0
+
+
+def test_lr_scheduler_decays_and_resumes(tmp_path, tiny_ckpt, offline_root):
+    """--scheduler (LeRobot's LRSchedulerConfig) scales the rates over epochs x steps_per_epoch updates, its
+    state is in each checkpoint's training_state and a resumed run continues the schedule."""
+    from limt_lerobot import cli
+
+    out = tmp_path / "online"
+    sched = ["--scheduler.type=cosine_annealing_with_warmup", "--scheduler.num_warmup_steps=0"]
+    assert cli.main(_cli_args(tiny_ckpt, offline_root, out, epochs=2, steps=2, extra=sched)) == 0
+    hist = json.loads((out / "metrics.json").read_text())["history"]
+    scales = [h["train"]["lr_scale"] for h in hist[1:]]
+    # cosine over 4 updates: scales 1, 0.854 in epoch 1 and 0.5, 0.146 in epoch 2
+    assert scales == pytest.approx([(1 + 0.8536) / 2, (0.5 + 0.1464) / 2], abs=1e-3)
+    state = out / "checkpoints" / "last" / "training_state" / "scheduler_state.json"
+    assert json.loads(state.read_text())["last_epoch"] == 4
+    assert cli.main(_cli_args(tiny_ckpt, offline_root, out, epochs=3, steps=2, extra=[*sched, "--resume=true"])) == 0
+    assert json.loads(state.read_text())["last_epoch"] == 6  # continued from 4, not restarted

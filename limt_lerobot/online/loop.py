@@ -80,8 +80,9 @@ try:  # the config classes need LeRobot; the rest of this module's helpers do no
     from lerobot.configs import parser
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.envs.configs import EnvConfig
+    from lerobot.optim.schedulers import LRSchedulerConfig
 except ImportError:  # pragma: no cover
-    parser = PreTrainedConfig = EnvConfig = None
+    parser = PreTrainedConfig = EnvConfig = LRSchedulerConfig = None
 
 
 @dataclass
@@ -124,6 +125,10 @@ class TrainOnlineConfig:
     use_async_envs: bool = False
     rollout_sampling: bool = True  # collect with sampled actions (IRIS/Dreamer); False: the actor's mode
     keep_checkpoints: int = 0  # keep the newest k epoch checkpoints (0: all)
+    # LeRobot's learning-rate schedulers over the run's epochs x steps_per_epoch updates, scaling every param
+    # group's rate (e.g. ``--scheduler.type=cosine_annealing_with_warmup --scheduler.num_warmup_steps=0``);
+    # None: constant rates, as in the paper.
+    scheduler: LRSchedulerConfig | None = None
     # torch intra-op threads (0: torch's default). On a shared 2-core machine 1 thread ran the tiny update
     # ~10x faster than 2 (0.25 s vs 2-5 s at load average 8): spinning threads fight the other processes.
     torch_threads: int = 0
@@ -296,7 +301,12 @@ class Learner:
         preset = policy_cfg.get_optimizer_preset()
         self.optimizer = preset.build(policy.get_optim_params())
         self.clip = float(getattr(preset, "grad_clip_norm", None) or getattr(policy_cfg, "max_grad_norm", 10.0))
+        self.scheduler = None
         self._torch = torch
+
+    def set_scheduler(self, scheduler_cfg, num_training_steps: int) -> None:
+        """Step a LeRobot ``LRSchedulerConfig``'s scheduler after every update (before ``load`` on resume)."""
+        self.scheduler = scheduler_cfg.build(self.optimizer, int(num_training_steps))
 
     @property
     def uses_online_data(self) -> bool:
@@ -321,6 +331,9 @@ class Learner:
             self.policy.update()
         row = {k: float(v) for k, v in (metrics or {}).items() if isinstance(v, (int, float))}
         row["loss"], row["grad_norm"] = float(loss.item()), float(grad_norm)
+        if self.scheduler is not None:
+            row["lr_scale"] = self.scheduler.get_last_lr()[0] / max(self.scheduler.base_lrs[0], 1e-30)
+            self.scheduler.step()
         return row
 
     def act(self, batch: dict, sample: bool = False):
@@ -346,13 +359,13 @@ class Learner:
         from lerobot.common.train_utils import save_training_state
 
         self.policy.save_pretrained(Path(ckpt_dir) / "pretrained_model")
-        save_training_state(Path(ckpt_dir), int(step), self.optimizer)
+        save_training_state(Path(ckpt_dir), int(step), self.optimizer, self.scheduler)
 
     def load(self, ckpt_dir: Path) -> int:
         """Restore optimizer and rng state from ``ckpt_dir``; returns the step (the policy loads separately)."""
         from lerobot.common.train_utils import load_training_state
 
-        step, self.optimizer, _ = load_training_state(Path(ckpt_dir), self.optimizer, None)
+        step, self.optimizer, self.scheduler = load_training_state(Path(ckpt_dir), self.optimizer, self.scheduler)
         return int(step)
 
 
@@ -464,6 +477,8 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
     policy = load_policy(policy_path, config=policy_cfg)
     preprocessor, postprocessor = make_policy_processors(policy)
     learner = make_learner(policy, policy_cfg)
+    if cfg.scheduler is not None:
+        learner.set_scheduler(cfg.scheduler, cfg.epochs * res.steps_per_epoch)
     step = 0
     if ckpt is not None:
         step = learner.load(ckpt)  # optimizer and rng state

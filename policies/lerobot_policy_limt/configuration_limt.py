@@ -150,9 +150,11 @@ class LIMTConfig(PreTrainedConfig):
     # Departure: the actor-critic reads one vector per task, the prototype (mean MiniLM embedding) of the task's
     # training paraphrases, for the task each instruction names (its own for a training paraphrase, else the
     # ``instruction_snap_by`` choice); the world model keeps the instruction's own embedding. An actor trained
-    # on individual paraphrases succeeded from 0% to 100% on the same task depending on the wording of a
-    # *training* paraphrase (outputs of bench/actor_levers.py, variant "prototype"), so snapping a held-out
-    # instruction to its nearest paraphrase inherits that paraphrase's luck. MiniLM only (task ids need none).
+    # on individual paraphrases succeeded 0-100% on one task depending on which *training* paraphrase it was
+    # given (bench/paraphrase_sensitivity.py), so snapping a held-out instruction to one paraphrase inherits that
+    # paraphrase's luck (close_drawer: 0.74 mean over its paraphrases, 0.0 on the one its held-out instruction
+    # snaps to). Same checkpoint, 600 cached actor-critic updates: 0.625 held-out multi-task success with it vs
+    # 0.325 with the snap alone (bench/actor_levers.py "prototype" vs "scene"). MiniLM only (task ids need none).
     ac_instruction_prototype: bool = False
 
     # ------------------------------------------------------------------ training (Table: General)
