@@ -153,8 +153,9 @@ class LIMTConfig(PreTrainedConfig):
     # on individual paraphrases succeeded 0-100% on one task depending on which *training* paraphrase it was
     # given (bench/paraphrase_sensitivity.py), so snapping a held-out instruction to one paraphrase inherits that
     # paraphrase's luck (close_drawer: 0.74 mean over its paraphrases, 0.0 on the one its held-out instruction
-    # snaps to). Same checkpoint, 600 cached actor-critic updates: 0.625 held-out multi-task success with it vs
-    # 0.325 with the snap alone (bench/actor_levers.py "prototype" vs "scene"). MiniLM only (task ids need none).
+    # snaps to). Same checkpoint, 600 cached actor-critic updates (bench/actor_levers.py "prototype" vs "scene"),
+    # 20 held-out rollouts per task: 0.625 with it vs 0.325 for "scene" with the classifier snap (that model's
+    # epoch-0 evaluation in bench/online_learning.py). MiniLM only (task ids need none).
     ac_instruction_prototype: bool = False
 
     # ------------------------------------------------------------------ training (Table: General)

@@ -198,11 +198,12 @@ class LIMTPolicy(PreTrainedPolicy):
         """(B,) play-task index named by each MiniLM embedding, and (B, P) cosines to the training paraphrases.
         A training paraphrase names its own task; any other instruction the task ``instruction_snap_by``
         picks (mean cosine to the task's paraphrases, or a classifier fitted on them)."""
-        raw, vecs, owner, avg, _ = (t.to(emb.device) for t in self._paraphrase_bank())
+        bank = self._paraphrase_bank()
+        _, vecs, owner, avg, _ = (t.to(emb.device) for t in bank)
         sim = torch.nn.functional.normalize(emb.float(), dim=-1) @ vecs.T  # (B, P)
         if self.config.instruction_snap_by == "classifier":
             if self.__dict__.get("_snap_classifier") is None:  # fitted once, on first use
-                self.__dict__["_snap_classifier"] = _fit_instruction_classifier(raw.cpu(), owner.cpu(), len(PLAY_TASKS))
+                self.__dict__["_snap_classifier"] = _fit_instruction_classifier(bank[0], bank[2], len(PLAY_TASKS))
             mean, std, w, b = (t.to(emb.device) for t in self.__dict__["_snap_classifier"])
             task = (((emb.float() - mean) / std) @ w + b).argmax(-1)
         else:
