@@ -3,12 +3,17 @@ SHELL := /bin/bash
 VENV := .venv
 STAMP := $(VENV)/.limt-setup-done
 
-.PHONY: test test-all demo setup clean-outputs
+.PHONY: test test-all demo setup calvin clean-outputs
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	@bash scripts/setup.sh
 
 setup: $(STAMP)
+
+# CALVIN's simulator (not on PyPI) into .venv: `make calvin` (the vendored copy) or `make calvin CALVIN_SRC=PATH`
+# (your calvin_env git clone, or a .tar.gz of one). Without it the CALVIN tests are skipped.
+calvin: $(STAMP)
+	@bash scripts/install_calvin.sh $(CALVIN_SRC)
 
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest -q -m "not slow" tests

@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import re
 import struct
+import sys
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -82,6 +83,24 @@ class Window:
         return self.end - self.start + 1
 
 
+def split_kind(root: Path) -> str:
+    """"validation" for a CALVIN validation split (its folder name, or the validation-only
+    ``lang_annotations/embeddings.npy``), else "training"."""
+    root = Path(root)
+    if root.name == "validation" or (root / "lang_annotations" / "embeddings.npy").is_file():
+        return "validation"
+    return "training"
+
+
+def warn_scene_a(path: Path) -> None:
+    """Old task_D_D downloads label their frames calvin_scene_A in scene_info.npy (mees/calvin#40, fixed on the
+    server in Feb 2023): converted as A, their blocks would be reordered wrongly. Say so loudly."""
+    bar = "!" * 100
+    print(f"{bar}\nWARNING: {path} says every frame is calvin_scene_A. Old downloads of task_D_D carry exactly this "
+          "mislabel (mees/calvin#40):\nif this is environment D's data, rerun with --scene D (the block order of A is "
+          f"pink, blue, red; D's is red, blue, pink).\n{bar}", file=sys.stderr, flush=True)
+
+
 class CalvinSplit:
     """A CALVIN split directory, read lazily: only the annotation files are loaded up front."""
 
@@ -93,6 +112,7 @@ class CalvinSplit:
         self.windows = self._read_annotations()
         self.recordings = self._read_ep_ids()
         self.scene_ranges = self._read_scene_info(scene)
+        self.split_kind = split_kind(self.root)
 
     # -------------------------------------------------------------------------------- annotation files
     def _read_annotations(self) -> list[Window]:
@@ -166,6 +186,8 @@ class CalvinSplit:
             if letter is None:
                 raise BadInputError(f"{p}: unknown scene {name!r} (expected calvin_scene_A..D); pass --scene")
             out.append((letter, int(rng[0]), int(rng[1])))
+        if {letter for letter, _, _ in out} == {"A"}:
+            warn_scene_a(p)
         return out
 
     def scene_of(self, frame: int) -> str:

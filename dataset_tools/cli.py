@@ -40,10 +40,16 @@ def build_parser() -> argparse.ArgumentParser:
         DEFAULT_SHARD_EPISODES,
     )
 
-    r = sub.add_parser("record-play", help="record annotated play data (and the unsegmented play) in the play table",
-                       description="Record play sequences in the built-in play table with the scripted controller, "
-                       "annotate windows the CALVIN way, write DIR (annotated episodes) and DIR-play (all frames).")
-    r.add_argument("--out", required=True, help="annotated dataset directory")
+    r = sub.add_parser("record-play", help="record annotated play data (and the unsegmented play) in the play table "
+                       "or CALVIN D", description="Record play sequences in the built-in play table (or CALVIN's scene D) "
+                       "with the scripted controller, annotate windows the CALVIN way, write DIR (annotated episodes) "
+                       "and DIR-play (all frames); --format calvin writes CALVIN's raw split layout instead.")
+    r.add_argument("--out", required=True, help="annotated dataset directory (with --format calvin: the split directory)")
+    r.add_argument("--env", default="playtable", choices=["playtable", "calvin"],
+                   help="where to record: the built-in play table (default) or CALVIN's scene D (needs make calvin)")
+    r.add_argument("--format", default="lerobot", choices=["lerobot", "calvin"],
+                   help="lerobot (default): LeRobot v3 datasets; calvin: CALVIN's raw layout (episode_*.npz, "
+                   "ep_start_end_ids.npy, scene_info.npy, lang_annotations/), for convert-calvin")
     r.add_argument("--episodes", type=int, required=True, help="number of annotated episodes to record")
     r.add_argument("--workers", type=_workers, default=1, help="parallel processes (default 1)")
     r.add_argument("--seed", type=int, default=0)
@@ -110,14 +116,21 @@ def _print_summary(s) -> None:
 
 def run(args: argparse.Namespace) -> int:
     cmd = args.command
-    if cmd == "record-play":
+    if cmd == "record-play" and args.format == "calvin":
+        from dataset_tools.record_play import record_calvin_split
+
+        _print_summary(record_calvin_split(args.out, args.episodes, seed=args.seed, image_size=args.image_size,
+                                           sequence_length=args.sequence_length, noise_std=args.noise,
+                                           max_task_steps=args.max_task_steps, env=args.env,
+                                           overwrite=args.overwrite, progress=not args.no_progress))
+    elif cmd == "record-play":
         from dataset_tools.record_play import record_play
 
         _print_summary(record_play(args.out, args.episodes, workers=args.workers, seed=args.seed,
                                    image_size=args.image_size, sequence_length=args.sequence_length,
                                    noise_std=args.noise, play_out=args.play_out, overwrite=args.overwrite,
                                    repo_id=args.repo_id, video=args.video, shard_episodes=args.shard_episodes,
-                                   max_task_steps=args.max_task_steps, progress=not args.no_progress))
+                                   max_task_steps=args.max_task_steps, progress=not args.no_progress, env=args.env))
     elif cmd == "convert-calvin":
         from dataset_tools.convert_calvin import DEFAULT_SHARD_SIZE, convert_calvin, parse_image_size
 

@@ -34,6 +34,10 @@ from limt_lerobot.dataset_contract import (
 )
 from dataset_tools.sharding import ShardJob, run_sharded, split_evenly
 
+# Rewards of converted CALVIN data use scene D's positions (limt_lerobot.geometry.CALVIN_D); CALVIN's scenes
+# A-C place the fixtures elsewhere, so their rewards' distance terms are approximate.
+CALVIN_GEOMETRY = "calvin_d"
+
 # windows per shard (~500 frames): the unit of parallelism and of resuming; small shards keep the workers
 # evenly busy to the end, and the merge packs them into LeRobot-sized files anyway
 DEFAULT_SHARD_SIZE = 8
@@ -78,8 +82,9 @@ def convert_calvin(src: str | Path, out: str | Path, image_size: int | str | Non
         write_limt_meta(
             root, "annotated",
             source={"type": "calvin", "path": str(src), "split": src.name, "windows": len(split.windows),
-                    "scenes": sorted({s for s, _, _ in split.scene_ranges})},
-            image_hw=image_hw, repo_id=repo_id, episodes_per_task=dict(sorted(per_task.items())),
+                    "scenes": sorted({s for s, _, _ in split.scene_ranges}), "calvin_split": split.split_kind},
+            image_hw=image_hw, reward_geometry=CALVIN_GEOMETRY, repo_id=repo_id,
+            episodes_per_task=dict(sorted(per_task.items())),
             native_image_size=list(native_hw), resize="PIL box (area)" if size is not None else None,
             block_order="scene D: red, blue, pink", windows_shortened_at_recording_end=clipped,
             created_by="limt-dataset convert-calvin",
@@ -124,7 +129,8 @@ def read_window(src: Path, w: Window, size: int | None, native_hw, scene_ranges)
 def convert_shard(spec: dict, dirs: dict[str, Path], progress) -> dict:
     """Worker: write one shard's windows as a LeRobot dataset at ``dirs[""]``."""
     src = Path(spec["src"])
-    writer = EpisodeWriter(dirs[""], spec["repo_id"] + "_shard", tuple(spec["image_hw"]), video=spec["video"])
+    writer = EpisodeWriter(dirs[""], spec["repo_id"] + "_shard", tuple(spec["image_hw"]), video=spec["video"],
+                           geometry=CALVIN_GEOMETRY)
     frames = 0
     try:
         for fields in spec["windows"]:

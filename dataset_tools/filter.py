@@ -21,6 +21,7 @@ from limt_lerobot.dataset_contract import (
     episode_table,
     quiet_libraries,
     read_limt_meta,
+    reward_geometry_of,
     scratch_hf_cache,
     validate_dataset,
     write_limt_meta,
@@ -67,7 +68,8 @@ def filter_dataset(src: str | Path, out: str | Path, tasks: Sequence[str] | None
         write_limt_meta(
             tmp, "filtered",
             source={"type": "dataset", "path": str(src), "kind": meta.get("kind"), "source": meta.get("source")},
-            image_hw=tuple(src_summary["image_size"]), repo_id=repo_id, tasks=list(tasks),
+            image_hw=tuple(src_summary["image_size"]), reward_geometry=reward_geometry_of(meta), repo_id=repo_id,
+            tasks=list(tasks),
             episodes_per_task=dict(sorted(per_task.items())), source_episodes=keep,
             created_by="limt-dataset filter",
         )

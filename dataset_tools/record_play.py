@@ -1,4 +1,10 @@
-"""``limt-dataset record-play``: play data from the built-in play table, annotated the CALVIN way.
+"""``limt-dataset record-play``: play data from the built-in play table (or CALVIN's scene D), annotated the CALVIN way.
+
+``--env playtable`` (default) records in the built-in play table with its own instructions; ``--env calvin``
+records in calvin_env's scene D (``make calvin``) with CALVIN's own directives, the scripted expert working
+with scene D's geometry, and rewards computed with it (``reward_geometry: calvin_d`` in ``meta/limt.json``).
+``--format calvin`` writes CALVIN's raw layout instead (``episode_XXXXXXX.npz`` frames, ``ep_start_end_ids.npy``,
+``scene_info.npy``, ``lang_annotations/auto_lang_ann.npy``), which ``limt-dataset convert-calvin`` reads.
 
 Each play sequence starts from a reset and chains random play tasks: whenever the scripted controller
 has finished one (or ``--max-task-steps`` passed), the next task is drawn uniformly from the play tasks
@@ -49,6 +55,8 @@ from limt_lerobot.dataset_contract import (
 from dataset_tools.sharding import ShardJob, run_sharded
 from limt_lerobot.tasks import PLAY_TASKS, get_task
 
+ENVS = ("playtable", "calvin")
+
 DEFAULT_SEQUENCE_LENGTH = 360  # frames per play sequence (CALVIN's episode length)
 DEFAULT_NOISE = 0.1  # action units (x 0.02 m / x 0.05 rad)
 DEFAULT_MAX_TASK_STEPS = 200
@@ -75,21 +83,81 @@ class PlaySequence:
     attempts: list[tuple[str, int, int, bool]]  # (task, first frame, frames, controller's own success)
 
 
-def _pick(rng: np.random.Generator, scene_obs: np.ndarray, exclude: str | None, tasks=PLAY_TASKS) -> str:
-    feasible = [t for t in tasks if t != exclude and get_task(t).feasible(scene_obs)]
+@dataclass(frozen=True)
+class PlayBackend:
+    """Where play is recorded: the env, the tasks its scripted expert performs there, their instructions and
+    the geometry its rewards use."""
+
+    name: str
+    tasks: tuple[str, ...]
+    geometry: str
+
+    def make_env(self, image_size: int):
+        with _quiet_stdout():
+            if self.name == "calvin":
+                from limt_lerobot.envs.calvin import CalvinEnv
+
+                return CalvinEnv(task=self.tasks[0], image_size=image_size, terminate_on_success=False)
+            from limt_lerobot.envs.playtable import PlayTableEnv
+
+            return PlayTableEnv(task=self.tasks[0], image_size=image_size, terminate_on_success=False)
+
+    def make_controller(self, noise_std: float, seed: int):
+        from limt_lerobot.envs.scripted import ScriptedController
+
+        if self.name == "calvin":  # CALVIN's robot neither bounds its target pose nor lets it lead
+            return ScriptedController(noise_std=noise_std, seed=seed, geometry=self.geometry, max_target_lead=None,
+                                      workspace=None)
+        return ScriptedController(noise_std=noise_std, seed=seed)
+
+    def train_instructions(self, task: str) -> tuple[str, ...]:
+        if self.name == "calvin":
+            from limt_lerobot import calvin_language
+
+            return calvin_language.train_instructions(task)
+        return get_task(task).train_instructions
+
+    def val_instruction(self, task: str) -> str:
+        if self.name == "calvin":
+            from limt_lerobot import calvin_language
+
+            return calvin_language.val_instruction(task)
+        return get_task(task).val_instruction
+
+
+def play_backend(env: str) -> PlayBackend:
+    """The recorder's backend for ``--env`` (``playtable`` or ``calvin``)."""
+    if env == "playtable":
+        return PlayBackend("playtable", PLAY_TASKS, "playtable")
+    if env == "calvin":
+        from limt_lerobot.envs.calvin import CALVIN_PLAY_TASKS, GEOMETRY, require_calvin_env
+
+        require_calvin_env()
+        return PlayBackend("calvin", CALVIN_PLAY_TASKS, GEOMETRY)
+    raise BadInputError(f"--env must be one of {', '.join(ENVS)}, got {env!r}")
+
+
+def _pick(rng: np.random.Generator, scene_obs: np.ndarray, exclude: str | None, tasks=PLAY_TASKS,
+          geometry: str | None = None) -> str:
+    feasible = [t for t in tasks if t != exclude and get_task(t).feasible(scene_obs, geometry)]
     if not feasible:
         feasible = [t for t in tasks if t != exclude]
     return feasible[int(rng.integers(len(feasible)))]
 
 
-def _instruction(rng: np.random.Generator, task: str) -> str:
-    train = get_task(task).train_instructions
+def _instruction(rng: np.random.Generator, task: str, backend: PlayBackend | None = None) -> str:
+    train = (backend or play_backend("playtable")).train_instructions(task)
     return train[int(rng.integers(len(train)))]
 
 
 def play_sequence(env, controller, rng: np.random.Generator, length: int,
-                  max_task_steps: int = DEFAULT_MAX_TASK_STEPS, tasks=PLAY_TASKS) -> PlaySequence:
-    """Record ``length`` frames of chained play tasks in ``env`` (a PlayTableEnv)."""
+                  max_task_steps: int = DEFAULT_MAX_TASK_STEPS, tasks=PLAY_TASKS,
+                  backend: PlayBackend | None = None) -> PlaySequence:
+    """Record ``length`` frames of chained play tasks in ``env`` (a PlayTableEnv, or a CalvinEnv with the
+    calvin ``backend``, whose tasks and instructions are then used)."""
+    if backend is not None:
+        tasks = backend.tasks
+    geometry = backend.geometry if backend is not None else None
     first = tasks[int(rng.integers(len(tasks)))]
     obs, _ = env.reset(seed=int(rng.integers(2**31)), options={"task": first})
     h, w = obs["pixels"].shape[:2]
@@ -100,7 +168,7 @@ def play_sequence(env, controller, rng: np.random.Generator, length: int,
     names, texts = [], []
     seg = np.zeros(length, np.int64)
     attempts = []
-    task, text, start, success = first, _instruction(rng, first), 0, False
+    task, text, start, success = first, _instruction(rng, first, backend), 0, False
     controller.reset(task, seed=int(rng.integers(2**31)))
     env.set_task(task, text)
     for t in range(length):
@@ -114,8 +182,8 @@ def play_sequence(env, controller, rng: np.random.Generator, length: int,
         success = success or bool(info.get("is_success"))
         if controller.done or t + 1 - start >= max_task_steps:
             attempts.append((task, start, t + 1 - start, success))
-            task = _pick(rng, obs["scene_obs"], task, tasks)
-            text, start, success = _instruction(rng, task), t + 1, False
+            task = _pick(rng, obs["scene_obs"], task, tasks, geometry)
+            text, start, success = _instruction(rng, task, backend), t + 1, False
             controller.reset(task, seed=int(rng.integers(2**31)))
             env.set_task(task, text)
     attempts.append((task, start, length - start, success))
@@ -136,26 +204,14 @@ def _quiet_stdout():
         os.close(saved)
 
 
-def make_env(image_size: int):
-    with _quiet_stdout():
-        from limt_lerobot.envs.playtable import PlayTableEnv
-
-        return PlayTableEnv(task=PLAY_TASKS[0], image_size=image_size, terminate_on_success=False)
-
-
-def make_controller(noise_std: float, seed: int):
-    from limt_lerobot.envs.scripted import ScriptedController
-
-    return ScriptedController(noise_std=noise_std, seed=seed)
-
-
 # ------------------------------------------------------------------------------------------------ the command
 def record_play(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, image_size: int = DEFAULT_IMAGE_SIZE,
                 sequence_length: int = DEFAULT_SEQUENCE_LENGTH, noise_std: float = DEFAULT_NOISE,
                 play_out: str | Path | None = None, overwrite: bool = False, repo_id: str | None = None,
                 video: bool = False, shard_episodes: int = DEFAULT_SHARD_EPISODES,
-                max_task_steps: int = DEFAULT_MAX_TASK_STEPS, progress: bool = True) -> Summary:
-    """Record ``episodes`` annotated episodes (and the play they come from); see the module docstring."""
+                max_task_steps: int = DEFAULT_MAX_TASK_STEPS, progress: bool = True, env: str = "playtable") -> Summary:
+    """Record ``episodes`` annotated episodes (and the play they come from) in ``env``; see the module docstring."""
+    backend = play_backend(env)
     out = Path(out).absolute()
     play_out = Path(play_out).absolute() if play_out else default_play_out(out)
     if episodes <= 0:
@@ -171,7 +227,7 @@ def record_play(out: str | Path, episodes: int, workers: int = 1, seed: int = 0,
     n_shards = math.ceil(episodes / max(1, shard_episodes))
     quotas = [episodes // n_shards + (1 if i < episodes % n_shards else 0) for i in range(n_shards)]
     params = {"image_size": int(image_size), "sequence_length": int(sequence_length), "noise_std": float(noise_std),
-              "max_task_steps": int(max_task_steps), "video": bool(video)}
+              "max_task_steps": int(max_task_steps), "video": bool(video), "env": backend.name}
     specs = [{"seed": int(seed), "shard": i, "quota": q, "repo_id": repo_id, **params} for i, q in enumerate(quotas)]
 
     def finalize(name: str, root: Path, results: list[dict]) -> None:
@@ -179,9 +235,10 @@ def record_play(out: str | Path, episodes: int, workers: int = 1, seed: int = 0,
         for r in results:
             per_task.update(r["per_task"])
         sequences = sum(r["sequences"] for r in results)
-        source = {"type": "playtable", "seed": int(seed), "sequences": sequences, "shards": n_shards, **params}
+        source = {"type": backend.name, "seed": int(seed), "sequences": sequences, "shards": n_shards, **params}
         if name == "annotated":
-            write_limt_meta(root, "annotated", source=source, image_hw=(image_size, image_size), repo_id=repo_id,
+            write_limt_meta(root, "annotated", source=source, image_hw=(image_size, image_size),
+                            reward_geometry=backend.geometry, repo_id=repo_id,
                             episodes_per_task=dict(sorted(per_task.items())), play_dataset=str(play_out),
                             annotation="CALVIN-style windows (dataset_tools.annotate)",
                             created_by="limt-dataset record-play")
@@ -191,7 +248,8 @@ def record_play(out: str | Path, episodes: int, workers: int = 1, seed: int = 0,
             for r in results:
                 attempts.update(r["attempts"])
                 succeeded.update(r["succeeded"])
-            write_limt_meta(root, "play", source=source, image_hw=(image_size, image_size), repo_id=play_repo_id,
+            write_limt_meta(root, "play", source=source, image_hw=(image_size, image_size),
+                            reward_geometry=backend.geometry, repo_id=play_repo_id,
                             annotated_dataset=str(out), task_attempts=dict(sorted(attempts.items())),
                             task_successes=dict(sorted(succeeded.items())), created_by="limt-dataset record-play")
 
@@ -217,10 +275,12 @@ def record_shard(spec: dict, dirs: dict[str, Path], progress) -> dict:
     """Worker: record play sequences until this shard has ``quota`` annotated episodes."""
     rng = np.random.default_rng(np.random.SeedSequence([spec["seed"], spec["shard"]]))
     size = spec["image_size"]
-    env = make_env(size)
-    ctrl = make_controller(spec["noise_std"], int(rng.integers(2**31)))
-    ann = EpisodeWriter(dirs["annotated"], spec["repo_id"] + "_shard", (size, size), video=spec["video"])
-    play = EpisodeWriter(dirs["play"], spec["repo_id"] + "-play_shard", (size, size), video=spec["video"])
+    backend = play_backend(spec.get("env", "playtable"))
+    env = backend.make_env(size)
+    ctrl = backend.make_controller(spec["noise_std"], int(rng.integers(2**31)))
+    geo = backend.geometry
+    ann = EpisodeWriter(dirs["annotated"], spec["repo_id"] + "_shard", (size, size), video=spec["video"], geometry=geo)
+    play = EpisodeWriter(dirs["play"], spec["repo_id"] + "-play_shard", (size, size), video=spec["video"], geometry=geo)
     got, sequences = 0, 0
     per_task, attempts, succeeded = Counter(), Counter(), Counter()
     max_sequences = 10 + 10 * spec["quota"]
@@ -229,16 +289,16 @@ def record_shard(spec: dict, dirs: dict[str, Path], progress) -> dict:
             if sequences >= max_sequences:
                 raise DatasetToolError(f"record-play: {sequences} play sequences gave only {got} annotated windows; "
                                        "the scripted controller is not completing tasks")
-            seq = play_sequence(env, ctrl, rng, spec["sequence_length"], spec["max_task_steps"])
+            seq = play_sequence(env, ctrl, rng, spec["sequence_length"], spec["max_task_steps"], backend=backend)
             sequences += 1
             for task, _, _, ok in seq.attempts:
                 attempts[task] += 1
                 succeeded[task] += int(ok)
             play.add_episode(EpisodeData(seq.images, seq.robot_obs, seq.scene_obs, seq.actions, seq.task_names,
                                          seq.instructions, seq.segment_start, annotated=False))
-            for w in annotate(seq.scene_obs, rng)[: spec["quota"] - got]:
+            for w in annotate(seq.scene_obs, rng, tasks=backend.tasks)[: spec["quota"] - got]:
                 sl = slice(w.start, w.end + 1)
-                text = _instruction(rng, w.task)
+                text = _instruction(rng, w.task, backend)
                 ann.add_episode(EpisodeData(seq.images[sl], seq.robot_obs[sl], seq.scene_obs[sl], seq.actions[sl],
                                             [w.task] * w.length, [text] * w.length, annotated=True))
                 per_task[w.task] += 1
@@ -259,35 +319,74 @@ def record_shard(spec: dict, dirs: dict[str, Path], progress) -> dict:
 # ------------------------------------------------------------------------------------------------ CALVIN export
 def export_calvin_split(root: str | Path, sequences: int = 2, sequence_length: int = 200, seed: int = 0,
                         image_size: int = 200, instruction_set: str = "train", noise_std: float = DEFAULT_NOISE,
-                        max_task_steps: int = DEFAULT_MAX_TASK_STEPS) -> dict:
-    """Write play-table rollouts in CALVIN's raw format (frames, ep_start_end_ids, scene_info, annotations
-    from the registry's success rules); returns {"windows": [(start, end, instruction, task)], "frames": N}.
+                        max_task_steps: int = DEFAULT_MAX_TASK_STEPS, env: str = "playtable",
+                        min_windows: int = 0, progress: bool = False) -> dict:
+    """Write rollouts of ``env`` in CALVIN's raw format (frames, ep_start_end_ids, scene_info, annotations from
+    the registry's success rules); returns {"windows": [(start, end, instruction, task)], "frames": N}.
 
+    At least ``sequences`` play sequences are recorded, more until there are ``min_windows`` annotated windows.
     ``instruction_set`` "val" labels each window with its task's validation instruction (like CALVIN's
-    validation split), "train" with a random training one.
+    validation split), "train" with a random training one (CALVIN's own directives with ``env="calvin"``).
     """
+    from tqdm import tqdm
+
     from dataset_tools.calvin_format import write_frame, write_split_meta
 
+    backend = play_backend(env)
     root = Path(root)
     root.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    env = make_env(image_size)
-    ctrl = make_controller(noise_std, int(rng.integers(2**31)))
+    sim = backend.make_env(image_size)
+    ctrl = backend.make_controller(noise_std, int(rng.integers(2**31)))
     frame, recordings, windows = 0, [], []
+    bar = tqdm(total=max(sequences, 1), unit="sequence", desc=f"record {env} (CALVIN layout)", disable=not progress)
     try:
-        for _ in range(sequences):
-            seq = play_sequence(env, ctrl, rng, sequence_length, max_task_steps)
+        while len(recordings) < sequences or len(windows) < min_windows:
+            if len(recordings) >= 10 * max(sequences, 1) + 10 * min_windows:
+                raise DatasetToolError(f"{len(recordings)} play sequences gave only {len(windows)} annotated windows")
+            seq = play_sequence(sim, ctrl, rng, sequence_length, max_task_steps, backend=backend)
             start = frame
             for t in range(sequence_length):
                 write_frame(root, frame, seq.images[t], seq.actions[t], seq.robot_obs[t], seq.scene_obs[t],
                             extra={"actions": np.concatenate([seq.robot_obs[t, :6], seq.actions[t, 6:]])})
                 frame += 1
             recordings.append((start, frame - 1))
-            for w in annotate(seq.scene_obs, rng):
-                task = get_task(w.task)
-                text = task.val_instruction if instruction_set == "val" else _instruction(rng, w.task)
+            for w in annotate(seq.scene_obs, rng, tasks=backend.tasks):
+                text = backend.val_instruction(w.task) if instruction_set == "val" else _instruction(rng, w.task, backend)
                 windows.append((start + w.start, start + w.end, text, w.task))
+            bar.update(1)
     finally:
-        env.close()
+        bar.close()
+        sim.close()
     write_split_meta(root, recordings, windows)
     return {"windows": windows, "frames": frame, "recordings": recordings}
+
+
+def record_calvin_split(out: str | Path, episodes: int, seed: int = 0, image_size: int = 200,
+                        sequence_length: int = DEFAULT_SEQUENCE_LENGTH, noise_std: float = DEFAULT_NOISE,
+                        max_task_steps: int = DEFAULT_MAX_TASK_STEPS, env: str = "calvin", overwrite: bool = False,
+                        progress: bool = True) -> Summary:
+    """``record-play --format calvin``: at least ``episodes`` annotated windows written in CALVIN's raw layout at
+    ``out``, published atomically (a temporary sibling renamed into place once complete)."""
+    from limt_lerobot.dataset_contract import check_output, publish, temp_sibling
+
+    if episodes <= 0:
+        raise BadInputError(f"--episodes must be positive, got {episodes}")
+    if sequence_length < 64:
+        raise BadInputError(f"--sequence-length must be at least 64 frames, got {sequence_length}")
+    out = check_output(Path(out).absolute(), overwrite)
+    tmp = temp_sibling(out, "record")
+    try:
+        info = export_calvin_split(tmp, sequences=1, sequence_length=sequence_length, seed=seed, image_size=image_size,
+                                   noise_std=noise_std, max_task_steps=max_task_steps, env=env, min_windows=episodes,
+                                   progress=progress)
+        publish(tmp, out, overwrite)
+    except BaseException:
+        import shutil
+
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    per_task = Counter(task for _, _, _, task in info["windows"])
+    return Summary(str(out), len(info["windows"]), info["frames"], {
+        "format": "calvin", "env": env, "recordings": len(info["recordings"]),
+        "episodes_per_task": dict(sorted(per_task.items()))})

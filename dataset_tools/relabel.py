@@ -35,6 +35,7 @@ from limt_lerobot.dataset_contract import (
     read_limt_meta,
     read_stats,
     read_tasks,
+    reward_geometry_of,
     validate_dataset,
     write_limt_meta,
     write_stats,
@@ -83,12 +84,13 @@ def relabel_dataset(src: str | Path, out: str | Path, seed: int = 0, overwrite: 
     with atomic_dataset(out, overwrite, src=src) as tmp:
         shutil.copytree(src, tmp)
         if plan:
-            _apply(tmp, plan)
+            _apply(tmp, plan, reward_geometry_of(meta))
         final_tasks = Counter(plan[r["episode_index"]][1] if r["episode_index"] in plan else r["task_name"] for r in rows)
         write_limt_meta(
             tmp, "relabeled",
             source={"type": "dataset", "path": str(src), "kind": meta.get("kind"), "source": meta.get("source")},
-            image_hw=tuple(summary["image_size"]), repo_id=repo_id, seed=int(seed), targets=list(targets),
+            image_hw=tuple(summary["image_size"]), reward_geometry=reward_geometry_of(meta), repo_id=repo_id,
+            seed=int(seed), targets=list(targets),
             episodes_per_task=dict(sorted(final_tasks.items())),
             relabeled={str(e): {"from": o, "to": n, "instruction": i} for e, (o, n, i) in sorted(plan.items())},
             created_by="limt-dataset relabel",
@@ -98,7 +100,7 @@ def relabel_dataset(src: str | Path, out: str | Path, seed: int = 0, overwrite: 
                    {"relabeled": len(plan), "episodes_per_task": dict(sorted(final_tasks.items()))})
 
 
-def _apply(root: Path, plan: dict[int, tuple[str, str, str]]) -> None:
+def _apply(root: Path, plan: dict[int, tuple[str, str, str]], geometry: str) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -133,7 +135,7 @@ def _apply(root: Path, plan: dict[int, tuple[str, str, str]]) -> None:
             sel = np.flatnonzero(ep == e)
             _, new, instr = plan[int(e)]
             tid = np.full(len(sel), ALL_TASKS.index(new), np.int64)
-            labels = compute_labels(state[sel], scene[sel], tid, annotated=False)
+            labels = compute_labels(state[sel], scene[sel], tid, annotated=False, geometry=geometry)
             cols[TASK_ID_KEY][sel] = tid
             cols["next.reward"][sel] = labels["next.reward"]
             cols["next.success"][sel] = labels["next.success"]

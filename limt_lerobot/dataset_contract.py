@@ -50,6 +50,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from limt_lerobot import scene as S
+from limt_lerobot.geometry import get_geometry
 from limt_lerobot.rewards import reward_np
 from limt_lerobot.tasks import ALL_TASKS, get_task
 
@@ -153,8 +154,10 @@ def has_state_rule(name: str) -> bool:
 
 
 def compute_labels(robot_obs: np.ndarray, scene_obs: np.ndarray, task_ids: np.ndarray,
-                   segment_start: np.ndarray | None = None, annotated: bool = False) -> dict[str, np.ndarray]:
-    """Rewards, success and done of one episode from its stored states (see the module docstring).
+                   segment_start: np.ndarray | None = None, annotated: bool = False,
+                   geometry: str | None = None) -> dict[str, np.ndarray]:
+    """Rewards, success and done of one episode from its stored states (see the module docstring); the
+    rewards' goal poses are ``geometry``'s (the environment the states come from; the play table's by default).
 
     robot_obs (T, 15) or (T, 7), scene_obs (T, 24), task_ids (T,) -> dict of (T,) arrays
     ``next.reward`` float32, ``next.success`` bool, ``next.done`` bool.
@@ -165,7 +168,7 @@ def compute_labels(robot_obs: np.ndarray, scene_obs: np.ndarray, task_ids: np.nd
     T = proprio.shape[0]
     nxt_p = np.concatenate([proprio[1:], proprio[-1:]])
     nxt_s = np.concatenate([scene[1:], scene[-1:]])
-    reward = reward_np(task_ids, nxt_p, nxt_s, scene).astype(np.float32)
+    reward = reward_np(task_ids, nxt_p, nxt_s, scene, geometry).astype(np.float32)
     start_idx = np.zeros(T, np.int64) if segment_start is None else np.asarray(segment_start, np.int64)
     success = np.zeros(T, bool)
     for tid in np.unique(task_ids):
@@ -180,9 +183,9 @@ def compute_labels(robot_obs: np.ndarray, scene_obs: np.ndarray, task_ids: np.nd
     return {"next.reward": reward, "next.success": success, "next.done": done}
 
 
-def episode_columns(ep: EpisodeData) -> tuple[dict[str, np.ndarray], list[str]]:
+def episode_columns(ep: EpisodeData, geometry: str | None = None) -> tuple[dict[str, np.ndarray], list[str]]:
     """The contract's per-frame columns of ``ep`` (key -> array with T rows; ``(1,)`` features as (T,)) and
-    its per-frame instructions (LeRobot's ``task``)."""
+    its per-frame instructions (LeRobot's ``task``); rewards in ``geometry``'s positions."""
     T = len(ep)
     if not (ep.images.shape[0] == ep.scene_obs.shape[0] == ep.actions.shape[0] == T == len(ep.task_names) == len(ep.instructions)):
         raise ValueError("episode arrays have different lengths")
@@ -190,7 +193,7 @@ def episode_columns(ep: EpisodeData) -> tuple[dict[str, np.ndarray], list[str]]:
     tids = np.asarray([index_of[n] for n in ep.task_names], np.int64)
     robot_obs = np.asarray(ep.robot_obs, np.float32)
     scene = np.asarray(ep.scene_obs, np.float32)
-    labels = compute_labels(robot_obs, scene, tids, ep.segment_start, ep.annotated)
+    labels = compute_labels(robot_obs, scene, tids, ep.segment_start, ep.annotated, geometry)
     columns = {
         IMAGE_KEY: ep.images,
         "observation.state": robot_obs[:, : S.PROPRIO_DIM],
@@ -203,9 +206,9 @@ def episode_columns(ep: EpisodeData) -> tuple[dict[str, np.ndarray], list[str]]:
     return columns, list(ep.instructions)
 
 
-def episode_frames(ep: EpisodeData) -> Iterator[dict[str, Any]]:
+def episode_frames(ep: EpisodeData, geometry: str | None = None) -> Iterator[dict[str, Any]]:
     """Frames of ``ep`` in the exact form ``LeRobotDataset.add_frame`` wants."""
-    columns, instructions = episode_columns(ep)
+    columns, instructions = episode_columns(ep, geometry)
     for t in range(len(ep)):
         frame = {k: (v[t] if k == IMAGE_KEY or v.ndim > 1 else v[t : t + 1]) for k, v in columns.items()}
         frame["observation.state"] = frame["observation.state"].copy()
@@ -685,8 +688,9 @@ class EpisodeWriter:
     """
 
     def __init__(self, root: Path, repo_id: str, image_hw: tuple[int, int], video: bool = False,
-                 image_writer_threads: int = 0, through_lerobot: bool = False):
+                 image_writer_threads: int = 0, through_lerobot: bool = False, geometry: str | None = None):
         self.root = Path(root)
+        self.geometry = get_geometry(geometry).name  # whose positions the rewards use
         self.video = bool(video)
         self.episodes = 0
         self.frames = 0
@@ -707,10 +711,10 @@ class EpisodeWriter:
 
     def add_episode(self, ep: EpisodeData) -> int:
         if self.direct is not None:
-            columns, instructions = episode_columns(ep)
+            columns, instructions = episode_columns(ep, self.geometry)
             self.direct.add_episode(columns, instructions)
         else:
-            for frame in episode_frames(ep):
+            for frame in episode_frames(ep, self.geometry):
                 self.ds.add_frame(frame)
             self.ds.save_episode()
         self.episodes += 1
@@ -737,8 +741,10 @@ class EpisodeWriter:
 
 
 # ------------------------------------------------------------------------------------------------ limt.json
-def write_limt_meta(root: Path, kind: str, source: dict, image_hw: tuple[int, int], **extra) -> dict:
-    """Write ``meta/limt.json`` (the project's own metadata, beside LeRobot's ``meta/info.json``)."""
+def write_limt_meta(root: Path, kind: str, source: dict, image_hw: tuple[int, int], reward_geometry: str | None = None,
+                    **extra) -> dict:
+    """Write ``meta/limt.json`` (the project's own metadata, beside LeRobot's ``meta/info.json``);
+    ``reward_geometry`` names the environment whose positions ``next.reward`` was computed with."""
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
     meta = {
@@ -751,6 +757,7 @@ def write_limt_meta(root: Path, kind: str, source: dict, image_hw: tuple[int, in
         "image_size": [int(image_hw[0]), int(image_hw[1])],
         "fps": FPS,
         "reward": "next.reward[t] = R(task, state[t+1], scene[t+1], scene[t]); the last frame uses itself as t+1",
+        "reward_geometry": get_geometry(reward_geometry).name,
         **extra,
     }
     path = Path(root) / LIMT_META
@@ -764,6 +771,11 @@ def read_limt_meta(root: Path) -> dict | None:
     if not path.is_file():
         return None
     return json.loads(path.read_text())
+
+
+def reward_geometry_of(meta: dict | None) -> str:
+    """The geometry a dataset's rewards were computed with (datasets written before it was recorded: the play table's)."""
+    return get_geometry((meta or {}).get("reward_geometry")).name
 
 
 def json_default(x):

@@ -11,7 +11,8 @@ light's logical state with the desired one; the task registry's feasible resets 
 other state, so it equals CALVIN's "toggled since the start" rule.
 
 Both backends evaluate the same table of per-task coefficients (``RewardTable``), so a batch may mix
-tasks (relabeling) and numpy and torch give the same values.
+tasks (relabeling) and numpy and torch give the same values. The goal poses g are an environment's
+(``geometry``: ``"playtable"`` by default, ``"calvin_d"`` for CALVIN's scene D; ``limt_lerobot.geometry``).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from functools import lru_cache
 import numpy as np
 
 from limt_lerobot import scene as S
+from limt_lerobot.geometry import get_geometry
 from limt_lerobot.tasks import ALL_TASKS, get_task
 
 F_S = (1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.0)
@@ -47,8 +49,13 @@ class RewardTable:
     desired: np.ndarray
 
 
-@lru_cache(maxsize=1)
-def reward_table() -> RewardTable:
+def reward_table(geometry=None) -> RewardTable:
+    """The coefficients of every task with goal poses in ``geometry`` (a name or ``Geometry``; default the play table's)."""
+    return _reward_table(get_geometry(geometry).name)
+
+
+@lru_cache(maxsize=None)
+def _reward_table(geometry: str) -> RewardTable:
     n = len(ALL_TASKS)
     base = np.zeros((n, 7), np.float32)
     mat = np.zeros((n, 7, S.SCENE_OBS_DIM), np.float32)
@@ -57,7 +64,7 @@ def reward_table() -> RewardTable:
     index = np.zeros(n, np.int64)
     desired = np.zeros(n, np.float32)
     for t, name in enumerate(ALL_TASKS):
-        spec = get_task(name).reward
+        spec = get_task(name).reward_in(geometry)
         base[t] = spec.goal_base
         for dim, idx, coef in spec.goal_terms:
             mat[t, dim, idx] += coef
@@ -81,13 +88,14 @@ def _check(proprio, scene, prev_scene):
             raise ValueError(f"{name} must end in {S.SCENE_OBS_DIM} values, got shape {tuple(x.shape)}")
 
 
-def reward_np(task_id, proprio, scene, prev_scene) -> np.ndarray:
-    """Rewards for task ids (...) and states proprio (..., 7), scene / prev_scene (..., 24) -> (...)."""
+def reward_np(task_id, proprio, scene, prev_scene, geometry=None) -> np.ndarray:
+    """Rewards for task ids (...) and states proprio (..., 7), scene / prev_scene (..., 24) -> (...), with the
+    goal poses of ``geometry``'s environment."""
     proprio = np.asarray(proprio, np.float32)
     scene = np.asarray(scene, np.float32)
     prev_scene = np.asarray(prev_scene, np.float32)
     _check(proprio, scene, prev_scene)
-    tab = reward_table()
+    tab = reward_table(geometry)
     tid = np.broadcast_to(np.asarray(task_id, np.int64), proprio.shape[:-1])
     goal = tab.goal_base[tid] + np.einsum("...dk,...k->...d", tab.goal_matrix[tid], scene)
     diff = proprio - goal
@@ -102,12 +110,12 @@ def reward_np(task_id, proprio, scene, prev_scene) -> np.ndarray:
     return (1.0 - dist + np.where(tab.boolean[tid], bonus, progress)).astype(np.float32)
 
 
-def reward_torch(task_id, proprio, scene, prev_scene):
+def reward_torch(task_id, proprio, scene, prev_scene, geometry=None):
     """Torch version of ``reward_np`` (same table, same values); differentiable in the states."""
     import torch
 
     _check(proprio, scene, prev_scene)
-    tab = reward_table()
+    tab = reward_table(geometry)
     dev, dt = proprio.device, proprio.dtype
     scene, prev_scene = scene.to(dt), prev_scene.to(dt)
     tid = torch.as_tensor(task_id, dtype=torch.long, device=dev).expand(proprio.shape[:-1])
@@ -126,7 +134,8 @@ def reward_torch(task_id, proprio, scene, prev_scene):
     return 1.0 - dist + torch.where(torch.as_tensor(tab.boolean, device=dev)[tid], bonus, progress)
 
 
-def episode_rewards(task: str, proprio: np.ndarray, scene: np.ndarray, next_proprio_last=None, next_scene_last=None) -> np.ndarray:
+def episode_rewards(task: str, proprio: np.ndarray, scene: np.ndarray, next_proprio_last=None, next_scene_last=None,
+                    geometry=None) -> np.ndarray:
     """Per-frame ``next.reward`` of an episode: r_t from (state t+1, state t).
 
     proprio (T, 7), scene (T, 24) are the episode's states; the state after the last frame is
@@ -137,4 +146,4 @@ def episode_rewards(task: str, proprio: np.ndarray, scene: np.ndarray, next_prop
     nxt_p = np.concatenate([proprio[1:], (proprio[-1:] if next_proprio_last is None else np.asarray(next_proprio_last, np.float32)[None])])
     nxt_s = np.concatenate([scene[1:], (scene[-1:] if next_scene_last is None else np.asarray(next_scene_last, np.float32)[None])])
     tid = task_ids([task])[0]
-    return reward_np(tid, nxt_p, nxt_s, scene)
+    return reward_np(tid, nxt_p, nxt_s, scene, geometry)

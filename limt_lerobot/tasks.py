@@ -27,6 +27,7 @@ from typing import Literal
 import numpy as np
 
 from limt_lerobot import scene as S
+from limt_lerobot.geometry import GEOMETRIES, Geometry, get_geometry
 
 # CALVIN's thresholds
 DOOR_THRESHOLDS = {"drawer": 0.12, "slider": 0.15}
@@ -69,10 +70,19 @@ class Task:
     name: str
     train_instructions: tuple[str, ...]
     val_instruction: str | None
-    reward: RewardSpec
+    rewards: dict[str, RewardSpec] = field(repr=False)  # geometry name -> the reward in that environment
     is_target: bool = False
     in_playtable: bool = True
     _rule: tuple = field(default=(), repr=False)
+
+    @property
+    def reward(self) -> RewardSpec:
+        """The reward in the play table's geometry (``reward_in`` for another environment's)."""
+        return self.rewards["playtable"]
+
+    def reward_in(self, geometry: str | Geometry | None = None) -> RewardSpec:
+        """The reward with goal poses in ``geometry``'s positions (``limt_lerobot.geometry``)."""
+        return self.rewards[get_geometry(geometry).name]
 
     def success(self, start_scene_obs: np.ndarray, scene_obs: np.ndarray) -> bool:
         """CALVIN's success rule on (start, current) ``scene_obs`` (24,)."""
@@ -109,27 +119,29 @@ class Task:
             "information, so its success comes from the dataset's annotations"
         )
 
-    def feasible(self, scene_obs: np.ndarray) -> bool:
-        """Whether a start state ``scene_obs`` (24,) lets this task succeed under its rule."""
+    def feasible(self, scene_obs: np.ndarray, geometry: str | Geometry | None = None) -> bool:
+        """Whether a start state ``scene_obs`` (24,) lets this task succeed under its rule, in ``geometry``'s
+        environment (the play table's by default)."""
         s = np.asarray(scene_obs, dtype=np.float64)
+        geo = get_geometry(geometry)
         kind = self._rule[0] if self._rule else None
         if kind == "door":
             _, idx, th = self._rule
             lo, hi = S.JOINT_RANGES["drawer" if idx == S.DRAWER else "slider"]
-            margin = 0.03
+            margin = geo.door_margin
             return bool(s[idx] + th < hi - margin) if th > 0 else bool(s[idx] + th > lo + margin)
         if kind == "light":
             _, idx, frm, _ = self._rule
             return bool(round(s[idx]) == frm)
         if kind == "push":
             # start areas that leave 0.1 m of reachable desk in the push direction and keep the hand clear
-            # of the button and the switch (scene.PUSH_START_AREAS)
+            # of the button and the switch (Geometry.push_start_areas)
             sl, direction = self._rule[1], self._rule[2]
-            (x0, x1), (y0, y1) = S.PUSH_START_AREAS["left" if direction < 0 else "right"]
+            (x0, x1), (y0, y1) = geo.push_start_areas["left" if direction < 0 else "right"]
             return bool(x0 <= s[sl.start] <= x1 and y0 <= s[sl.start + 1] <= y1)
         if kind in ("rotate", "lift"):
             sl = self._rule[1]
-            (x0, x1), (y0, y1) = S.BLOCK_AREAS["table"]
+            (x0, x1), (y0, y1) = geo.block_areas["table"]
             x, y = s[sl.start], s[sl.start + 1]
             return bool(x0 - 0.05 <= x <= x1 + 0.05 and y0 - 0.05 <= y <= y1 + 0.05)
         return True
@@ -144,29 +156,33 @@ def _wrap(angle):
 
 
 # ------------------------------------------------------------------------------ reward specs
-def _fixture_goal(fixture, joint_index: int, offset=(0.0, 0.0, 0.0)) -> tuple[tuple[float, ...], tuple[tuple[int, int, float], ...]]:
+def _fixture_goal(geo: Geometry, fixture, joint_index: int, offset=(0.0, 0.0, 0.0)):
     """Goal pose at a fixture's contact point (plus ``offset``: where the fingers work it), tracking its joint."""
-    (px, py, pz), (dx, dy, dz) = fixture
-    base = (px + offset[0], py + offset[1], pz + offset[2], *S.EULER_DOWN, 0.0)
-    terms = tuple((d, joint_index, c) for d, c in enumerate((dx, dy, dz)) if c != 0.0)
+    px, py, pz = fixture.point
+    base = (px + offset[0], py + offset[1], pz + offset[2], *geo.tcp_euler, 0.0)
+    terms = tuple((d, joint_index, c) for d, c in enumerate(fixture.direction) if c != 0.0)
     return base, terms
 
 
-def _block_goal(block: str, x_offset: float, z_offset: float = 0.0):
+def _block_goal(geo: Geometry, block: str, x_offset: float, z_offset: float = 0.0):
     sl = S.BLOCK_SLICES[block]
-    base = (x_offset, 0.0, z_offset, *S.EULER_DOWN, 0.0)
+    base = (x_offset, 0.0, z_offset, *geo.tcp_euler, 0.0)
     return base, ((0, sl.start, 1.0), (1, sl.start + 1, 1.0), (2, sl.start + 2, 1.0))
 
 
-_DRAWER_GOAL = _fixture_goal(S.DRAWER_HANDLE, S.DRAWER)
-# The fingers push the door from beside its handle (the +x side to move it left, -x to move it right)
-# and press the switch down from just above its knob.
-_SLIDER_LEFT_GOAL = _fixture_goal(S.SLIDER_HANDLE, S.SLIDER, (0.046, 0.0, 0.0))
-_SLIDER_RIGHT_GOAL = _fixture_goal(S.SLIDER_HANDLE, S.SLIDER, (-0.046, 0.0, 0.0))
-_SWITCH_GOAL = _fixture_goal(S.SWITCH_HANDLE, S.SWITCH)
-_SWITCH_DOWN_GOAL = _fixture_goal(S.SWITCH_HANDLE, S.SWITCH, (0.0, 0.0, 0.017))
-_BUTTON_GOAL = _fixture_goal(S.BUTTON_TOP, S.BUTTON)
-_NEUTRAL_GOAL = (tuple(S.NEUTRAL_ROBOT_OBS[:6]) + (0.0,), ())
+def _goals(geo: Geometry) -> dict[str, tuple]:
+    """Goal poses of the fixture tasks in one geometry. The fingers push the door from beside its handle
+    (the +x side to move it left, -x to move it right) and press the switch down from just above its knob."""
+    push = geo.slider_push_offset
+    return {
+        "drawer": _fixture_goal(geo, geo.drawer_handle, S.DRAWER),
+        "slider_left": _fixture_goal(geo, geo.slider_handle, S.SLIDER, (push, 0.0, 0.0)),
+        "slider_right": _fixture_goal(geo, geo.slider_handle, S.SLIDER, (-push, 0.0, 0.0)),
+        "switch": _fixture_goal(geo, geo.switch_handle, S.SWITCH),
+        "switch_down": _fixture_goal(geo, geo.switch_handle, S.SWITCH, geo.switch_press_offset),
+        "button": _fixture_goal(geo, geo.button_top, S.BUTTON),
+        "neutral": (tuple(S.NEUTRAL_ROBOT_OBS[:6]) + (0.0,), ()),
+    }
 
 
 def _spec(kind, goal, scene_index=None, desired=0.0) -> RewardSpec:
@@ -321,46 +337,53 @@ def _build() -> dict[str, Task]:
     t: dict[str, Task] = {}
 
     def add(name, reward, rule, instructions=None, in_playtable=True):
+        """``reward``: geometry -> RewardSpec (built for every known geometry)."""
         train, val = instructions if instructions else ((), None)
-        t[name] = Task(name, tuple(train), val, reward, name in TARGET_TASKS, in_playtable, rule)
+        rewards = {g.name: reward(g) for g in GEOMETRIES.values()}
+        t[name] = Task(name, tuple(train), val, rewards, name in TARGET_TASKS, in_playtable, rule)
+
+    def fixture(kind, goal, scene_index, desired):
+        return lambda geo: _spec(kind, _goals(geo)[goal], scene_index, desired)
 
     drawer_hi, slider_hi = S.JOINT_RANGES["drawer"][1], S.JOINT_RANGES["slider"][1]
-    add("open_drawer", _spec("continuous", _DRAWER_GOAL, S.DRAWER, drawer_hi),
+    add("open_drawer", fixture("continuous", "drawer", S.DRAWER, drawer_hi),
         ("door", S.DRAWER, DOOR_THRESHOLDS["drawer"]), _INSTRUCTIONS["open_drawer"])
-    add("close_drawer", _spec("continuous", _DRAWER_GOAL, S.DRAWER, 0.0),
+    add("close_drawer", fixture("continuous", "drawer", S.DRAWER, 0.0),
         ("door", S.DRAWER, -DOOR_THRESHOLDS["drawer"]), _INSTRUCTIONS["close_drawer"])
-    add("move_slider_left", _spec("continuous", _SLIDER_LEFT_GOAL, S.SLIDER, slider_hi),
+    add("move_slider_left", fixture("continuous", "slider_left", S.SLIDER, slider_hi),
         ("door", S.SLIDER, DOOR_THRESHOLDS["slider"]), _INSTRUCTIONS["move_slider_left"])
-    add("move_slider_right", _spec("continuous", _SLIDER_RIGHT_GOAL, S.SLIDER, 0.0),
+    add("move_slider_right", fixture("continuous", "slider_right", S.SLIDER, 0.0),
         ("door", S.SLIDER, -DOOR_THRESHOLDS["slider"]), _INSTRUCTIONS["move_slider_right"])
-    add("turn_on_lightbulb", _spec("boolean", _SWITCH_GOAL, S.LIGHTBULB, 1.0),
+    add("turn_on_lightbulb", fixture("boolean", "switch", S.LIGHTBULB, 1.0),
         ("light", S.LIGHTBULB, 0, 1), _INSTRUCTIONS["turn_on_lightbulb"])
-    add("turn_on_led", _spec("boolean", _BUTTON_GOAL, S.LED, 1.0),
+    add("turn_on_led", fixture("boolean", "button", S.LED, 1.0),
         ("light", S.LED, 0, 1), _INSTRUCTIONS["turn_on_led"])
-    add("turn_off_lightbulb", _spec("boolean", _SWITCH_DOWN_GOAL, S.LIGHTBULB, 0.0),
+    add("turn_off_lightbulb", fixture("boolean", "switch_down", S.LIGHTBULB, 0.0),
         ("light", S.LIGHTBULB, 1, 0), _INSTRUCTIONS["turn_off_lightbulb"])
-    add("turn_off_led", _spec("boolean", _BUTTON_GOAL, S.LED, 0.0),
+    add("turn_off_led", fixture("boolean", "button", S.LED, 0.0),
         ("light", S.LED, 1, 0), _INSTRUCTIONS["turn_off_led"])
     for color in S.BLOCKS:
         sl = S.BLOCK_SLICES[color]
         for side, direction in (("left", -1.0), ("right", 1.0)):
             # the effector pushes from the far side of the block, so the goal sits opposite the motion
             add(f"push_{color}_block_{side}",
-                _spec("continuous", _block_goal(color, -direction * 0.04, 0.01), sl.start, direction * 10.0),
+                lambda geo, c=color, d=direction, i=sl.start: _spec(
+                    "continuous", _block_goal(geo, c, -d * 0.04, 0.01), i, d * 10.0),
                 ("push", sl, direction), _push_instructions(color, side))
     # CALVIN-only names (no play-table instructions)
     for color in S.BLOCKS:
         sl = S.BLOCK_SLICES[color]
         for side, direction in (("left", 1.0), ("right", -1.0)):  # CALVIN: left = counter-clockwise yaw
             add(f"rotate_{color}_block_{side}",
-                _spec("continuous", _block_goal(color, 0.0, 0.02), sl.start + 5, direction * 10.0),
+                lambda geo, c=color, d=direction, i=sl.start + 5: _spec(
+                    "continuous", _block_goal(geo, c, 0.0, 0.02), i, d * 10.0),
                 ("rotate", sl, direction), in_playtable=False)
         for surface in ("table", "slider", "drawer"):
             add(f"lift_{color}_block_{surface}",
-                _spec("continuous", _block_goal(color, 0.0, 0.0), sl.start + 2, 10.0),
+                lambda geo, c=color, i=sl.start + 2: _spec("continuous", _block_goal(geo, c, 0.0, 0.0), i, 10.0),
                 ("lift", sl), in_playtable=False)
     for name in ("place_in_slider", "place_in_drawer", "stack_block", "unstack_block", "push_into_drawer"):
-        add(name, _spec("continuous", _NEUTRAL_GOAL), (), in_playtable=False)
+        add(name, lambda geo: _spec("continuous", _goals(geo)["neutral"]), (), in_playtable=False)
     return t
 
 
@@ -392,5 +415,9 @@ def task_index(name: str) -> int:
 
 
 def task_of_instruction(text: str) -> str | None:
-    """Task name of one of this registry's instructions (training or validation), else None."""
-    return _BY_INSTRUCTION.get(text.strip())
+    """Task name of one of this registry's instructions (training or validation) or of one of CALVIN's own
+    directives for the CALVIN backend's tasks (``limt_lerobot.calvin_language``), else None."""
+    from limt_lerobot import calvin_language
+
+    text = text.strip()
+    return _BY_INSTRUCTION.get(text) or calvin_language.task_of(text)

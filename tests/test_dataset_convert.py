@@ -101,9 +101,12 @@ def test_convert_arrays_images_rewards(converted, playtable_split):
         np.testing.assert_allclose(cols["action"][lo:hi, :6], act[:, :6])
         assert set(np.unique(cols["action"][lo:hi, 6]).tolist()) <= {-1.0, 1.0}
         np.testing.assert_array_equal(cols["action"][lo:hi, 6], np.where(act[:, 6] >= 0, 1.0, -1.0))
-        # the registry's reward, r_t from (state t+1, state t); the last frame uses itself
-        want = episode_rewards(task, src["robot_obs"][:, :7], src["scene_obs"])
+        # the registry's reward with CALVIN D's positions, r_t from (state t+1, state t); the last frame uses itself
+        want = episode_rewards(task, src["robot_obs"][:, :7], src["scene_obs"], geometry="calvin_d")
         np.testing.assert_allclose(cols["next.reward"][lo:hi], want, rtol=1e-5, atol=1e-5)
+        if task in ("open_drawer", "turn_on_led", "move_slider_left"):  # the play table's positions differ there
+            other = episode_rewards(task, src["robot_obs"][:, :7], src["scene_obs"])
+            assert np.abs(other - want).max() > 0.01
         # success from the registry's rule, measured from the window start (CALVIN-only tasks: annotation)
         succ = cols["next.success"][lo:hi]
         if task != "stack_block":

@@ -11,7 +11,7 @@ import pytest
 
 from dataset_helpers import data_columns, hidden_siblings, load_dataset, tree_snapshot
 from dataset_tools import cli
-from limt_lerobot.dataset_contract import BadInputError, episode_table, validate_dataset
+from limt_lerobot.dataset_contract import BadInputError, episode_table, read_limt_meta, validate_dataset
 from dataset_tools.convert_calvin import convert_calvin
 from dataset_tools.filter import filter_dataset
 from dataset_tools.info import dataset_info
@@ -77,6 +77,7 @@ def test_relabel(annotated, tmp_path):
     src, rows = annotated
     out, again, other = tmp_path / "rel", tmp_path / "rel_again", tmp_path / "rel_other"
     s = relabel_dataset(src, out, seed=7)
+    assert read_limt_meta(out)["reward_geometry"] == read_limt_meta(src)["reward_geometry"] == "calvin_d"
     relabel_dataset(src, again, seed=7)
     relabel_dataset(src, other, seed=8)
     non_target = [r for r in rows if r["task_name"] not in TARGET_TASKS]
@@ -97,7 +98,9 @@ def test_relabel(annotated, tmp_path):
         assert set(b["observation.task_id"][lo:hi].tolist()) == {task_index(task)}
         st, sc = a["observation.state"][lo:hi], a["observation.scene_state"][lo:hi]
         nst, nsc = np.concatenate([st[1:], st[-1:]]), np.concatenate([sc[1:], sc[-1:]])
-        np.testing.assert_allclose(b["next.reward"][lo:hi], reward_np(task_index(task), nst, nsc, sc), rtol=1e-6)
+        # recomputed with the geometry the source's rewards used (a converted CALVIN split: scene D's)
+        np.testing.assert_allclose(b["next.reward"][lo:hi], reward_np(task_index(task), nst, nsc, sc, "calvin_d"),
+                                   rtol=1e-6)
         rule = get_task(task).success_batch(np.repeat(sc[:1], hi - lo, 0), nsc)
         np.testing.assert_array_equal(b["next.success"][lo:hi], rule)
     # same seed, same dataset; another seed, another labelling

@@ -3,27 +3,25 @@
 ``CalvinEnv`` exposes what ``PlayTableEnv`` exposes, so the LeRobot config (``--env.type=calvin``), the
 evaluation and the online loop treat both alike:
 
-* observations ``pixels`` (H, W, 3) uint8 (CALVIN's 200x200 static camera, box-resized to ``image_size``
-  the way ``limt-dataset convert-calvin`` resizes), ``agent_pos`` (7,) = ``robot_obs[:7]``, ``robot_obs``
-  (15,) and ``scene_obs`` (24,) with the blocks in red, blue, pink order (the project's layout);
+* observations ``pixels`` (H, W, 3) uint8 from CALVIN's static camera rendered at ``image_size`` (or rendered
+  at ``render_size``, e.g. CALVIN's native 200, and box-resized to ``image_size`` the way
+  ``limt-dataset convert-calvin`` resizes), ``agent_pos`` (7,) = ``robot_obs[:7]``, ``robot_obs`` (15,) and
+  ``scene_obs`` (24,) with the blocks in red, blue, pink order (the project's layout);
 * 7-d relative Cartesian actions in [-1, 1], the gripper binarised to exactly -1 / +1 (calvin_env asserts
   it), applied by calvin_env's own ``step``: ``robot.apply_action``, 8 physics substeps, then
   ``scene.step()`` (which is what updates the lightbulb and the LED; reference/calvin.md §2.2);
 * ``reset(options={"task": ...})`` draws a start state in which the task is feasible by the task
-  registry's ``Task.feasible`` (rejection sampling over the fixture joints, lights consistent with the
-  switch, blocks on scene D's surfaces, robot at CALVIN's neutral evaluation pose);
+  registry's ``Task.feasible`` in scene D's geometry (rejection sampling over the fixture joints, lights
+  consistent with the switch, blocks on scene D's surfaces, robot at CALVIN's neutral evaluation pose);
+* instructions are CALVIN's own (``limt_lerobot.calvin_language``): a training directive per episode, or the
+  validation directive with ``instruction_split="val"``;
 * ``info["is_success"]`` and the reward (1.0 on successful steps) come from the registry's success rule
-  on the scene state at the episode start (or the last ``set_task``) and now, as in the play table.
+  on the scene state at the episode start (or the last ``set_task``) and now, as in the play table;
+  ``tests/test_calvin_real.py`` and ``bench/calvin_oracle.py`` check that rule against calvin_env's own
+  ``Tasks`` oracle. Rewards in datasets recorded here use scene D's positions (geometry ``calvin_d``).
 
-calvin_env is not on PyPI; without it, building the env raises ``CalvinNotInstalledError`` whose message
-says how to install it (``INSTALL_HELP``).
-
-Unverified (calvin_env was not installed where this was written; the code follows calvin_env's source as
-described in reference/calvin.md and its ``play_table_env.py`` / ``robot.py`` / ``play_table_scene.py``):
-the hydra config names (``config_data_collection``, ``scene=calvin_scene_D``, ``cameras=static_and_gripper``),
-dropping the gripper camera from the composed config, the attribute names read from the sim
-(``scene.movable_objects[i].name``, ``scene.surfaces``), and that several sims coexist in one process
-(``CalvinEnvConfig`` runs one sim per process to be safe).
+calvin_env is not on PyPI (``make calvin`` installs it); without it, building the env raises
+``CalvinNotInstalledError`` whose message says how to install it (``INSTALL_HELP``).
 """
 
 from __future__ import annotations
@@ -32,14 +30,17 @@ import importlib.util
 import inspect
 import math
 import os
+import warnings
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from limt_lerobot import calvin_language
 from limt_lerobot import scene as S
 from limt_lerobot import tasks as task_registry
+from limt_lerobot.geometry import CALVIN_D
 
 GYM_ID = "limt/Calvin-v0"
 DEFAULT_MAX_EPISODE_STEPS = 360  # CALVIN's EP_LEN
@@ -48,6 +49,10 @@ DATA_PATH_ENV = "CALVIN_ENV_DATA"  # optional: where the scene assets live (defa
 
 # Tasks whose success rule reads only scene_obs (the others need CALVIN's contact information).
 CALVIN_TASKS: tuple[str, ...] = task_registry.TARGET_TASKS + ("turn_off_lightbulb", "turn_off_led")
+GEOMETRY = CALVIN_D.name  # whose positions rewards, feasibility and the scripted expert use here
+# What the scripted expert performs in scene D (it cannot reach the top of the switch bar to push it down, so
+# turn_off_lightbulb is judged here but not recorded in play).
+CALVIN_PLAY_TASKS: tuple[str, ...] = task_registry.TARGET_TASKS + ("turn_off_led",)
 
 # Scene D's block surfaces (calvin_scene_D.yaml); used only when the sim does not expose its own.
 DEFAULT_SURFACES = {
@@ -58,14 +63,14 @@ DEFAULT_SURFACES = {
 MIN_BLOCK_GAP = 0.08  # m between block centres at reset
 
 INSTALL_HELP = """\
---env.type=calvin needs calvin_env, which is not installed (it is not on PyPI). Install it from a git
-clone into this environment (an editable install inside the checkout: calvin_env reads its git commit
-and its scene assets from there):
+--env.type=calvin needs calvin_env, which is not installed (it is not on PyPI). In this project:
 
-    git clone --recursive https://github.com/mees/calvin_env.git
-    cd calvin_env
-    pip install -e tacto      # the git submodule (only the tactile camera uses it)
-    pip install -e .
+    make calvin                                  # the vendored copy (../shared/vendor/) when there is one
+    make calvin CALVIN_SRC=/path/to/calvin_env   # your own git clone, or a .tar.gz of one
+
+A clone: git clone --recursive https://github.com/mees/calvin_env.git (calvin_env reads its git commit and
+its scene assets from the checkout, so it is installed editable where it is). By hand, in another
+environment: pip install -e tacto && pip install -e . inside the clone, plus hydra-colorlog.
 
 Environment D's assets are the checkout's data/ folder (about 30 MB for all four tables; scene D needs
 calvin_table_D/, franka_panda/, blocks/ and plane.urdf). To use a copy elsewhere, pass
@@ -86,7 +91,10 @@ def require_calvin_env():
     if not calvin_available():
         raise CalvinNotInstalledError(INSTALL_HELP)
     try:
-        import calvin_env
+        with warnings.catch_warnings():  # hydra's version_base notice on calvin_env's own decorator
+            warnings.simplefilter("ignore")
+            import calvin_env
+            import calvin_env.envs.play_table_env  # noqa: F401
         import hydra  # noqa: F401  (calvin_env builds its env through hydra)
     except ImportError as exc:
         raise CalvinNotInstalledError(f"calvin_env is installed but does not import ({exc}).\n\n"
@@ -94,30 +102,87 @@ def require_calvin_env():
     return calvin_env
 
 
-def build_calvin_sim(data_path: str | None = None, seed: int = 0, use_egl: bool = False, scene: str = "calvin_scene_D"):
-    """calvin_env's ``PlayTableSimEnv`` for ``scene`` with only the static camera, no GUI, no VR and scene
-    info on (the task checks need it), composed from calvin_env's own hydra configs (the recipe of
-    calvin's RL notebook). Unverified against a real install; see the module docstring."""
+def calvin_conf_dir() -> Path:
+    """calvin_env's hydra config folder (in its checkout, beside the package)."""
     calvin_env = require_calvin_env()
-    import hydra
-    from hydra import compose, initialize_config_dir
-    from omegaconf import open_dict
-
     conf_dir = Path(calvin_env.__file__).resolve().parents[1] / "conf"
     if not (conf_dir / "config_data_collection.yaml").is_file():
         raise CalvinNotInstalledError(f"calvin_env's configs are not at {conf_dir}: install calvin_env editable from "
                                       f"its git checkout.\n\n{INSTALL_HELP}")
+    return conf_dir
+
+
+def check_data_path(data_path: str | Path, scene: str = "calvin_scene_D") -> Path:
+    """``data_path`` as an absolute folder holding scene D's assets; a ValueError names what is missing where."""
+    root = Path(data_path).expanduser().absolute()
+    table = {"calvin_scene_A": "calvin_table_A", "calvin_scene_B": "calvin_table_B", "calvin_scene_C": "calvin_table_C",
+             "calvin_scene_D": "calvin_table_D"}.get(scene, "calvin_table_D")
+    if not root.is_dir():
+        raise ValueError(f"CALVIN assets path {root} (--env.data_path / ${DATA_PATH_ENV}) does not exist")
+    missing = [n for n in (table, "franka_panda", "blocks") if not (root / n).is_dir()]
+    if missing:
+        raise ValueError(f"CALVIN assets path {root} (--env.data_path / ${DATA_PATH_ENV}) lacks {', '.join(missing)}/: "
+                         "it must be calvin_env's data/ folder")
+    return root
+
+
+def build_calvin_sim(data_path: str | None = None, seed: int = 0, use_egl: bool = False, scene: str = "calvin_scene_D",
+                     image_size: int = 200):
+    """calvin_env's ``PlayTableSimEnv`` for ``scene`` with only the static camera (rendered at ``image_size``),
+    no GUI, no VR and scene info on (the task checks need it), composed from calvin_env's own hydra configs."""
+    require_calvin_env()
+    import hydra
+    from hydra import compose, initialize_config_dir
+    from omegaconf import open_dict
+
+    conf_dir = calvin_conf_dir()
     data_path = data_path or os.environ.get(DATA_PATH_ENV)
+    data_root = check_data_path(data_path if data_path else conf_dir.parent / "data", scene)
     kw = {"version_base": None} if "version_base" in inspect.signature(initialize_config_dir).parameters else {}
-    with initialize_config_dir(config_dir=str(conf_dir), **kw):
-        cfg = compose(config_name="config_data_collection", overrides=[f"scene={scene}", "cameras=static_and_gripper"])
+    # colorlog logging needs the hydra-colorlog plugin; the default logging keeps hydra quiet without it
+    overrides = [f"scene={scene}", "cameras=static_and_gripper", "use_vr=false", "hydra/job_logging=default",
+                 "hydra/hydra_logging=default"]
+    with initialize_config_dir(config_dir=str(conf_dir), **kw), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # calvin_env's defaults list predates hydra 1.1's `_self_`
+        cfg = compose(config_name="config_data_collection", overrides=overrides)
     with open_dict(cfg):
         for cam in [c for c in cfg.cameras if c != "static"]:
             del cfg.cameras[cam]
-        if data_path:
-            cfg.data_path = str(Path(data_path).absolute())
+        cfg.cameras.static.width = int(image_size)
+        cfg.cameras.static.height = int(image_size)
+        cfg.data_path = str(data_root)
         cfg.env.update(show_gui=False, use_vr=False, use_scene_info=True, use_egl=bool(use_egl), seed=int(seed))
     return hydra.utils.instantiate(cfg.env)
+
+
+def check_calvin_install(data_path: str | None = None) -> str:
+    """Build scene D, reset and step it once; a one-line description (raises if anything is missing)."""
+    sim = build_calvin_sim(data_path, image_size=64)
+    obs = sim.reset()
+    obs, *_ = sim.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
+    shape = tuple(obs["rgb_obs"]["rgb_static"].shape)
+    del sim  # its __del__ disconnects
+    return (f"calvin_env {Path(require_calvin_env().__file__).resolve().parents[1]} builds scene D: static camera "
+            f"{shape}, robot_obs {tuple(obs['robot_obs'].shape)}, scene_obs {tuple(obs['scene_obs'].shape)}")
+
+
+def calvin_task(name) -> task_registry.Task:
+    """The registry's task ``name`` if the CALVIN backend can judge it; a ValueError says why not otherwise."""
+    if name in CALVIN_TASKS:
+        return task_registry.get_task(name)
+    task_registry.get_task(name)  # unknown names: the registry's error
+    raise ValueError(f"task {name!r} is not available in the CALVIN env: CALVIN decides its success with contact "
+                     f"information (calvin_env's Tasks), which the scene state does not carry; the CALVIN env's "
+                     f"tasks: {', '.join(CALVIN_TASKS)}")
+
+
+def calvin_oracle():
+    """calvin_env's own success oracle: ``Tasks`` built from ``conf/tasks/new_playtable_tasks.yaml``; call
+    ``get_task_info_for_set(start_info, end_info, {task})`` on ``sim.get_info()`` dicts."""
+    import hydra
+    from omegaconf import OmegaConf
+
+    return hydra.utils.instantiate(OmegaConf.load(calvin_conf_dir() / "tasks" / "new_playtable_tasks.yaml"))
 
 
 def binarize_gripper(action: np.ndarray) -> np.ndarray:
@@ -132,16 +197,18 @@ class CalvinEnv(gym.Env):
 
     Args: as ``PlayTableEnv`` (``task`` from ``CALVIN_TASKS``, ``image_size``, ``render_mode``,
     ``instruction_split``, ``terminate_on_success``), plus ``data_path`` (scene assets; default the
-    calvin_env checkout's ``data/`` or ``$CALVIN_ENV_DATA``), ``use_egl`` and ``sim`` (an already built
-    ``PlayTableSimEnv``-like object; the tests pass a fake). Instructions are the task registry's (the same
-    strings as the play table), not CALVIN's annotation files.
+    calvin_env checkout's ``data/`` or ``$CALVIN_ENV_DATA``), ``use_egl``, ``render_size`` (the static
+    camera's resolution; default ``image_size``, 200 renders CALVIN's native view and box-resizes it) and
+    ``sim`` (an already built ``PlayTableSimEnv``-like object). Instructions are CALVIN's own directives
+    (``limt_lerobot.calvin_language``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": S.CONTROL_HZ}
+    geometry = GEOMETRY  # whose positions rewards of this env's transitions use
 
     def __init__(self, task: str = "open_drawer", image_size: int = 64, render_mode: str | None = "rgb_array",
                  instruction_split: str = "train", terminate_on_success: bool = True, data_path: str | None = None,
-                 use_egl: bool = False, sim=None):
+                 use_egl: bool = False, render_size: int | None = None, sim=None):
         super().__init__()
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r} is not supported; use 'rgb_array' (or None)")
@@ -160,7 +227,8 @@ class CalvinEnv(gym.Env):
             "robot_obs": spaces.Box(-lim, lim, (S.ROBOT_OBS_DIM,), np.float32),
             "scene_obs": spaces.Box(-lim, lim, (S.SCENE_OBS_DIM,), np.float32),
         })
-        self.sim = sim if sim is not None else build_calvin_sim(data_path, use_egl=use_egl)
+        self.render_size = int(render_size or image_size)
+        self.sim = sim if sim is not None else build_calvin_sim(data_path, use_egl=use_egl, image_size=self.render_size)
         names = [obj.name for obj in self.sim.scene.movable_objects]
         try:  # CALVIN's scene_obs lists blocks in the scene yaml's order; ours is red, blue, pink
             self._calvin_block = [names.index(f"block_{c}") for c in S.BLOCKS]
@@ -169,20 +237,22 @@ class CalvinEnv(gym.Env):
                              "block_pink (scene D)") from None
         surfaces = getattr(self.sim.scene, "surfaces", None) or DEFAULT_SURFACES
         self._surfaces = {k: np.asarray([list(map(float, v[0])), list(map(float, v[1]))]) for k, v in surfaces.items()}
-        self.task_description = (self._task.val_instruction if instruction_split == "val"
-                                 else self._task.train_instructions[0])
+        self.task_description = (calvin_language.val_instruction(self._task.name) if instruction_split == "val"
+                                 else calvin_language.train_instructions(self._task.name)[0])
         self._start_scene = np.zeros(S.SCENE_OBS_DIM, np.float32)
         self._robot = np.zeros(S.ROBOT_OBS_DIM, np.float32)
         self._scene_obs = np.zeros(S.SCENE_OBS_DIM, np.float32)
         self._pixels = np.zeros((self.image_size, self.image_size, 3), np.uint8)
         self._success = False
+        # calvin_env's info dicts (robot and scene info) now and at the episode start / last set_task: what
+        # calvin_env's own Tasks oracle compares (bench/calvin_oracle.py)
+        self.sim_info: dict | None = None
+        self.start_sim_info: dict | None = None
 
     # ------------------------------------------------------------ task and instruction (as PlayTableEnv)
     @staticmethod
     def _calvin_task(name) -> task_registry.Task:
-        if name not in CALVIN_TASKS:
-            raise ValueError(f"task {name!r} is not available in the CALVIN env; its tasks: {', '.join(CALVIN_TASKS)}")
-        return task_registry.get_task(name)
+        return calvin_task(name)
 
     @property
     def task_name(self) -> str:
@@ -196,8 +266,8 @@ class CalvinEnv(gym.Env):
         if instruction is not None:
             return instruction
         if self.instruction_split == "val":
-            return self._task.val_instruction
-        train = self._task.train_instructions
+            return calvin_language.val_instruction(self._task.name)
+        train = calvin_language.train_instructions(self._task.name)
         return train[int(self.np_random.integers(len(train)))]
 
     def set_task(self, name: str, instruction: str | None = None) -> None:
@@ -205,6 +275,7 @@ class CalvinEnv(gym.Env):
         self._task = self._calvin_task(name)
         self.task_description = self._pick_instruction(instruction)
         self._start_scene = self._scene_obs.copy()
+        self.start_sim_info = self.sim_info
         self._success = False
 
     # ------------------------------------------------------------ block order
@@ -237,12 +308,14 @@ class CalvinEnv(gym.Env):
             obs = self.sim.reset(robot_obs=np.asarray(S.NEUTRAL_ROBOT_OBS, np.float64),
                                  scene_obs=self._to_calvin_order(wanted))
             self._read(obs)
-            if self._task.feasible(self._scene_obs) and not self._task.success(self._scene_obs, self._scene_obs):
+            if (self._task.feasible(self._scene_obs, GEOMETRY)
+                    and not self._task.success(self._scene_obs, self._scene_obs)):
                 break
         else:
             raise RuntimeError(f"could not reach a feasible start state for task {self._task.name!r} in 100 tries")
         self.task_description = self._pick_instruction(options.get("instruction"))
         self._start_scene = self._scene_obs.copy()
+        self.sim_info = self.start_sim_info = self.sim.get_info()
         self._success = False
         return self._obs(), self._info()
 
@@ -250,7 +323,7 @@ class CalvinEnv(gym.Env):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (7,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action {action!r} must be 7 finite numbers: dpos (3), deuler (3), gripper")
-        obs, _, _, _ = self.sim.step(binarize_gripper(np.clip(a, -1.0, 1.0)))  # physics, then scene.step()
+        obs, _, _, self.sim_info = self.sim.step(binarize_gripper(np.clip(a, -1.0, 1.0)))  # physics, scene.step()
         self._read(obs)
         self._success = self._task.success(self._start_scene, self._scene_obs)
         terminated = self._success and self.terminate_on_success
@@ -260,9 +333,8 @@ class CalvinEnv(gym.Env):
         return self._pixels.copy() if self.render_mode == "rgb_array" else None
 
     def close(self):
-        if getattr(self, "sim", None) is not None:
-            self.sim.close()
-            self.sim = None
+        # dropping the sim disconnects it (PlayTableSimEnv.__del__ closes; closing twice raises in pybullet)
+        self.sim = None
 
     # ------------------------------------------------------------ helpers
     def _read(self, obs: dict) -> None:
@@ -296,7 +368,7 @@ def sample_start_scene(task: task_registry.Task, rng: np.random.Generator, surfa
             s[S.SWITCH] = S.SWITCH_THRESHOLD + math.copysign(0.01, s[S.SWITCH] - S.SWITCH_THRESHOLD)
         s[S.LIGHTBULB] = float(s[S.SWITCH] > S.SWITCH_THRESHOLD)
         s[S.LED] = float(rng.integers(2))
-        if task.feasible(s):
+        if task.feasible(s, GEOMETRY):
             break
     surf = {k: np.asarray(v, np.float64) for k, v in (surfaces or DEFAULT_SURFACES).items()}
     names = list(surf)

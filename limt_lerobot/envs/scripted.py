@@ -34,8 +34,8 @@ import numpy as np
 from limt_lerobot import scene as S
 from limt_lerobot import tasks as task_registry
 from limt_lerobot.envs.playtable import DEFAULT_MAX_TARGET_LEAD, WORKSPACE_HIGH, WORKSPACE_LOW
+from limt_lerobot.geometry import Geometry, get_geometry
 
-SAFE_Z = 0.60  # travel height: above blocks, button, handles; below the hand's shelf clearance
 OPEN, CLOSE = 1.0, -1.0
 FINGER_HALF_X = 0.026  # closed finger pair, half extent along the closing direction (world x)
 DOWN = np.asarray(S.EULER_DOWN)
@@ -65,10 +65,6 @@ def _wrap(a):
     return (a + np.pi) % (2 * np.pi) - np.pi
 
 
-def _point(fixture, q: float) -> Vec:
-    return np.asarray(S.contact_point(fixture, q), np.float64)
-
-
 def _block(scene: np.ndarray, name: str) -> tuple[Vec, float]:
     sl = S.BLOCK_SLICES[name]
     pose = np.asarray(scene[sl], np.float64)
@@ -89,16 +85,23 @@ class ScriptedController:
         seed: seed of the noise generator.
         gain: proportional gain (1 = cover the whole error in one step when not saturated).
         max_attempts: how many times a plan is run before ``done`` is set without success.
+        geometry: the environment's positions (``limt_lerobot.geometry``; default the play table's).
+        max_target_lead / workspace: the env's rule for its internal target pose (the play table clips the
+            target to ``workspace`` and to ``max_target_lead`` around the TCP; CALVIN's robot does neither:
+            pass ``None`` for both).
     """
 
     def __init__(self, noise_std: float = 0.0, seed: int | None = None, gain: float = 1.0, max_attempts: int = 3,
-                 max_target_lead: float = DEFAULT_MAX_TARGET_LEAD):
+                 max_target_lead: float | None = DEFAULT_MAX_TARGET_LEAD, geometry: str | Geometry | None = None,
+                 workspace: tuple[np.ndarray, np.ndarray] | None = (WORKSPACE_LOW, WORKSPACE_HIGH)):
         if noise_std < 0:
             raise ValueError(f"noise_std must be >= 0, got {noise_std!r}")
         self.noise_std = float(noise_std)
         self.gain = float(gain)
         self.max_attempts = int(max_attempts)
-        self.max_target_lead = float(max_target_lead)
+        self.max_target_lead = None if max_target_lead is None else float(max_target_lead)
+        self.workspace = workspace
+        self.geo = get_geometry(geometry)
         self.rng = np.random.default_rng(seed)
         self.task: str | None = None
         self._phases: list[Phase] = []
@@ -171,10 +174,13 @@ class ScriptedController:
             a[:6] += self.rng.normal(0.0, self.noise_std, 6)
         a[:6] = np.clip(a[:6], -1.0, 1.0)
         a[6] = gripper
-        # the env's update of its target pose (PlayTableEnv.step)
-        lead = self.max_target_lead
-        self._est = np.clip(np.clip(self._est + a[:3] * S.MAX_REL_POS, WORKSPACE_LOW, WORKSPACE_HIGH),
-                            tcp - lead, tcp + lead)
+        # the env's update of its target pose (PlayTableEnv.step; CALVIN's Robot.relative_to_absolute)
+        est = self._est + a[:3] * S.MAX_REL_POS
+        if self.workspace is not None:
+            est = np.clip(est, *self.workspace)
+        if self.max_target_lead is not None:
+            est = np.clip(est, tcp - self.max_target_lead, tcp + self.max_target_lead)
+        self._est = est
         return a.astype(np.float32)
 
     # ------------------------------------------------------------ planning
@@ -190,7 +196,7 @@ class ScriptedController:
             grip = CLOSE
         elif name == "turn_on_lightbulb":
             body = self._switch_up()
-            grip = OPEN
+            grip = OPEN if self.geo.switch_grasp else CLOSE
         elif name == "turn_off_lightbulb":
             body = self._switch_down()
             grip = CLOSE
@@ -211,28 +217,30 @@ class ScriptedController:
                                       until=lambda r, s: r[S.GRIPPER_WIDTH] > 0.07, max_steps=8))
         first_xy = body[0].target(robot, scene)[:2]
         near = np.linalg.norm(first_xy - robot[:2]) < 0.02
-        if robot[2] < SAFE_Z - 0.03 and not near:  # clear upwards before travelling
-            self._phases.append(Phase("clear", lambda r, s, h=hold: np.array([h[0], h[1], SAFE_Z]), grip,
+        safe_z = self.geo.travel_z
+        if robot[2] < safe_z - 0.03 and not near:  # clear upwards before travelling
+            self._phases.append(Phase("clear", lambda r, s, h=hold: np.array([h[0], h[1], safe_z]), grip,
                                       tol=0.03, max_steps=30))
         self._phases.extend(body)
 
     # ------------------------------------------------------------ per-task plans
     def _drawer(self, scene: np.ndarray, opening: bool) -> list[Phase]:
-        hz = S.DRAWER_HANDLE[0][2]
+        handle = self.geo.drawer_handle
+        up = self.geo.drawer_above_z - handle.point[2]
         start = float(scene[S.DRAWER])
 
         def at(q, dz=0.0):
-            return _point(S.DRAWER_HANDLE, q) + (0.0, 0.0, dz)
+            return handle.at(q) + (0.0, 0.0, dz)
 
         goal = S.JOINT_RANGES["drawer"][1] - 0.01 if opening else 0.0
         reached = ((lambda r, s: s[S.DRAWER] >= min(start + 0.15, goal)) if opening
                    else (lambda r, s: s[S.DRAWER] <= max(start - 0.15, 0.005)))
         return [
-            Phase("above", lambda r, s: at(s[S.DRAWER], 0.47 - hz), CLOSE, tol=0.015),
+            Phase("above", lambda r, s: at(s[S.DRAWER], up), CLOSE, tol=0.015),
             Phase("down", lambda r, s: at(s[S.DRAWER]), CLOSE, tol=0.008, max_steps=30),
             Phase("pull" if opening else "push", lambda r, s: at(goal + (-0.02 if not opening else 0.02)), CLOSE,
                   until=reached, max_steps=40),
-            Phase("retreat", lambda r, s: at(s[S.DRAWER], 0.47 - hz) + (0, -0.02, 0), CLOSE, tol=0.02,
+            Phase("retreat", lambda r, s: at(s[S.DRAWER], up) + (0, -0.02, 0), CLOSE, tol=0.02,
                   max_steps=20),
         ]
 
@@ -241,10 +249,11 @@ class ScriptedController:
         side = 1.0 if left else -1.0  # stand on the +x side of the handle to push it left (-x)
         offset = np.array([side * (0.01 + FINGER_HALF_X + 0.01), 0.0, 0.0])
         goal = S.JOINT_RANGES["slider"][1] - 0.01 if left else 0.01
-        z_above = SAFE_Z + 0.02
+        z_above = self.geo.travel_z + 0.02
+        handle = self.geo.slider_handle
 
         def at(q):
-            return _point(S.SLIDER_HANDLE, q) + offset
+            return handle.at(q) + offset
 
         def above(r, s):
             p = at(s[S.SLIDER])
@@ -261,10 +270,22 @@ class ScriptedController:
 
     def _switch_up(self) -> list[Phase]:
         lift_to = S.JOINT_RANGES["switch"][1] - 0.008
+        knob = self.geo.switch_handle
 
         def at(q, dz=0.0):
-            return _point(S.SWITCH_HANDLE, q) + (0.0, 0.0, dz)
+            return knob.at(q) + (0.0, 0.0, dz)
 
+        if not self.geo.switch_grasp:  # push the bar's front face up its rail with closed fingers
+            # press into the face (+y) at the knob's current height: the rail turns the push into the climb
+            into = np.array([0.0, 0.03, 0.004])
+            return [
+                Phase("above", lambda r, s: at(s[S.SWITCH], 0.07) - (0.0, 0.02, 0.0), CLOSE, tol=0.012),
+                Phase("down", lambda r, s: at(s[S.SWITCH]) - (0.0, 0.005, 0.0), CLOSE, tol=0.008, max_steps=30),
+                Phase("push", lambda r, s: at(s[S.SWITCH]) + into, CLOSE,
+                      until=lambda r, s: s[S.SWITCH] >= lift_to - 0.005, max_steps=50),
+                Phase("retreat", lambda r, s: at(s[S.SWITCH], 0.04) - (0.0, 0.05, 0.0), CLOSE, tol=0.02,
+                      max_steps=20),
+            ]
         return [
             Phase("above", lambda r, s: at(s[S.SWITCH], 0.07), OPEN, tol=0.012),
             Phase("down", lambda r, s: at(s[S.SWITCH]), OPEN, tol=0.01, max_steps=30),
@@ -278,10 +299,11 @@ class ScriptedController:
         ]
 
     def _switch_down(self) -> list[Phase]:
-        top = 0.017  # knob top (1 cm above its centre) plus the fingertips' 7 mm below the TCP
+        top = np.asarray(self.geo.switch_press_offset)  # the knob's top plus the fingertips' reach below the TCP
+        knob = self.geo.switch_handle
 
         def at(q, dz=0.0):
-            return _point(S.SWITCH_HANDLE, q) + (0.0, 0.0, top + dz)
+            return knob.at(q) + top + (0.0, 0.0, dz)
 
         return [
             Phase("above", lambda r, s: at(s[S.SWITCH], 0.04), CLOSE, tol=0.012),
@@ -290,8 +312,10 @@ class ScriptedController:
         ]
 
     def _button(self) -> list[Phase]:
+        button = self.geo.button_top
+
         def at(dz):
-            return _point(S.BUTTON_TOP, 0.0) + (0.0, 0.0, dz)
+            return button.at(0.0) + (0.0, 0.0, dz)
 
         full = S.JOINT_RANGES["button"][1]
         state = {"pressed": False}
@@ -326,8 +350,9 @@ class ScriptedController:
             return np.array([contact[0] + d * (distance + 0.02), pos[1], contact[2]])
 
         return [
-            Phase("above", lambda r, s: np.r_[behind(s)[:2], SAFE_Z - 0.04], CLOSE, tol=0.012),
+            Phase("above", lambda r, s: np.r_[behind(s)[:2], self.geo.travel_z - 0.04], CLOSE, tol=0.012),
             Phase("down", lambda r, s: behind(s), CLOSE, tol=0.008, max_steps=30),
             Phase("push", push_target, CLOSE, until=moved, max_steps=40, speed=0.6),
-            Phase("retreat", lambda r, s: np.array([r[0], r[1], SAFE_Z - 0.04]), CLOSE, tol=0.02, max_steps=20),
+            Phase("retreat", lambda r, s: np.array([r[0], r[1], self.geo.travel_z - 0.04]), CLOSE, tol=0.02,
+                  max_steps=20),
         ]

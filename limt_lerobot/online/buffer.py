@@ -135,10 +135,11 @@ class OnlineBuffer:
         image_size: side of the stored square images (64, the paper's input).
         repo_id: LeRobot repo id prefix of the chunks (default ``local/<root name>``).
         video: store images as video (LeRobot ``video`` features) instead of PNG images.
+        geometry: the env's geometry (``limt_lerobot.geometry``), whose positions the rewards use.
     """
 
     def __init__(self, root: str | Path, n_max: int, image_size: int = 64, repo_id: str | None = None,
-                 video: bool = False):
+                 video: bool = False, geometry: str | None = None):
         if int(n_max) < 1:
             raise ValueError(f"n_max must be >= 1 (episodes), got {n_max!r}")
         self.root = Path(root).absolute()
@@ -146,6 +147,9 @@ class OnlineBuffer:
         self.image_size = int(image_size)
         self.repo_id = repo_id or f"local/{self.root.name}"
         self.video = bool(video)
+        from limt_lerobot.geometry import get_geometry
+
+        self.geometry = get_geometry(geometry).name
         (self.root / CHUNKS_DIR).mkdir(parents=True, exist_ok=True)
         self._infos: dict[int, ChunkInfo] = {}
         self._clean_stale_temps()
@@ -258,7 +262,8 @@ class OnlineBuffer:
         t0 = time.perf_counter()
         writer = None
         try:
-            writer = EpisodeWriter(tmp, f"{self.repo_id}_{seq:06d}", (self.image_size, self.image_size), video=self.video)
+            writer = EpisodeWriter(tmp, f"{self.repo_id}_{seq:06d}", (self.image_size, self.image_size), video=self.video,
+                                   geometry=self.geometry)
             it = episodes
             if progress:
                 from tqdm.auto import tqdm
@@ -270,7 +275,7 @@ class OnlineBuffer:
                                                [ep.instruction] * T, segment_start=None, annotated=False))
             writer.finalize()
             writer = None
-            _write_chunk_meta(tmp, seq, episodes, tag or {}, self.repo_id, self.image_size)
+            _write_chunk_meta(tmp, seq, episodes, tag or {}, self.repo_id, self.image_size, self.geometry)
             validate_dataset(tmp, expect_episodes=len(episodes), expect_frames=sum(len(e) for e in episodes))
             os.rename(tmp, self.chunk_root(seq))  # the commit point
         except BaseException:
@@ -406,7 +411,7 @@ def _check_episode(ep: OnlineEpisode, i: int, image_size: int) -> None:
 
 
 def _write_chunk_meta(root: Path, seq: int, episodes: list[OnlineEpisode], tag: dict, repo_id: str,
-                      image_size: int) -> None:
+                      image_size: int, geometry: str = "playtable") -> None:
     """``meta/limt.json`` of a chunk: the common fields of every project dataset plus the episodes' tasks."""
     from limt_lerobot.dataset_contract import FORMAT_VERSION as LIMT_FORMAT
     from limt_lerobot.dataset_contract import FPS, IMAGE_KEY, LIMT_META, TASK_ID_KEY
@@ -425,6 +430,7 @@ def _write_chunk_meta(root: Path, seq: int, episodes: list[OnlineEpisode], tag: 
         "image_size": [image_size, image_size],
         "fps": FPS,
         "reward": "next.reward[t] = R(task, state[t+1], scene[t+1], scene[t]); the last frame uses itself as t+1",
+        "reward_geometry": geometry,
         "repo_id": f"{repo_id}_{seq:06d}",
         "tag": tag,
         "episodes_per_task": dict(sorted(per_task.items())),

@@ -487,7 +487,8 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
     offline = open_offline_dataset(cfg.dataset.root, policy_cfg, cfg.dataset.repo_id, cfg.dataset.video_backend)
     image_size = int(offline.meta.features["observation.images.static"]["shape"][0]) \
         if "observation.images.static" in offline.meta.features else 64
-    buffer = OnlineBuffer(out / BUFFER_DIR, res.n_max, image_size=image_size)
+    buffer = OnlineBuffer(out / BUFFER_DIR, res.n_max, image_size=image_size,
+                          geometry=getattr(cfg.env, "reward_geometry", None))
     sampler = make_sampler(offline, buffer, policy_cfg, res.p_max, cfg.seed + 7 + step, learner.online_ratio)
 
     history: list[dict] = list(state["history"]) if state else []

@@ -4,8 +4,10 @@
 features, processors and multi-task layout ``{"calvin": {i: vec_env}}``) over
 ``limt_lerobot.envs.calvin.CalvinEnv``, so ``lerobot-eval``, ``limt eval`` and ``limt train-online`` run
 on it unchanged. ``task`` takes the CALVIN env's tasks (``CALVIN_TASKS``: the paper's six, ``multi``, and
-the two light-off tasks). Two more fields: ``data_path`` (scene assets; default the calvin_env
-checkout's ``data/`` or ``$CALVIN_ENV_DATA``) and ``use_egl``.
+the two light-off tasks). More fields: ``data_path`` (scene assets; default the calvin_env checkout's
+``data/`` or ``$CALVIN_ENV_DATA``), ``use_egl`` and ``render_size`` (the static camera's resolution; default
+the image size, 200 = CALVIN's native view box-resized like converted CALVIN data). Instructions are CALVIN's
+own directives; ``instruction_split=val`` evaluates with CALVIN's validation directive of each task.
 
 The config itself needs nothing beyond LeRobot; ``create_envs`` raises ``CalvinNotInstalledError`` with the
 install instructions when calvin_env is missing.
@@ -19,8 +21,8 @@ from dataclasses import dataclass
 import gymnasium as gym
 from lerobot.envs.configs import EnvConfig
 
-from limt_lerobot.envs.calvin import CALVIN_TASKS, GYM_ID, make_calvin_env, require_calvin_env
-from limt_lerobot.tasks import TARGET_TASKS
+from limt_lerobot.envs.calvin import CALVIN_TASKS, GEOMETRY, GYM_ID, make_calvin_env, require_calvin_env
+from limt_lerobot.tasks import ALL_TASKS, TARGET_TASKS
 
 from .env_playtable import PlayTableEnvConfig
 
@@ -32,6 +34,7 @@ class CalvinEnvConfig(PlayTableEnvConfig):
 
     data_path: str | None = None
     use_egl: bool = False
+    render_size: int | None = None
 
     @property
     def gym_id(self) -> str:
@@ -41,6 +44,10 @@ class CalvinEnvConfig(PlayTableEnvConfig):
     def package_name(self) -> str:
         return "limt_lerobot.envs.calvin"
 
+    @property
+    def reward_geometry(self) -> str:
+        return GEOMETRY
+
     def task_names(self) -> tuple[str, ...]:
         if self.task in (None, "", "multi"):
             names = TARGET_TASKS if self.task == "multi" else ("open_drawer",)
@@ -48,12 +55,16 @@ class CalvinEnvConfig(PlayTableEnvConfig):
             names = tuple(t.strip() for t in str(self.task).split(",") if t.strip())
         unknown = [t for t in names if t not in CALVIN_TASKS]
         if unknown or not names:
-            raise ValueError(f"env.task={self.task!r}: unknown CALVIN task(s) {unknown}; use 'multi', one of "
+            contact = [t for t in unknown if t in ALL_TASKS]
+            why = (f" ({', '.join(contact)}: CALVIN decides their success with contact information, which the scene "
+                   "state does not carry)" if contact else "")
+            raise ValueError(f"env.task={self.task!r}: unknown CALVIN task(s) {unknown}{why}; use 'multi', one of "
                              f"{', '.join(CALVIN_TASKS)}, or a comma-separated list")
         return names
 
     def gym_kwargs_for(self, task: str) -> dict:
-        return {**super().gym_kwargs_for(task), "data_path": self.data_path, "use_egl": self.use_egl}
+        return {**super().gym_kwargs_for(task), "data_path": self.data_path, "use_egl": self.use_egl,
+                "render_size": self.render_size}
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         require_calvin_env()  # the install instructions, before any vector env starts

@@ -73,6 +73,11 @@ class PlayTableEnvConfig(EnvConfig):
     def gym_id(self) -> str:
         return GYM_ID
 
+    @property
+    def reward_geometry(self) -> str:
+        """Whose positions the rewards of this env's transitions use (``limt_lerobot.geometry``)."""
+        return "playtable"
+
     def task_names(self) -> tuple[str, ...]:
         """The canonical task names this config evaluates (one vector env each)."""
         from limt_lerobot.tasks import PLAY_TASKS
