@@ -1,4 +1,8 @@
-"""``limt demo``: the whole pipeline on the built-in play table, ending in ``OUT/report.md``.
+"""``limt demo``: the whole pipeline on the built-in play table (or CALVIN's scene D), ending in ``OUT/report.md``.
+
+The preset's ``env`` decides where: ``limt_playtable`` (default) or ``calvin`` (calvin_env's scene D, ``make
+calvin``: play recorded there with CALVIN's own directives, rewards with scene D's geometry, fine-tuning and
+evaluation there with CALVIN's validation directives; ``configs/demo_calvin.json``).
 
 Phases (each a command a user can run by hand; the report lists them as run):
 
@@ -57,6 +61,10 @@ class DemoError(RuntimeError):
 
 
 # ------------------------------------------------------------------------------------------------ preset
+ENVS = {"limt_playtable": "playtable", "calvin": "calvin_d"}  # env type -> the geometry its rewards use
+ENV_TITLES = {"limt_playtable": "the built-in play table", "calvin": "CALVIN's environment D (calvin_env)"}
+
+
 @dataclass
 class DemoPreset:
     """Every budget knob of the demo. ``configs/demo.json`` is the default, ``configs/demo_tiny.json`` the test's."""
@@ -91,6 +99,7 @@ class DemoPreset:
     train_config: str = "configs/cpu.json"  # relative to the repository root
     train_overrides: list[str] = field(default_factory=list)  # extra lerobot-train flags
     tasks: list[str] | None = None  # default: the six target tasks
+    env: str = "limt_playtable"  # where to record, fine-tune and evaluate: limt_playtable or calvin (make calvin)
     seed: int = 0
     torch_threads: int = 0  # torch intra-op threads in every phase (0: torch's default)
     description: str = ""
@@ -109,6 +118,12 @@ class DemoPreset:
             raise DemoError(f"preset {self.name!r}: epochs and stage steps must be >= 0")
         for t in self.tasks or ():
             get_task(t)
+        if self.env not in ENVS:
+            raise DemoError(f"preset {self.name!r}: env must be one of {', '.join(ENVS)}, got {self.env!r}")
+
+    @property
+    def reward_geometry(self) -> str:
+        return ENVS[self.env]
 
     @property
     def task_list(self) -> tuple[str, ...]:
@@ -330,7 +345,8 @@ class Demo:
         p = self.preset
         self._run("record", "limt-dataset", "dataset_tools.cli", [
             "record-play", "--out", str(self.data), "--episodes", str(p.episodes), "--workers", str(p.record_workers),
-            "--seed", str(p.seed), "--sequence-length", str(p.sequence_length)])
+            "--seed", str(p.seed), "--sequence-length", str(p.sequence_length),
+            "--env", "calvin" if p.env == "calvin" else "playtable"])
 
     # ------------------------------------------------------------ 2. filter
     def _filter_done(self) -> bool:
@@ -372,7 +388,8 @@ class Demo:
             f"--output_dir={self.pretrain_dir}", f"--steps={p.train_steps}", f"--batch_size={p.train_batch_size}",
             f"--save_freq={max(1, p.train_steps // 4)}", f"--seed={p.seed}", "--wandb.enable=false",
             f"--policy.tokenizer_steps={p.tokenizer_steps}", f"--policy.world_model_steps={p.world_model_steps}",
-            f"--policy.filtered_steps={p.filtered_steps}", *p.train_overrides])
+            f"--policy.filtered_steps={p.filtered_steps}", f"--policy.reward_geometry={p.reward_geometry}",
+            *p.train_overrides])
 
     # ------------------------------------------------------------ 4. cached
     def _uses_cached(self) -> bool:
@@ -416,7 +433,7 @@ class Demo:
         if not resume and self.online_dir.exists():  # no complete checkpoint: start over
             shutil.rmtree(self.online_dir)
         self._run("online", "limt", "limt_lerobot.cli", [
-            "train-online", f"--policy.path={self.offline_model}", "--env.type=limt_playtable",
+            "train-online", f"--policy.path={self.offline_model}", f"--env.type={p.env}",
             f"--dataset.root={self.filtered}", f"--output_dir={self.online_dir}", f"--epochs={p.epochs}",
             f"--n_rollout={p.n_rollout}", f"--episode_steps={p.episode_steps}",
             f"--steps_per_epoch={p.steps_per_epoch}",
@@ -440,7 +457,7 @@ class Demo:
 
         p = self.preset
         ensure_plugins()
-        env_cfg = EnvConfig.get_choice_class("limt_playtable")()
+        env_cfg = EnvConfig.get_choice_class(p.env)()
         threads = torch.get_num_threads()
         if p.torch_threads > 0:
             torch.set_num_threads(p.torch_threads)
@@ -463,7 +480,7 @@ class Demo:
             torch.set_num_threads(threads)
         self.state["phases"]["evaluate"]["commands"] = [
             "# evaluate: the demo runs this in process, the same way for the final model; equivalent to",
-            f"limt eval --policy.path={self.offline_model} --env.type=limt_playtable --random_baseline=true "
+            f"limt eval --policy.path={self.offline_model} --env.type={p.env} --random_baseline=true "
             f"--episodes_per_task={p.eval_episodes} --steps={p.eval_steps} --seed={seed} "
             f"--tasks=[{','.join(p.task_list)}]"]
 
@@ -480,7 +497,7 @@ class Demo:
         phases = self.state["phases"]
         total = sum(float(phases.get(n, {}).get("seconds") or 0.0) for n in PHASES)
         lines = [
-            "# LIMT demo: the whole pipeline on the built-in play table",
+            f"# LIMT demo: the whole pipeline in {ENV_TITLES[p.env]}",
             "",
             f"Preset `{p.name}` ({p.description or 'see the settings below'}). Machine: {os.cpu_count()} CPUs"
             f"{', CUDA' if _cuda() else ''}. Wall time of the phases: **{_fmt_seconds(total)}**. "

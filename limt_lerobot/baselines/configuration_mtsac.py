@@ -94,6 +94,7 @@ class MTSACConfig(PreTrainedConfig):
     target_tasks: tuple[str, ...] = TARGET_TASKS
     task_weights: tuple[float, ...] = TASK_WEIGHTS
     relabel_probability: float = 0.15
+    reward_geometry: str = "playtable"  # whose positions relabeled rewards use ("playtable" or "calvin_d")
     online_ratio: float | None = 0.5
 
     def __post_init__(self):

@@ -171,7 +171,7 @@ class MTSACPolicy(PreTrainedPolicy):
             if SCENE_KEY not in batch:
                 raise KeyError(f"MT-SAC relabeling recomputes rewards from {SCENE_KEY}, which the batch lacks")
             scene = batch[SCENE_KEY].float()
-            r_new = reward_torch(task_ids, state[:, 1].float(), scene[:, 1], scene[:, 0])
+            r_new = reward_torch(task_ids, state[:, 1].float(), scene[:, 1], scene[:, 0], self.config.reward_geometry)
             reward = torch.where(swapped, r_new, reward)
         lang = self.instructions(texts)
         pro0, pro1 = self.proprio(state[:, 0]), self.proprio(state[:, 1])

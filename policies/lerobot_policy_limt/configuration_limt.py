@@ -96,6 +96,10 @@ class LIMTConfig(PreTrainedConfig):
     wm_lr: float = 2e-5
     wm_head_layers: int = 3
     reward_loss_weight: float = 10.0  # rho
+    # Whose positions the rewards computed inside the policy use (relabeled goals, imagined rewards from predicted
+    # state): "playtable" or "calvin_d" (limt_lerobot.geometry), the environment the data were recorded in; the
+    # dataset's meta/limt.json ``reward_geometry`` says which.
+    reward_geometry: str = "playtable"
     # Departure: regression head for the next raw proprioception (the actor-critic consumes
     # "predicted raw proprioception"); it cut 8-step effector drift 3x in the prototype. 0 = off.
     proprio_head_weight: float = 0.0
@@ -209,6 +213,9 @@ class LIMTConfig(PreTrainedConfig):
             raise ValueError(f"planning needs 0 < plan_elites ({self.plan_elites}) <= plan_samples ({self.plan_samples}), "
                              f"plan_iterations >= 1, 1 <= plan_execute_steps ({self.plan_execute_steps}) <= horizon "
                              f"({self.horizon}) and plan_std > 0")
+        from limt_lerobot.geometry import get_geometry
+
+        get_geometry(self.reward_geometry)  # a ValueError names the known geometries
         if self.instruction_encoder not in ("minilm", "task_id"):
             raise ValueError(f"instruction_encoder must be 'minilm' or 'task_id', got {self.instruction_encoder!r}")
         if self.actor_critic_instruction not in ("minilm", "task_id"):

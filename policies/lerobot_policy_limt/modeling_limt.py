@@ -340,7 +340,8 @@ class LIMTPolicy(PreTrainedPolicy):
             task_ids[relabel] = new
             for i, text in zip(relabel.nonzero().flatten().tolist(), self._random_instructions(new)):
                 texts[i] = text
-            r = reward_torch(task_ids[:, None].expand(-1, scene.shape[1] - 1), state[:, 1:], scene[:, 1:], scene[:, :-1])
+            r = reward_torch(task_ids[:, None].expand(-1, scene.shape[1] - 1), state[:, 1:], scene[:, 1:], scene[:, :-1],
+                             self.config.reward_geometry)
             rewards = rewards.clone()
             rewards[relabel, :-1] = r[relabel]
             # the last step's reward needs the frame after the window: drop that step for relabeled samples
@@ -423,7 +424,8 @@ class LIMTPolicy(PreTrainedPolicy):
         imagined.proprio = self.ac_proprio(out.tokens, imagined.proprio)
         if c.reward_from_state and out.scene is not None and out.proprio is not None:
             raw = self.unnormalize_proprio(out.proprio)
-            imagined.rewards = reward_torch(task_ids[:, None].expand(-1, c.horizon), raw[:, 1:], out.scene[:, 1:], out.scene[:, :-1])
+            imagined.rewards = reward_torch(task_ids[:, None].expand(-1, c.horizon), raw[:, 1:], out.scene[:, 1:],
+                                            out.scene[:, :-1], c.reward_geometry)
         bc = None
         if c.bc_weight > 0:
             # behaviour cloning on the recorded (observation, instruction, action) pairs
