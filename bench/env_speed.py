@@ -13,7 +13,14 @@ shared; best-of is the least noisy estimate). Each figure is given per wall seco
 second of this process (``time.process_time``): the latter is the per-core throughput, robust to
 other processes competing for the cores. ``ratio`` = env / bare steps per second.
 
-Usage: ``python bench/env_speed.py [--steps 300] [--repeats 3] [--sizes 64 200]
+CALVIN (when calvin_env is installed, ``make calvin``; ``--no-calvin`` skips it), static camera only at 64x64:
+
+* ``env``: ``CalvinEnv.step`` (the gym step: action checks, binarised gripper, calvin_env's step, block
+  reordering, success check, obs dict);
+* ``bare``: calvin_env's own ``PlayTableSimEnv.step`` on the same actions (IK, 8 substeps, ``scene.step``, the
+  camera render and its obs and info dicts), i.e. what any user of calvin_env pays.
+
+Usage: ``python bench/env_speed.py [--steps 300] [--repeats 3] [--sizes 64 200] [--no-calvin]
 [--out outputs/bench/env_speed.json]``
 """
 
@@ -88,16 +95,57 @@ def bench_size(size: int, steps: int, repeats: int, seed: int = 0) -> dict:
     }
 
 
+def bench_calvin(steps: int, repeats: int, size: int = 64, seed: int = 0) -> dict:
+    from limt_lerobot.envs.calvin import CalvinEnv, binarize_gripper
+
+    env = CalvinEnv(task="open_drawer", image_size=size, terminate_on_success=False)
+    env.action_space.seed(seed)
+    actions = [env.action_space.sample() for _ in range(steps)]
+    sim = env.sim
+    it = iter(())
+
+    def env_step():
+        env.step(next(it))
+
+    def bare_step():
+        sim.step(binarize_gripper(next(it)))
+
+    best = {"env": (0.0, 0.0), "bare": (0.0, 0.0)}
+    for _ in range(repeats):
+        for name in ("bare", "env"):
+            env.reset(seed=seed)
+            it = iter(actions)
+            best[name] = max(best[name], _timed(env_step if name == "env" else bare_step, steps))
+    env.close()
+    (ew, ec), (bw, bc) = best["env"], best["bare"]
+    return {
+        "env": "calvin_env scene D (static camera only)",
+        "image_size": size,
+        "env_steps_per_s": round(ew, 1),
+        "bare_steps_per_s": round(bw, 1),
+        "ratio": round(ew / bw, 3),
+        "env_steps_per_cpu_s": round(ec, 1),
+        "bare_steps_per_cpu_s": round(bc, 1),
+        "ratio_cpu": round(ec / bc, 3),
+        "wrapper_overhead_cpu": round(bc / ec - 1.0, 3),
+    }
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=300, help="steps per measured round")
     parser.add_argument("--repeats", type=int, default=3, help="rounds per loop (best kept)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[64, 200])
     parser.add_argument("--out", type=Path, default=Path("outputs/bench/env_speed.json"))
+    parser.add_argument("--no-calvin", action="store_true", help="skip CALVIN (also skipped without calvin_env)")
     args = parser.parse_args(argv)
     results = [bench_size(s, args.steps, args.repeats) for s in args.sizes]
+    from limt_lerobot.envs.calvin import calvin_available
+
+    calvin = bench_calvin(args.steps, args.repeats) if calvin_available() and not args.no_calvin else None
     report = {
         "results": results,
+        "calvin": calvin,
         "steps": args.steps,
         "repeats": args.repeats,
         "processes": 1,
@@ -113,6 +161,11 @@ def main(argv=None) -> dict:
         print(f"{r['image_size']}x{r['image_size']}: env {r['env_steps_per_s']:.0f} steps/s "
               f"(per CPU s {r['env_steps_per_cpu_s']:.0f}), bare loop {r['bare_steps_per_s']:.0f} "
               f"(per CPU s {r['bare_steps_per_cpu_s']:.0f}), ratio {r['ratio']:.2f} (CPU {r['ratio_cpu']:.2f})")
+    if calvin:
+        print(f"CALVIN D {calvin['image_size']}x{calvin['image_size']}: env {calvin['env_steps_per_s']:.1f} steps/s "
+              f"(per CPU s {calvin['env_steps_per_cpu_s']:.1f}), bare calvin_env {calvin['bare_steps_per_s']:.1f} "
+              f"(per CPU s {calvin['bare_steps_per_cpu_s']:.1f}); wrapper overhead {100 * calvin['wrapper_overhead_cpu']:.1f}% "
+              "of CPU time")
     print(f"pybullet numpy: {report['pybullet_numpy']}, load average {report['load_average_1m']}; wrote {args.out}")
     return report
 
