@@ -158,6 +158,11 @@ def load_policy(path: str | Path, cli_overrides: Sequence[str] | None = None, co
 
 
 # ------------------------------------------------------------------------------------------------ envs
+def no_split_note(env_cfg, split: str) -> str:
+    return (f"env config {type(env_cfg).__name__} has no instruction_split: rollouts use the env's own instructions, "
+            f"not the {split!r} (held-out) ones")
+
+
 def derive_env_config(env_cfg, tasks: Sequence[str], split: str, max_steps: int, terminate_on_success: bool = False):
     """A copy of ``env_cfg`` for ``tasks`` (one vector env each) with ``split`` instructions and room for
     ``max_steps`` steps, setting only the fields the config has."""
@@ -165,8 +170,8 @@ def derive_env_config(env_cfg, tasks: Sequence[str], split: str, max_steps: int,
     changes = {"task": ",".join(tasks)} if "task" in names else {}
     if "instruction_split" in names:
         changes["instruction_split"] = split
-    elif split != "val":
-        log.warning("env config %s has no instruction_split; rollouts use its own instructions", type(env_cfg).__name__)
+    else:  # said, not silently ignored: the evaluation is not the held-out-instruction one it was asked for
+        log.warning("%s", no_split_note(env_cfg, split))
     if "terminate_on_success" in names:
         changes["terminate_on_success"] = bool(terminate_on_success)
     if "episode_length" in names:
@@ -180,7 +185,10 @@ class TaskEnvs:
     def __init__(self, env_cfg, tasks: Sequence[str], n_envs: int, split: str = "val", max_steps: int = 50,
                  use_async_envs: bool = False, terminate_on_success: bool = False):
         self.tasks = tuple(tasks)
-        self.split = split
+        has_split = "instruction_split" in {f.name for f in dataclasses.fields(env_cfg)}
+        # an env without instruction splits evaluates with its own instructions: recorded as split "env"
+        self.split = split if has_split else "env"
+        self.note = None if has_split else no_split_note(env_cfg, split)
         self.max_steps = int(max_steps)
         self.env_cfg = derive_env_config(env_cfg, self.tasks, split, max_steps, terminate_on_success)
         made = self.env_cfg.create_envs(int(n_envs), use_async_envs=use_async_envs)
@@ -363,6 +371,8 @@ class EvalResult:
     steps_to_success: dict[str, float | None] = field(default_factory=dict)
     seconds: float = 0.0
     env_steps: int = 0
+    # None, or why the instructions are not the requested split's (an env config without instruction_split)
+    note: str | None = None
 
     def as_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -383,7 +393,7 @@ def evaluate(actor: Actor, envs: TaskEnvs, episodes_per_task: int = 20, steps: i
     return EvalResult(per_task=per_task, multi_task=float(np.mean(list(per_task.values()))),
                       episodes_per_task=int(episodes_per_task), steps=int(steps), split=envs.split, successes=succ,
                       steps_to_success=to_success, seconds=time.perf_counter() - t0,
-                      env_steps=int(sum(r.steps for r in rollouts)))
+                      env_steps=int(sum(r.steps for r in rollouts)), note=getattr(envs, "note", None))
 
 
 def evaluate_policy(actor: Actor, env_cfg, tasks: Sequence[str] = TARGET_TASKS, episodes_per_task: int = 20,

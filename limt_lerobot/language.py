@@ -221,6 +221,7 @@ class TaskIdEncoder:
             raise ValueError(f"dim must be positive, got {dim}")
         self.task_names = names
         self.task_ids = {n: i + first_id for i, n in enumerate(names)}
+        self._first_id = int(first_id)
         self._instruction_to_task = instruction_to_task
         self._dim = int(dim)
 
@@ -245,6 +246,14 @@ class TaskIdEncoder:
         texts = _check_texts(texts)
         ids = torch.tensor([float(self.task_ids[self.task_of(t)]) for t in texts], dtype=torch.float32)
         return ids[:, None].expand(len(texts), self._dim).contiguous()
+
+    def encode_ids(self, ids) -> torch.Tensor:
+        """(N,) task positions (``task_names[i]`` is i) -> (N, dim) float32, as ``encode`` gives: the way to encode
+        tasks whose instructions the registry does not know (a dataset's ``observation.task_id`` or task_index)."""
+        ids = torch.as_tensor(ids).reshape(-1)
+        if ids.is_floating_point() and not torch.equal(ids, ids.round()):
+            raise TypeError(f"encode_ids takes integer task ids, got {ids.tolist()}")
+        return (ids.float().cpu() + self._first_id)[:, None].expand(len(ids), self._dim).contiguous()
 
     def __repr__(self) -> str:
         return f"TaskIdEncoder(tasks={self.task_names}, dim={self._dim})"

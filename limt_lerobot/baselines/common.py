@@ -17,8 +17,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from limt_lerobot.dataset_contract import IMAGE_KEY, TASK_ID_KEY
+from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import ResidualMLP
-from limt_lerobot.tasks import ALL_TASKS, PLAY_TASKS, get_task, task_index, task_of_instruction
+from limt_lerobot.processing import resize_images
+from limt_lerobot.tasks import ALL_TASKS, PLAY_TASKS, get_task, task_of_instruction
 
 STATE_KEY = "observation.state"
 SCENE_KEY = "observation.scene_state"
@@ -26,7 +28,7 @@ REWARD_KEY = "next.reward"
 
 __all__ = ["ConvEncoder", "InputMLP", "ProprioNorm", "InstructionInput", "check_features", "observation_inputs",
            "shared_encoder", "batch_task_ids", "relabel_goals", "binarize_gripper",
-           "straight_through_gripper", "random_shift", "train_instruction_embeddings", "IMAGE_KEY", "STATE_KEY",
+           "straight_through_gripper", "env_action", "random_shift", "train_instruction_embeddings", "IMAGE_KEY", "STATE_KEY",
            "SCENE_KEY", "REWARD_KEY", "TASK_ID_KEY"]
 
 # ------------------------------------------------------------------------------------------------ instructions
@@ -37,7 +39,8 @@ _LOCK = threading.Lock()
 def _strict_task_of(text: str) -> str:
     name = task_of_instruction(text)
     if name is None:
-        raise ValueError(f"instruction {text!r} is not in the task registry; integer task ids need a known task")
+        raise ValueError(f"instruction {text!r} is not in the task registry; integer task ids need a registry "
+                         f"instruction or the sample's task id ({TASK_ID_KEY} or LeRobot's task_index)")
     return name
 
 
@@ -48,7 +51,7 @@ def shared_encoder(kind: str):
 
     if kind not in ("minilm", "task_id"):
         raise ValueError(f"instruction encoder must be 'minilm' or 'task_id', got {kind!r}")
-    with _LOCK:
+    with _LOCK:  # task ids: registry indices, or the dataset's task_index for tasks the registry does not know
         if kind not in _ENCODERS:
             _ENCODERS[kind] = InstructionEncoder() if kind == "minilm" else TaskIdEncoder(ALL_TASKS, _strict_task_of)
         return _ENCODERS[kind]
@@ -61,17 +64,9 @@ def train_instruction_embeddings(kind: str) -> Tensor:
 
 
 def batch_task_ids(batch: dict, device=None) -> Tensor:
-    """(B,) canonical task ids from ``observation.task_id`` or, failing that, from the instructions."""
-    if TASK_ID_KEY in batch:
-        t = batch[TASK_ID_KEY]
-        return t.reshape(t.shape[0], -1)[:, 0].long()
-    ids = []
-    for text in batch["task"]:
-        name = task_of_instruction(text)
-        if name is None:
-            raise KeyError(f"instruction {text!r} is not in the task registry and the batch has no {TASK_ID_KEY}")
-        ids.append(task_index(name))
-    return torch.tensor(ids, device=device)
+    """(B,) task ids: registry ids from ``observation.task_id`` or the instructions, else LeRobot's task_index
+    (``limt_lerobot.features.batch_tasks``, which also says which of the two they are)."""
+    return batch_tasks(batch, device).ids
 
 
 def relabel_goals(task_ids: Tensor, texts: list[str], targets: Tensor, weights: Tensor, probability: float
@@ -96,6 +91,11 @@ def binarize_gripper(action: Tensor) -> Tensor:
     a = action.clone()
     a[..., -1] = torch.where(a[..., -1] >= 0, 1.0, -1.0)
     return a
+
+
+def env_action(action: Tensor, binary_gripper: bool) -> Tensor:
+    """What goes to the env: the gripper binarised when the action space has one (``gripper_is_binary``)."""
+    return binarize_gripper(action) if binary_gripper else action
 
 
 def straight_through_gripper(action: Tensor) -> Tensor:
@@ -190,6 +190,7 @@ class InstructionInput(nn.Module):
     from fitting a two-task reward (MSE 2.3 after 1000 steps, against 0.07 with a one-hot code)."""
 
     def __init__(self, kind: str = "minilm", standardize: bool = False, dim: int = 384):
+        """``forward(texts, task_ids=None)``: with task ids, the task-id encoder encodes them directly."""
         super().__init__()
         self.kind, self.standardize = kind, bool(standardize)
         if kind not in ("minilm", "task_id"):
@@ -199,10 +200,13 @@ class InstructionInput(nn.Module):
         self.register_buffer("stats_set", torch.zeros((), dtype=torch.bool))
 
     @torch.no_grad()
-    def forward(self, texts: list[str]) -> Tensor:
+    def forward(self, texts: list[str], task_ids: Tensor | None = None) -> Tensor:
         if isinstance(texts, str):
             texts = [texts]
-        emb = shared_encoder(self.kind).encode(list(texts)).to(self.mean.device)
+        if self.kind == "task_id" and task_ids is not None:
+            emb = shared_encoder(self.kind).encode_ids(task_ids).to(self.mean.device)
+        else:
+            emb = shared_encoder(self.kind).encode(list(texts)).to(self.mean.device)
         if self.standardize:
             if not bool(self.stats_set):
                 e = train_instruction_embeddings(self.kind).to(self.mean.device)
@@ -214,28 +218,34 @@ class InstructionInput(nn.Module):
 
 
 def check_features(config, name: str) -> None:
-    """The inputs every baseline reads: the static camera image (S x S) and the 7-d proprioception."""
-    missing = [k for k in (IMAGE_KEY, STATE_KEY) if k not in config.input_features]
-    if missing or config.action_feature is None:
-        have = ", ".join(sorted(config.input_features)) or "none"
-        raise ValueError(f"{name} needs {IMAGE_KEY} (static camera), {STATE_KEY} (7-d proprioception) and action; "
-                         f"missing {missing or ['action']}. Features present: {have}.")
-    img = config.input_features[IMAGE_KEY]
-    if tuple(img.shape[-2:]) != (config.image_size, config.image_size):
-        raise ValueError(f"{name}: {IMAGE_KEY} must be {config.image_size}x{config.image_size}, got {tuple(img.shape)}")
+    """The inputs every baseline reads: one camera (any size; ``image_key`` or the first visual feature), the
+    robot state and the action (any sizes). A ValueError names what is missing."""
+    config.inputs
 
 
-def observation_inputs(batch: dict) -> tuple[Tensor, Tensor, list[str]]:
-    """images (B, 3, S, S), state (B, 7) and B instructions from an acting batch (the last frame of a window)."""
-    for k in (IMAGE_KEY, STATE_KEY, "task"):
+def observation_inputs(batch: dict, image_key: str = IMAGE_KEY, image_size: int | None = None
+                       ) -> tuple[Tensor, Tensor, list[str]]:
+    """images (B, 3, S, S) at ``image_size``, state (B, D) and B instructions from an acting batch (the last frame
+    of a window)."""
+    for k in (image_key, STATE_KEY, "task"):
         if k not in batch:
-            raise KeyError(f"the batch lacks {k!r}; acting needs {IMAGE_KEY}, {STATE_KEY} and task (the instruction)")
-    images, state = batch[IMAGE_KEY], batch[STATE_KEY]
+            raise KeyError(f"the batch lacks {k!r}; acting needs {image_key}, {STATE_KEY} and task (the instruction)")
+    images, state = batch[image_key], batch[STATE_KEY]
     if images.dim() == 5:
         images, state = images[:, -1], state[:, -1]
+    if image_size is not None:
+        images = resize_images(images, image_size)
     texts = batch["task"]
     if isinstance(texts, str):
         texts = [texts] * images.shape[0]
     if len(texts) != images.shape[0] or any(not t for t in texts):
         raise ValueError(f"select_action needs one non-empty instruction per observation in batch['task'], got {texts!r}")
     return images.float(), state.float(), list(texts)
+
+
+def acting_task_ids(batch: dict, texts: list[str]) -> Tensor | None:
+    """Task ids given with an observation (``observation.task_id`` / task_index) for the task-id encoder; None
+    when there are none (the encoder then looks the instructions up in the registry)."""
+    if TASK_ID_KEY in batch or "task_index" in batch:
+        return batch_tasks({**batch, "task": texts}).ids
+    return None

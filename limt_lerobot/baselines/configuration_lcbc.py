@@ -29,6 +29,11 @@ class LCBCConfig(PreTrainedConfig):
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.IDENTITY,
                                  "ENV": NormalizationMode.IDENTITY, "ACTION": NormalizationMode.IDENTITY})
+    # The camera the policy reads (a visual input feature's key); None = the first visual feature. The preprocessor
+    # resizes it to image_size; observation.state and action may have any size (read from the features).
+    image_key: str | None = None
+    # Binarise the action's last value (the gripper) at the env boundary; None = on for 7-d actions (CALVIN's layout).
+    binary_gripper: bool | None = None
     conv_channels: tuple[int, ...] = (32, 64, 128, 512)
     random_shift: int = 4
     instruction_encoder: str = "minilm"
@@ -71,6 +76,17 @@ class LCBCConfig(PreTrainedConfig):
 
     def get_scheduler_preset(self):
         return None
+
+    @property
+    def inputs(self):
+        """Camera key, state / action sizes read from the features (``limt_lerobot.features``)."""
+        from limt_lerobot.features import resolve_inputs
+
+        return resolve_inputs(self, "LC-BC", self.image_key)
+
+    @property
+    def gripper_is_binary(self) -> bool:
+        return self.binary_gripper if self.binary_gripper is not None else self.inputs.action_dim == 7
 
     def validate_features(self) -> None:
         from limt_lerobot.baselines.common import check_features

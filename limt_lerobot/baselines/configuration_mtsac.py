@@ -53,6 +53,11 @@ class MTSACConfig(PreTrainedConfig):
         default_factory=lambda: {"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.IDENTITY,
                                  "ENV": NormalizationMode.IDENTITY, "ACTION": NormalizationMode.IDENTITY})
 
+    # The camera the policy reads (a visual input feature's key); None = the first visual feature. The preprocessor
+    # resizes it to image_size; observation.state and action may have any size (read from the features).
+    image_key: str | None = None
+    # Binarise the action's last value (the gripper) at the env boundary; None = on for 7-d actions (CALVIN's layout).
+    binary_gripper: bool | None = None
     # ------------------------------------------------------------------ observation encoder
     encoder: str = "raw"
     conv_channels: tuple[int, ...] = (32, 64, 128, 512)  # raw: 4 stride-2 convs, 64 -> 4x4 x 512 (d_enc of LIMT)
@@ -131,6 +136,17 @@ class MTSACConfig(PreTrainedConfig):
 
     def get_scheduler_preset(self):
         return None
+
+    @property
+    def inputs(self):
+        """Camera key, state / action sizes read from the features (``limt_lerobot.features``)."""
+        from limt_lerobot.features import resolve_inputs
+
+        return resolve_inputs(self, "MT-SAC", self.image_key)
+
+    @property
+    def gripper_is_binary(self) -> bool:
+        return self.binary_gripper if self.binary_gripper is not None else self.inputs.action_dim == 7
 
     def validate_features(self) -> None:
         from limt_lerobot.baselines.common import check_features

@@ -1,7 +1,6 @@
 """LCBCPolicy: language-conditioned behaviour cloning (see ``configuration_lcbc``)."""
 
-from __future__ import annotations
-
+# No ``from __future__ import annotations``: LeRobot checks ``__init__``'s ``config`` annotation as a class.
 from collections import deque
 
 import torch
@@ -9,22 +8,22 @@ import torch.nn as nn
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
+from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import TanhNormal
+from limt_lerobot.processing import resize_images
 
 from .common import (
-    IMAGE_KEY,
     STATE_KEY,
     ConvEncoder,
     InputMLP,
     InstructionInput,
     ProprioNorm,
-    binarize_gripper,
+    acting_task_ids,
+    env_action,
     observation_inputs,
     random_shift,
 )
 from .configuration_lcbc import LCBCConfig
-
-ACTION_DIM = 7
 
 
 class LCBCPolicy(PreTrainedPolicy):
@@ -35,11 +34,13 @@ class LCBCPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = c = config
-        self.proprio = ProprioNorm(dataset_stats)
+        self.spec = spec = c.inputs
+        self.action_dim = spec.action_dim
+        self.proprio = ProprioNorm(dataset_stats, spec.state_dim)
         self.instructions = InstructionInput(c.instruction_encoder, c.standardize_instructions, c.lang_dim)
         self.encoder = ConvEncoder(tuple(c.conv_channels), c.image_size)
-        self.actor = InputMLP(self.encoder.num_vectors, self.encoder.dim, 2 * ACTION_DIM, c.lang_dim,
-                              c.lang_proj_dim, proprio_repeats=c.proprio_repeats, hidden_dim=c.hidden_dim,
+        self.actor = InputMLP(self.encoder.num_vectors, self.encoder.dim, 2 * self.action_dim, c.lang_dim,
+                              c.lang_proj_dim, proprio_dim=spec.state_dim, proprio_repeats=c.proprio_repeats, hidden_dim=c.hidden_dim,
                               hidden_layers=c.hidden_layers)
         nn.init.zeros_(self.actor.mlp.out.weight)
         nn.init.zeros_(self.actor.mlp.out.bias)
@@ -64,10 +65,12 @@ class LCBCPolicy(PreTrainedPolicy):
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         c = self.config
-        for k in (IMAGE_KEY, STATE_KEY, "action", "task"):
+        for k in (self.spec.image_key, STATE_KEY, "action", "task"):
             if k not in batch:
                 raise KeyError(f"LC-BC: the batch lacks {k!r}; keys: {sorted(batch)}")
-        images, state, action = batch[IMAGE_KEY].float(), batch[STATE_KEY].float(), batch["action"].float()
+        images = resize_images(batch[self.spec.image_key].float(), c.image_size)
+        state, action = batch[STATE_KEY].float(), batch["action"].float()
+        ids = batch_tasks(batch, state.device).ids if c.instruction_encoder == "task_id" else None
         if images.dim() == 5:  # windows (another policy's delta indices): every valid frame is a sample
             valid = ~batch.get(f"{STATE_KEY}_is_pad", torch.zeros(images.shape[:2], dtype=torch.bool,
                                                                     device=images.device))
@@ -75,26 +78,28 @@ class LCBCPolicy(PreTrainedPolicy):
             texts = [t for t in batch["task"] for _ in range(k)]
             keep = valid.flatten().tolist()
             texts = [t for t, ok in zip(texts, keep) if ok]
+            if ids is not None:
+                ids = ids[:, None].expand(-1, k)[valid]
             images, state, action = images[valid], state[valid], action[:, :k][valid]
         else:
             texts = list(batch["task"])
         if self.training:
             images = random_shift(images, c.random_shift)
-        d = self.dist(images, self.proprio(state), self.instructions(texts))
-        target = action.reshape(-1, ACTION_DIM).clamp(-c.action_clip, c.action_clip)
+        d = self.dist(images, self.proprio(state), self.instructions(texts, ids))
+        target = action.reshape(-1, self.action_dim).clamp(-c.action_clip, c.action_clip)
         nll = -d.log_prob(target, clip=c.action_clip).mean()
         if not torch.isfinite(nll):
             raise FloatingPointError(f"LC-BC: the loss became {nll.item()} at update {int(self.train_step)}")
-        mse = ((d.mode().detach() - action.reshape(-1, ACTION_DIM)) ** 2).mean()
+        mse = ((d.mode().detach() - action.reshape(-1, self.action_dim)) ** 2).mean()
         return nll, {"loss": nll.item(), "bc_nll": nll.item(), "bc_mode_mse": mse.item(),
                      "train_step": float(int(self.train_step))}
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        images, state, texts = observation_inputs(batch)
-        d = self.dist(images, self.proprio(state), self.instructions(texts))
+        images, state, texts = observation_inputs(batch, self.spec.image_key, self.config.image_size)
+        d = self.dist(images, self.proprio(state), self.instructions(texts, acting_task_ids(batch, texts)))
         action = d.sample() if kwargs.get("sample", False) else d.mode()
-        return binarize_gripper(action)[:, None]
+        return env_action(action, self.config.gripper_is_binary)[:, None]
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:

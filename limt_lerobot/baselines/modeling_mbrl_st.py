@@ -1,7 +1,6 @@
 """MBRLSTPolicy: N single-task LIMT policies behind one LeRobot policy, routed by task (``configuration_mbrl_st``)."""
 
-from __future__ import annotations
-
+# No ``from __future__ import annotations``: LeRobot checks ``__init__``'s ``config`` annotation as a class.
 import torch
 import torch.nn as nn
 from lerobot.policies.pretrained import PreTrainedPolicy
@@ -10,7 +9,9 @@ from torch import Tensor
 
 from limt_lerobot.tasks import task_index, task_of_instruction
 
-from .common import batch_task_ids, observation_inputs
+from limt_lerobot.features import batch_tasks
+
+from .common import observation_inputs
 from .configuration_mbrl_st import MBRLSTConfig
 
 
@@ -69,7 +70,9 @@ class MBRLSTPolicy(PreTrainedPolicy):
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         size = len(batch["task"])
-        route = self._route(batch_task_ids(batch))
+        tasks = batch_tasks(batch)
+        # tasks the registry does not know (dataset task_index) are no member's task: each goes to a drawn member
+        route = self._route(tasks.ids if tasks.registry else torch.full_like(tasks.ids, -1))
         total, metrics, parts = None, {}, {}
         for k, m in enumerate(self.members):
             m.config.online = self.config.online
@@ -91,7 +94,7 @@ class MBRLSTPolicy(PreTrainedPolicy):
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        images, _, texts = observation_inputs(batch)
+        images, _, texts = observation_inputs(batch, self.config.inputs.image_key)
         route = []
         for text in texts:
             name = task_of_instruction(text)

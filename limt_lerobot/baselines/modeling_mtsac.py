@@ -6,8 +6,7 @@ moves the target networks. Transitions whose next frame is padding (an episode's
 episodes end by the time limit, so every other transition bootstraps.
 """
 
-from __future__ import annotations
-
+# No ``from __future__ import annotations``: LeRobot checks ``__init__``'s ``config`` annotation as a class.
 import copy
 import json
 import math
@@ -19,28 +18,27 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
 from limt_lerobot.models.actor_critic import TanhNormal
+from limt_lerobot.processing import resize_images
 from limt_lerobot.rewards import reward_torch
 from limt_lerobot.tasks import task_index
 
+from limt_lerobot.features import batch_tasks
+
 from .common import (
-    IMAGE_KEY,
     REWARD_KEY,
-    SCENE_KEY,
     STATE_KEY,
     ConvEncoder,
     InputMLP,
     InstructionInput,
     ProprioNorm,
-    batch_task_ids,
-    binarize_gripper,
+    env_action,
+    acting_task_ids,
     observation_inputs,
     random_shift,
     relabel_goals,
     straight_through_gripper,
 )
 from .configuration_mtsac import MTSACConfig, tokenizer_spec_of
-
-ACTION_DIM = 7
 
 
 class MTSACPolicy(PreTrainedPolicy):
@@ -52,7 +50,9 @@ class MTSACPolicy(PreTrainedPolicy):
         config.validate_features()
         self.config = config
         c = config
-        self.proprio = ProprioNorm(dataset_stats)
+        self.spec = spec = c.inputs
+        self.action_dim = spec.action_dim
+        self.proprio = ProprioNorm(dataset_stats, spec.state_dim)
         self.instructions = InstructionInput(c.instruction_encoder, c.standardize_instructions, c.lang_dim)
         if c.encoder == "raw":
             self.encoder = ConvEncoder(tuple(c.conv_channels), c.image_size)
@@ -66,16 +66,16 @@ class MTSACPolicy(PreTrainedPolicy):
             self.encoder = self.target_encoder = None
             k, d = self.tokenizer.num_tokens, self.tokenizer.config.embed_dim
         net = dict(num_vectors=k, vector_dim=d, lang_dim=c.lang_dim, lang_proj_dim=c.lang_proj_dim,
-                   proprio_repeats=c.proprio_repeats, hidden_dim=c.hidden_dim, hidden_layers=c.hidden_layers)
-        self.actor = InputMLP(out_dim=2 * ACTION_DIM, **net)
-        self.critics = nn.ModuleList(InputMLP(out_dim=1, action_dim=ACTION_DIM, action_repeats=c.action_repeats, **net)
+                   proprio_dim=spec.state_dim, proprio_repeats=c.proprio_repeats, hidden_dim=c.hidden_dim, hidden_layers=c.hidden_layers)
+        self.actor = InputMLP(out_dim=2 * self.action_dim, **net)
+        self.critics = nn.ModuleList(InputMLP(out_dim=1, action_dim=self.action_dim, action_repeats=c.action_repeats, **net)
                                      for _ in range(c.num_critics))
         nn.init.zeros_(self.actor.mlp.out.weight)
         nn.init.zeros_(self.actor.mlp.out.bias)
         self.target_critics = copy.deepcopy(self.critics).requires_grad_(False)
         n_alpha = len(c.target_tasks) if c.per_task_temperature else 1
         self.log_alpha = nn.Parameter(torch.full((n_alpha,), math.log(c.init_temperature)))
-        self.target_entropy = float(-ACTION_DIM if c.target_entropy is None else c.target_entropy)
+        self.target_entropy = float(-self.action_dim if c.target_entropy is None else c.target_entropy)
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
         self._target_ids = torch.tensor([task_index(t) for t in c.target_tasks])
         self._task_weights = torch.tensor(c.task_weights, dtype=torch.float32)
@@ -142,7 +142,7 @@ class MTSACPolicy(PreTrainedPolicy):
     def q_values(self, obs: Tensor, lang: Tensor, proprio_n: Tensor, action: Tensor, target: bool = False) -> Tensor:
         """(num_critics, B) Q-values of ``action`` (the gripper binarised straight-through)."""
         nets = self.target_critics if target else self.critics
-        a = straight_through_gripper(action)
+        a = straight_through_gripper(action) if self.config.gripper_is_binary else action
         return torch.stack([q(obs, lang, proprio_n, a).squeeze(-1) for q in nets])
 
     def _alpha_slot(self, task_ids: Tensor) -> Tensor:
@@ -153,28 +153,33 @@ class MTSACPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------ training
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         c = self.config
-        for k in (IMAGE_KEY, STATE_KEY, "action", REWARD_KEY, "task"):
+        for k in (self.spec.image_key, STATE_KEY, "action", REWARD_KEY, "task"):
             if k not in batch:
                 raise KeyError(f"MT-SAC: the batch lacks {k!r}; train with windows of 2 frames (delta indices "
                                f"[0, 1]) from a dataset in the data contract. Keys: {sorted(batch)}")
-        images, state = batch[IMAGE_KEY], batch[STATE_KEY]
+        images, state = batch[self.spec.image_key], batch[STATE_KEY]
         if images.dim() != 5 or images.shape[1] < 2:
             raise ValueError(f"MT-SAC needs (B, 2, 3, S, S) windows (s_t, s_t+1), got {tuple(images.shape)}")
         b = images.shape[0]
         valid = ~batch.get(f"{STATE_KEY}_is_pad", torch.zeros(state.shape[:2], dtype=torch.bool,
                                                                  device=state.device))[:, 1]
-        action = batch["action"].reshape(b, -1, ACTION_DIM)[:, 0].float()
+        action = batch["action"].reshape(b, -1, self.action_dim)[:, 0].float()
         reward = batch[REWARD_KEY].reshape(b, -1)[:, 0].float()
-        task_ids, texts, swapped = relabel_goals(batch_task_ids(batch, state.device), list(batch["task"]),
-                                                 self._target_ids, self._task_weights, c.relabel_probability)
+        tasks = batch_tasks(batch, state.device)
+        scene_key = self.spec.scene_key
+        if tasks.registry and scene_key in batch and self.spec.registry_state:
+            task_ids, texts, swapped = relabel_goals(tasks.ids, list(batch["task"]), self._target_ids,
+                                                     self._task_weights, c.relabel_probability)
+        else:  # tasks the registry does not know, or no scene state to recompute rewards from: own goals, own rewards
+            task_ids, texts = tasks.ids, list(batch["task"])
+            swapped = torch.zeros_like(task_ids, dtype=torch.bool)
         if bool(swapped.any()):
-            if SCENE_KEY not in batch:
-                raise KeyError(f"MT-SAC relabeling recomputes rewards from {SCENE_KEY}, which the batch lacks")
-            scene = batch[SCENE_KEY].float()
-            r_new = reward_torch(task_ids, state[:, 1].float(), scene[:, 1], scene[:, 0])
+            scene = batch[scene_key].float()
+            r_new = reward_torch(task_ids, state[:, 1, :7].float(), scene[:, 1], scene[:, 0])
             reward = torch.where(swapped, r_new, reward)
-        lang = self.instructions(texts)
+        lang = self.instructions(texts, task_ids)
         pro0, pro1 = self.proprio(state[:, 0]), self.proprio(state[:, 1])
+        images = resize_images(images, c.image_size)  # the preprocessor resizes; a direct caller may not have
         img0, img1 = images[:, 0].float(), images[:, 1].float()
         if self.encoder is not None and self.training:  # DrQ: one random shift per frame, shared by both encoders
             img0, img1 = random_shift(img0, c.random_shift), random_shift(img1, c.random_shift)
@@ -219,11 +224,11 @@ class MTSACPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------ acting
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        images, state, texts = observation_inputs(batch)
+        images, state, texts = observation_inputs(batch, self.spec.image_key, self.config.image_size)
         pro = self.proprio(state)
-        d = self.dist(self.observe(images, pro), self.instructions(texts), pro)
+        d = self.dist(self.observe(images, pro), self.instructions(texts, acting_task_ids(batch, texts)), pro)
         action = d.sample() if kwargs.get("sample", False) else d.mode()
-        return binarize_gripper(action)[:, None]
+        return env_action(action, self.config.gripper_is_binary)[:, None]
 
     @torch.no_grad()
     def select_action(self, batch: dict[str, Tensor], **kwargs) -> Tensor:

@@ -1,4 +1,5 @@
-"""Pre/post-processors for MBRL-ST: LeRobot's default pipeline (rename, batch, device, normalise).
+"""Pre/post-processors for MBRL-ST: LeRobot's default pipeline (rename, batch, device, normalise) with the
+camera resized to the policy's input resolution (``limt_lerobot.processing``).
 
 The normalisation mapping is IDENTITY throughout (as LIMT's): actions are already in [-1, 1] and the policy
 standardises proprioception itself with the dataset statistics it keeps as buffers.
@@ -6,10 +7,10 @@ standardises proprioception itself with the dataset statistics it keeps as buffe
 
 from __future__ import annotations
 
-from lerobot.processor import make_default_pre_post_processors
+from limt_lerobot.processing import make_pre_post_processors
 
 from .configuration_mbrl_st import MBRLSTConfig
 
 
 def make_mbrl_st_pre_post_processors(config: MBRLSTConfig, dataset_stats: dict | None = None, **kwargs):
-    return make_default_pre_post_processors(config, dataset_stats)
+    return make_pre_post_processors(config, dataset_stats, config.image_size, [config.inputs.image_key])

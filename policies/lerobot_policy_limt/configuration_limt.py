@@ -26,9 +26,10 @@ from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType
 from lerobot.optim import AdamConfig
 
+from limt_lerobot.features import InputSpec, resolve_inputs
 from limt_lerobot.tasks import TARGET_TASKS, TASK_WEIGHTS
 
-IMAGE_KEY = "observation.images.static"
+IMAGE_KEY = "observation.images.static"  # the camera of the project's own datasets (any camera works: image_key)
 STATE_KEY = "observation.state"
 SCENE_KEY = "observation.scene_state"
 SCENE_PROBE_DIMS = 6  # the articulated part of scene_state: drawer, slider, button, switch, lightbulb, LED
@@ -42,7 +43,18 @@ class LIMTConfig(PreTrainedConfig):
     # ------------------------------------------------------------------ inputs / outputs
     n_obs_steps: int = 1
     n_action_steps: int = 1
+    # The tokenizer's input resolution; the preprocessor resizes the camera to it (any dataset image size works).
     image_size: int = 64
+    # The camera the tokenizer reads: a visual input feature's key; None = the first visual feature (LeRobot's
+    # order of the dataset's features). The state is ``observation.state`` of any size, the action any size.
+    image_key: str | None = None
+    # The 24-d CALVIN scene_obs feature that relabeling reads; None = ``observation.scene_state`` (the project's
+    # datasets), else ``observation.environment_state`` (LeRobot's name; the Hub's CALVIN datasets) when 24-d.
+    # Without one, relabeling and D_filtered are switched off (the dataset's own rewards are used as they are).
+    scene_state_key: str | None = None
+    # Binarise the action's last value (the gripper: >= 0 -> +1, else -1) at the env boundary. None = on for
+    # 7-d actions (CALVIN's layout, gripper last), off for other action sizes.
+    binary_gripper: bool | None = None
     # Inputs reach the policy un-normalised: rewards are computed from raw state by the task
     # registry, and the tokenizer normalises proprioception itself with the dataset's statistics.
     normalization_mapping: dict[str, NormalizationMode] = field(
@@ -255,28 +267,32 @@ class LIMTConfig(PreTrainedConfig):
     def get_scheduler_preset(self):
         return None
 
+    @property
+    def inputs(self) -> InputSpec:
+        """The camera key, state / action sizes and scene key read from ``input_features`` / ``output_features``."""
+        return resolve_inputs(self, "LIMT", self.image_key, self.scene_state_key)
+
+    @property
+    def gripper_is_binary(self) -> bool:
+        return self.binary_gripper if self.binary_gripper is not None else self._dims()[1] == 7
+
+    def _dims(self) -> tuple[int, int]:
+        """(state size, action size); the project's 7 / 7 while no features are set (e.g. a bare config)."""
+        if not self.input_features and not self.output_features:
+            return 7, 7
+        spec = self.inputs
+        return spec.state_dim, spec.action_dim
+
     def validate_features(self) -> None:
-        missing = []
-        if IMAGE_KEY not in self.input_features:
-            missing.append(f"{IMAGE_KEY} (static camera image)")
-        if STATE_KEY not in self.input_features:
-            missing.append(f"{STATE_KEY} (7-d proprioception)")
-        if self.action_feature is None:
-            missing.append("action")
-        if missing:
-            have = ", ".join(sorted(self.input_features)) or "none"
-            raise ValueError(
-                f"LIMT needs these features, which the dataset/env does not provide: {'; '.join(missing)}. "
-                f"Features present: {have}."
-            )
-        img = self.input_features[IMAGE_KEY]
-        if img.type is not FeatureType.VISUAL or tuple(img.shape[-2:]) != (self.image_size, self.image_size):
-            raise ValueError(
-                f"{IMAGE_KEY} must be a {self.image_size}x{self.image_size} image, got shape {tuple(img.shape)}; "
-                "convert the dataset with --image-size 64"
-            )
-        if tuple(self.input_features[STATE_KEY].shape) != (7,):
-            raise ValueError(f"{STATE_KEY} must be 7-d (TCP pos, euler, gripper width), got {self.input_features[STATE_KEY].shape}")
+        spec = self.inputs  # raises, naming what is missing
+        needs_scene = [n for n, on in (("ac_scene_input", self.ac_scene_input), ("scene_head_weight > 0",
+                       self.scene_head_weight > 0), ("reward_from_state", self.reward_from_state)) if on]
+        if needs_scene and spec.scene_key is None:
+            raise ValueError(f"LIMT: {', '.join(needs_scene)} need a 24-d scene state (observation.scene_state or "
+                             "observation.environment_state, CALVIN's scene_obs layout), which the features lack")
+        if self.reward_from_state and not spec.registry_state:
+            raise ValueError(f"LIMT: reward_from_state needs {STATE_KEY} to begin with CALVIN's 7 values (TCP position, "
+                             f"euler, gripper width); it has {spec.state_dim}")
 
     # ------------------------------------------------------------------ component configs
     def tokenizer_config(self):
@@ -286,6 +302,7 @@ class LIMTConfig(PreTrainedConfig):
             vocab_size=self.vocab_size, embed_dim=self.tokenizer_embed_dim, channels=self.tokenizer_channels,
             ch_mult=tuple(self.tokenizer_ch_mult), num_res_blocks=self.tokenizer_res_blocks,
             attn_resolutions=tuple(self.tokenizer_attn_resolutions), image_size=self.image_size,
+            proprio_dim=self._dims()[0],
             perceptual_weight=self.perceptual_weight, foreground_weight=self.foreground_weight,
             dead_code_reinit=self.dead_code_reinit, background_residual=self.tokenizer_background_residual,
         )
@@ -295,12 +312,12 @@ class LIMTConfig(PreTrainedConfig):
 
         return WorldModelConfig(
             vocab_size=self.vocab_size, image_tokens=self.image_tokens, proprio_tokens=self.proprio_tokens,
-            action_dim=7, lang_dim=self.lang_dim, horizon=self.horizon, embed_dim=self.wm_embed_dim,
+            action_dim=self._dims()[1], proprio_dim=self._dims()[0], lang_dim=self.lang_dim, horizon=self.horizon, embed_dim=self.wm_embed_dim,
             num_layers=self.wm_layers, num_heads=self.wm_heads, embed_dropout=self.wm_embed_dropout,
             resid_dropout=self.wm_resid_dropout, attn_dropout=self.wm_attn_dropout,
             head_layers=self.wm_head_layers, reward_loss_weight=self.reward_loss_weight,
             proprio_head_weight=self.proprio_head_weight,
-            proprio_loss_dim_weights=(1, 1, 1, 0, 0, 0, 0) if self.proprio_head_position_only else None,
+            proprio_loss_dim_weights=((1, 1, 1) + (0,) * (self._dims()[0] - 3)) if self.proprio_head_position_only else None,
             slot_embedding=self.wm_slot_embedding, copy_hint=self.wm_copy_hint,
             scene_head_dim=24 if self.scene_head_weight > 0 else 0, scene_head_weight=self.scene_head_weight,
             learning_rate=self.wm_lr, weight_decay=self.wm_weight_decay, max_grad_norm=self.max_grad_norm,
@@ -314,7 +331,7 @@ class LIMTConfig(PreTrainedConfig):
             lang_dim=self.lang_dim, proprio_repeats=self.proprio_repeats, hidden_layers=self.ac_hidden_layers,
             hidden_dim=self.ac_width, gamma=self.gamma, lam=self.lam, learning_rate=self.ac_lr,
             target_update_interval=self.critic_update_interval, entropy_weight=self.entropy_weight,
-            proprio_dim=7 + (SCENE_PROBE_DIMS if self.ac_scene_input else 0),
+            proprio_dim=self._dims()[0] + (SCENE_PROBE_DIMS if self.ac_scene_input else 0), action_dim=self._dims()[1],
             return_normalization=self.return_normalization, bc_weight=self.bc_weight,
             max_grad_norm=self.max_grad_norm,
         )

@@ -10,8 +10,7 @@ sample gets another target task, one of its training instructions, and rewards r
 ``observation.state`` / ``observation.scene_state`` with the task registry's R_b / R_c.
 """
 
-from __future__ import annotations
-
+# No ``from __future__ import annotations``: LeRobot checks ``__init__``'s ``config`` annotation as a class.
 import dataclasses
 import logging
 import random
@@ -23,6 +22,8 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
 from limt_lerobot.dataset_contract import IMITATE_KEY
+from limt_lerobot.features import REWARD_KEY, TASK_ID_KEY, TASK_INDEX_KEY, BatchTasks, batch_tasks, relabel_unavailable
+from limt_lerobot.processing import resize_images
 from limt_lerobot.imagination import imagine, open_loop_policy
 from limt_lerobot.language import InstructionEncoder, TaskIdEncoder
 from limt_lerobot.models.actor_critic import ActorCritic, BCBatch, ImaginedBatch
@@ -31,10 +32,9 @@ from limt_lerobot.models.world_model import WorldModel
 from limt_lerobot.rewards import reward_torch
 from limt_lerobot.tasks import ALL_TASKS, PLAY_TASKS, get_task, task_index, task_of_instruction
 
-from .configuration_limt import IMAGE_KEY, SCENE_KEY, SCENE_PROBE_DIMS, STAGES, STATE_KEY, TASK_ID_KEY, LIMTConfig
+from .configuration_limt import SCENE_PROBE_DIMS, STAGES, STATE_KEY, LIMTConfig
 
 log = logging.getLogger(__name__)
-REWARD_KEY = "next.reward"
 
 
 class LIMTPolicy(PreTrainedPolicy):
@@ -45,19 +45,24 @@ class LIMTPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
+        self.spec = spec = config.inputs
         self.tokenizer = Tokenizer(config.tokenizer_config())
         self.world_model = WorldModel(config.world_model_config())
         self.actor_critic = ActorCritic(config.actor_critic_config())
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
-        self.register_buffer("proprio_mean", torch.zeros(7))
-        self.register_buffer("proprio_std", torch.ones(7))
+        d = spec.state_dim
+        self.register_buffer("proprio_mean", torch.zeros(d))
+        self.register_buffer("proprio_std", torch.ones(d))
         self.register_buffer("instruction_stats_set", torch.zeros((), dtype=torch.bool))
         if dataset_stats and STATE_KEY in dataset_stats:
             st = dataset_stats[STATE_KEY]
-            self.proprio_mean.copy_(torch.as_tensor(st["mean"], dtype=torch.float32).reshape(7))
-            self.proprio_std.copy_(torch.as_tensor(st["std"], dtype=torch.float32).reshape(7).clamp(min=1e-3))
+            self.proprio_mean.copy_(torch.as_tensor(st["mean"], dtype=torch.float32).reshape(d))
+            self.proprio_std.copy_(torch.as_tensor(st["std"], dtype=torch.float32).reshape(d).clamp(min=1e-3))
         if config.ac_scene_input:
-            self._build_scene_probe(dataset_stats.get(SCENE_KEY) if dataset_stats else None)
+            self._build_scene_probe(dataset_stats.get(spec.scene_key) if dataset_stats else None)
+        self.__dict__["_notices"] = set()
+        # What the dataset offers beyond the LeRobot basics (rewards, registry tasks, a scene state), when known
+        self._relabel_reason = _check_dataset(config, spec, dataset_meta)
         # Frozen helpers that are not part of the checkpoint (kept out of the module tree on purpose).
         self.__dict__["_lpips"] = None
         self.__dict__["_encoders"] = {}
@@ -157,23 +162,27 @@ class LIMTPolicy(PreTrainedPolicy):
         if kind not in self._encoders:
             self._encoders[kind] = (
                 InstructionEncoder() if kind == "minilm" else TaskIdEncoder(ALL_TASKS, _task_of_instruction_strict)
-            )
+            )  # task ids: registry indices, or the dataset's task_index for tasks the registry does not know
         return self._encoders[kind]
 
-    def embed_instructions(self, texts: list[str], kind: str | None = None) -> Tensor:
-        """Instruction strings -> (B, lang_dim) embeddings for the world model (kind None) or a given kind."""
+    def embed_instructions(self, texts: list[str], kind: str | None = None, task_ids: Tensor | None = None) -> Tensor:
+        """Instruction strings -> (B, lang_dim) embeddings for the world model (kind None) or a given kind.
+        ``task_ids`` (B,): the samples' task ids, which the task-id encoder uses instead of looking the strings
+        up in the registry (so instructions the registry does not know work)."""
         kind = kind or self.config.instruction_encoder
+        if kind == "task_id" and task_ids is not None:
+            return self._encoder(kind).encode_ids(task_ids).to(self.proprio_mean.device)
         emb = self._encoder(kind).encode(list(texts)).to(self.proprio_mean.device)
         if self.config.instruction_snap and kind == "minilm":
             emb = self._snap_to_training_paraphrases(emb)
         return emb
 
-    def embed_ac_instructions(self, texts: list[str]) -> Tensor:
+    def embed_ac_instructions(self, texts: list[str], task_ids: Tensor | None = None) -> Tensor:
         """The actor-critic's instruction input: ``embed_instructions`` with ``actor_critic_instruction``, or
         with ``ac_instruction_prototype`` (MiniLM only) the prototype of the task each instruction names."""
         c = self.config
         if not (c.ac_instruction_prototype and c.actor_critic_instruction == "minilm"):
-            return self.embed_instructions(texts, c.actor_critic_instruction)
+            return self.embed_instructions(texts, c.actor_critic_instruction, task_ids)
         emb = self._encoder("minilm").encode(list(texts)).to(self.proprio_mean.device)
         task, _ = self._instruction_tasks(emb)
         protos = self._paraphrase_bank()[4].to(emb.device)
@@ -224,27 +233,47 @@ class LIMTPolicy(PreTrainedPolicy):
     def _check_batch(self, batch: dict, keys: list[str]) -> None:
         missing = [k for k in keys if k not in batch]
         if missing:
+            sp = self.spec
             raise KeyError(
-                f"LIMT: the batch lacks {missing}; the dataset must provide {IMAGE_KEY}, {STATE_KEY}, action, "
-                f"{REWARD_KEY} and task (the instruction){', and ' + SCENE_KEY + ' for relabeling' if SCENE_KEY in missing else ''}. "
+                f"LIMT: the batch lacks {missing}; the policy reads {sp.image_key} (its camera), {STATE_KEY}, action, "
+                f"{REWARD_KEY} (or a scene state to compute it from) and task (the instruction). "
                 f"Batch keys: {sorted(k for k in batch if not k.endswith('_is_pad'))}"
             )
 
+    def _notice(self, key: str, message: str) -> None:
+        """Log ``message`` once per policy (a switched-off option, not an error)."""
+        if key not in self._notices:
+            self._notices.add(key)
+            log.warning("LIMT: %s", message)
+
+    def _scene(self, batch: dict) -> Tensor | None:
+        return batch.get(self.spec.scene_key) if self.spec.scene_key else None
+
+    def _batch_tasks(self, batch: dict) -> BatchTasks:
+        return batch_tasks(batch, self.proprio_mean.device)
+
     def _task_ids(self, batch: dict) -> Tensor:
-        """(B,) canonical task ids from ``observation.task_id`` or, failing that, the instruction."""
-        if TASK_ID_KEY in batch:
-            t = batch[TASK_ID_KEY]
-            return t.reshape(t.shape[0], -1)[:, 0].long()
-        ids = []
-        for text in batch["task"]:
-            name = task_of_instruction(text)
-            if name is None:
-                raise KeyError(
-                    f"LIMT: instruction {text!r} is not in the task registry and the batch has no {TASK_ID_KEY}; "
-                    "convert the dataset with limt-dataset, which stores each episode's task name"
-                )
-            ids.append(task_index(name))
-        return torch.tensor(ids, device=self.proprio_mean.device)
+        """(B,) task ids: registry ids from ``observation.task_id`` or the instruction, else LeRobot's task_index."""
+        return self._batch_tasks(batch).ids
+
+    def _registry_off(self, tasks: BatchTasks, batch: dict) -> str | None:
+        """Why the registry cannot relabel this batch (None: it can)."""
+        if self._relabel_reason:
+            return self._relabel_reason
+        if not tasks.registry:
+            return f"the batch's tasks are not in the task registry (they come from {tasks.source})"
+        if self._scene(batch) is None:
+            return "the batch has no 24-d scene state (observation.scene_state / observation.environment_state)"
+        if not self.spec.registry_state:
+            return f"{STATE_KEY} has {self.spec.state_dim} values, not CALVIN's 7 TCP/gripper values first"
+        return None
+
+    def _images(self, batch: dict) -> Tensor:
+        """The camera, at the tokenizer's resolution (the preprocessor resizes; a direct caller may not have)."""
+        return resize_images(batch[self.spec.image_key], self.config.image_size)
+
+    def _act_out(self, action: Tensor) -> Tensor:
+        return binarize_gripper(action) if self.config.gripper_is_binary else action.clamp(-1, 1)
 
     def _tokenize(self, images: Tensor, proprio_n: Tensor) -> Tensor:
         """(B, T, 3, S, S), (B, T, 7) -> tokens (B, T, K) without gradient."""
@@ -258,9 +287,9 @@ class LIMTPolicy(PreTrainedPolicy):
 
     # ------------------------------------------------------------------ training
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        self._check_batch(batch, [IMAGE_KEY, STATE_KEY, "action", REWARD_KEY, "task"])
+        self._check_batch(batch, [self.spec.image_key, STATE_KEY, "action", "task"])
         stage = self.stage
-        images = batch[IMAGE_KEY]
+        images = self._images(batch)
         if images.dim() == 4:  # a single frame per sample (no delta timestamps): tokenizer only
             images, state = images[:, None], batch[STATE_KEY][:, None]
             valid = torch.ones(images.shape[:2], dtype=torch.bool, device=images.device)
@@ -308,53 +337,70 @@ class LIMTPolicy(PreTrainedPolicy):
         metrics.update({f"tok_{k}": v for k, v in m.items()})
         return loss
 
-    def _wm_targets(self, batch, state, valid):
-        """Rewards (B, T), ends (B, T), proprio/scene next (B, T, .) for the H + 1 steps of a window."""
-        rewards = batch[REWARD_KEY]
-        rewards = rewards.reshape(rewards.shape[0], -1).float()
+    def _wm_targets(self, batch, state, valid, tasks: BatchTasks):
+        """Rewards (B, T), ends (B, T), proprio/scene next (B, T, .) for the H + 1 steps of a window. Rewards are
+        the dataset's ``next.reward``, else computed by the task registry from the stored states."""
         t = valid.shape[1]
+        computed = False
+        # LeRobot's preprocessor puts a scalar 0.0 under next.reward when the dataset has none
+        if torch.is_tensor(batch.get(REWARD_KEY)) and batch[REWARD_KEY].dim() > 0:
+            rewards = batch[REWARD_KEY]
+            rewards = rewards.reshape(rewards.shape[0], -1).float()
+        else:
+            why = self._registry_off(tasks, batch)
+            if why:
+                raise KeyError(f"LIMT: the batch has no {REWARD_KEY}, and the task registry cannot compute rewards: {why}")
+            scene = self._scene(batch)
+            rewards = state.new_zeros(state.shape[:2])
+            rewards[:, :-1] = reward_torch(tasks.ids[:, None].expand(-1, t - 1), state[:, 1:, :7].float(),
+                                           scene[:, 1:].float(), scene[:, :-1].float())
+            computed = True
         nxt_valid = torch.cat([valid[:, 1:], torch.zeros_like(valid[:, :1])], 1)
         # d_t: frame t is the episode's last (unknown for the window's last step, taken as 0)
         ends = valid & ~nxt_valid
         ends[:, -1] = False
         step_valid = valid & ~batch.get("action_is_pad", torch.zeros_like(valid))[:, :t]
+        if computed:  # the last step's reward needs the frame after the window
+            step_valid[:, -1] = False
         return rewards, ends, step_valid
 
     def _world_model_loss(self, batch, images, state, proprio_n, valid, stage, metrics) -> Tensor:
         c = self.config
         tokens = self._tokenize(images, proprio_n)
-        rewards, ends, step_valid = self._wm_targets(batch, state, valid)
+        tasks = self._batch_tasks(batch)
+        rewards, ends, step_valid = self._wm_targets(batch, state, valid, tasks)
         actions = batch["action"][:, : valid.shape[1]]
-        task_ids = self._task_ids(batch)
+        task_ids = tasks.ids
         is_target = torch.isin(task_ids, self._target_ids.to(task_ids.device))
         texts = list(batch["task"])
-        scene = batch.get(SCENE_KEY)
-        if stage == 1 and not bool(is_target.all()):
+        scene = self._scene(batch)
+        off = self._registry_off(tasks, batch) if stage in (1, 2) else None
+        if off:
+            self._notice("relabel", f"relabeling and D_filtered are off: {off}")
+        if stage == 1 and not off and not bool(is_target.all()):
             # The paper's relabeling: non-target samples get a target task (equal probability), one of its
             # instructions, and rewards recomputed from the stored state.
-            if scene is None:
-                self._check_batch(batch, [SCENE_KEY])
             relabel = ~is_target
             new = self._target_ids.to(task_ids.device)[torch.randint(len(self._target_ids), (int(relabel.sum()),), device=task_ids.device)]
             task_ids = task_ids.clone()
             task_ids[relabel] = new
             for i, text in zip(relabel.nonzero().flatten().tolist(), self._random_instructions(new)):
                 texts[i] = text
-            r = reward_torch(task_ids[:, None].expand(-1, scene.shape[1] - 1), state[:, 1:], scene[:, 1:], scene[:, :-1])
+            r = reward_torch(task_ids[:, None].expand(-1, scene.shape[1] - 1), state[:, 1:, :7], scene[:, 1:], scene[:, :-1])
             rewards = rewards.clone()
             rewards[relabel, :-1] = r[relabel]
             # the last step's reward needs the frame after the window: drop that step for relabeled samples
             step_valid = step_valid.clone()
             step_valid[relabel, -1] = False
             metrics["relabeled_frac"] = float(relabel.float().mean())
-        elif stage == 2:
+        elif stage == 2 and not off:
             step_valid = step_valid & is_target[:, None]  # D_filtered: target-task episodes only
             metrics["filtered_frac"] = float(is_target.float().mean())
         if not bool(step_valid.any()):
             return images.new_zeros(())
         # the prefix rule of the world model: a step is valid only if all earlier steps are
         step_valid = torch.cumprod(step_valid.long(), 1).bool()
-        lang = self.embed_instructions(texts)
+        lang = self.embed_instructions(texts, task_ids=task_ids)
         nan = torch.full_like(proprio_n[:, :1], float("nan"))
         proprio_next = torch.cat([proprio_n[:, 1:], nan], 1)
         scene_next = None
@@ -366,11 +412,14 @@ class LIMTPolicy(PreTrainedPolicy):
         metrics.update({f"wm_{k}": v for k, v in m.items()})
         return wm_loss
 
-    def _goal_instructions(self, task_ids: Tensor, texts: list[str]) -> tuple[Tensor, list[str]]:
-        """Non-target samples get a target task; then directive relabeling with probability 1 - p (weights w)."""
+    def _goal_instructions(self, task_ids: Tensor, texts: list[str], registry: bool = True) -> tuple[Tensor, list[str]]:
+        """Non-target samples get a target task; then directive relabeling with probability 1 - p (weights w).
+        Tasks the registry does not know (``registry`` False) keep their own goals."""
         c = self.config
         tid = task_ids.clone()
         texts = list(texts)
+        if not registry:
+            return tid, texts
         targets = self._target_ids.to(tid.device)
         non_target = ~torch.isin(tid, targets)
         swap = non_target | (torch.rand(tid.shape, device=tid.device) < c.relabel_probability)
@@ -403,10 +452,14 @@ class LIMTPolicy(PreTrainedPolicy):
         t0 = (torch.rand(b, device=dev) * n_valid).long()
         ar = torch.arange(b, device=dev)
         start_tokens, start_pro = tokens[ar, t0], proprio_n[ar, t0]
-        scene = batch.get(SCENE_KEY)
-        task_ids, texts = self._goal_instructions(self._task_ids(batch), list(batch["task"]))
-        lang_wm = self.embed_instructions(texts)
-        lang_ac = self.embed_ac_instructions(texts)
+        scene = self._scene(batch)
+        tasks = self._batch_tasks(batch)
+        off = self._registry_off(tasks, batch)
+        if off:
+            self._notice("goal_relabel", f"directive relabeling is off: {off}")
+        task_ids, texts = self._goal_instructions(tasks.ids, list(batch["task"]), registry=not off)
+        lang_wm = self.embed_instructions(texts, task_ids=task_ids)
+        lang_ac = self.embed_ac_instructions(texts, task_ids=task_ids)
         out = imagine(
             self.world_model,
             self._imagination_policy(lang_ac),
@@ -416,7 +469,7 @@ class LIMTPolicy(PreTrainedPolicy):
             start_proprio=start_pro,
             start_scene=None if scene is None else scene[ar, t0],
             proprio_decoder=None if self.world_model.config.has_proprio_head else self._decode_proprio,
-            action_transform=binarize_gripper,
+            action_transform=self._act_out,
         )
         imagined = ImaginedBatch.from_imagine(out, self.tokenizer.embed)
         imagined.lang = lang_ac
@@ -427,7 +480,7 @@ class LIMTPolicy(PreTrainedPolicy):
         bc = None
         if c.bc_weight > 0:
             # behaviour cloning on the recorded (observation, instruction, action) pairs
-            lang_real = self.embed_ac_instructions(list(batch["task"]))
+            lang_real = self.embed_ac_instructions(list(batch["task"]), task_ids=tasks.ids)
             k = valid.shape[1]
             acts = batch["action"][:, :k]
             sel = valid & ~batch.get("action_is_pad", torch.zeros_like(valid))[:, :k]
@@ -448,7 +501,8 @@ class LIMTPolicy(PreTrainedPolicy):
     def _scene_probe_loss(self, tokens: Tensor, scene: Tensor | None, valid: Tensor, metrics: dict) -> Tensor:
         """MSE of the scene probe on the real frames' recorded articulated scene state (normalised)."""
         if scene is None:
-            raise KeyError(f"ac_scene_input needs {SCENE_KEY!r} in the training batch (the recorded scene state)")
+            raise KeyError(f"ac_scene_input needs {self.spec.scene_key!r} (observation.scene_state) in the training batch "
+                           "(the recorded scene state)")
         k = valid.shape[1]
         target = (scene[:, :k, :SCENE_PROBE_DIMS].float() - self.scene_mean) / self.scene_std
         with torch.no_grad():
@@ -475,8 +529,8 @@ class LIMTPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------ acting
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:
-        self._check_batch(batch, [IMAGE_KEY, STATE_KEY, "task"])
-        images, state = batch[IMAGE_KEY], batch[STATE_KEY]
+        self._check_batch(batch, [self.spec.image_key, STATE_KEY, "task"])
+        images, state = self._images(batch), batch[STATE_KEY]
         if images.dim() == 5:
             images, state = images[:, -1], state[:, -1]
         texts = batch["task"]
@@ -487,13 +541,16 @@ class LIMTPolicy(PreTrainedPolicy):
         proprio_n = self.normalize_proprio(state.float())
         tokens = self.tokenizer.encode(images.float(), proprio_n).tokens
         emb = self.tokenizer.embed(tokens)
-        lang = self.embed_ac_instructions(list(texts))
+        ids = None
+        if TASK_ID_KEY in batch or TASK_INDEX_KEY in batch:  # task-id encoders: ids given with the observation
+            ids = self._batch_tasks({**batch, "task": list(texts)}).ids
+        lang = self.embed_ac_instructions(list(texts), task_ids=ids)
         if self.config.plan_samples > 0 and not kwargs.get("sample", False):
-            return binarize_gripper(self.plan(tokens, proprio_n, list(texts), lang))
+            return self._act_out(self.plan(tokens, proprio_n, list(texts), lang))
         # ``sample=True`` (the online loop's data collection) draws from the actor's distribution; default: its mode
         action = self.actor_critic.act(emb, lang, self.ac_proprio(tokens, proprio_n, emb),
                                        deterministic=not kwargs.get("sample", False))
-        return binarize_gripper(action)[:, None]
+        return self._act_out(action)[:, None]
 
     @torch.no_grad()
     def plan(self, tokens: Tensor, proprio_n: Tensor, texts: list[str], lang_ac: Tensor) -> Tensor:
@@ -513,7 +570,7 @@ class LIMTPolicy(PreTrainedPolicy):
         lang_wm = self.embed_instructions(texts)
         decoder = None if self.world_model.config.has_proprio_head else self._decode_proprio
         guide = imagine(self.world_model, self._imagination_policy(lang_ac), tokens, lang_wm, h, start_proprio=proprio_n,
-                        proprio_decoder=decoder, greedy=True, deterministic_policy=True, action_transform=binarize_gripper)
+                        proprio_decoder=decoder, greedy=True, deterministic_policy=True, action_transform=self._act_out)
         mean = guide.actions.clamp(-1, 1)  # (B, H, A)
         std = torch.full_like(mean, c.plan_std)
         best, best_score, actor_score = mean, None, None
@@ -540,7 +597,7 @@ class LIMTPolicy(PreTrainedPolicy):
         b, n, h = cand.shape[:3]
         rep = lambda x: x.repeat_interleave(n, 0)  # noqa: E731  (B, ...) -> (B * n, ...)
         decoder = None if self.world_model.config.has_proprio_head else self._decode_proprio
-        out = imagine(self.world_model, open_loop_policy(binarize_gripper(cand.reshape(b * n, h, -1))), rep(tokens),
+        out = imagine(self.world_model, open_loop_policy(self._act_out(cand.reshape(b * n, h, -1))), rep(tokens),
                       rep(lang_wm), h, start_proprio=rep(proprio_n), proprio_decoder=decoder, greedy=True)
         last_pro = None if out.proprio is None else self.ac_proprio(out.tokens[:, -1], out.proprio[:, -1])
         value = self.actor_critic.value(self.tokenizer.embed(out.tokens[:, -1]), rep(lang_ac), last_pro)
@@ -564,6 +621,19 @@ class LIMTPolicy(PreTrainedPolicy):
 
         with hub_errors_as_messages(self.config.repo_id):
             return super().push_model_to_hub(cfg, peft_model=peft_model, state_dict=state_dict, dataset_meta=dataset_meta)
+
+
+def _check_dataset(config: LIMTConfig, spec, dataset_meta) -> str | None:
+    """Why relabeling / D_filtered are off for the training dataset (None: on, or no dataset to judge by);
+    a ValueError if the dataset has no rewards and the registry cannot compute them."""
+    if dataset_meta is None or getattr(dataset_meta, "features", None) is None:
+        return None
+    tasks = getattr(dataset_meta, "tasks", None)
+    names = list(tasks.index) if tasks is not None else []
+    reason = relabel_unavailable(spec, dataset_meta.features, names, "LIMT")
+    if reason:
+        log.warning("LIMT: relabeling and D_filtered are off (the dataset's own rewards and tasks are used): %s", reason)
+    return reason
 
 
 def _fit_instruction_classifier(x: Tensor, y: Tensor, n_classes: int, weight_decay: float = 0.1):
@@ -598,5 +668,6 @@ def binarize_gripper(action: Tensor) -> Tensor:
 def _task_of_instruction_strict(text: str) -> str:
     name = task_of_instruction(text)
     if name is None:
-        raise ValueError(f"instruction {text!r} is not in the task registry; integer task ids (LIMT:nl/nlac) need a known task")
+        raise ValueError(f"instruction {text!r} is not in the task registry; integer task ids (LIMT:nl/nlac) need a "
+                         f"registry instruction or the sample's task id ({TASK_ID_KEY} or LeRobot's {TASK_INDEX_KEY})")
     return name

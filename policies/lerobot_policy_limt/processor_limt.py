@@ -1,4 +1,5 @@
-"""Pre/post-processors for LIMT: LeRobot's default pipeline (rename, batch, device, normalise).
+"""Pre/post-processors for LIMT: LeRobot's default pipeline (rename, batch, device, normalise) plus a resize of the
+camera LIMT reads to the tokenizer's resolution, so any dataset's or env's image size works.
 
 LIMT's normalisation mapping is IDENTITY throughout: rewards are computed from raw state by the task
 registry, actions are already in [-1, 1], and the tokenizer normalises proprioception itself with
@@ -10,7 +11,9 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-from lerobot.processor import PolicyAction, PolicyProcessorPipeline, make_default_pre_post_processors
+from lerobot.processor import PolicyAction, PolicyProcessorPipeline
+
+from limt_lerobot.processing import make_pre_post_processors
 
 from .configuration_limt import LIMTConfig
 
@@ -18,4 +21,4 @@ from .configuration_limt import LIMTConfig
 def make_limt_pre_post_processors(
     config: LIMTConfig, dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None, **kwargs
 ) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
-    return make_default_pre_post_processors(config, dataset_stats)
+    return make_pre_post_processors(config, dataset_stats, config.image_size, [config.inputs.image_key])
