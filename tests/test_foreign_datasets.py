@@ -162,19 +162,21 @@ CALVIN_TEXT = {"open_drawer": "grasp the handle of the drawer and open it", "clo
 
 def test_task_id_encoders_on_instructions_the_registry_does_not_know(play_dataset, tmp_path):
     """LIMT:nl (task ids in world model and actor-critic) trains on free-text instructions from the episodes'
-    observation.task_id: a world-model update (relabeling on) and an actor-critic update."""
+    observation.task_id: a world-model update (relabeling on) and an actor-critic update. The checkpoint (its
+    camera is observation.images.top) then runs in lerobot-eval on the play table, whose env processor names
+    its camera observation.images.static, through LeRobot's --rename_map."""
     from limt_lerobot.tasks import ALL_TASKS, task_of_instruction
 
     assert all(task_of_instruction(t) is None for t in CALVIN_TEXT.values())
     feats = {
-        "observation.images.static": {"dtype": "image", "shape": (64, 64, 3), "names": ["height", "width", "channels"]},
+        "observation.images.top": {"dtype": "image", "shape": (64, 64, 3), "names": ["height", "width", "channels"]},
         "observation.state": {"dtype": "float32", "shape": (7,), "names": None},
         "observation.scene_state": {"dtype": "float32", "shape": (24,), "names": None},
         "observation.task_id": {"dtype": "int64", "shape": (1,), "names": None},
         "action": {"dtype": "float32", "shape": (7,), "names": None},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
     }
-    eps = [[{"observation.images.static": f["image"], "observation.state": f["robot_obs"][:7],
+    eps = [[{"observation.images.top": f["image"], "observation.state": f["robot_obs"][:7],
              "observation.scene_state": f["scene"], "observation.task_id": f["task_id"].astype(np.int64),
              "action": f["action"], "next.reward": f["reward"],
              "task": CALVIN_TEXT.get(ALL_TASKS[int(f["task_id"][0])], "do the other thing")} for f in ep]
@@ -185,7 +187,17 @@ def test_task_id_encoders_on_instructions_the_registry_does_not_know(play_datase
              "--policy.instruction_encoder=task_id", "--policy.actor_critic_instruction=task_id",
              f"--output_dir={tmp_path / 'run'}"])
     log = p.stdout + p.stderr
-    assert "stage:1.000" in log and "stage:3.000" in log and "relabeled_frac" in log, log[-3000:]
+    # the registry tasks come from observation.task_id, so relabeling stays on
+    assert "stage:1.000" in log and "stage:3.000" in log and "are off" not in log, log[-3000:]
+
+    ckpt = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model"
+    out = tmp_path / "eval"
+    run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=limt_playtable",
+         "--env.task=open_drawer", "--env.episode_length=4", "--eval.n_episodes=1", "--eval.batch_size=1",
+         "--eval.use_async_envs=false", '--rename_map={"observation.images.static": "observation.images.top"}',
+         f"--output_dir={out}"])
+    info = json.loads((out / "eval_info.json").read_text())
+    assert info["overall"]["n_episodes"] == 1, info["overall"]
 
 
 def _features(**drop):

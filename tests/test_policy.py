@@ -176,7 +176,10 @@ def test_tokenizer_learns_on_play_data(play_dataset):
 def test_missing_features_are_named():
     cfg = tiny_config()
     cfg.input_features.pop("observation.images.static")
-    with pytest.raises(ValueError, match="observation.images.static"):
+    with pytest.raises(ValueError, match="does not provide: an image"):
+        LIMTPolicy(cfg)
+    cfg = tiny_config(image_key="observation.images.wrist")  # a camera the features do not have
+    with pytest.raises(ValueError, match="image_key='observation.images.wrist'.*observation.images.static"):
         LIMTPolicy(cfg)
     policy = LIMTPolicy(tiny_config())
     with pytest.raises(KeyError, match="task"):
