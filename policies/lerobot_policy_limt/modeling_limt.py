@@ -337,7 +337,7 @@ class LIMTPolicy(PreTrainedPolicy):
         metrics.update({f"tok_{k}": v for k, v in m.items()})
         return loss
 
-    def _wm_targets(self, batch, state, valid, tasks: BatchTasks):
+    def _wm_targets(self, batch, state, valid, tasks: BatchTasks | None = None):
         """Rewards (B, T), ends (B, T), proprio/scene next (B, T, .) for the H + 1 steps of a window. Rewards are
         the dataset's ``next.reward``, else computed by the task registry from the stored states."""
         t = valid.shape[1]
@@ -347,6 +347,7 @@ class LIMTPolicy(PreTrainedPolicy):
             rewards = batch[REWARD_KEY]
             rewards = rewards.reshape(rewards.shape[0], -1).float()
         else:
+            tasks = tasks if tasks is not None else self._batch_tasks(batch)
             why = self._registry_off(tasks, batch)
             if why:
                 raise KeyError(f"LIMT: the batch has no {REWARD_KEY}, and the task registry cannot compute rewards: {why}")
