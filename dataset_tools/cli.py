@@ -171,6 +171,13 @@ def main(argv: list[str] | None = None) -> int:
     except DatasetToolError as exc:
         print(f"limt-dataset {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except ImportError as exc:
+        from limt_lerobot.envs.calvin import CalvinNotInstalledError
+
+        if not isinstance(exc, CalvinNotInstalledError):
+            raise
+        print(f"limt-dataset {args.command}: error: {exc}", file=sys.stderr)  # how to install it, no traceback
+        return 2
     except KeyboardInterrupt:
         print(f"limt-dataset {args.command}: interrupted; nothing was published. Rerun the same command to "
               "resume (finished shards are kept).", file=sys.stderr)

@@ -778,6 +778,31 @@ def reward_geometry_of(meta: dict | None) -> str:
     return get_geometry((meta or {}).get("reward_geometry")).name
 
 
+def check_training_dataset(dataset_meta, policy_config, who: str) -> None:
+    """What a policy checks of its training dataset's ``meta/limt.json`` (``dataset_meta``: LeRobot's metadata,
+    with ``root``; datasets without limt.json pass): a dataset converted from CALVIN's *validation* split is
+    refused unless ``policy_config.allow_validation_data`` (its episodes are the paper's evaluation data), and
+    the rewards computed inside the policy take the geometry the dataset's rewards were computed with."""
+    root = getattr(dataset_meta, "root", None)
+    meta = read_limt_meta(Path(root)) if root is not None else None
+    if not meta:
+        return
+    source = meta.get("source") or {}
+    split = source.get("calvin_split") or (source.get("source") or {}).get("calvin_split")
+    if split == "validation" and not getattr(policy_config, "allow_validation_data", False):
+        raise BadInputError(f"{root}: converted from CALVIN's validation split ({source.get('path') or 'see meta/limt.json'}); "
+                            f"{who} refuses to train on evaluation data. Pass --policy.allow_validation_data=true if "
+                            "that is what you want.")
+    geometry = meta.get("reward_geometry")
+    if geometry and hasattr(policy_config, "reward_geometry") and policy_config.reward_geometry != geometry:
+        import logging
+
+        logging.getLogger(__name__).info("%s: the dataset's rewards use the %s geometry; the policy's do too "
+                                         "(reward_geometry %s -> %s)", who, geometry, policy_config.reward_geometry,
+                                         geometry)
+        policy_config.reward_geometry = get_geometry(geometry).name
+
+
 def json_default(x):
     if isinstance(x, (np.integer,)):
         return int(x)

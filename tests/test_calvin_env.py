@@ -113,3 +113,14 @@ def test_calvin_instructions_are_calvins_and_held_out():
         train, val = C.train_instructions(task), C.val_instruction(task)
         assert val in C.CALVIN_TRAIN[task] and val not in train and len(train) >= 8
         assert all(task_of_instruction(t) == task for t in (*train, val))
+
+
+def test_record_play_in_calvin_without_calvin_env_says_how_to_install(no_calvin, tmp_path, capsys):
+    from dataset_tools import cli
+
+    rc = cli.main(["record-play", "--env", "calvin", "--out", str(tmp_path / "d"), "--episodes", "1", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and "make calvin" in err
+    for phrase in INSTALL_PHRASES:
+        assert phrase in err, phrase
+    assert not (tmp_path / "d").exists()

@@ -162,7 +162,31 @@ def test_validation_split_native_size_and_scene_a(tmp_path):
     np.testing.assert_allclose(got[:, S.BLOCK_SLICES["red"]], src[:, 18:24].astype(np.float32))
     np.testing.assert_allclose(got[:, S.BLOCK_SLICES["blue"]], src[:, 12:18].astype(np.float32))
     np.testing.assert_allclose(got[:, S.BLOCK_SLICES["pink"]], src[:, 6:12].astype(np.float32))
-    assert json.loads((out / "meta" / "limt.json").read_text())["image_size"] == [200, 200]
+    meta = json.loads((out / "meta" / "limt.json").read_text())
+    assert meta["image_size"] == [200, 200]
+    # the split is marked as CALVIN's validation split, and policies refuse to train on it unless asked to
+    assert meta["source"]["calvin_split"] == "validation" and meta["reward_geometry"] == "calvin_d"
+    from test_policy import tiny_config
+
+    from lerobot_policy_limt.modeling_limt import LIMTPolicy
+
+    cfg = tiny_config()
+    assert cfg.reward_geometry == "playtable"
+    with pytest.raises(BadInputError, match="validation split.*allow_validation_data=true"):
+        LIMTPolicy(cfg, dataset_meta=ds.meta)
+    cfg = tiny_config(allow_validation_data=True)
+    LIMTPolicy(cfg, dataset_meta=ds.meta)
+    assert cfg.reward_geometry == "calvin_d"  # the policy's own rewards take the dataset's geometry
+
+
+def test_scene_a_label_warns_loudly_and_says_how_to_force_d(tmp_path, capsys):
+    split = tmp_path / "training"
+    make_synthetic_split(split, 1, 100, seed=4, compressed=False, scene_info={"calvin_scene_A": [0, 99]})
+    cc.convert_calvin(split, tmp_path / "as_a", progress=False)
+    err = capsys.readouterr().err
+    assert "WARNING" in err and "calvin_scene_A" in err and "--scene D" in err and "mees/calvin#40" in err
+    cc.convert_calvin(split, tmp_path / "as_d", scene="D", progress=False)
+    assert "WARNING" not in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------------------------ bad input

@@ -36,6 +36,7 @@ class LCBCConfig(PreTrainedConfig):
     binary_gripper: bool | None = None
     conv_channels: tuple[int, ...] = (32, 64, 128, 512)
     random_shift: int = 4
+    allow_validation_data: bool = False  # train on a dataset converted from CALVIN's validation split
     instruction_encoder: str = "minilm"
     lang_dim: int = 384
     lang_proj_dim: int = 256

@@ -100,6 +100,7 @@ class MTSACConfig(PreTrainedConfig):
     task_weights: tuple[float, ...] = TASK_WEIGHTS
     relabel_probability: float = 0.15
     reward_geometry: str = "playtable"  # whose positions relabeled rewards use ("playtable" or "calvin_d")
+    allow_validation_data: bool = False  # train on a dataset converted from CALVIN's validation split
     online_ratio: float | None = 0.5
 
     def __post_init__(self):

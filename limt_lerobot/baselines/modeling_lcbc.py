@@ -8,6 +8,7 @@ import torch.nn as nn
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
+from limt_lerobot.dataset_contract import check_training_dataset
 from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import TanhNormal
 from limt_lerobot.processing import resize_images
@@ -33,6 +34,8 @@ class LCBCPolicy(PreTrainedPolicy):
     def __init__(self, config: LCBCConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
         super().__init__(config)
         config.validate_features()
+        if dataset_meta is not None:
+            check_training_dataset(dataset_meta, config, "LC-BC")
         self.config = c = config
         self.spec = spec = c.inputs
         self.action_dim = spec.action_dim

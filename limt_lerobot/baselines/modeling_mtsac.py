@@ -17,6 +17,7 @@ import torch.nn as nn
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
+from limt_lerobot.dataset_contract import check_training_dataset
 from limt_lerobot.models.actor_critic import TanhNormal
 from limt_lerobot.processing import resize_images
 from limt_lerobot.rewards import reward_torch
@@ -48,6 +49,8 @@ class MTSACPolicy(PreTrainedPolicy):
     def __init__(self, config: MTSACConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs):
         super().__init__(config)
         config.validate_features()
+        if dataset_meta is not None:
+            check_training_dataset(dataset_meta, config, "MT-SAC")
         self.config = config
         c = config
         self.spec = spec = c.inputs

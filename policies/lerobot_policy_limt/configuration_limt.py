@@ -112,6 +112,9 @@ class LIMTConfig(PreTrainedConfig):
     # state): "playtable" or "calvin_d" (limt_lerobot.geometry), the environment the data were recorded in; the
     # dataset's meta/limt.json ``reward_geometry`` says which.
     reward_geometry: str = "playtable"
+    # A dataset converted from CALVIN's validation split (meta/limt.json says so) is the paper's evaluation data:
+    # training on it is refused unless this is set.
+    allow_validation_data: bool = False
     # Departure: regression head for the next raw proprioception (the actor-critic consumes
     # "predicted raw proprioception"); it cut 8-step effector drift 3x in the prototype. 0 = off.
     proprio_head_weight: float = 0.0

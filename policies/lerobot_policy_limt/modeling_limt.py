@@ -29,6 +29,7 @@ from limt_lerobot.language import InstructionEncoder, TaskIdEncoder
 from limt_lerobot.models.actor_critic import ActorCritic, BCBatch, ImaginedBatch
 from limt_lerobot.models.tokenizer import Tokenizer
 from limt_lerobot.models.world_model import WorldModel
+from limt_lerobot.dataset_contract import check_training_dataset
 from limt_lerobot.rewards import reward_torch
 from limt_lerobot.tasks import ALL_TASKS, PLAY_TASKS, get_task, task_index, task_of_instruction
 
@@ -631,6 +632,7 @@ def _check_dataset(config: LIMTConfig, spec, dataset_meta) -> str | None:
     a ValueError if the dataset has no rewards and the registry cannot compute them."""
     if dataset_meta is None or getattr(dataset_meta, "features", None) is None:
         return None
+    check_training_dataset(dataset_meta, config, "LIMT")
     tasks = getattr(dataset_meta, "tasks", None)
     names = list(tasks.index) if tasks is not None else []
     reason = relabel_unavailable(spec, dataset_meta.features, names, "LIMT")
