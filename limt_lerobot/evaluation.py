@@ -416,7 +416,7 @@ class SwitchSegment:
     frames: list[np.ndarray] = field(default_factory=list, repr=False)
 
 
-def _start_ok(scene: np.ndarray, sequence: Sequence[str]) -> bool:
+def _start_ok(scene: np.ndarray, sequence: Sequence[str], geometry: str | None = None) -> bool:
     """Whether a start state suits a task sequence: every task whose scene element no earlier task of the
     sequence moves must be feasible from the start (e.g. lightbulb -> slider left -> slider right needs a
     slider that can move left; moving it right again then follows from the second task)."""
@@ -424,7 +424,7 @@ def _start_ok(scene: np.ndarray, sequence: Sequence[str]) -> bool:
     for name in sequence:
         task = get_task(name)
         elem = task.reward.scene_index
-        if elem not in used and not task.feasible(scene):
+        if elem not in used and not task.feasible(scene, geometry):
             return False
         used.add(elem)
     return True
@@ -443,6 +443,7 @@ def task_switching(actor: Actor, env_cfg, sequence: Sequence[str] = DEFAULT_SWIT
     for t in sequence:
         get_task(t)
     total = steps_per_task * len(sequence)
+    geometry = getattr(env_cfg, "reward_geometry", None)  # the env's positions (feasibility)
     episodes: list[list[SwitchSegment]] = []
     with TaskEnvs(env_cfg, sequence[:1], 1, split="val", max_steps=total) as envs:
         vec = envs.vecs[0]
@@ -451,15 +452,16 @@ def task_switching(actor: Actor, env_cfg, sequence: Sequence[str] = DEFAULT_SWIT
             for _ in range(100):  # a start state that suits the whole sequence
                 obs, _ = vec.reset(seed=[s])
                 s += 1
-                if _start_ok(obs["scene_obs"][0], sequence):
+                if _start_ok(obs["scene_obs"][0], sequence, geometry):
                     break
             actor.reset()
             segments = []
             for k, task in enumerate(sequence):
-                if k > 0:
-                    vec.call("set_task", task, get_task(task).val_instruction)
+                if k > 0:  # the env's own validation instruction of the task (the play table's, or CALVIN's)
+                    vec.call("set_task", task)
                 text = _instructions(vec)[0]
-                seg = SwitchSegment(task, text, bool(get_task(task).feasible(obs["scene_obs"][0])), False, None)
+                seg = SwitchSegment(task, text, bool(get_task(task).feasible(obs["scene_obs"][0], geometry)), False,
+                                    None)
                 if rep == 0:
                     seg.frames.append(np.asarray(obs["pixels"][0]).copy())
                 for t in range(steps_per_task):

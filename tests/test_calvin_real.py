@@ -226,10 +226,11 @@ def test_limt_eval_lerobot_eval_and_train_online_run_in_calvin_d(tiny_ckpt, tmp_
 
     out = tmp_path / "eval"
     assert cli.main(["eval", f"--policy.path={tiny_ckpt}", "--env.type=calvin", "--tasks=[open_drawer,turn_on_led]",
-                     "--episodes_per_task=1", "--steps=4", "--torch_threads=1", "--progress=false",
-                     f"--output_dir={out}"]) == 0
+                     "--episodes_per_task=1", "--steps=4", "--task_switching=[turn_on_led,open_drawer]",
+                     "--switch_steps=2", "--torch_threads=1", "--progress=false", f"--output_dir={out}"]) == 0
     doc = json.loads((out / "eval.json").read_text())
     assert set(doc["eval"]["per_task"]) == {"open_drawer", "turn_on_led"}
+    assert (out / "task_switching.png").is_file() and len(doc["task_switching"]["segments"]) == 2
 
     env = EnvConfig.get_choice_class("calvin")(task="turn_on_led", episode_length=3)
     cfg = EvalPipelineConfig(env=env, eval=EvalConfig(n_episodes=1, batch_size=1, use_async_envs=False),
