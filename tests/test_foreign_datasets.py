@@ -153,10 +153,12 @@ def test_lerobot_train_on_the_hub_calvin_layout(play_dataset, tmp_path):
     assert a.shape == (1, 7) and set(a[:, -1].tolist()) <= {-1.0, 1.0}
 
 
-# CALVIN-style annotations: none of them is a registry instruction
-CALVIN_TEXT = {"open_drawer": "grasp the handle of the drawer and open it", "close_drawer": "push the drawer shut now",
-               "move_slider_left": "slide the door to the left side", "move_slider_right": "slide the door to the right side",
-               "turn_on_lightbulb": "turn on the yellow lamp", "turn_on_led": "press the button to turn on the green light"}
+# CALVIN-style annotations: none of them is a registry instruction (nor one of CALVIN's own directives, which the
+# registry knows for the CALVIN backend's tasks)
+CALVIN_TEXT = {"open_drawer": "grasp the handle of the drawer and open it up", "close_drawer": "push the drawer shut now",
+               "move_slider_left": "slide the door over to the left side",
+               "move_slider_right": "slide the door over to the right side",
+               "turn_on_lightbulb": "turn on the yellow lamp now", "turn_on_led": "press the button to turn on the green light"}
 
 
 def test_task_id_encoders_on_instructions_the_registry_does_not_know(play_dataset, tmp_path):
@@ -218,3 +220,46 @@ def test_a_dataset_without_an_image_or_actions_is_named(drop, named):
     assert msg.startswith("LIMT needs these features, which the dataset/env does not provide: ") and named in msg
     assert "Features present: " in msg
     print(msg)
+
+
+def _calvin_directive(task: str) -> str:
+    """CALVIN's own training directive for ``task`` (its annotation files' wording; the registry knows those of the
+    CALVIN backend's tasks, not the others': e.g. "go push the red block to the right")."""
+    from limt_lerobot import calvin_language
+
+    if task in calvin_language.CALVIN_TRAIN:
+        return calvin_language.CALVIN_TRAIN[task][0]
+    if task.startswith("push_"):
+        _, color, _, side = task.split("_")
+        return f"go push the {color} block to the {side}"
+    return {"stack_block": "stack the blocks", "unstack_block": "unstack the blocks"}.get(task, task.replace("_", " "))
+
+
+def test_limt_nl_on_a_converted_calvin_split_with_calvins_strings(tmp_path):
+    """The reported failure: lerobot-train with task-id encoders on a converted CALVIN-format split whose windows
+    carry CALVIN's own annotation strings (some of which the registry does not hold) stopped at its first update.
+    Now the task ids come from the converted episodes' observation.task_id."""
+    import numpy as np
+
+    from dataset_tools.calvin_format import ANN_FILE, write_split_meta
+    from dataset_tools.convert_calvin import convert_calvin
+    from dataset_tools.synthetic import make_synthetic_split
+    from limt_lerobot.tasks import task_of_instruction
+
+    split = tmp_path / "training"
+    info = make_synthetic_split(split, n_recordings=2, frames_per_recording=200, seed=6, compressed=False)
+    windows = [(a, b, _calvin_directive(task), task) for a, b, _, task in info["windows"]]
+    ann = np.load(split / ANN_FILE, allow_pickle=True).item()
+    ends = np.load(split / "ep_start_end_ids.npy")
+    write_split_meta(split, [tuple(map(int, e)) for e in ends], windows)
+    assert np.load(split / ANN_FILE, allow_pickle=True).item()["language"]["ann"] != ann["language"]["ann"]
+    assert any(task_of_instruction(w[2]) is None for w in windows)  # strings the registry does not hold
+    out = tmp_path / "converted"
+    convert_calvin(split, out, progress=False)
+    p = run([*LIMT_TRAIN, "--dataset.repo_id=local/converted", f"--dataset.root={out}", "--steps=2",
+             "--policy.tokenizer_steps=0", "--policy.world_model_steps=1", "--policy.filtered_steps=0",
+             "--policy.instruction_encoder=task_id", "--policy.actor_critic_instruction=task_id",
+             f"--output_dir={tmp_path / 'run'}"])
+    log = p.stdout + p.stderr
+    assert "stage:1.000" in log and "stage:3.000" in log, log[-3000:]
+    assert (tmp_path / "run" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()
