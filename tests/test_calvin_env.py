@@ -124,3 +124,28 @@ def test_record_play_in_calvin_without_calvin_env_says_how_to_install(no_calvin,
     for phrase in INSTALL_PHRASES:
         assert phrase in err, phrase
     assert not (tmp_path / "d").exists()
+
+
+def test_make_calvin_names_what_is_missing(tmp_path):
+    import subprocess
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "scripts" / "install_calvin.sh"
+    run = lambda src: subprocess.run(["bash", str(script), str(src)], capture_output=True, text=True, timeout=60)  # noqa: E731
+    r = run(tmp_path / "nowhere")
+    assert r.returncode == 1 and "does not exist" in r.stderr
+    clone = tmp_path / "calvin_env"
+    (clone / "calvin_env").mkdir(parents=True)
+    (clone / "setup.py").write_text("")
+    r = run(clone)
+    assert r.returncode == 1 and "not a complete calvin_env checkout" in r.stderr
+    assert "conf/config_data_collection.yaml" in r.stderr and "data/calvin_table_D/" in r.stderr
+    for rel in ("conf/config_data_collection.yaml", "conf/tasks/new_playtable_tasks.yaml"):
+        (clone / rel).parent.mkdir(parents=True, exist_ok=True)
+        (clone / rel).write_text("")
+    for rel in ("data/calvin_table_D", "data/franka_panda"):
+        (clone / rel).mkdir(parents=True)
+    r = run(clone)
+    assert r.returncode == 1 and "not a git repository" in r.stderr
+    r = run(tmp_path / "notes.txt")
+    assert r.returncode == 1
