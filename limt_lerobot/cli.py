@@ -148,11 +148,11 @@ def _draccus(fn, config_cls, prog: str, args: list[str]):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from limt_lerobot.envs.calvin import CalvinNotInstalledError
+    from limt_lerobot.envs.calvin import CalvinAssetsError, CalvinNotInstalledError
 
     try:
         return _main(argv)
-    except CalvinNotInstalledError as exc:  # an install instruction, not a traceback
+    except (CalvinNotInstalledError, CalvinAssetsError) as exc:  # an install instruction or a named path, no traceback
         print(f"limt: {exc}", file=sys.stderr)
         return 2
 

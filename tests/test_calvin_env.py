@@ -98,7 +98,7 @@ def test_start_scene_sampler_is_feasible_for_every_task():
 
 
 def test_a_wrong_assets_path_is_named(tmp_path):
-    with pytest.raises(ValueError, match="does not exist"):
+    with pytest.raises(calvin_mod.CalvinAssetsError, match="does not exist"):
         calvin_mod.check_data_path(tmp_path / "nowhere")
     (tmp_path / "data" / "franka_panda").mkdir(parents=True)
     with pytest.raises(ValueError, match=r"lacks calvin_table_D, blocks"):

@@ -248,3 +248,12 @@ def test_limt_eval_lerobot_eval_and_train_online_run_in_calvin_d(tiny_ckpt, tmp_
                      "--eval_steps=3", "--torch_threads=1", "--progress=false", f"--output_dir={online}"]) == 0
     chunk = next((online / "online_buffer").rglob("meta/limt.json"))
     assert read_limt_meta(chunk.parent.parent)["reward_geometry"] == "calvin_d"
+
+
+def test_a_wrong_assets_path_is_one_message(tmp_path, capsys):
+    from limt_lerobot import cli
+
+    rc = cli.main(["eval", "--env.type=calvin", f"--env.data_path={tmp_path / 'nope'}", "--tasks=[open_drawer]",
+                   "--episodes_per_task=1", "--steps=1", "--progress=false", f"--output_dir={tmp_path / 'eval'}"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and str(tmp_path / "nope") in err and "--env.data_path" in err

@@ -82,6 +82,11 @@ class CalvinNotInstalledError(ImportError):
     """calvin_env (or one of its own dependencies) cannot be imported; the message says how to install it."""
 
 
+class CalvinAssetsError(ValueError):
+    """The scene assets folder (``--env.data_path`` / ``$CALVIN_ENV_DATA``) is missing or incomplete; the message
+    names the folder and what it lacks."""
+
+
 def calvin_available() -> bool:
     return importlib.util.find_spec("calvin_env") is not None
 
@@ -118,12 +123,19 @@ def check_data_path(data_path: str | Path, scene: str = "calvin_scene_D") -> Pat
     table = {"calvin_scene_A": "calvin_table_A", "calvin_scene_B": "calvin_table_B", "calvin_scene_C": "calvin_table_C",
              "calvin_scene_D": "calvin_table_D"}.get(scene, "calvin_table_D")
     if not root.is_dir():
-        raise ValueError(f"CALVIN assets path {root} (--env.data_path / ${DATA_PATH_ENV}) does not exist")
+        raise CalvinAssetsError(f"CALVIN assets path {root} (--env.data_path / ${DATA_PATH_ENV}) does not exist")
     missing = [n for n in (table, "franka_panda", "blocks") if not (root / n).is_dir()]
     if missing:
-        raise ValueError(f"CALVIN assets path {root} (--env.data_path / ${DATA_PATH_ENV}) lacks {', '.join(missing)}/: "
+        raise CalvinAssetsError(f"CALVIN assets path {root} (--env.data_path / ${DATA_PATH_ENV}) lacks {', '.join(missing)}/: "
                          "it must be calvin_env's data/ folder")
     return root
+
+
+def resolve_data_path(data_path: str | None = None, scene: str = "calvin_scene_D") -> Path:
+    """The assets folder to use: ``data_path``, else ``$CALVIN_ENV_DATA``, else the calvin_env checkout's ``data/``
+    (checked: ``CalvinAssetsError`` names what is missing)."""
+    data_path = data_path or os.environ.get(DATA_PATH_ENV)
+    return check_data_path(data_path if data_path else calvin_conf_dir().parent / "data", scene)
 
 
 def build_calvin_sim(data_path: str | None = None, seed: int = 0, use_egl: bool = False, scene: str = "calvin_scene_D",
@@ -135,9 +147,8 @@ def build_calvin_sim(data_path: str | None = None, seed: int = 0, use_egl: bool 
     from hydra import compose, initialize_config_dir
     from omegaconf import open_dict
 
+    data_root = resolve_data_path(data_path, scene)
     conf_dir = calvin_conf_dir()
-    data_path = data_path or os.environ.get(DATA_PATH_ENV)
-    data_root = check_data_path(data_path if data_path else conf_dir.parent / "data", scene)
     kw = {"version_base": None} if "version_base" in inspect.signature(initialize_config_dir).parameters else {}
     # colorlog logging needs the hydra-colorlog plugin; the default logging keeps hydra quiet without it
     overrides = [f"scene={scene}", "cameras=static_and_gripper", "use_vr=false", "hydra/job_logging=default",

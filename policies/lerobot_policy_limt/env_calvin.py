@@ -21,7 +21,14 @@ from dataclasses import dataclass
 import gymnasium as gym
 from lerobot.envs.configs import EnvConfig
 
-from limt_lerobot.envs.calvin import CALVIN_TASKS, GEOMETRY, GYM_ID, make_calvin_env, require_calvin_env
+from limt_lerobot.envs.calvin import (
+    CALVIN_TASKS,
+    GEOMETRY,
+    GYM_ID,
+    make_calvin_env,
+    require_calvin_env,
+    resolve_data_path,
+)
 from limt_lerobot.tasks import ALL_TASKS, TARGET_TASKS
 
 from .env_playtable import PlayTableEnvConfig
@@ -68,6 +75,7 @@ class CalvinEnvConfig(PlayTableEnvConfig):
 
     def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         require_calvin_env()  # the install instructions, before any vector env starts
+        resolve_data_path(self.data_path)  # a wrong assets path, named, before any vector env starts
         if n_envs < 1:
             raise ValueError(f"n_envs must be >= 1, got {n_envs!r}")
         from gymnasium.vector import AutoresetMode
