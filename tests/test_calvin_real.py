@@ -230,7 +230,11 @@ def test_limt_eval_lerobot_eval_and_train_online_run_in_calvin_d(tiny_ckpt, tmp_
                      "--switch_steps=2", "--torch_threads=1", "--progress=false", f"--output_dir={out}"]) == 0
     doc = json.loads((out / "eval.json").read_text())
     assert set(doc["eval"]["per_task"]) == {"open_drawer", "turn_on_led"}
-    assert (out / "task_switching.png").is_file() and len(doc["task_switching"]["segments"]) == 2
+    switching = doc["task_switching"]
+    assert (out / "task_switching.png").is_file() and set(switching["segment_success"]) == {"0:turn_on_led", "1:open_drawer"}
+    # each segment gets CALVIN's validation directive of its task
+    assert [g["instruction"] for g in switching["episodes"][0]] == [calvin_language.val_instruction("turn_on_led"),
+                                                                    calvin_language.val_instruction("open_drawer")]
 
     env = EnvConfig.get_choice_class("calvin")(task="turn_on_led", episode_length=3)
     cfg = EvalPipelineConfig(env=env, eval=EvalConfig(n_episodes=1, batch_size=1, use_async_envs=False),
