@@ -296,6 +296,7 @@ class Demo:
         env = dict(os.environ)
         env.setdefault("HF_HUB_OFFLINE", "1")  # nothing from a hub at run time
         env.setdefault("TRANSFORMERS_OFFLINE", "1")
+        env.setdefault("PYTHONUNBUFFERED", "1")  # the phase logs follow their commands line by line
         if self.preset.torch_threads > 0:
             n = str(self.preset.torch_threads)
             env.update(OMP_NUM_THREADS=n, MKL_NUM_THREADS=n)
