@@ -83,9 +83,13 @@ def bench_size(size: int, steps: int, repeats: int, seed: int = 0) -> dict:
             it = iter(actions if name == "env" else commands)
             best[name] = max(best[name], _timed(env_step if name == "env" else bare_step, steps))
     env.close()
+    return {"image_size": size, **_figures(best)}
+
+
+def _figures(best: dict) -> dict:
+    """Steps per wall and per CPU second of the best ``env`` and ``bare`` rounds, and their ratios."""
     (ew, ec), (bw, bc) = best["env"], best["bare"]
     return {
-        "image_size": size,
         "env_steps_per_s": round(ew, 1),
         "bare_steps_per_s": round(bw, 1),
         "ratio": round(ew / bw, 3),
@@ -117,18 +121,9 @@ def bench_calvin(steps: int, repeats: int, size: int = 64, seed: int = 0) -> dic
             it = iter(actions)
             best[name] = max(best[name], _timed(env_step if name == "env" else bare_step, steps))
     env.close()
-    (ew, ec), (bw, bc) = best["env"], best["bare"]
-    return {
-        "env": "calvin_env scene D (static camera only)",
-        "image_size": size,
-        "env_steps_per_s": round(ew, 1),
-        "bare_steps_per_s": round(bw, 1),
-        "ratio": round(ew / bw, 3),
-        "env_steps_per_cpu_s": round(ec, 1),
-        "bare_steps_per_cpu_s": round(bc, 1),
-        "ratio_cpu": round(ec / bc, 3),
-        "wrapper_overhead_cpu": round(bc / ec - 1.0, 3),
-    }
+    fig = _figures(best)
+    return {"env": "calvin_env scene D (static camera only)", "image_size": size, **fig,
+            "wrapper_overhead_cpu": round(fig["bare_steps_per_cpu_s"] / fig["env_steps_per_cpu_s"] - 1.0, 3)}
 
 
 def main(argv=None) -> dict:
