@@ -1,9 +1,10 @@
 """What each actor-side departure buys, measured in the play table (issue 5's ablation).
 
 From one pretrained checkpoint (tokenizer and world model frozen; default: the one
-bench/offline_learning.py leaves in ``outputs/bench/ol_cached/cached_extended``), a fresh actor-critic is
-trained on cached tokens of the training play data (``token_cache.train_actor_critic``: imagination from
-uniform start states, directive relabeling, behaviour cloning) with each variant's options, then evaluated
+bench/offline_learning.py leaves), a fresh actor-critic is trained on the training play data through the
+policy's own loss (``forward`` in the actor-critic stage with ``cache_dataset``: imagination from start states
+of the batch, directive relabeling, behaviour cloning; ``limt_lerobot.training.update_step``) with each
+variant's options, then evaluated
 with the held-out validation instructions (and, for reference, the training ones) on the six target tasks:
 
     base        the checkpoint's actor-critic options (cpu config: BC term, percentile returns, standardised
@@ -34,10 +35,10 @@ ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = {
     "base": {},
     "scene": {"ac_scene_input": True},
-    "nobc": {"bc_weight": 0.0},
+    "nobc": {"actor_critic.bc_weight": 0.0},
     # scene + the actor-critic reads one prototype vector per task; held-out instructions reach it through
     # the classifier of the instruction snap
-    "prototype": {"ac_scene_input": True, "ac_instruction_prototype": True, "instruction_snap_by": "classifier"},
+    "prototype": {"ac_scene_input": True, "language.prototype": True, "language.snap_by": "classifier"},
 }
 
 
@@ -55,13 +56,44 @@ def evaluate(policy, episodes: int, split: str, seed: int = 10_000) -> dict:
             "episodes_per_task": episodes, "split": split, "seconds": round(r.seconds, 1)}
 
 
+def set_option(config, key: str, value) -> None:
+    """``key``: a top-level field or a dotted one of a part (``language.snap``)."""
+    *parts, name = key.split(".")
+    target = config
+    for p in parts:
+        target = getattr(target, p)
+    setattr(target, name, value)
+
+
+def train_actor_critic(policy, meta, steps: int, batch_size: int, seed: int = 0) -> list[dict]:
+    """``steps`` actor-critic updates on random windows of ``meta``'s dataset, through ``policy.forward``."""
+    from limt_lerobot.training import update_step
+
+    c = policy.config
+    c.cache_dataset = True
+    policy.attach_dataset(meta)
+    policy.train_step.fill_(c.stage_boundaries[2])  # the actor-critic stage
+    opt = torch.optim.Adam(policy.model.actor_critic_parameters(), lr=c.actor_critic.learning_rate,
+                           betas=tuple(c.adam_betas))
+    gen = torch.Generator().manual_seed(seed)
+    log, t0 = [], time.time()
+    for step in range(1, steps + 1):
+        row = update_step(policy, opt, {"index": torch.randint(meta.total_frames, (batch_size,), generator=gen)},
+                          c.max_grad_norm)
+        if step % 50 == 0 or step == steps:
+            log.append({"step": step, "elapsed_s": round(time.time() - t0, 1), **row})
+            print(f"[actor_levers] step {step}/{steps} loss {row['loss']:.4f}", flush=True)
+    policy.eval()
+    return log
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--policy-path", default=str(ROOT / "outputs" / "bench" / "ol_cached" / "cached_extended"))
     ap.add_argument("--train-data", default=str(ROOT / "outputs" / "bench" / "data" / "play_train"))
     ap.add_argument("--variants", nargs="+", default=["base", "scene"], choices=sorted(VARIANTS))
     ap.add_argument("--steps", type=int, default=600, help="actor-critic updates per variant")
-    ap.add_argument("--batch-size", type=int, default=None, help="default: the checkpoint's ac_batch_size")
+    ap.add_argument("--batch-size", type=int, default=32, help="windows per update (start states: actor_critic.batch_size)")
     ap.add_argument("--episodes", type=int, default=10, help="evaluation rollouts per task and split")
     ap.add_argument("--plan", type=int, default=0, help="also evaluate acting by CEM planning with this many samples")
     ap.add_argument("--threads", type=int, default=1)
@@ -71,17 +103,18 @@ def main(argv=None) -> int:
 
     import lerobot_policy_limt  # noqa: F401
     from lerobot_policy_limt import LIMTPolicy
-    from lerobot_policy_limt.token_cache import TokenCache, train_actor_critic
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
     from limt_lerobot.evaluation import ensure_plugins
 
     ensure_plugins()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     policy = LIMTPolicy.from_pretrained(args.policy_path)
-    t0 = time.time()
-    cache = TokenCache.build(policy, Path(args.train_data))
-    cache_s = time.time() - t0
-    scene_stats = None if cache.scene is None else {"mean": cache.scene.mean(0), "std": cache.scene.std(0)}
+    root = Path(args.train_data)
+    meta = LeRobotDatasetMetadata(f"local/{root.name}", root=root)
+    scene = meta.stats.get("observation.scene_state")
+    scene_stats = None if scene is None else {"mean": torch.as_tensor(scene["mean"]), "std": torch.as_tensor(scene["std"])}
     results = {}
     for name in args.variants:
         path = out / f"{name}.json"
@@ -90,31 +123,33 @@ def main(argv=None) -> int:
             continue
         policy = LIMTPolicy.from_pretrained(args.policy_path)
         for k, v in VARIANTS[name].items():
-            setattr(policy.config, k, v)
+            set_option(policy.config, k, v)
+        policy.config.sync_parts()
         torch.manual_seed(0)
-        policy.reset_actor_critic(scene_stats=scene_stats)
+        policy.model.reset_actor_critic(scene_stats=scene_stats)
         t1 = time.time()
-        log = train_actor_critic(policy, cache, args.steps, batch_size=args.batch_size)
+        log = train_actor_critic(policy, meta, args.steps, args.batch_size)
         train_s = time.time() - t1
         policy.eval()
         res = {"variant": name, "options": VARIANTS[name], "steps": args.steps, "train_s": round(train_s, 1),
                "last_log": log[-1] if log else None,
                "val": evaluate(policy, args.episodes, "val"), "train": evaluate(policy, args.episodes, "train")}
         # the instruction front-end (``instruction_snap``) needs no retraining: training paraphrases map to themselves
-        policy.config.instruction_snap = True
+        snap = policy.config.language.snap
+        policy.config.language.snap = True
         res["val_snap"] = evaluate(policy, args.episodes, "val")
-        policy.config.instruction_snap = VARIANTS[name].get("instruction_snap", False)
+        policy.config.language.snap = snap
         if args.plan:
-            policy.config.plan_samples = args.plan
+            policy.config.planning.samples = args.plan
             policy.reset()
             res["val_planning"] = {"plan_samples": args.plan, **evaluate(policy, args.episodes, "val")}
-            policy.config.plan_samples = 0
+            policy.config.planning.samples = 0
         policy.save_pretrained(out / f"{name}_model")
         path.write_text(json.dumps(res, indent=2))
         results[name] = res
         print(f"[actor_levers] {name}: val {res['val']['multi_task']:.3f} train {res['train']['multi_task']:.3f} "
               f"({train_s:.0f} s training)", flush=True)
-    summary = {"policy_path": args.policy_path, "cache_build_s": round(cache_s, 1), "machine_cpus": os.cpu_count(),
+    summary = {"policy_path": args.policy_path, "machine_cpus": os.cpu_count(),
                "threads": args.threads, "results": results}
     (out / "actor_levers.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps({k: {s: v[s]["multi_task"] for s in ("val", "train", "val_snap", "val_planning") if s in v}

@@ -40,7 +40,7 @@ def main(argv=None) -> int:
     ap.add_argument("--eval-episodes", type=int, default=10, help="per task and epoch, validation instructions")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--extra", action="append", default=[],
-                    help="one extra train-online override per flag, e.g. --extra=--policy.bc_weight=0 --extra=--n_max=150")
+                    help="one extra train-online override per flag, e.g. --extra=--policy.actor_critic.bc_weight=0 --extra=--n_max=150")
     args = ap.parse_args(argv)
 
     train_root = Path(args.train_data)

@@ -10,15 +10,13 @@ Phases (each a command a user can run by hand; the report lists them as run):
    ``OUT/data/play`` and the unsegmented play beside it;
 2. ``filter``: D_filtered, the target-task episodes (``limt-dataset filter``), for the online phase;
 3. ``pretrain``: LeRobot's trainer through LIMT's offline stages (``lerobot-train --config_path=configs/cpu.json``
-   with the preset's step counts) into ``OUT/pretrain``;
-4. ``cached``: the same tokenizer / world-model / actor-critic losses continued from in-memory caches
-   (``python -m lerobot_policy_limt.token_cache``; on 2 cores most of a lerobot-train update is PNG decoding)
-   into ``OUT/cached/pretrained_model``, the offline policy; skipped when the preset gives it no steps;
-5. ``online``: ``limt train-online`` from the offline policy into ``OUT/online``;
-6. ``evaluate``: the random policy, the pretrained and the final checkpoint, each with the held-out
+   with the preset's step counts; ``cache_dataset`` keeps the data in memory) into ``OUT/pretrain``, the
+   offline policy;
+4. ``online``: ``limt train-online`` from the offline policy into ``OUT/online``;
+5. ``evaluate``: the random policy, the pretrained and the final checkpoint, each with the held-out
    validation instructions from the same start states (``limt_lerobot.evaluation.evaluate_policy``):
    ``OUT/eval/{random,pretrained,final}.json``;
-7. ``report``: ``OUT/report.md`` (success per task and multi-task, wall time per phase, the commands) and
+6. ``report``: ``OUT/report.md`` (success per task and multi-task, wall time per phase, the commands) and
    ``OUT/success_curves.png`` (``limt_lerobot.viz``).
 
 The budget knobs (episodes, steps, epochs, rollouts) are one ``DemoPreset``: ``configs/demo.json`` (the
@@ -51,7 +49,7 @@ CONFIG_DIR = REPO_ROOT / "configs"
 STATE_FILE = "demo_state.json"
 REPORT_FILE = "report.md"
 CURVES_FILE = "success_curves.png"
-PHASES = ("record", "filter", "pretrain", "cached", "online", "evaluate")
+PHASES = ("record", "filter", "pretrain", "online", "evaluate")
 POLICIES = ("random", "pretrained", "final")
 EVAL_SEED_OFFSET = 10_000
 
@@ -80,7 +78,7 @@ class DemoPreset:
     world_model_steps: int
     filtered_steps: int
     train_batch_size: int
-    # 5. train-online
+    # 4. train-online
     epochs: int
     n_rollout: int  # rollouts per epoch, spread over the tasks
     episode_steps: int  # T of a rollout
@@ -88,13 +86,9 @@ class DemoPreset:
     online_batch_size: int  # windows per update
     online_eval_episodes: int  # per task, for the success curves
     envs_per_task: int
-    # 6. evaluation (the paper: 20 rollouts per task, T = 50)
+    # 5. evaluation (the paper: 20 rollouts per task, T = 50)
     eval_episodes: int
     eval_steps: int
-    # 4. cached continuation (token_cache); all 0: the online phase starts from lerobot-train's checkpoint
-    cached_tokenizer_steps: int = 0
-    cached_world_model_steps: int = 0
-    cached_actor_critic_steps: int = 0
     online_overrides: list[str] = field(default_factory=list)  # extra train-online flags
     train_config: str = "configs/cpu.json"  # relative to the repository root
     train_overrides: list[str] = field(default_factory=list)  # extra lerobot-train flags
@@ -112,9 +106,7 @@ class DemoPreset:
                      "envs_per_task", "eval_episodes", "eval_steps"):
             if int(getattr(self, name)) < 1:
                 raise DemoError(f"preset {self.name!r}: {name} must be >= 1, got {getattr(self, name)!r}")
-        if self.epochs < 0 or min(self.tokenizer_steps, self.world_model_steps, self.filtered_steps,
-                                  self.cached_tokenizer_steps, self.cached_world_model_steps,
-                                  self.cached_actor_critic_steps) < 0:
+        if self.epochs < 0 or min(self.tokenizer_steps, self.world_model_steps, self.filtered_steps) < 0:
             raise DemoError(f"preset {self.name!r}: epochs and stage steps must be >= 0")
         for t in self.tasks or ():
             get_task(t)
@@ -191,7 +183,6 @@ class Demo:
         self.data = self.out / "data" / "play"
         self.filtered = self.out / "data" / "play_filtered"
         self.pretrain_dir = self.out / "pretrain"
-        self.cached_dir = self.out / "cached"
         self.online_dir = self.out / "online"
         self.eval_dir = self.out / "eval"
         self.logs = self.out / "logs"
@@ -209,9 +200,7 @@ class Demo:
         fp["pretrain"] = _fingerprint("pretrain", fp["record"], cfg_text, p.train_steps, p.tokenizer_steps,
                                       p.world_model_steps, p.filtered_steps, p.train_batch_size,
                                       p.train_overrides, p.seed)
-        fp["cached"] = _fingerprint("cached", fp["pretrain"], p.cached_tokenizer_steps, p.cached_world_model_steps,
-                                    p.cached_actor_critic_steps, p.seed)
-        fp["online"] = _fingerprint("online", fp["cached"], fp["filter"], p.online_overrides, p.epochs, p.n_rollout, p.episode_steps,
+        fp["online"] = _fingerprint("online", fp["pretrain"], fp["filter"], p.online_overrides, p.epochs, p.n_rollout, p.episode_steps,
                                     p.steps_per_epoch, p.online_batch_size, p.online_eval_episodes,
                                     p.envs_per_task, p.task_list, p.seed)
         fp["evaluate"] = _fingerprint("evaluate", fp["online"], p.eval_episodes, p.eval_steps, p.task_list, p.seed)
@@ -223,7 +212,7 @@ class Demo:
 
     def _phase_outputs(self, name: str) -> list[Path]:
         return {"record": [self.out / "data"], "filter": [self.filtered], "pretrain": [self.pretrain_dir],
-                "cached": [self.cached_dir], "online": [self.online_dir], "evaluate": [self.eval_dir]}[name]
+                "online": [self.online_dir], "evaluate": [self.eval_dir]}[name]
 
     # ------------------------------------------------------------ the run
     def run(self) -> Path:
@@ -231,7 +220,7 @@ class Demo:
         self.logs.mkdir(exist_ok=True)
         t_start = time.perf_counter()
         steps = [("record", self._record, self._record_done), ("filter", self._filter, self._filter_done),
-                 ("pretrain", self._pretrain, self._pretrain_done), ("cached", self._cached, self._cached_done),
+                 ("pretrain", self._pretrain, self._pretrain_done),
                  ("online", self._online, self._online_done),
                  ("evaluate", self._evaluate, self._evaluate_done)]
         for i, (name, fn, done) in enumerate(steps, 1):
@@ -279,9 +268,6 @@ class Demo:
             "filter": "the target-task episodes (D_filtered)",
             "pretrain": f"lerobot-train {p.train_config}, {p.train_steps} updates (tokenizer {p.tokenizer_steps}, "
                         f"world model {p.world_model_steps}, filtered {p.filtered_steps}, then actor-critic)",
-            "cached": (f"cached stages: tokenizer {p.cached_tokenizer_steps}, world model {p.cached_world_model_steps}, "
-                       f"actor-critic {p.cached_actor_critic_steps} updates" if self._uses_cached() else
-                       "none in this preset (the online phase starts from lerobot-train's checkpoint)"),
             "online": f"train-online, {p.epochs} epochs x ({p.n_rollout} rollouts of {p.episode_steps} steps, "
                       f"{p.steps_per_epoch} updates)",
             "evaluate": f"random / pretrained / final, {p.eval_episodes} rollouts per task x {p.eval_steps} steps, "
@@ -392,29 +378,12 @@ class Demo:
             f"--policy.filtered_steps={p.filtered_steps}", f"--policy.reward_geometry={p.reward_geometry}",
             *p.train_overrides])
 
-    # ------------------------------------------------------------ 4. cached
-    def _uses_cached(self) -> bool:
-        p = self.preset
-        return p.cached_tokenizer_steps + p.cached_world_model_steps + p.cached_actor_critic_steps > 0
-
     @property
     def offline_model(self) -> Path:
         """The policy the online phase starts from (and the demo evaluates as "pretrained")."""
-        return self.cached_dir / "pretrained_model" if self._uses_cached() else self.pretrained_model
+        return self.pretrained_model
 
-    def _cached_done(self) -> bool:
-        return (self.offline_model / "model.safetensors").is_file()
-
-    def _cached(self) -> None:
-        p = self.preset
-        if not self._uses_cached():
-            return
-        self._run("cached", "limt-cached-train", "lerobot_policy_limt.token_cache", [
-            f"--policy-path={self.pretrained_model}", f"--dataset={self.data}", f"--out={self.cached_dir}",
-            f"--tokenizer-steps={p.cached_tokenizer_steps}", f"--world-model-steps={p.cached_world_model_steps}",
-            f"--actor-critic-steps={p.cached_actor_critic_steps}", f"--seed={p.seed}"])
-
-    # ------------------------------------------------------------ 5. online
+    # ------------------------------------------------------------ 4. online
     @property
     def final_model(self) -> Path:
         return self.online_dir / "checkpoints" / "last" / "pretrained_model"
@@ -443,7 +412,7 @@ class Demo:
             "--random_baseline=false",  # the evaluate phase measures it, with more rollouts
             f"--torch_threads={p.torch_threads}", *p.online_overrides, *(["--resume=true"] if resume else [])])
 
-    # ------------------------------------------------------------ 6. evaluate (in process: one code path, three actors)
+    # ------------------------------------------------------------ 5. evaluate (in process: one code path, three actors)
     def _eval_file(self, name: str) -> Path:
         return self.eval_dir / f"{name}.json"
 
@@ -485,7 +454,7 @@ class Demo:
             f"--episodes_per_task={p.eval_episodes} --steps={p.eval_steps} --seed={seed} "
             f"--tasks=[{','.join(p.task_list)}]"]
 
-    # ------------------------------------------------------------ 7. report
+    # ------------------------------------------------------------ 6. report
     def _report(self) -> Path:
         from limt_lerobot.viz import plot_success_curves
 
@@ -533,7 +502,6 @@ class Demo:
                   f"D_filtered: {_counts(self.filtered)}.", ""]
         lines += ["## Phases", "", "| phase | what | wall time | output |", "|---|---|---|---|"]
         outputs = {"record": self.data, "filter": self.filtered, "pretrain": self.pretrained_model,
-                   "cached": self.offline_model,
                    "online": self.final_model, "evaluate": self.eval_dir}
         for n in PHASES:
             ph = phases.get(n, {})

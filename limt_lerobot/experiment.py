@@ -697,9 +697,8 @@ def imagined_figures(ckpt: Path, dataset_root: Path, tasks, out: Path, open_loop
     import torch
 
     from limt_lerobot import viz
-    from limt_lerobot.baselines.common import IMAGE_KEY, STATE_KEY, batch_task_ids, binarize_gripper
+    from limt_lerobot.baselines.common import IMAGE_KEY, STATE_KEY, batch_task_ids
     from limt_lerobot.evaluation import load_policy
-    from limt_lerobot.imagination import imagine
     from limt_lerobot.tasks import get_task, task_index
 
     from lerobot_policy_limt.diagnostics import held_out_batch, world_model_report  # the LIMT plugin's own checks
@@ -717,14 +716,12 @@ def imagined_figures(ckpt: Path, dataset_root: Path, tasks, out: Path, open_loop
     images, state = batch[IMAGE_KEY][rows_idx, 0].float(), batch[STATE_KEY][rows_idx, 0].float()
     texts = [get_task(t).val_instruction for t in tasks[:k]]
     with torch.no_grad():
-        pro = policy.normalize_proprio(state)
-        tokens = policy.tokenizer.encode(images, pro).tokens
-        lang_wm = policy.embed_instructions(texts)
-        lang_ac = policy.embed_ac_instructions(texts)
-        decoder = None if policy.world_model.config.has_proprio_head else policy._decode_proprio
-        im = imagine(policy.world_model, policy._imagination_policy(lang_ac), tokens, lang_wm, h, start_proprio=pro,
-                     proprio_decoder=decoder, action_transform=binarize_gripper, deterministic_policy=True)
-        dec = policy.tokenizer.decode_tokens(im.tokens.flatten(0, 1)).images.view(k, h + 1, *images.shape[1:])
+        model = policy.model
+        pro = model.normalize_proprio(state)
+        tokens = model.tokenize(images, pro)
+        im = model.imagine(tokens, pro, model.embed_instructions(texts), model.embed_ac_instructions(texts), h,
+                           deterministic_policy=True)
+        dec = model.tokenizer.decode_tokens(im.tokens.flatten(0, 1)).images.view(k, h + 1, *images.shape[1:])
     rows = []
     for i in range(k):
         frames = [images[i].permute(1, 2, 0).numpy()] + [dec[i, j].permute(1, 2, 0).numpy() for j in range(1, h + 1)]

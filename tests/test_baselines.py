@@ -46,8 +46,11 @@ def make(policy_type: str, size: int = 64, **kw):
     cls = PreTrainedConfig.get_choice_class(policy_type)
     if "task_weights" in {f.name for f in dataclasses.fields(cls)}:
         kw.setdefault("task_weights", (1.0,) * len(TASKS))
-    cfg = cls(input_features=features(size), output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
-              device="cpu", push_to_hub=False, target_tasks=TASKS, **kw)
+    from factories import make_config
+
+    cfg = make_config(policy_type, input_features=features(size),
+                      output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+                      device="cpu", push_to_hub=False, target_tasks=TASKS, **kw)
     torch.manual_seed(0)
     return get_policy_class(policy_type)(cfg)
 

@@ -185,7 +185,7 @@ def test_task_id_encoders_on_instructions_the_registry_does_not_know(play_datase
     root = write_dataset(tmp_path / "calvin_text", feats, eps)
     p = run([*LIMT_TRAIN, "--dataset.repo_id=local/calvin_text", f"--dataset.root={root}", "--steps=2",
              "--policy.tokenizer_steps=0", "--policy.world_model_steps=1", "--policy.filtered_steps=0",
-             "--policy.instruction_encoder=task_id", "--policy.actor_critic_instruction=task_id",
+             "--policy.language.encoder=task_id", "--policy.language.actor_critic_encoder=task_id",
              f"--output_dir={tmp_path / 'run'}"])
     log = p.stdout + p.stderr
     # the registry tasks come from observation.task_id, so relabeling stays on
@@ -258,7 +258,7 @@ def test_limt_nl_on_a_converted_calvin_split_with_calvins_strings(tmp_path):
     convert_calvin(split, out, progress=False)
     p = run([*LIMT_TRAIN, "--dataset.repo_id=local/converted", f"--dataset.root={out}", "--steps=2",
              "--policy.tokenizer_steps=0", "--policy.world_model_steps=1", "--policy.filtered_steps=0",
-             "--policy.instruction_encoder=task_id", "--policy.actor_critic_instruction=task_id",
+             "--policy.language.encoder=task_id", "--policy.language.actor_critic_encoder=task_id",
              f"--output_dir={tmp_path / 'run'}"])
     log = p.stdout + p.stderr
     assert "stage:1.000" in log and "stage:3.000" in log, log[-3000:]

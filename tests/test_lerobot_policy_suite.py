@@ -49,7 +49,9 @@ TINY["mbrl_st"] = dict(TINY["limt"], target_tasks=("open_drawer", "turn_on_led")
 
 def configured(name: str, **kw):
     """``make_policy_config(name)`` with the features LeRobot's tests give it."""
-    cfg = make_policy_config(name, device="cpu", push_to_hub=False, **kw)
+    from factories import make_config
+
+    cfg = make_config(name, device="cpu", push_to_hub=False, **kw)
     features = dataset_to_policy_features(DATASET_FEATURES)
     cfg.output_features = {k: ft for k, ft in features.items() if ft.type is FeatureType.ACTION}
     cfg.input_features = {k: ft for k, ft in features.items() if k not in cfg.output_features}

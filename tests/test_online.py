@@ -68,7 +68,9 @@ def make_tiny_policy(horizon: int = HORIZON, **overrides):
               instruction_encoder="task_id", actor_critic_instruction="task_id", tokenizer_steps=0,
               world_model_steps=0, filtered_steps=0)
     kw.update(overrides)
-    cfg = PreTrainedConfig.get_choice_class("limt")(**kw)
+    from factories import make_config
+
+    cfg = make_config("limt", **kw)
     torch.manual_seed(0)
     return get_policy_class("limt")(cfg)
 

@@ -25,10 +25,10 @@ from lerobot_policy_limt.hub import HubUnreachableError, push_checkpoint
 
 BIN = Path(sys.executable).parent
 TINY = [
-    "--policy.vocab_size=32", "--policy.tokenizer_embed_dim=16", "--policy.tokenizer_channels=8",
-    "--policy.tokenizer_res_blocks=1", "--policy.tokenizer_batch_size=16", "--policy.perceptual_every=2",
-    "--policy.wm_embed_dim=32", "--policy.wm_layers=1", "--policy.wm_heads=2", "--policy.ac_hidden_layers=2",
-    "--policy.ac_width=32", "--policy.horizon=3", "--policy.bc_weight=1", "--policy.proprio_head_weight=10",
+    "--policy.tokenizer.vocab_size=32", "--policy.tokenizer.embed_dim=16", "--policy.tokenizer.channels=8",
+    "--policy.tokenizer.num_res_blocks=1", "--policy.tokenizer.batch_size=16", "--policy.tokenizer.perceptual_every=2",
+    "--policy.world_model.embed_dim=32", "--policy.world_model.num_layers=1", "--policy.world_model.num_heads=2", "--policy.actor_critic.hidden_layers=2",
+    "--policy.actor_critic.hidden_dim=32", "--policy.horizon=3", "--policy.actor_critic.bc_weight=1", "--policy.world_model.proprio_head_weight=10",
 ]
 TINY_KW = {a.split("=")[0].removeprefix("--policy."): a.split("=")[1] for a in TINY}
 
@@ -39,8 +39,10 @@ def tiny_config(**kw) -> LIMTConfig:
              "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
              "observation.scene_state": PolicyFeature(FeatureType.STATE, (24,)),
              "observation.task_id": PolicyFeature(FeatureType.STATE, (1,))}
-    return LIMTConfig(input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
-                      device="cpu", push_to_hub=False, **{**conv, **kw})
+    from factories import make_config
+
+    return make_config("limt", input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+                       device="cpu", push_to_hub=False, **{**conv, **kw})
 
 
 def run(cmd: list[str], timeout=900) -> subprocess.CompletedProcess:

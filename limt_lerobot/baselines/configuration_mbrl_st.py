@@ -15,6 +15,7 @@ This config subclasses the LIMT plugin's ``LIMTConfig``, so the baselines packag
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from dataclasses import dataclass
@@ -26,10 +27,16 @@ from lerobot_policy_limt.configuration_limt import LIMTConfig
 @PreTrainedConfig.register_subclass("mbrl_st")
 @dataclass
 class MBRLSTConfig(LIMTConfig):
+    def __post_init__(self):
+        if self.cache_dataset:
+            raise ValueError("mbrl_st routes each sample to its task's member: train it without --policy.cache_dataset")
+        super().__post_init__()
+
     def member_config(self, task: str) -> LIMTConfig:
         """The LIMT config of the member for ``task`` (the same fields, one target task)."""
-        kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(LIMTConfig) if f.init}
+        kw = {f.name: copy.deepcopy(getattr(self, f.name)) for f in dataclasses.fields(LIMTConfig) if f.init}
         n = len(self.target_tasks)
         kw.update(target_tasks=(task,), task_weights=(1.0,), push_to_hub=False, repo_id=None,
-                  tokenizer_batch_size=max(1, math.ceil(self.tokenizer_batch_size / n)))
+                  tokenizer=dataclasses.replace(self.tokenizer, batch_size=max(1, math.ceil(self.tokenizer.batch_size / n))))
         return LIMTConfig(**kw)
+

@@ -164,8 +164,8 @@ class MTSACConfig(PreTrainedConfig):
 
 
 def tokenizer_spec_of(limt_config) -> str:
-    """The JSON ``tokenizer_spec`` of a LIMT config (its ``tokenizer_config()``, every field)."""
-    return json.dumps(dataclasses.asdict(limt_config.tokenizer_config()), sort_keys=True)
+    """The JSON ``tokenizer_spec`` of a LIMT config (its ``tokenizer`` config, every field)."""
+    return json.dumps(dataclasses.asdict(limt_config.tokenizer), sort_keys=True)
 
 
 def mtsac_token_config(limt_config, **fields) -> MTSACConfig:

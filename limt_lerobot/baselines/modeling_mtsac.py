@@ -124,8 +124,8 @@ class MTSACPolicy(PreTrainedPolicy):
             raise ValueError(f"the MT-SAC tokenizer config differs from the LIMT checkpoint's: {diff}; build the "
                              "config with limt_lerobot.baselines.configuration_mtsac.mtsac_token_config(limt_config)")
         self.tokenizer.load_state_dict(limt_policy.tokenizer.state_dict())
-        self.proprio.mean.copy_(limt_policy.proprio_mean)
-        self.proprio.std.copy_(limt_policy.proprio_std)
+        self.proprio.mean.copy_(limt_policy.model.proprio_mean)
+        self.proprio.std.copy_(limt_policy.model.proprio_std)
 
     # ------------------------------------------------------------------ networks
     def observe(self, images: Tensor, proprio_n: Tensor, target: bool = False) -> Tensor:

@@ -94,6 +94,8 @@ class ActorCriticConfig:
     """Expert actions are clipped to +-this before atanh (the gripper is exactly +-1 in the data)."""
     max_grad_norm: float = 10.0
     """Training value (the paper's general max gradient norm); the training loop applies it."""
+    batch_size: int = 120
+    """Imagination start states per actor-critic update, drawn from the valid frames of a training batch."""
 
     def __post_init__(self) -> None:
         if self.actor_grad != "reinforce":

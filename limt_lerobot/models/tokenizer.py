@@ -34,7 +34,7 @@ __all__ = ["TokenizerConfig", "Tokenizer", "TokenizerEncoderOutput", "TokenizerD
 class TokenizerConfig:
     """Tokenizer hyperparameters; defaults are the paper's (Table "Tokenizer hyperparameters").
 
-    The learning rate (paper 1e-4) belongs to the training config, not here.
+    ``image_size`` and ``proprio_dim`` are shapes: a LIMT policy sets them from its features.
     """
 
     vocab_size: int = 512
@@ -86,6 +86,12 @@ class TokenizerConfig:
     """EMA decay of per-code usage counts."""
     reinit_pool_size: int = 4096
     """Recent encoder outputs kept (per codebook) to draw re-initialised codes from."""
+    learning_rate: float = 1e-4
+    """Adam learning rate of the tokenizer (paper: 1e-4)."""
+    batch_size: int = 64
+    """Frames per tokenizer update, drawn from the valid frames of a training batch (paper: 64)."""
+    perceptual_every: int = 1
+    """Compute the LPIPS term every n-th tokenizer update (1 = every update, the paper; CPU economy above)."""
 
     def __post_init__(self) -> None:
         self.ch_mult = tuple(int(m) for m in self.ch_mult)

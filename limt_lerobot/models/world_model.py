@@ -105,6 +105,9 @@ class WorldModelConfig:
     proprio_loss_dim_weights: tuple[float, ...] | None = None
     """Per-dimension weights of the proprio regression (normalised to sum 1), e.g. (1,1,1,0.1,0.1,0.1,0.1) to
     emphasise position; None = uniform. The loss is ``proprio_head_weight * sum_d w_d mse_d / sum_d w_d``."""
+    proprio_head_position_only: bool = False
+    """Weight only the first three (position) dimensions of the proprio regression (sets
+    ``proprio_loss_dim_weights``); the prototype: 300 on position worked, 1000 on the full vector did not."""
     scene_head_dim: int = 0
     """Dimension of the optional next-scene-state regression (24 for CALVIN's scene_obs); 0 = no head. With
     it, rewards can be computed from predicted state through the task registry instead of the reward head."""
@@ -132,6 +135,8 @@ class WorldModelConfig:
                              f"got {self.context_steps}")
         if self.embed_dim % self.num_heads:
             raise ValueError(f"embed_dim {self.embed_dim} must be divisible by num_heads {self.num_heads}")
+        if self.proprio_head_position_only:
+            self.proprio_loss_dim_weights = (1.0, 1.0, 1.0) + (0.0,) * (self.proprio_dim - 3)
         if self.proprio_loss_dim_weights is not None:
             w = tuple(float(x) for x in self.proprio_loss_dim_weights)
             if len(w) != self.proprio_dim or min(w) < 0 or sum(w) <= 0:

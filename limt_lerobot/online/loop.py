@@ -176,7 +176,7 @@ def resolve(cfg: TrainOnlineConfig, policy_cfg) -> Resolved:
     tasks = tuple(cfg.tasks or getattr(policy_cfg, "target_tasks", None) or TARGET_TASKS)
     for t in tasks:
         get_task(t)
-    batch = cfg.batch_size or getattr(policy_cfg, "ac_batch_size", None) or 32
+    batch = cfg.batch_size or getattr(getattr(policy_cfg, "actor_critic", None), "batch_size", None) or 32
     r = Resolved(int(pick("n_rollout")), int(pick("episode_steps")), int(pick("steps_per_epoch")), int(batch),
                  int(pick("n_max")), float(pick("p_max")), tasks, 0)
     r.eval_steps = int(cfg.eval_steps or r.episode_steps)
@@ -320,21 +320,9 @@ class Learner:
         return None if v is None else float(v)
 
     def update(self, batch: dict) -> dict:
-        torch = self._torch
-        self.policy.train()
-        loss, metrics = self.policy.forward(batch)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(self.policy.parameters(), self.clip)
-        self.optimizer.step()
-        if hasattr(self.policy, "update"):
-            self.policy.update()
-        row = {k: float(v) for k, v in (metrics or {}).items() if isinstance(v, (int, float))}
-        row["loss"], row["grad_norm"] = float(loss.item()), float(grad_norm)
-        if self.scheduler is not None:
-            row["lr_scale"] = self.scheduler.get_last_lr()[0] / max(self.scheduler.base_lrs[0], 1e-30)
-            self.scheduler.step()
-        return row
+        from limt_lerobot.training import update_step
+
+        return update_step(self.policy, self.optimizer, batch, self.clip, self.scheduler)
 
     def act(self, batch: dict, sample: bool = False):
         """Actions (B, 7) for a preprocessed observation batch (``task`` = the instructions); the mode unless
@@ -462,6 +450,8 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
     res = resolve(cfg, policy_cfg)
     if hasattr(policy_cfg, "online"):
         policy_cfg.online = True
+    if getattr(policy_cfg, "cache_dataset", False):
+        policy_cfg.cache_dataset = False  # online batches mix in the growing buffer: windows come from the loader
     for name in ("n_rollout", "episode_steps", "steps_per_epoch", "n_max", "p_max"):
         if hasattr(policy_cfg, name):
             setattr(policy_cfg, name, getattr(res, name))

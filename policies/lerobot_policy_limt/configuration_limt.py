@@ -1,62 +1,149 @@
-"""LIMTConfig: every hyperparameter of the paper's appendix tables, registered as ``--policy.type=limt``.
+"""LIMTConfig: ``--policy.type=limt``. Defaults are the paper's appendix tables; ``configs/paper.json`` equals them.
 
-Defaults are the paper's values (``configs/paper.json`` spells them out); ``configs/cpu.json`` keeps
-the architecture and shrinks widths, depths and budgets to fit 2 CPU cores. Options that depart
-from the paper (each off in the paper config) are documented where they are declared, with the
-measurement that motivated them (reference/learning-on-cpu.md).
+The parts' options are nested configs (``--policy.tokenizer.vocab_size``, ``--policy.world_model.num_layers``,
+``--policy.actor_critic.bc_weight``, ``--policy.language.snap``, ``--policy.planning.samples``), each documented
+in its own class. Shapes shared between parts (vocabulary, tokens per frame, state / action / language sizes,
+horizon) are set here from the features and the other parts; values given for them are overwritten.
+The departures from the paper, each off here and measured, are listed in ``docs/departures.md``.
 
-Offline training runs the paper's stages inside ``lerobot-train`` (there is no stage hook there,
-so the stage follows from a step counter kept as a registered buffer and advanced in ``update()``;
-it survives ``--resume``):
-
-* stage 0 ``tokenizer``: ``tokenizer_steps`` updates of the discrete autoencoder (N_t epochs);
-* stage 1 ``world_model``: ``world_model_steps`` updates of tokenizer and world model jointly, with
-  non-target samples relabeled on the batch to a target task (N_w epochs);
-* stage 2 ``filtered``: ``filtered_steps`` more updates on target-task samples only (D_filtered,
-  realised as a mask on the batch so one command and one dataset suffice; N_f epochs);
-* stage 3 ``actor_critic``: after that, the actor-critic trains in imagination (the paper starts it
-  with the online phase; offline it is the policy that ``select_action`` uses before fine-tuning).
+Offline training runs the paper's stages inside ``lerobot-train``; the stage follows from an update counter
+kept as a registered buffer (it survives ``--resume``): ``tokenizer_steps`` tokenizer updates, then
+``world_model_steps`` world-model updates with relabeling, ``filtered_steps`` on D_filtered (a mask on the
+batch), then the actor-critic in imagination (the paper starts it with the online phase; offline it is the
+policy ``select_action`` uses before fine-tuning).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
+from draccus.parsers import decoding as _draccus_decoding
 from lerobot.configs import NormalizationMode, PreTrainedConfig
-from lerobot.configs.types import FeatureType
 from lerobot.optim import AdamConfig
 
 from limt_lerobot.features import InputSpec, resolve_inputs
+from limt_lerobot.models.actor_critic import ActorCriticConfig
+from limt_lerobot.models.instructions import LanguageConfig
+from limt_lerobot.models.limt import SCENE_PROBE_DIMS, STAGES, PlanningConfig
+from limt_lerobot.models.tokenizer import TokenizerConfig
+from limt_lerobot.models.world_model import WorldModelConfig
 from limt_lerobot.tasks import TARGET_TASKS, TASK_WEIGHTS
 
 IMAGE_KEY = "observation.images.static"  # the camera of the project's own datasets (any camera works: image_key)
 STATE_KEY = "observation.state"
 SCENE_KEY = "observation.scene_state"
-SCENE_PROBE_DIMS = 6  # the articulated part of scene_state: drawer, slider, button, switch, lightbulb, LED
 TASK_ID_KEY = "observation.task_id"
-STAGES = ("tokenizer", "world_model", "filtered", "actor_critic", "online")
+__all__ = ["LIMTConfig", "LEGACY_FIELDS", "migrate_flat_config", "STAGES", "SCENE_PROBE_DIMS"]
+
+# The flat fields of configs written before the nested layout -> their nested path (None: dropped / derived).
+LEGACY_FIELDS: dict[str, str | None] = {
+    "vocab_size": "tokenizer.vocab_size", "tokenizer_embed_dim": "tokenizer.embed_dim",
+    "tokenizer_channels": "tokenizer.channels", "tokenizer_ch_mult": "tokenizer.ch_mult",
+    "tokenizer_res_blocks": "tokenizer.num_res_blocks", "tokenizer_attn_resolutions": "tokenizer.attn_resolutions",
+    "tokenizer_lr": "tokenizer.learning_rate", "tokenizer_batch_size": "tokenizer.batch_size",
+    "perceptual_weight": "tokenizer.perceptual_weight", "perceptual_every": "tokenizer.perceptual_every",
+    "dead_code_reinit": "tokenizer.dead_code_reinit", "foreground_weight": "tokenizer.foreground_weight",
+    "tokenizer_background_residual": "tokenizer.background_residual",
+    "instruction_encoder": "language.encoder", "actor_critic_instruction": "language.actor_critic_encoder",
+    "lang_dim": "language.dim", "ac_standardize_instructions": "language.standardize",
+    "instruction_snap": "language.snap", "instruction_snap_by": "language.snap_by",
+    "ac_instruction_prototype": "language.prototype",
+    "wm_embed_dim": "world_model.embed_dim", "wm_layers": "world_model.num_layers", "wm_heads": "world_model.num_heads",
+    "wm_embed_dropout": "world_model.embed_dropout", "wm_resid_dropout": "world_model.resid_dropout",
+    "wm_attn_dropout": "world_model.attn_dropout", "wm_weight_decay": "world_model.weight_decay",
+    "wm_lr": "world_model.learning_rate", "wm_head_layers": "world_model.head_layers",
+    "reward_loss_weight": "world_model.reward_loss_weight", "proprio_head_weight": "world_model.proprio_head_weight",
+    "scene_head_weight": "world_model.scene_head_weight",
+    "proprio_head_position_only": "world_model.proprio_head_position_only",
+    "wm_slot_embedding": "world_model.slot_embedding", "wm_copy_hint": "world_model.copy_hint",
+    "ac_hidden_layers": "actor_critic.hidden_layers", "ac_width": "actor_critic.hidden_dim", "lam": "actor_critic.lam",
+    "gamma": "actor_critic.gamma", "ac_lr": "actor_critic.learning_rate",
+    "critic_update_interval": "actor_critic.target_update_interval",
+    "proprio_repeats": "actor_critic.proprio_repeats", "entropy_weight": "actor_critic.entropy_weight",
+    "return_normalization": "actor_critic.return_normalization", "bc_weight": "actor_critic.bc_weight",
+    "ac_batch_size": "actor_critic.batch_size",
+    "plan_samples": "planning.samples", "plan_iterations": "planning.iterations", "plan_elites": "planning.elites",
+    "plan_std": "planning.std", "plan_execute_steps": "planning.execute_steps",
+    "image_tokens": None, "proprio_tokens": None, "wm_batch_size": None,
+}
+
+
+def migrate_flat_config(d: dict) -> dict:
+    """A config dict in the flat layout -> the nested one (a nested value already present wins)."""
+    if not any(k in LEGACY_FIELDS for k in d):
+        return d
+    out = {k: v for k, v in d.items() if k not in LEGACY_FIELDS}
+    for old, new in LEGACY_FIELDS.items():
+        if old not in d or new is None:
+            continue
+        group, name = new.split(".")
+        out.setdefault(group, {})
+        if isinstance(out[group], dict):
+            out[group].setdefault(name, d[old])
+    return out
 
 
 @PreTrainedConfig.register_subclass("limt")
 @dataclass
 class LIMTConfig(PreTrainedConfig):
-    # ------------------------------------------------------------------ inputs / outputs
+    """LIMT's options. Defaults: the paper's appendix tables.
+
+    Args:
+        n_obs_steps: observation frames per decision (1).
+        n_action_steps: actions executed per policy call (1; with planning, ``planning.execute_steps``).
+        image_size: the tokenizer's input resolution; the preprocessor resizes the camera to it.
+        image_key: the camera the tokenizer reads (a visual input feature); None: the first visual feature.
+        scene_state_key: the 24-d CALVIN scene_obs feature relabeling reads; None: ``observation.scene_state``,
+            else ``observation.environment_state`` when 24-d. Without one, relabeling and D_filtered are off.
+        binary_gripper: binarise the action's last value (>= 0 -> +1, else -1) at the env boundary; None: on for
+            7-d actions (CALVIN's layout).
+        normalization_mapping: identity for every feature: rewards are computed from raw state, and the model
+            normalises proprioception itself with the dataset's statistics.
+        horizon: H, imagined steps and world-model window (H + 1 frames per training sample).
+        tokenizer: the discrete autoencoder (``TokenizerConfig``).
+        world_model: the GPT world model (``WorldModelConfig``).
+        actor_critic: actor and critic MLPs and their objective (``ActorCriticConfig``).
+        language: instruction encoders and the actor-critic's front-end (``LanguageConfig``).
+        planning: CEM planning at inference (``PlanningConfig``; off).
+        target_tasks: the tasks the agent learns (T).
+        task_weights: w, directive relabeling's task weights (one per target task).
+        relabel_probability: 1 - p, the share of actor-critic samples given another target task's instruction.
+        reward_geometry: whose positions the registry's rewards use ("playtable" or "calvin_d"); the dataset's
+            meta/limt.json says which.
+        allow_validation_data: train on a dataset converted from CALVIN's validation split (refused otherwise).
+        reward_from_state: imagined rewards computed by the registry from predicted state (departure; needs the
+            world model's proprio and scene heads).
+        ac_scene_input: the actor-critic also reads the articulated scene estimated from the tokens by a probe
+            trained on the recorded scene state (departure; acting needs the image alone).
+        scene_probe_weight: weight of the probe's MSE.
+        tokenizer_steps: N_t epochs x 200 updates of the tokenizer stage.
+        world_model_steps: N_w epochs x 200 updates of the world-model stage (with relabeling).
+        filtered_steps: N_f epochs x 200 updates on D_filtered.
+        steps_per_epoch: updates per epoch (online phase).
+        train_tokenizer_with_world_model: the world-model stages train the tokenizer too (the paper); False keeps
+            it fixed after its stage (departure), which lets ``cache_dataset`` reuse each frame's tokens.
+        adam_betas: Adam's betas.
+        max_grad_norm: gradient clipping of every part.
+        online: every update trains the parts jointly (the online phase; set by ``limt train-online``).
+        p_max: the online share's cap, p_online = p_max |D_online| / n_max.
+        n_rollout: rollouts per online epoch.
+        episode_steps: T, steps per rollout.
+        n_max: online buffer cap (episodes).
+        online_frozen: parts kept fixed online ("tokenizer", "world_model"; departure).
+        bc_online_successes_only: behaviour cloning imitates an online rollout only up to its success.
+        cache_dataset: keep the training dataset in memory (frames decoded once; tokens cached by frame index
+            while the tokenizer is fixed) and read each sample's window from it by the batch's ``index``; the
+            dataloader then loads one frame per sample. Same losses as reading windows (tested); no image
+            augmentation in this mode.
+    """
+
     n_obs_steps: int = 1
     n_action_steps: int = 1
-    # The tokenizer's input resolution; the preprocessor resizes the camera to it (any dataset image size works).
     image_size: int = 64
-    # The camera the tokenizer reads: a visual input feature's key; None = the first visual feature (LeRobot's
-    # order of the dataset's features). The state is ``observation.state`` of any size, the action any size.
     image_key: str | None = None
-    # The 24-d CALVIN scene_obs feature that relabeling reads; None = ``observation.scene_state`` (the project's
-    # datasets), else ``observation.environment_state`` (LeRobot's name; the Hub's CALVIN datasets) when 24-d.
-    # Without one, relabeling and D_filtered are switched off (the dataset's own rewards are used as they are).
     scene_state_key: str | None = None
-    # Binarise the action's last value (the gripper: >= 0 -> +1, else -1) at the env boundary. None = on for
-    # 7-d actions (CALVIN's layout, gripper last), off for other action sizes.
     binary_gripper: bool | None = None
-    # Inputs reach the policy un-normalised: rewards are computed from raw state by the task
-    # registry, and the tokenizer normalises proprioception itself with the dataset's statistics.
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,
@@ -65,203 +152,88 @@ class LIMTConfig(PreTrainedConfig):
             "ACTION": NormalizationMode.IDENTITY,
         }
     )
+    horizon: int = 8
 
-    # ------------------------------------------------------------------ tokenizer (Table: Tokenizer)
-    vocab_size: int = 512  # N, both codebooks
-    image_tokens: int = 16  # K_x (4x4 latent grid at 64x64)
-    proprio_tokens: int = 1  # K_theta
-    tokenizer_embed_dim: int = 512  # d_enc
-    tokenizer_channels: int = 64
-    tokenizer_ch_mult: tuple[int, ...] = (1, 1, 1, 1, 1)  # 5 encoder/decoder layers
-    tokenizer_res_blocks: int = 2
-    tokenizer_attn_resolutions: tuple[int, ...] = (8, 16)
-    tokenizer_lr: float = 1e-4
-    tokenizer_batch_size: int = 64  # frames per tokenizer update, drawn from the windows of a batch
-    perceptual_weight: float = 1.0  # LPIPS (VGG16) term; 0 disables (departure)
-    perceptual_every: int = 1  # compute LPIPS every n-th tokenizer update (CPU economy; 1 = paper)
-    # Codebook collapse is the default failure of VQ training (12/256 codes used in the prototype):
-    # dead codes are re-initialised from recent encoder outputs.
-    dead_code_reinit: bool = True
-    # Extra L1 weight on pixels that differ from the static scene (small moving parts, e.g. the
-    # slider, vanished under plain L1 in the prototype). 1.0 = the paper's plain L1.
-    foreground_weight: float = 1.0
-    # Code each frame as its difference from the static scene (needs the background the tokenizer
-    # stage sets from its first batch). False = the paper: the image itself.
-    tokenizer_background_residual: bool = False
+    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
+    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
+    actor_critic: ActorCriticConfig = field(default_factory=ActorCriticConfig)
+    language: LanguageConfig = field(default_factory=LanguageConfig)
+    planning: PlanningConfig = field(default_factory=PlanningConfig)
 
-    # ------------------------------------------------------------------ language
-    # "minilm": frozen all-MiniLM-L6-v2 (the paper). "task_id": integer task ids repeated to the
-    # embedding width (LIMT:nl). ``actor_critic_instruction`` may differ (LIMT:nlac = minilm + task_id).
-    instruction_encoder: str = "minilm"
-    actor_critic_instruction: str = "minilm"
-    lang_dim: int = 384
-
-    # ------------------------------------------------------------------ world model (Table: World Model)
-    horizon: int = 8  # H
-    wm_embed_dim: int = 512  # D
-    wm_layers: int = 10  # L
-    wm_heads: int = 4
-    wm_embed_dropout: float = 0.1
-    wm_resid_dropout: float = 0.1
-    wm_attn_dropout: float = 0.1
-    wm_weight_decay: float = 1e-4
-    wm_lr: float = 2e-5
-    wm_head_layers: int = 3
-    reward_loss_weight: float = 10.0  # rho
-    # Whose positions the rewards computed inside the policy use (relabeled goals, imagined rewards from predicted
-    # state): "playtable" or "calvin_d" (limt_lerobot.geometry), the environment the data were recorded in; the
-    # dataset's meta/limt.json ``reward_geometry`` says which.
+    target_tasks: tuple[str, ...] = TARGET_TASKS
+    task_weights: tuple[float, ...] = TASK_WEIGHTS
+    relabel_probability: float = 0.15
     reward_geometry: str = "playtable"
-    # A dataset converted from CALVIN's validation split (meta/limt.json says so) is the paper's evaluation data:
-    # training on it is refused unless this is set.
     allow_validation_data: bool = False
-    # Departure: regression head for the next raw proprioception (the actor-critic consumes
-    # "predicted raw proprioception"); it cut 8-step effector drift 3x in the prototype. 0 = off.
-    proprio_head_weight: float = 0.0
-    # Departure: regression head for the next scene state, so rewards can be computed from
-    # predicted state with the task registry's R_b / R_c (``reward_from_state``). 0 = off.
-    scene_head_weight: float = 0.0
     reward_from_state: bool = False
-    # Departure: weight only the position dims of the proprio regression (the prototype: 300 on position
-    # worked, 1000 on the full vector raised the reward error).
-    proprio_head_position_only: bool = False
-    # Departures that help the transformer copy static tokens (measured on a synthetic world: copying learned
-    # in 1 of 3 seeds with the paper's layout, 3 of 3 with copy_hint): a learned per-slot embedding, and the
-    # previous frame's token of the same slot fed to the position that predicts it.
-    wm_slot_embedding: bool = False
-    wm_copy_hint: bool = False
-
-    # ------------------------------------------------------------------ actor-critic (Table: Actor Critic)
-    ac_hidden_layers: int = 9  # n
-    ac_width: int = 2048
-    lam: float = 0.9
-    gamma: float = 0.65
-    ac_lr: float = 4e-5
-    critic_update_interval: int = 200  # target critic refresh, training steps
-    proprio_repeats: int = 10  # b
-    entropy_weight: float = 1e-4  # eta
-    # Departures (off in the paper config): return normalisation by the 5-95 percentile range
-    # (DreamerV3), and a behaviour-cloning term on offline data (the prototype's biggest lever).
-    return_normalization: str = "none"
-    bc_weight: float = 0.0
-    # Departure: standardise the actor-critic's instruction embedding per dimension with the statistics of
-    # the training paraphrases (never the held-out ones). Frozen MiniLM puts opposite instructions at cosine
-    # 0.9+, so without it the actor's input barely changes with the task. With task ids (LIMT:nl/nlac)
-    # it standardises the repeated ids the same way.
-    ac_standardize_instructions: bool = False
-    # Departure: the actor-critic also reads an estimate of the articulated scene (drawer, slider, button,
-    # switch, lightbulb, LED) decoded from the observation tokens by a probe trained on the recorded
-    # ``observation.scene_state`` (a training-time label only: acting needs the image alone). A cloner given
-    # that state solves the tasks from the play data (bench/bc_probe.py) where image cloners do not.
     ac_scene_input: bool = False
     scene_probe_weight: float = 1.0
-    # Departure: an instruction front-end for unseen paraphrases. Each MiniLM instruction embedding is
-    # replaced by the embedding of its nearest training paraphrase (cosine) among all play tasks' training
-    # instructions; training instructions map to themselves, so it changes nothing in training. Frozen MiniLM
-    # puts each held-out CALVIN instruction nearest to its own task's paraphrases, but the actor, trained on
-    # a handful of paraphrases, does not generalise to the raw held-out embedding.
-    instruction_snap: bool = False
-    # How the snap picks the task: "mean_cosine" (the task whose paraphrases are closest on average) or
-    # "classifier" (logistic regression on the standardised embeddings of the training paraphrases; leave-one-
-    # paraphrase-out accuracy on the training instructions 0.905 vs 0.863 for mean cosine). The chosen task's
-    # nearest training paraphrase replaces the embedding in both cases.
-    instruction_snap_by: str = "mean_cosine"
-    # Departure: the actor-critic reads one vector per task, the prototype (mean MiniLM embedding) of the task's
-    # training paraphrases, for the task each instruction names (its own for a training paraphrase, else the
-    # ``instruction_snap_by`` choice); the world model keeps the instruction's own embedding. An actor trained
-    # on individual paraphrases succeeded 0-100% on one task depending on which *training* paraphrase it was
-    # given (bench/paraphrase_sensitivity.py), so snapping a held-out instruction to one paraphrase inherits that
-    # paraphrase's luck (close_drawer: 0.74 mean over its paraphrases, 0.0 on the one its held-out instruction
-    # snaps to). Same checkpoint, 600 cached actor-critic updates (bench/actor_levers.py "prototype" vs "scene"),
-    # 20 held-out rollouts per task: 0.625 with it vs 0.325 for "scene" with the classifier snap (that model's
-    # epoch-0 evaluation in bench/online_learning.py). MiniLM only (task ids need none).
-    ac_instruction_prototype: bool = False
 
-    # ------------------------------------------------------------------ training (Table: General)
-    tokenizer_steps: int = 200 * 200  # N_t epochs x 200 steps
-    world_model_steps: int = 100 * 200  # N_w epochs x 200 steps
-    filtered_steps: int = 50 * 200  # N_f epochs x 200 steps
+    tokenizer_steps: int = 200 * 200
+    world_model_steps: int = 100 * 200
+    filtered_steps: int = 50 * 200
     steps_per_epoch: int = 200
-    wm_batch_size: int = 128
-    ac_batch_size: int = 120
+    train_tokenizer_with_world_model: bool = True
     adam_betas: tuple[float, float] = (0.9, 0.999)
     max_grad_norm: float = 10.0
-    target_tasks: tuple[str, ...] = TARGET_TASKS
-    task_weights: tuple[float, ...] = TASK_WEIGHTS  # w
-    relabel_probability: float = 0.15  # 1 - p (directive relabeling for the actor-critic)
-    # online phase (limt train-online). With ``online=True`` every update trains tokenizer, world model
-    # (on target-task samples: D_filtered and D_online) and actor-critic jointly, as in the paper's
-    # last stage; the offline stage counter no longer applies.
+
     online: bool = False
     p_max: float = 0.5
     n_rollout: int = 120
-    episode_steps: int = 50  # T
+    episode_steps: int = 50
     n_max: int = 5000
-    # Departure: parts kept fixed in the online phase ("tokenizer", "world_model"); the paper trains all
-    # three. At small batches every tokenizer update moves the codes the actor reads and the pretrained
-    # policy unlearns (measured: bench/online_learning.py).
     online_frozen: tuple[str, ...] = ()
-    # With bc_weight > 0, online rollouts are imitated only where they are worth it: the actions of a
-    # successful episode up to its success (self-imitation); False imitates every recorded online action.
     bc_online_successes_only: bool = True
 
-    # ------------------------------------------------------------------ acting
-    # Departure: plan with the world model at inference (CEM over H-step action sequences around the
-    # actor's own imagined sequence, scored by imagined discounted reward + gamma^H critic value), the
-    # paper's own stated limitation. 0 samples = act with the actor.
-    plan_samples: int = 0
-    plan_iterations: int = 2
-    plan_elites: int = 8
-    plan_std: float = 0.5  # initial std of the sampled actions around the actor's sequence
-    plan_execute_steps: int = 4  # actions of the plan executed before replanning
+    cache_dataset: bool = False
 
     def __post_init__(self):
-        if self.instruction_snap_by not in ("mean_cosine", "classifier"):
-            raise ValueError(f"instruction_snap_by must be 'mean_cosine' or 'classifier', got {self.instruction_snap_by!r}")
         bad = sorted(set(self.online_frozen) - {"tokenizer", "world_model"})
         if bad:
             raise ValueError(f"online_frozen may name 'tokenizer' and 'world_model', got {list(self.online_frozen)} "
                              "(on the command line as JSON: --policy.online_frozen='[\"tokenizer\",\"world_model\"]')")
         super().__post_init__()
-        if self.plan_samples and not (0 < self.plan_elites <= self.plan_samples and self.plan_iterations >= 1
-                                      and 1 <= self.plan_execute_steps <= self.horizon and self.plan_std > 0):
-            raise ValueError(f"planning needs 0 < plan_elites ({self.plan_elites}) <= plan_samples ({self.plan_samples}), "
-                             f"plan_iterations >= 1, 1 <= plan_execute_steps ({self.plan_execute_steps}) <= horizon "
-                             f"({self.horizon}) and plan_std > 0")
+        self.planning.check(self.horizon)
         from limt_lerobot.geometry import get_geometry
 
         get_geometry(self.reward_geometry)  # a ValueError names the known geometries
-        if self.instruction_encoder not in ("minilm", "task_id"):
-            raise ValueError(f"instruction_encoder must be 'minilm' or 'task_id', got {self.instruction_encoder!r}")
-        if self.actor_critic_instruction not in ("minilm", "task_id"):
-            raise ValueError(
-                f"actor_critic_instruction must be 'minilm' or 'task_id', got {self.actor_critic_instruction!r}"
-            )
         if len(self.task_weights) != len(self.target_tasks):
-            raise ValueError(
-                f"task_weights has {len(self.task_weights)} entries for {len(self.target_tasks)} target tasks"
-            )
-        if self.image_size % 16 != 0 or (self.image_size // 16) ** 2 != self.image_tokens:
-            raise ValueError(
-                f"image_size {self.image_size} with 4 downsamplings gives {(self.image_size // 16) ** 2} image tokens, "
-                f"not image_tokens={self.image_tokens}"
-            )
+            raise ValueError(f"task_weights has {len(self.task_weights)} entries for {len(self.target_tasks)} target "
+                             "tasks")
+        self.sync_parts()
+
+    def sync_parts(self) -> None:
+        """Set the shapes the parts share from this config and the features (what a user gives for them is
+        overwritten: they are not choices)."""
+        state_dim, action_dim = self._dims()
+        tok = self.tokenizer = dataclasses.replace(self.tokenizer, image_size=self.image_size, proprio_dim=state_dim)
+        self.world_model = dataclasses.replace(
+            self.world_model, vocab_size=tok.vocab_size, proprio_vocab_size=tok.vocab_size,
+            image_tokens=tok.num_image_tokens, proprio_tokens=1, action_dim=action_dim, proprio_dim=state_dim,
+            lang_dim=self.language.dim, horizon=self.horizon, context_steps=self.horizon + 1,
+            scene_head_dim=24 if self.world_model.scene_head_weight > 0 else 0, max_grad_norm=self.max_grad_norm,
+            proprio_loss_dim_weights=None if self.world_model.proprio_head_position_only
+            else self.world_model.proprio_loss_dim_weights)
+        self.actor_critic = dataclasses.replace(
+            self.actor_critic, obs_tokens=tok.num_tokens, token_dim=tok.embed_dim, lang_dim=self.language.dim,
+            proprio_dim=state_dim + (SCENE_PROBE_DIMS if self.ac_scene_input else 0), action_dim=action_dim,
+            max_grad_norm=self.max_grad_norm)
 
     # ------------------------------------------------------------------ LeRobot contract
     @property
-    def observation_delta_indices(self) -> list[int]:
-        return list(range(self.horizon + 1))  # o_t .. o_{t+H}
+    def observation_delta_indices(self) -> list[int] | None:
+        # o_t .. o_{t+H}; with cache_dataset the policy reads the window from memory by the frame index
+        return None if self.cache_dataset else list(range(self.horizon + 1))
 
     # H + 1 complete steps (observation, action, reward) per window: the world model's context is H + 1
-    # blocks, and the reward of the last step is stored in the dataset even though its next frame is not
-    # in the window.
+    # blocks, and the reward of the last step is stored even though its next frame is not in the window.
     @property
-    def action_delta_indices(self) -> list[int]:
-        return list(range(self.horizon + 1))  # a_t .. a_{t+H}
+    def action_delta_indices(self) -> list[int] | None:
+        return None if self.cache_dataset else list(range(self.horizon + 1))
 
     @property
-    def reward_delta_indices(self) -> list[int]:
-        return list(range(self.horizon + 1))  # r_t .. r_{t+H}
+    def reward_delta_indices(self) -> list[int] | None:
+        return None if self.cache_dataset else list(range(self.horizon + 1))
 
     @property
     def stage_boundaries(self) -> tuple[int, int, int]:
@@ -270,12 +242,23 @@ class LIMTConfig(PreTrainedConfig):
         b = a + self.world_model_steps
         return a, b, b + self.filtered_steps
 
+    def stage_at(self, update: int) -> str:
+        """The stage of offline update number ``update`` (``online`` for the online phase)."""
+        if self.online:
+            return "online"
+        a, b, c = self.stage_boundaries
+        return STAGES[0 if update < a else 1 if update < b else 2 if update < c else 3]
+
     def get_optimizer_preset(self) -> AdamConfig:
-        # Per-module learning rates live in the param groups of LIMTPolicy.get_optim_params().
-        return AdamConfig(lr=self.tokenizer_lr, betas=self.adam_betas, grad_clip_norm=self.max_grad_norm)
+        # per-part learning rates live in the parameter groups of LIMTPolicy.get_optim_params()
+        return AdamConfig(lr=self.tokenizer.learning_rate, betas=self.adam_betas, grad_clip_norm=self.max_grad_norm)
 
     def get_scheduler_preset(self):
         return None
+
+    @property
+    def image_tokens(self) -> int:
+        return self.tokenizer.num_image_tokens
 
     @property
     def inputs(self) -> InputSpec:
@@ -295,8 +278,10 @@ class LIMTConfig(PreTrainedConfig):
 
     def validate_features(self) -> None:
         spec = self.inputs  # raises, naming what is missing
-        needs_scene = [n for n, on in (("ac_scene_input", self.ac_scene_input), ("scene_head_weight > 0",
-                       self.scene_head_weight > 0), ("reward_from_state", self.reward_from_state)) if on]
+        self.sync_parts()
+        needs_scene = [n for n, on in (("ac_scene_input", self.ac_scene_input),
+                                       ("world_model.scene_head_weight > 0", self.world_model.scene_head_weight > 0),
+                                       ("reward_from_state", self.reward_from_state)) if on]
         if needs_scene and spec.scene_key is None:
             raise ValueError(f"LIMT: {', '.join(needs_scene)} need a 24-d scene state (observation.scene_state or "
                              "observation.environment_state, CALVIN's scene_obs layout), which the features lack")
@@ -304,44 +289,19 @@ class LIMTConfig(PreTrainedConfig):
             raise ValueError(f"LIMT: reward_from_state needs {STATE_KEY} to begin with CALVIN's 7 values (TCP position, "
                              f"euler, gripper width); it has {spec.state_dim}")
 
-    # ------------------------------------------------------------------ component configs
-    def tokenizer_config(self):
-        from limt_lerobot.models.tokenizer import TokenizerConfig
 
-        return TokenizerConfig(
-            vocab_size=self.vocab_size, embed_dim=self.tokenizer_embed_dim, channels=self.tokenizer_channels,
-            ch_mult=tuple(self.tokenizer_ch_mult), num_res_blocks=self.tokenizer_res_blocks,
-            attn_resolutions=tuple(self.tokenizer_attn_resolutions), image_size=self.image_size,
-            proprio_dim=self._dims()[0],
-            perceptual_weight=self.perceptual_weight, foreground_weight=self.foreground_weight,
-            dead_code_reinit=self.dead_code_reinit, background_residual=self.tokenizer_background_residual,
-        )
+_decode_dataclass = _draccus_decoding.decode_dataclass
 
-    def world_model_config(self):
-        from limt_lerobot.models.world_model import WorldModelConfig
 
-        return WorldModelConfig(
-            vocab_size=self.vocab_size, image_tokens=self.image_tokens, proprio_tokens=self.proprio_tokens,
-            action_dim=self._dims()[1], proprio_dim=self._dims()[0], lang_dim=self.lang_dim, horizon=self.horizon, embed_dim=self.wm_embed_dim,
-            num_layers=self.wm_layers, num_heads=self.wm_heads, embed_dropout=self.wm_embed_dropout,
-            resid_dropout=self.wm_resid_dropout, attn_dropout=self.wm_attn_dropout,
-            head_layers=self.wm_head_layers, reward_loss_weight=self.reward_loss_weight,
-            proprio_head_weight=self.proprio_head_weight,
-            proprio_loss_dim_weights=((1, 1, 1) + (0,) * (self._dims()[0] - 3)) if self.proprio_head_position_only else None,
-            slot_embedding=self.wm_slot_embedding, copy_hint=self.wm_copy_hint,
-            scene_head_dim=24 if self.scene_head_weight > 0 else 0, scene_head_weight=self.scene_head_weight,
-            learning_rate=self.wm_lr, weight_decay=self.wm_weight_decay, max_grad_norm=self.max_grad_norm,
-        )
+def _decode_dataclass_migrating(cls, d, path=()):
+    """draccus's dataclass decoding, which first moves a LIMT config's flat (pre-nesting) fields to their nested
+    place, so checkpoints written before the nesting load everywhere (``from_pretrained``, ``--policy.path``).
+    draccus refuses custom decoders for choice classes such as policy configs, hence the wrapper."""
+    if isinstance(d, dict) and isinstance(cls, type) and issubclass(cls, LIMTConfig):
+        d = migrate_flat_config(d)
+    return _decode_dataclass(cls, d, path)
 
-    def actor_critic_config(self):
-        from limt_lerobot.models.actor_critic import ActorCriticConfig
 
-        return ActorCriticConfig(
-            obs_tokens=self.image_tokens + self.proprio_tokens, token_dim=self.tokenizer_embed_dim,
-            lang_dim=self.lang_dim, proprio_repeats=self.proprio_repeats, hidden_layers=self.ac_hidden_layers,
-            hidden_dim=self.ac_width, gamma=self.gamma, lam=self.lam, learning_rate=self.ac_lr,
-            target_update_interval=self.critic_update_interval, entropy_weight=self.entropy_weight,
-            proprio_dim=self._dims()[0] + (SCENE_PROBE_DIMS if self.ac_scene_input else 0), action_dim=self._dims()[1],
-            return_normalization=self.return_normalization, bc_weight=self.bc_weight,
-            max_grad_norm=self.max_grad_norm,
-        )
+if getattr(_draccus_decoding.decode_dataclass, "__name__", "") != "_decode_dataclass_migrating":
+    _draccus_decoding.decode_dataclass = _decode_dataclass_migrating
+    _draccus_decoding.get_decoding_fn.cache_clear()

@@ -59,7 +59,7 @@ def tokenizer_report(policy: LIMTPolicy, batch: dict) -> dict:
     """Reconstruction of every valid frame of ``batch`` vs the mean-image baseline."""
     valid = ~batch[f"{STATE_KEY}_is_pad"]
     images = batch[IMAGE_KEY][valid]
-    proprio = policy.normalize_proprio(batch[STATE_KEY][valid])
+    proprio = policy.model.normalize_proprio(batch[STATE_KEY][valid])
     enc = policy.tokenizer.encode(images, proprio)
     rec = policy.tokenizer.decode_tokens(enc.tokens)
     mean_img = images.mean(0, keepdim=True)
@@ -80,15 +80,15 @@ def tokenizer_report(policy: LIMTPolicy, batch: dict) -> dict:
         "proprio_code_usage": usage_pro,
         "image_codes_used": int(enc.tokens[:, :-1].unique().numel()),
         "proprio_codes_used": int(enc.tokens[:, -1].unique().numel()),
-        "vocab_size": policy.config.vocab_size,
+        "vocab_size": policy.config.tokenizer.vocab_size,
     }
 
 
 def _tokens_actions_lang(policy: LIMTPolicy, batch: dict):
     valid = ~batch[f"{STATE_KEY}_is_pad"]
-    proprio_n = policy.normalize_proprio(batch[STATE_KEY])
-    tokens = policy._tokenize(batch[IMAGE_KEY], proprio_n)
-    lang = policy.embed_instructions(list(batch["task"]))
+    proprio_n = policy.model.normalize_proprio(batch[STATE_KEY])
+    tokens = policy.model.tokenize(batch[IMAGE_KEY], proprio_n)
+    lang = policy.model.embed_instructions(list(batch["task"]))
     return valid, proprio_n, tokens, lang
 
 
@@ -99,7 +99,7 @@ def world_model_report(policy: LIMTPolicy, batch: dict, seed: int = 0, png_path:
     cfg = policy.config
     h = cfg.horizon
     valid, proprio_n, tokens, lang = _tokens_actions_lang(policy, batch)
-    rewards, ends, step_valid = policy._wm_targets(batch, batch[STATE_KEY], valid)
+    rewards, ends, step_valid = policy.model.step_rewards(policy.model_batch(batch))
     step_valid = torch.cumprod(step_valid.long(), 1).bool()
     actions = batch["action"][:, : valid.shape[1]]
     proprio_next = torch.cat([proprio_n[:, 1:], torch.full_like(proprio_n[:, :1], float("nan"))], 1)
@@ -121,13 +121,13 @@ def world_model_report(policy: LIMTPolicy, batch: dict, seed: int = 0, png_path:
         start, acts = tokens[sel, 0], actions[sel, :h]
         gen = torch.Generator().manual_seed(seed)
         torch.manual_seed(seed)
-        proprio_decoder = None if policy.world_model.config.has_proprio_head else policy._decode_proprio
+        proprio_decoder = None if policy.world_model.config.has_proprio_head else policy.model.decode_proprio
         im = imagine(policy.world_model, open_loop_policy(acts), start, lang[sel], h, start_proprio=proprio_n[sel, 0],
                      proprio_decoder=proprio_decoder, greedy=True)
         true_pos = batch[STATE_KEY][sel, h, :3]
         start_pos = batch[STATE_KEY][sel, 0, :3]
         if im.proprio is not None:
-            pred_pos = policy.unnormalize_proprio(im.proprio[:, h])[:, :3]
+            pred_pos = policy.model.unnormalize_proprio(im.proprio[:, h])[:, :3]
             out["open_loop_steps"] = h
             out["open_loop_effector_error_m"] = (pred_pos - true_pos).norm(dim=-1).mean().item()
             out["start_state_effector_error_m"] = (start_pos - true_pos).norm(dim=-1).mean().item()
@@ -137,8 +137,8 @@ def world_model_report(policy: LIMTPolicy, batch: dict, seed: int = 0, png_path:
         rnd = binarize_gripper(rnd)
         im_rand = imagine(policy.world_model, open_loop_policy(rnd), start, lang[sel], h, start_proprio=proprio_n[sel, 0],
                           proprio_decoder=proprio_decoder, greedy=True)
-        ret_exp, ret_rnd = _discounted(im.rewards, cfg.gamma), _discounted(im_rand.rewards, cfg.gamma)
-        true_exp = _discounted(rewards[sel, :h], cfg.gamma)
+        ret_exp, ret_rnd = _discounted(im.rewards, cfg.actor_critic.gamma), _discounted(im_rand.rewards, cfg.actor_critic.gamma)
+        true_exp = _discounted(rewards[sel, :h], cfg.actor_critic.gamma)
         out.update(
             imagined_return_expert=ret_exp.mean().item(), imagined_return_random=ret_rnd.mean().item(),
             true_return_expert=true_exp.mean().item(),

@@ -58,9 +58,9 @@ def make_model_card(config, dataset_repo_id, license=None, tags=None, cfg=None, 
         f"- Training dataset: `{dataset_repo_id}`" + (f" ({dataset_meta.total_episodes} episodes, {dataset_meta.total_frames} frames)" if dataset_meta is not None else ""),
         f"- Stages: tokenizer until update {a}, world model (with relabeling) until {b}, filtered until {c}, then actor-critic.",
         f"- Target tasks: {', '.join(config.target_tasks)}",
-        f"- Instruction encoder: world model `{config.instruction_encoder}`, actor-critic `{config.actor_critic_instruction}`",
-        f"- Sizes: tokenizer N={config.vocab_size}, d_enc={config.tokenizer_embed_dim}; world model D={config.wm_embed_dim}, "
-        f"L={config.wm_layers}, H={config.horizon}; actor-critic {config.ac_hidden_layers}x{config.ac_width}",
+        f"- Instruction encoder: world model `{config.language.encoder}`, actor-critic `{config.language.actor_critic_encoder}`",
+        f"- Sizes: tokenizer N={config.tokenizer.vocab_size}, d_enc={config.tokenizer.embed_dim}; world model D={config.world_model.embed_dim}, "
+        f"L={config.world_model.num_layers}, H={config.horizon}; actor-critic {config.actor_critic.hidden_layers}x{config.actor_critic.hidden_dim}",
     ]
     if cfg is not None:
         lines.append(f"- Trained for {getattr(cfg, 'steps', '?')} updates, batch size {getattr(cfg, 'batch_size', '?')}")
@@ -74,11 +74,19 @@ def make_model_card(config, dataset_repo_id, license=None, tags=None, cfg=None, 
 
 
 def _config_summary(config) -> dict:
-    keys = ["vocab_size", "tokenizer_embed_dim", "tokenizer_channels", "horizon", "wm_embed_dim", "wm_layers",
-            "wm_heads", "ac_hidden_layers", "ac_width", "gamma", "lam", "entropy_weight", "reward_loss_weight",
-            "tokenizer_steps", "world_model_steps", "filtered_steps", "bc_weight", "proprio_head_weight",
-            "return_normalization", "instruction_encoder", "actor_critic_instruction"]
-    return {k: getattr(config, k) for k in keys}
+    keys = ["tokenizer.vocab_size", "tokenizer.embed_dim", "tokenizer.channels", "horizon", "world_model.embed_dim",
+            "world_model.num_layers", "world_model.num_heads", "world_model.reward_loss_weight",
+            "world_model.proprio_head_weight", "actor_critic.hidden_layers", "actor_critic.hidden_dim",
+            "actor_critic.gamma", "actor_critic.lam", "actor_critic.entropy_weight", "actor_critic.bc_weight",
+            "actor_critic.return_normalization", "language.encoder", "language.actor_critic_encoder",
+            "tokenizer_steps", "world_model_steps", "filtered_steps"]
+    out = {}
+    for k in keys:
+        v = config
+        for part in k.split("."):
+            v = getattr(v, part)
+        out[k] = v
+    return out
 
 
 def push_checkpoint(checkpoint_dir: str | Path, repo_id: str, private: bool | None = None, dataset_repo_id: str | None = None) -> str:

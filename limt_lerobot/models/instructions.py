@@ -1,0 +1,169 @@
+"""LIMT's instruction front-end: instruction strings -> the embeddings the world model and the actor-critic read.
+
+The world model reads each instruction's own embedding (frozen MiniLM, or task ids for LIMT:nl). The
+actor-critic reads ``LanguageConfig.actor_critic_encoder``'s embedding, optionally
+
+* snapped (``snap``): a MiniLM embedding replaced by its task's nearest training paraphrase, the task picked
+  by mean cosine or by a classifier fitted on the training paraphrases (``snap_by``);
+* as a task prototype (``prototype``): the mean embedding of the named task's training paraphrases.
+
+Training paraphrases map to themselves (or their own task), so both only change what unseen instructions
+become. The departures and their measured effects are listed in ``docs/departures.md``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from limt_lerobot.language import MINILM_DIM, InstructionEncoder, TaskIdEncoder
+from limt_lerobot.tasks import ALL_TASKS, PLAY_TASKS, get_task, task_of_instruction
+
+ENCODERS = ("minilm", "task_id")
+SNAP_RULES = ("mean_cosine", "classifier")
+
+
+@dataclass
+class LanguageConfig:
+    """How instructions are encoded (the paper: frozen all-MiniLM-L6-v2 for both models).
+
+    Args:
+        encoder: the world model's encoder, "minilm" (frozen all-MiniLM-L6-v2) or "task_id" (the task's integer
+            id repeated to ``dim``: LIMT:nl).
+        actor_critic_encoder: the actor-critic's encoder ("task_id" with a MiniLM world model is LIMT:nlac).
+        dim: embedding width (MiniLM's 384; task ids are repeated to it).
+        standardize: standardise the actor-critic's instruction input per dimension with the statistics of the
+            training paraphrases (departure).
+        snap: replace an unseen MiniLM instruction by the nearest training paraphrase of the task it names
+            (departure).
+        snap_by: how an unseen instruction's task is picked, "mean_cosine" or "classifier" (a logistic
+            regression on the training paraphrases' standardised embeddings).
+        prototype: the actor-critic reads the named task's prototype, the mean MiniLM embedding of its training
+            paraphrases (departure; MiniLM only).
+    """
+
+    encoder: str = "minilm"
+    actor_critic_encoder: str = "minilm"
+    dim: int = MINILM_DIM
+    standardize: bool = False
+    snap: bool = False
+    snap_by: str = "mean_cosine"
+    prototype: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("encoder", "actor_critic_encoder"):
+            if getattr(self, name) not in ENCODERS:
+                raise ValueError(f"language.{name} must be one of {ENCODERS}, got {getattr(self, name)!r}")
+        if self.snap_by not in SNAP_RULES:
+            raise ValueError(f"language.snap_by must be one of {SNAP_RULES}, got {self.snap_by!r}")
+
+
+def training_paraphrases() -> list[str]:
+    """Every play task's training instructions (never the held-out ones)."""
+    return [text for name in PLAY_TASKS for text in get_task(name).train_instructions]
+
+
+class InstructionFrontEnd:
+    """Encoders, the training-paraphrase bank and the snap classifier, built lazily and kept out of checkpoints."""
+
+    def __init__(self, config: LanguageConfig):
+        self.config = config
+        self._encoders: dict = {}
+        self._bank: tuple[Tensor, ...] | None = None
+        self._classifier: tuple[Tensor, ...] | None = None
+
+    def encoder(self, kind: str):
+        if kind not in self._encoders:
+            # task ids: registry indices, or the dataset's task_index for tasks the registry does not know
+            self._encoders[kind] = InstructionEncoder() if kind == "minilm" else TaskIdEncoder(ALL_TASKS, _registry_task)
+        return self._encoders[kind]
+
+    def embed(self, texts: list[str], kind: str | None = None, task_ids: Tensor | None = None,
+              device: torch.device | str = "cpu") -> Tensor:
+        """(B, dim) embeddings with encoder ``kind`` (default: the world model's). Task-id encoders use
+        ``task_ids`` when given, so instructions the registry does not know work."""
+        kind = kind or self.config.encoder
+        if kind == "task_id" and task_ids is not None:
+            return self.encoder(kind).encode_ids(task_ids).to(device)
+        emb = self.encoder(kind).encode(list(texts)).to(device)
+        if self.config.snap and kind == "minilm":
+            emb = self._snap(emb)
+        return emb
+
+    def embed_world_model(self, texts: list[str], task_ids: Tensor | None = None, device="cpu") -> Tensor:
+        return self.embed(texts, self.config.encoder, task_ids, device)
+
+    def embed_actor_critic(self, texts: list[str], task_ids: Tensor | None = None, device="cpu") -> Tensor:
+        """The actor-critic's input: its encoder's embedding, or with ``prototype`` the named task's prototype."""
+        c = self.config
+        if not (c.prototype and c.actor_critic_encoder == "minilm"):
+            return self.embed(texts, c.actor_critic_encoder, task_ids, device)
+        emb = self.encoder("minilm").encode(list(texts)).to(device)
+        task, _ = self.instruction_tasks(emb)
+        return self.bank()[4].to(emb.device)[task].to(emb.dtype)
+
+    def bank(self) -> tuple[Tensor, ...]:
+        """The play tasks' training paraphrases under MiniLM: raw embeddings (P, D), unit vectors, owning task
+        (P,), per-task averaging weights (P, N) and task prototypes (N, D)."""
+        if self._bank is None:
+            pairs = [(i, text) for i, name in enumerate(PLAY_TASKS) for text in get_task(name).train_instructions]
+            raw = self.encoder("minilm").encode([t for _, t in pairs]).float().cpu()
+            owner = torch.tensor([i for i, _ in pairs])
+            onehot = torch.nn.functional.one_hot(owner, len(PLAY_TASKS)).float()
+            avg = onehot / onehot.sum(0).clamp(min=1)
+            self._bank = (raw, torch.nn.functional.normalize(raw, dim=-1), owner, avg, avg.T @ raw)
+        return self._bank
+
+    def instruction_tasks(self, emb: Tensor) -> tuple[Tensor, Tensor]:
+        """(B,) play-task index each MiniLM embedding names, and (B, P) cosines to the training paraphrases. A
+        training paraphrase names its own task; any other instruction the ``snap_by`` rule picks."""
+        bank = self.bank()
+        _, vecs, owner, avg, _ = (t.to(emb.device) for t in bank)
+        sim = torch.nn.functional.normalize(emb.float(), dim=-1) @ vecs.T
+        if self.config.snap_by == "classifier":
+            if self._classifier is None:
+                self._classifier = fit_instruction_classifier(bank[0], bank[2], len(PLAY_TASKS))
+            mean, std, w, b = (t.to(emb.device) for t in self._classifier)
+            task = (((emb.float() - mean) / std) @ w + b).argmax(-1)
+        else:
+            task = (sim @ avg).argmax(-1)
+        exact = sim.max(-1).values > 0.9999
+        return torch.where(exact, owner[sim.argmax(-1)], task), sim
+
+    def _snap(self, emb: Tensor) -> Tensor:
+        raw, _, owner = (t.to(emb.device) for t in self.bank()[:3])
+        task, sim = self.instruction_tasks(emb)
+        pick = sim.masked_fill(owner[None] != task[:, None], -2.0).argmax(-1)
+        return raw[pick].to(emb.dtype)
+
+
+def fit_instruction_classifier(x: Tensor, y: Tensor, n_classes: int, weight_decay: float = 0.1):
+    """Multinomial logistic regression on standardised embeddings (deterministic: zero init, L-BFGS).
+    Returns (mean, std, W, b)."""
+    # evaluation may run under torch.inference_mode: fit outside it, on plain copies of the inputs
+    with torch.inference_mode(False), torch.enable_grad():
+        x, y = x.detach().clone(), y.detach().clone()
+        mean, std = x.mean(0), x.std(0) + 1e-6
+        z = (x - mean) / std
+        w = torch.zeros(x.shape[1], n_classes, requires_grad=True)
+        b = torch.zeros(n_classes, requires_grad=True)
+        opt = torch.optim.LBFGS([w, b], max_iter=300)
+
+        def closure():
+            opt.zero_grad()
+            loss = torch.nn.functional.cross_entropy(z @ w + b, y) + weight_decay * (w ** 2).sum()
+            loss.backward()
+            return loss
+
+        opt.step(closure)
+    return mean, std, w.detach(), b.detach()
+
+
+def _registry_task(text: str) -> str:
+    name = task_of_instruction(text)
+    if name is None:
+        raise ValueError(f"instruction {text!r} is not in the task registry; integer task ids (LIMT:nl/nlac) need a "
+                         "registry instruction or the sample's task id (observation.task_id or LeRobot's task_index)")
+    return name
