@@ -46,7 +46,7 @@ def test_demo_runs_the_pipeline_and_writes_the_report(tiny_run):
         assert re.search(rf"^\| {name} \| .* \| \d+(m\d\d)?s \| `", text, re.M), name
     assert (out / "success_curves.png").stat().st_size > 1000 and "![success curves](success_curves.png)" in text
     for cmd in ("limt-dataset record-play", "limt-dataset filter", "lerobot-train --config_path=",
-                "limt-cached-train", "limt train-online", "limt eval"):
+                "limt train-online", "limt eval"):
         assert cmd in text, cmd
     # the same evaluation for the three policies: validation instructions, same seed and rollouts
     evals = {n: json.loads((out / "eval" / f"{n}.json").read_text()) for n in POLICIES}
@@ -54,7 +54,7 @@ def test_demo_runs_the_pipeline_and_writes_the_report(tiny_run):
     for e in evals.values():
         assert e["split"] == "val" and e["episodes_per_task"] == preset.eval_episodes
         assert set(e["per_task"]) == set(preset.task_list)
-    assert evals["pretrained"]["path"].endswith("cached/pretrained_model")  # lerobot-train + the cached stages
+    assert evals["pretrained"]["path"].endswith("pretrain/checkpoints/last/pretrained_model")  # lerobot-train
     assert evals["final"]["path"].endswith("online/checkpoints/last/pretrained_model")
     # the phases' own outputs
     step = json.loads((out / "pretrain/checkpoints/last/training_state/training_step.json").read_text())["step"]
@@ -62,8 +62,8 @@ def test_demo_runs_the_pipeline_and_writes_the_report(tiny_run):
     metrics = json.loads((out / "online" / "metrics.json").read_text())
     assert [h["epoch"] for h in metrics["history"]] == list(range(preset.epochs + 1))
     assert (out / "logs" / "pretrain.log").stat().st_size > 0
-    cached = json.loads((out / "cached" / "cached_train.json").read_text())["stages"]
-    assert {k: v["steps"] for k, v in cached.items()} == {"tokenizer": 2, "world_model": 2, "actor_critic": 2}
+    # cpu.json's in-memory dataset: the pretraining loader read one frame per sample
+    assert json.loads((out / "pretrain/checkpoints/last/pretrained_model/config.json").read_text())["cache_dataset"]
     assert json.loads((out / "online" / "train_online_config.json").read_text())["policy"]["online_frozen"] == [
         "tokenizer", "world_model"]
     print(f"tiny demo: {seconds:.0f}s")
@@ -94,7 +94,7 @@ def test_a_lost_output_and_a_changed_setting_redo_only_what_they_touch(tiny_run,
     capsys.readouterr()
     report = run_demo(load_preset("tiny", {"eval_episodes": 2}), out)
     said = capsys.readouterr().out
-    for name in ("record", "filter", "pretrain", "cached", "online"):
+    for name in ("record", "filter", "pretrain", "online"):
         assert f"{name}: complete, skipped" in said, name
     assert "evaluate: settings changed" in said
     after = _phase_seconds(out)

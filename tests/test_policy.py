@@ -107,7 +107,7 @@ def test_from_pretrained_and_policy_path(trained, play_dataset):
     out, _ = trained
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     policy = LIMTPolicy.from_pretrained(ckpt)
-    assert policy.config.vocab_size == 32 and int(policy.train_step) == 8
+    assert policy.config.tokenizer.vocab_size == 32 and int(policy.train_step) == 8
     ds = window_dataset(play_dataset, policy.config.horizon)
     batch = collate(ds, [0, 5])
     obs = {"observation.images.static": batch["observation.images.static"][:, 0],
@@ -251,21 +251,21 @@ def test_planning_improves_on_the_actor_under_the_world_model(play_dataset):
     batch = collate(ds, [0, 5, 9])
     images, state = batch["observation.images.static"][:, 0], batch["observation.state"][:, 0]
     texts = ["open the drawer", "push the sliding door to the left", "turn on the led light"]
-    proprio_n = policy.normalize_proprio(state.float())
+    proprio_n = policy.model.normalize_proprio(state.float())
     tokens = policy.tokenizer.encode(images.float(), proprio_n).tokens
-    lang_ac = policy.embed_instructions(texts, cfg.actor_critic_instruction)
-    best, best_score, actor_score = policy.plan_sequence(tokens, proprio_n, texts, lang_ac)
+    lang_ac = policy.model.embed_ac_instructions(texts)
+    best, best_score, actor_score = policy.model.plan_sequence(tokens, proprio_n, texts, lang_ac)
     assert best.shape == (3, cfg.horizon, 7) and best.abs().max() <= 1
     assert (best_score >= actor_score).all() and (best_score > actor_score).any(), (best_score, actor_score)
-    again = policy.plan_scores(tokens, proprio_n, policy.embed_instructions(texts), lang_ac, best[:, None])[:, 0]
+    again = policy.model.plan_scores(tokens, proprio_n, policy.model.embed_instructions(texts), lang_ac, best[:, None])[:, 0]
     torch.testing.assert_close(again, best_score, rtol=1e-4, atol=1e-4)
-    with pytest.raises(ValueError, match="plan_elites"):
+    with pytest.raises(ValueError, match="elites"):
         tiny_config(plan_samples=4, plan_elites=8)
 
     # acting: two planned actions are queued, so the policy plans on every second call
     calls = []
-    orig = policy.plan
-    policy.plan = lambda *a, **k: (calls.append(1), orig(*a, **k))[1]
+    orig = policy.model.plan
+    policy.model.plan = lambda *a, **k: (calls.append(1), orig(*a, **k))[1]
     policy.reset()
     obs = {"observation.images.static": images[:1], "observation.state": state[:1], "task": texts[:1]}
     for _ in range(4):
@@ -291,7 +291,7 @@ def test_scene_input_probe_learns_and_round_trips(play_dataset, tmp_path):
     policy.save_pretrained(tmp_path / "ckpt")
     loaded = LIMTPolicy.from_pretrained(tmp_path / "ckpt").eval()
     torch.testing.assert_close(loaded.select_action(obs), a)
-    torch.testing.assert_close(loaded.scene_std, policy.scene_std)
+    torch.testing.assert_close(loaded.model.scene_std, policy.model.scene_std)
     # the probe needs the recorded scene state in the batch
     del batch["observation.scene_state"]
     policy.train()
@@ -310,14 +310,14 @@ def test_instruction_snap_maps_to_training_paraphrases(snap_by, need):
     plain = LIMTPolicy(tiny_config())
     train = [t for name in PLAY_TASKS for t in get_task(name).train_instructions]
     with torch.inference_mode():  # as in evaluation (the snap's classifier is fitted on first use)
-        first = policy.embed_instructions(train[:12])
-    torch.testing.assert_close(first, plain.embed_instructions(train[:12]))
-    bank = plain.embed_instructions(train)
+        first = policy.model.embed_instructions(train[:12])
+    torch.testing.assert_close(first, plain.model.embed_instructions(train[:12]))
+    bank = plain.model.embed_instructions(train)
     right = 0
     for name in TARGET_TASKS:
         task = get_task(name)
         held = list(getattr(task, "val_instructions", None) or [task.val_instruction])
-        snapped = policy.embed_instructions(held)
+        snapped = policy.model.embed_instructions(held)
         idx = [int(((bank - e) ** 2).sum(-1).argmin()) for e in snapped]
         assert all(float(((bank[i] - e) ** 2).sum()) < 1e-8 for i, e in zip(idx, snapped))
         right += all(task_of_instruction(train[i]) == name for i in idx)
@@ -337,11 +337,11 @@ def test_ac_instruction_prototype_one_vector_per_task():
         task = get_task(name)
         texts = list(task.train_instructions) + [task.val_instruction]
         with torch.inference_mode():
-            ac = policy.embed_ac_instructions(texts)
-        raw = plain.embed_instructions(list(task.train_instructions))
+            ac = policy.model.embed_ac_instructions(texts)
+        raw = plain.model.embed_instructions(list(task.train_instructions))
         torch.testing.assert_close(ac, raw.mean(0, keepdim=True).expand_as(ac), atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(policy.embed_instructions(texts), plain.embed_instructions(texts))
+        torch.testing.assert_close(policy.model.embed_instructions(texts), plain.model.embed_instructions(texts))
         protos.append(ac[0])
     assert torch.cdist(torch.stack(protos), torch.stack(protos)).add(torch.eye(len(protos))).min() > 1e-3
     texts = list(get_task("open_drawer").train_instructions[:3])
-    torch.testing.assert_close(plain.embed_ac_instructions(texts), plain.embed_instructions(texts))
+    torch.testing.assert_close(plain.model.embed_ac_instructions(texts), plain.model.embed_instructions(texts))

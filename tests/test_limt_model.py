@@ -1,0 +1,179 @@
+"""LIMTModel under the policy: one loss path, the in-memory dataset path, the paper's defaults, old checkpoints.
+
+* ``cache_dataset`` (windows rebuilt from memory by frame index, tokens cached) gives the loss LeRobot's own
+  windowed batches give, in every offline stage, on the same samples and random draws;
+* ``configs/paper.json`` is the defaults, and the defaults are the paper's appendix tables;
+* a checkpoint written by the flat-config policy (``tests/artifacts/limt_v1_flat``) loads, config and
+  weights, and gives the tokens and actions it gave when it was written.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+from pathlib import Path
+
+import pytest
+import torch
+
+import lerobot_policy_limt  # noqa: F401  (registers the plugin)
+from lerobot_policy_limt import LIMTConfig, LIMTPolicy
+from factories import TINY_LIMT, make_config
+
+ROOT = Path(__file__).resolve().parents[1]
+ARTIFACT = ROOT / "tests" / "artifacts" / "limt_v1_flat"
+
+
+def _policy(meta, cache: bool) -> LIMTPolicy:
+    from lerobot.configs.types import FeatureType
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    feats = dataset_to_policy_features(meta.features)
+    fields = {**TINY_LIMT, "tokenizer_steps": 1, "world_model_steps": 1, "filtered_steps": 1,
+              "actor_critic.bc_weight": 1.0, "actor_critic.batch_size": 6, "ac_scene_input": True,
+              "world_model.proprio_head_weight": 10.0, "train_tokenizer_with_world_model": False,
+              "tokenizer.foreground_weight": 5.0}
+    cfg = make_config("limt", device="cpu", push_to_hub=False, cache_dataset=cache,
+                      output_features={k: f for k, f in feats.items() if f.type is FeatureType.ACTION},
+                      input_features={k: f for k, f in feats.items() if f.type is not FeatureType.ACTION}, **fields)
+    torch.manual_seed(0)
+    return LIMTPolicy(cfg, dataset_stats=meta.stats, dataset_meta=meta)
+
+
+def _batch(ds, indices, preprocessor) -> dict:
+    from torch.utils.data import default_collate
+
+    return preprocessor(default_collate([ds[i] for i in indices]))
+
+
+def test_cached_dataset_gives_lerobots_loss_in_every_stage(play_dataset):
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_pre_post_processors
+
+    meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
+    plain, cached = _policy(meta, cache=False), _policy(meta, cache=True)
+    cached.load_state_dict(plain.state_dict())
+    assert plain.config.observation_delta_indices == [0, 1, 2] and cached.config.observation_delta_indices is None
+    windows = LeRobotDataset("local/play", root=play_dataset, video_backend="pyav",
+                             delta_timestamps=resolve_delta_timestamps(plain.config, meta))
+    frames = LeRobotDataset("local/play", root=play_dataset, video_backend="pyav",
+                            delta_timestamps=resolve_delta_timestamps(cached.config, meta))
+    pre, _ = make_pre_post_processors(plain.config, dataset_stats=meta.stats)
+    # windows that run past their episode's end (padding) are among them
+    ends = torch.as_tensor(windows.hf_dataset["episode_index"]).diff().nonzero().flatten().tolist()
+    indices = [0, 5, ends[0], ends[1] - 1, 40, 77]
+    a, b = _batch(windows, indices, pre), _batch(frames, indices, pre)
+    assert bool(a["observation.state_is_pad"].any()), "the chosen windows include padding"
+    for step, stage in enumerate(("tokenizer", "world_model", "filtered", "actor_critic")):
+        for p in (plain, cached):
+            p.train_step.fill_(step)
+            p.train()
+        losses = []
+        for p, batch in ((plain, a), (cached, b), (cached, b)):  # the second cached call reads cached tokens
+            torch.manual_seed(step)
+            random.seed(step)
+            loss, metrics = p.forward(batch)
+            assert metrics["stage"] == float(step)
+            losses.append(loss.item())
+        assert losses[0] == pytest.approx(losses[1], rel=1e-5, abs=1e-6), (stage, losses)
+        assert losses[1] == pytest.approx(losses[2], rel=1e-5, abs=1e-6), (stage, losses)
+    assert cached._cache is not None and cached._cache.tokens is not None  # frozen-tokenizer stages cached tokens
+    # relabeling and D_filtered ran on these batches
+    torch.manual_seed(1)
+    cached.train_step.fill_(1)
+    assert "relabeled_frac" in cached.forward(b)[1]
+
+
+def test_a_training_batch_of_the_wrong_dataset_is_refused(play_dataset):
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
+    p = _policy(meta, cache=True)
+    with pytest.raises(KeyError, match="not in the cached dataset"):
+        p.forward({"index": torch.tensor([10**7])})
+    with pytest.raises(KeyError, match="no 'index'"):
+        p.forward({"task": ["open the drawer"]})
+
+
+# ------------------------------------------------------------------------------------------------ config
+# The paper's appendix tables (tokenizer, world model, actor-critic, general).
+PAPER = {
+    "tokenizer.vocab_size": 512, "image_tokens": 16, "tokenizer.embed_dim": 512, "image_size": 64,
+    "tokenizer.num_res_blocks": 2, "tokenizer.channels": 64, "tokenizer.attn_resolutions": (8, 16),
+    "tokenizer.learning_rate": 1e-4, "tokenizer.batch_size": 64,
+    "horizon": 8, "world_model.embed_dim": 512, "world_model.num_layers": 10, "world_model.num_heads": 4,
+    "world_model.embed_dropout": 0.1, "world_model.resid_dropout": 0.1, "world_model.attn_dropout": 0.1,
+    "world_model.weight_decay": 1e-4, "world_model.learning_rate": 2e-5, "world_model.head_layers": 3,
+    "world_model.reward_loss_weight": 10.0,
+    "actor_critic.hidden_layers": 9, "actor_critic.hidden_dim": 2048, "actor_critic.lam": 0.9,
+    "actor_critic.gamma": 0.65, "actor_critic.learning_rate": 4e-5, "actor_critic.target_update_interval": 200,
+    "actor_critic.proprio_repeats": 10, "actor_critic.entropy_weight": 1e-4, "actor_critic.batch_size": 120,
+    "steps_per_epoch": 200, "adam_betas": (0.9, 0.999), "max_grad_norm": 10.0, "p_max": 0.5,
+    "task_weights": (1.0, 1.0, 1.0, 1.0, 2 / 3, 2 / 3), "tokenizer_steps": 200 * 200, "world_model_steps": 100 * 200,
+    "filtered_steps": 50 * 200, "relabel_probability": 0.15, "n_rollout": 120, "episode_steps": 50, "n_max": 5000,
+}
+# and what the paper does not change: every departure off
+PAPER_OFF = {"tokenizer.dead_code_reinit": False, "tokenizer.foreground_weight": 1.0,
+             "tokenizer.background_residual": False, "tokenizer.perceptual_every": 1,
+             "world_model.proprio_head_weight": 0.0, "world_model.scene_head_weight": 0.0,
+             "world_model.slot_embedding": False, "world_model.copy_hint": False,
+             "actor_critic.bc_weight": 0.0, "actor_critic.return_normalization": "none",
+             "language.encoder": "minilm", "language.actor_critic_encoder": "minilm", "language.standardize": False,
+             "language.snap": False, "language.prototype": False, "planning.samples": 0, "ac_scene_input": False,
+             "reward_from_state": False, "online_frozen": (), "train_tokenizer_with_world_model": True,
+             "cache_dataset": False}
+
+
+def _get(cfg, key):
+    for part in key.split("."):
+        cfg = getattr(cfg, part)
+    return cfg
+
+
+def test_defaults_are_the_papers_tables():
+    cfg = LIMTConfig()
+    wrong = {k: (_get(cfg, k), v) for k, v in {**PAPER, **PAPER_OFF}.items()
+             if (tuple(_get(cfg, k)) if isinstance(v, tuple) else _get(cfg, k)) != pytest.approx(v)}
+    assert not wrong, f"default != paper: {wrong}"
+    assert len(cfg.tokenizer.ch_mult) == 5  # encoder / decoder layers
+
+
+def test_paper_json_is_the_defaults_and_cpu_json_only_what_differs():
+    import draccus
+    from lerobot.configs.policies import PreTrainedConfig
+
+    paper = json.loads((ROOT / "configs" / "paper.json").read_text())
+    assert paper["batch_size"] == 128  # the paper's world-model batch
+    decoded = draccus.decode(PreTrainedConfig, paper["policy"])
+    assert draccus.encode(decoded) == draccus.encode(LIMTConfig(push_to_hub=False))
+    cpu = json.loads((ROOT / "configs" / "cpu.json").read_text())["policy"]
+    defaults = draccus.encode(LIMTConfig(push_to_hub=False))
+    same = []
+    for k, v in cpu.items():
+        if isinstance(v, dict):
+            same += [f"{k}.{n}" for n, x in v.items() if defaults[k][n] == x]
+        elif k not in ("type", "push_to_hub") and defaults.get(k) == v:
+            same.append(k)
+    assert not same, f"configs/cpu.json repeats defaults: {same}"
+
+
+# ------------------------------------------------------------------------------------------------ migration
+def test_a_checkpoint_of_the_flat_config_loads_and_acts_as_before():
+    from lerobot.configs.policies import PreTrainedConfig
+
+    flat = json.loads((ARTIFACT / "config.json").read_text())
+    assert "vocab_size" in flat and "tokenizer" not in flat  # written by the old layout
+    cfg = PreTrainedConfig.from_pretrained(ARTIFACT)  # the --policy.path route
+    assert cfg.tokenizer.vocab_size == flat["vocab_size"] and cfg.world_model.num_layers == flat["wm_layers"]
+    assert cfg.language.snap == flat["instruction_snap"] and cfg.actor_critic.hidden_dim == flat["ac_width"]
+    policy = LIMTPolicy.from_pretrained(ARTIFACT)
+    policy.eval()
+    expected = json.loads((ARTIFACT / "expected.json").read_text())
+    g = torch.Generator().manual_seed(0)
+    images, state = torch.rand(2, 3, 64, 64, generator=g), torch.rand(2, 7, generator=g)
+    tokens = policy.model.tokenize(images, policy.model.normalize_proprio(state))
+    assert tokens.tolist() == expected["tokens"]
+    action = policy.predict_action_chunk({"observation.images.static": images, "observation.state": state,
+                                          "task": expected["tasks"]})[:, 0]
+    assert torch.allclose(action, torch.tensor(expected["action"]), atol=1e-5)
