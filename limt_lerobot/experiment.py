@@ -205,8 +205,9 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
     methods = []
     for name in by_name:
         r = resolve(name)
-        fields = {**r["policy"], **r["overrides"]}
-        mtype = r.get("type") or fields.get("type") or "limt"
+        mtype = r.get("type") or r["policy"].get("type") or r["overrides"].get("type") or "limt"
+        migrate = getattr(_config_class(mtype), "migrate_fields", dict)  # older field names, when the class reads them
+        fields = _deep_merge(migrate(r["policy"]), migrate(r["overrides"]))
         fields = {k: v for k, v in fields.items() if k not in _DROP_FIELDS}
         pre = r.get("pretrain")
         if pre is not None:
@@ -265,6 +266,23 @@ def _check_dataset(root: Path, what: str) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ policies
+def _config_class(policy_type: str):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from limt_lerobot.evaluation import ensure_plugins
+
+    ensure_plugins()
+    return PreTrainedConfig.get_choice_class(policy_type)
+
+
+def _deep_merge(base: dict, over: dict) -> dict:
+    """``over`` on top of ``base``; nested dicts (a LIMT part's options) merge key by key."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
 def _policy_config(method: Method, exp: Experiment, seed: int, **extra):
     """The method's PreTrainedConfig (draccus-decoded, so lists become the declared tuples), target tasks set;
     ``extra`` fields override the method's."""
@@ -277,8 +295,9 @@ def _policy_config(method: Method, exp: Experiment, seed: int, **extra):
     from limt_lerobot.tasks import TARGET_TASKS, TASK_WEIGHTS
 
     ensure_plugins()
-    fields = {**method.policy, **extra}
     cls = PreTrainedConfig.get_choice_class(method.type)
+    migrate = getattr(cls, "migrate_fields", dict)  # older field names, when the class reads them
+    fields = _deep_merge(migrate(method.policy), migrate(extra))
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(fields) - names)
     if unknown:

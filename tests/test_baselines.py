@@ -95,7 +95,7 @@ def mtsac_token():
     from limt_lerobot.baselines.modeling_mtsac import MTSACPolicy
 
     limt = make_tiny_policy()
-    limt.proprio_mean.fill_(0.3)
+    limt.model.proprio_mean.fill_(0.3)
     cfg = mtsac_token_config(limt.config, hidden_layers=1, hidden_dim=16, instruction_encoder="task_id",
                              target_tasks=TASKS, task_weights=(1.0, 1.0))
     policy = MTSACPolicy(cfg)
@@ -242,14 +242,14 @@ def test_mtsac_token_keeps_the_limt_tokenizer_frozen():
     from limt_lerobot.online.loop import make_learner
 
     policy, limt = mtsac_token()
-    assert torch.equal(policy.proprio.mean, limt.proprio_mean)
+    assert torch.equal(policy.proprio.mean, limt.model.proprio_mean)
     tok = {k: v.clone() for k, v in policy.tokenizer.state_dict().items()}
     assert all(torch.equal(v, limt.tokenizer.state_dict()[k]) for k, v in tok.items())
     make_learner(policy, policy.config).update(window_batch(4, 2))
     assert all(torch.equal(v, policy.tokenizer.state_dict()[k]) for k, v in tok.items())  # frozen
     assert not policy.tokenizer.training
     # the whole TokenizerConfig travels in the checkpoint's config, so a changed field is caught
-    assert policy.config.tokenizer_config() == limt.config.tokenizer_config()
+    assert policy.config.tokenizer_config() == limt.config.tokenizer
     spec = json.loads(policy.config.tokenizer_spec)
     other_cfg = mtsac_token_config(limt.config, target_tasks=TASKS, task_weights=(1.0, 1.0), hidden_layers=1,
                                    hidden_dim=16, tokenizer_spec=json.dumps({**spec, "embed_dim": 16}))

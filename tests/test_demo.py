@@ -98,7 +98,7 @@ def test_a_lost_output_and_a_changed_setting_redo_only_what_they_touch(tiny_run,
         assert f"{name}: complete, skipped" in said, name
     assert "evaluate: settings changed" in said
     after = _phase_seconds(out)
-    assert {n: after[n] for n in PHASES[:5]} == {n: before[n] for n in PHASES[:5]}
+    assert {n: after[n] for n in PHASES[:-1]} == {n: before[n] for n in PHASES[:-1]}  # all but evaluate
     assert json.loads((out / "eval" / "random.json").read_text())["episodes_per_task"] == 2
     assert "2 rollouts per task" in report.read_text()
 

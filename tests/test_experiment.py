@@ -178,9 +178,9 @@ def test_config_errors_say_what_is_wrong(tmp_path, data_root):
         {"name": "LIMT:nlac", "base": "LIMT", "overrides": {"actor_critic_instruction": "task_id"}},
         {"name": "MBRL-ST", "base": "LIMT", "type": "mbrl_st"}]))
     nlac, st = exp.method("LIMT:nlac"), exp.method("MBRL-ST")
-    assert nlac.type == "limt" and nlac.policy["actor_critic_instruction"] == "task_id"
-    assert nlac.policy["instruction_encoder"] == "minilm" and nlac.pretrain == {"steps": 2, "dataset": "offline"}
-    assert st.type == "mbrl_st" and st.policy["ac_width"] == TINY_LIMT["ac_width"]
+    assert nlac.type == "limt" and nlac.policy["language"]["actor_critic_encoder"] == "task_id"
+    assert nlac.policy["language"]["encoder"] == "minilm" and nlac.pretrain == {"steps": 2, "dataset": "offline"}
+    assert st.type == "mbrl_st" and st.policy["actor_critic"]["hidden_dim"] == TINY_LIMT["ac_width"]
 
 
 def test_shipped_experiment_configs_load():

@@ -28,8 +28,9 @@ from lerobot_policy_limt.configuration_limt import LIMTConfig
 @dataclass
 class MBRLSTConfig(LIMTConfig):
     def __post_init__(self):
-        if self.cache_dataset:
-            raise ValueError("mbrl_st routes each sample to its task's member: train it without --policy.cache_dataset")
+        # the members are routed per sample: their windows come from LeRobot's loader (a LIMT config's
+        # cache_dataset, e.g. inherited from configs/cpu.json, does not apply)
+        self.cache_dataset = False
         super().__post_init__()
 
     def member_config(self, task: str) -> LIMTConfig:

@@ -202,6 +202,11 @@ class LIMTConfig(PreTrainedConfig):
                              "tasks")
         self.sync_parts()
 
+    @staticmethod
+    def migrate_fields(fields: dict) -> dict:
+        """A field dict that may use the flat pre-nesting names -> the nested layout."""
+        return migrate_flat_config(dict(fields))
+
     def sync_parts(self) -> None:
         """Set the shapes the parts share from this config and the features (what a user gives for them is
         overwritten: they are not choices)."""
@@ -271,10 +276,10 @@ class LIMTConfig(PreTrainedConfig):
 
     def _dims(self) -> tuple[int, int]:
         """(state size, action size); the project's 7 / 7 while no features are set (e.g. a bare config)."""
-        if not self.input_features and not self.output_features:
-            return 7, 7
-        spec = self.inputs
-        return spec.state_dim, spec.action_dim
+        state = (self.input_features or {}).get(STATE_KEY)
+        action = (self.output_features or {}).get("action")
+        # before the features are known (or while validate_features has yet to name what is missing): 7 / 7
+        return (int(state.shape[0]) if state is not None else 7), (int(action.shape[0]) if action is not None else 7)
 
     def validate_features(self) -> None:
         spec = self.inputs  # raises, naming what is missing

@@ -26,7 +26,9 @@ from limt_lerobot.imagination import imagine, open_loop_policy
 from limt_lerobot.tasks import TARGET_TASKS, get_task
 
 from .configuration_limt import IMAGE_KEY, SCENE_KEY, STATE_KEY, TASK_ID_KEY
-from .modeling_limt import REWARD_KEY, LIMTPolicy, binarize_gripper
+from limt_lerobot.features import REWARD_KEY
+
+from .modeling_limt import LIMTPolicy
 
 
 def window_dataset(root, horizon: int, repo_id: str | None = None, episodes=None):
@@ -134,7 +136,7 @@ def world_model_report(policy: LIMTPolicy, batch: dict, seed: int = 0, png_path:
             out["open_loop_error_ratio"] = out["open_loop_effector_error_m"] / max(out["start_state_effector_error_m"], 1e-9)
         # expert vs random actions from the same starts, same instruction
         rnd = torch.rand(acts.shape, generator=gen) * 2 - 1
-        rnd = binarize_gripper(rnd)
+        rnd = policy.model.act_out(rnd)
         im_rand = imagine(policy.world_model, open_loop_policy(rnd), start, lang[sel], h, start_proprio=proprio_n[sel, 0],
                           proprio_decoder=proprio_decoder, greedy=True)
         ret_exp, ret_rnd = _discounted(im.rewards, cfg.actor_critic.gamma), _discounted(im_rand.rewards, cfg.actor_critic.gamma)
