@@ -92,19 +92,21 @@ class DatasetWindows:
         batch["task"] = [self.tasks[int(t)] for t in batch["task_index"]]
         return batch, rows
 
-    def cached_tokens(self, rows: np.ndarray, version: int) -> Tensor | None:
-        """The windows' tokens when every frame was tokenized by the current tokenizer (``version``), else None."""
-        if self.tokens is None:
-            return None
-        r = torch.as_tensor(rows)
-        if bool((self.token_version[r] != version).any()):
-            return None
-        return self.tokens[r]
+    def tokens_for(self, rows: np.ndarray, version: int, tokenize, device, chunk: int = 512) -> Tensor:
+        """(B, H + 1, K) tokens of the windows' frames under tokenizer ``version``. The first call under a version
+        tokenizes every frame of the dataset (``tokenize(images, state)``, one pass); later ones read them back."""
+        from tqdm.auto import tqdm
 
-    def store_tokens(self, rows: np.ndarray, tokens: Tensor, version: int) -> None:
-        r = torch.as_tensor(rows).reshape(-1)
-        flat = tokens.detach().reshape(-1, tokens.shape[-1]).cpu()
-        if self.tokens is None:
-            self.tokens = torch.zeros(len(self), flat.shape[-1], dtype=torch.long)
-        self.tokens[r] = flat
-        self.token_version[r] = version
+        r = torch.as_tensor(rows)
+        stale = torch.nonzero(self.token_version != version).flatten() if bool((self.token_version[r] != version).any()) \
+            else r[:0]
+        for a in tqdm(range(0, len(stale), chunk), desc="cache_dataset: tokenizing frames", leave=False,
+                      disable=len(stale) <= chunk):
+            part = stale[a : a + chunk]
+            tok = tokenize((self.images[part].float() / 255.0).to(device), self.data["observation.state"][part].float().to(device))
+            if self.tokens is None:
+                self.tokens = torch.zeros(len(self), tok.shape[-1], dtype=torch.long)
+            self.tokens[part] = tok.cpu()
+            self.token_version[part] = version
+        return self.tokens[r].to(device)
+

@@ -88,11 +88,12 @@ class LIMTPolicy(PreTrainedPolicy):
         if self.config.cache_dataset:
             batch, rows = self._cached_windows(batch)
         mb = self.model_batch(batch)
-        if rows is not None and not self.model.tokenizer_trains(stage):
-            mb.tokens = self._cache.cached_tokens(rows, self._tokenizer_version)
+        if rows is not None and not self.model.tokenizer_trains(stage) and stage != "tokenizer":
+            model = self.model
+            mb.tokens = self._cache.tokens_for(rows, self._tokenizer_version,
+                                               lambda im, st: model.tokenize(im, model.normalize_proprio(st)),
+                                               model.proprio_mean.device)
         loss, metrics = self.model.compute_loss(mb, stage, update=int(self.train_step))
-        if rows is not None and mb.tokens is not None and not self.model.tokenizer_trains(stage):
-            self._cache.store_tokens(rows, mb.tokens, self._tokenizer_version)
         metrics.update({"stage": float(STAGES.index(stage)), "train_step": float(int(self.train_step))})
         return loss, metrics
 
