@@ -1,7 +1,7 @@
 """LIMTModel under the policy: one loss path, the in-memory dataset path, the paper's defaults, old checkpoints.
 
 * ``cache_dataset`` (windows rebuilt from memory by frame index, tokens cached) gives the loss LeRobot's own
-  windowed batches give, in every offline stage, on the same samples and random draws;
+  windowed batches give, in every stage (the four offline ones and the online one), on the same samples and random draws;
 * ``configs/paper.json`` is the defaults, and the defaults are the paper's appendix tables;
 * a checkpoint written by the flat-config policy (``tests/artifacts/limt_v1_flat``) loads, config and
   weights, and gives the tokens and actions it gave when it was written.
@@ -65,21 +65,23 @@ def test_cached_dataset_gives_lerobots_loss_in_every_stage(play_dataset):
     indices = [0, 5, ends[0], ends[1] - 1, 40, 77]
     a, b = _batch(windows, indices, pre), _batch(frames, indices, pre)
     assert bool(a["observation.state_is_pad"].any()), "the chosen windows include padding"
-    for step, stage in enumerate(("tokenizer", "world_model", "filtered", "actor_critic")):
+    for step, stage in enumerate(("tokenizer", "world_model", "filtered", "actor_critic", "online")):
         for p in (plain, cached):
-            p.train_step.fill_(step)
+            p.train_step.fill_(min(step, 3))
+            p.config.online = stage == "online"  # the online phase: every part at once
             p.train()
         losses = []
         for p, batch in ((plain, a), (cached, b), (cached, b)):  # the second cached call reads cached tokens
             torch.manual_seed(step)
             random.seed(step)
             loss, metrics = p.forward(batch)
-            assert metrics["stage"] == float(step)
+            assert metrics["stage"] == float(step) and p.stage == stage
             losses.append(loss.item())
         assert losses[0] == pytest.approx(losses[1], rel=1e-5, abs=1e-6), (stage, losses)
         assert losses[1] == pytest.approx(losses[2], rel=1e-5, abs=1e-6), (stage, losses)
-    assert cached._cache is not None and cached._cache.tokens is not None  # frozen-tokenizer stages cached tokens
+    assert cached.dataset_cache is not None and cached.dataset_cache.tokens is not None  # frozen-tokenizer stages cached tokens
     # relabeling and D_filtered ran on these batches
+    cached.config.online = False
     torch.manual_seed(1)
     cached.train_step.fill_(1)
     assert "relabeled_frac" in cached.forward(b)[1]
@@ -105,7 +107,7 @@ PAPER = {
     "horizon": 8, "world_model.embed_dim": 512, "world_model.num_layers": 10, "world_model.num_heads": 4,
     "world_model.embed_dropout": 0.1, "world_model.resid_dropout": 0.1, "world_model.attn_dropout": 0.1,
     "world_model.weight_decay": 1e-4, "world_model.learning_rate": 2e-5, "world_model.head_layers": 3,
-    "world_model.reward_loss_weight": 10.0,
+    "world_model.reward_loss_weight": 10.0, "world_model.batch_size": 128,
     "actor_critic.hidden_layers": 9, "actor_critic.hidden_dim": 2048, "actor_critic.lam": 0.9,
     "actor_critic.gamma": 0.65, "actor_critic.learning_rate": 4e-5, "actor_critic.target_update_interval": 200,
     "actor_critic.proprio_repeats": 10, "actor_critic.entropy_weight": 1e-4, "actor_critic.batch_size": 120,

@@ -87,6 +87,16 @@ class LIMTBatch:
     def size(self) -> int:
         return self.state.shape[0]
 
+    def head(self, n: int) -> "LIMTBatch":
+        """The first ``n`` windows (a shuffled loader's batch: a random subset)."""
+        if n >= self.size:
+            return self
+        cut = lambda x: None if x is None else x[:n]  # noqa: E731
+        return LIMTBatch(state=self.state[:n], actions=self.actions[:n], valid=self.valid[:n],
+                         action_valid=self.action_valid[:n], texts=self.texts[:n], task_ids=self.task_ids[:n],
+                         relabel_off=self.relabel_off, images=cut(self.images), tokens=cut(self.tokens),
+                         rewards=cut(self.rewards), scene=cut(self.scene), imitate=cut(self.imitate))
+
 
 class LIMTModel(nn.Module):
     """The method. ``config`` is a ``LIMTConfig`` (any object with its fields); ``proprio_stats`` /
@@ -304,7 +314,9 @@ class LIMTModel(nn.Module):
 
     def world_model_loss(self, batch: LIMTBatch, stage: str, metrics: dict) -> Tensor:
         """The world model's losses; ``world_model``: relabeling of non-target samples, ``filtered``: target-task
-        samples only. Both need the registry (``batch.relabel_off`` None); without it the batch is used as is."""
+        samples only. Both need the registry (``batch.relabel_off`` None); without it the batch is used as is.
+        The first ``world_model.batch_size`` windows of the batch are used."""
+        batch = batch.head(self.config.world_model.batch_size)
         tokens = self.batch_tokens(batch)
         rewards, ends, step_valid = self.step_rewards(batch)
         task_ids, texts = batch.task_ids, list(batch.texts)

@@ -114,6 +114,8 @@ class WorldModelConfig:
     scene_head_weight: float = 0.0
 
     # Training values (used by ``make_optimizer``; the training loop owns the schedule).
+    batch_size: int = 128
+    """Windows per world-model update (the paper: 128): the first this-many windows of a training batch."""
     learning_rate: float = 2e-5
     weight_decay: float = 1e-4
     max_grad_norm: float = 10.0

@@ -145,6 +145,11 @@ class LIMTPolicy(PreTrainedPolicy):
                                          self.config.horizon)
         return self._cache.windows(batch["index"], self.model.proprio_mean.device)
 
+    @property
+    def dataset_cache(self):
+        """The in-memory training dataset of ``cache_dataset`` (None until the first cached forward)."""
+        return self._cache
+
     def attach_dataset(self, dataset_meta) -> None:
         """The dataset ``cache_dataset`` reads (lerobot-train passes it at construction)."""
         self._dataset_meta, self._cache = dataset_meta, None
