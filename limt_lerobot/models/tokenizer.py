@@ -65,8 +65,7 @@ class TokenizerConfig:
     """Weight of the proprio MSE (paper: 1)."""
     foreground_weight: float = 1.0
     """Weight of the L1 on pixels that differ from the static background (see ``set_background``); 1 is
-    plain L1 (paper). Small moving parts (the slider: <1% of pixels) vanish under plain L1; the prototype
-    needed 11 to keep them. Values != 1 require ``set_background`` before training."""
+    plain L1 (paper; departure, docs/departures.md). Values != 1 require ``set_background`` before training."""
     background_residual: bool = False
     """Code each frame relative to the static background (``set_background``): the encoder reads image -
     background and the decoder paints colour and alpha over the background (paper: off, the image itself).
@@ -75,8 +74,7 @@ class TokenizerConfig:
     """A pixel is foreground when some channel differs from the background by more than this ([0, 1] scale)."""
     dead_code_reinit: bool = False
     """Re-initialise codes whose usage EMA falls below ``dead_code_threshold`` from recent encoder outputs,
-    after the first training step and then every ``reinit_every`` steps (paper: off). Without it VQ collapses: the prototype used 12/256
-    image codes; with it 238."""
+    after the first training step and then every ``reinit_every`` steps (paper: off; departure, docs/departures.md)."""
     reinit_every: int = 50
     """Training steps (calls of ``compute_loss`` in train mode) between dead-code checks."""
     dead_code_threshold: float = 0.01

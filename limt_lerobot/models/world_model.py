@@ -99,15 +99,13 @@ class WorldModelConfig:
     proprio_dim: int = 7
     proprio_head_weight: float = 0.0
     """Weight of a regression head predicting the next raw (normalised) proprioception from the action
-    position; 0 = no head (the paper decodes the proprio token instead). The prototype found such a head cut the
-    8-step open-loop effector drift 3x; the weight must not swamp the other losses: 300 on position only worked,
-    1000 on the full vector raised the reward error."""
+    position; 0 = no head (the paper decodes the proprio token instead; departure, docs/departures.md)."""
     proprio_loss_dim_weights: tuple[float, ...] | None = None
     """Per-dimension weights of the proprio regression (normalised to sum 1), e.g. (1,1,1,0.1,0.1,0.1,0.1) to
     emphasise position; None = uniform. The loss is ``proprio_head_weight * sum_d w_d mse_d / sum_d w_d``."""
     proprio_head_position_only: bool = False
     """Weight only the first three (position) dimensions of the proprio regression (sets
-    ``proprio_loss_dim_weights``); the prototype: 300 on position worked, 1000 on the full vector did not."""
+    ``proprio_loss_dim_weights``; departure, docs/departures.md)."""
     scene_head_dim: int = 0
     """Dimension of the optional next-scene-state regression (24 for CALVIN's scene_obs); 0 = no head. With
     it, rewards can be computed from predicted state through the task registry instead of the reward head."""
