@@ -84,7 +84,7 @@ class DemoPreset:
     episode_steps: int  # T of a rollout
     steps_per_epoch: int  # updates per epoch
     online_batch_size: int  # windows per update
-    online_eval_episodes: int  # per task, for the success curves
+    online_eval_episodes: int  # per task, train-online's curve; 0: the evaluate phase measures every epoch's policy
     envs_per_task: int
     # 5. evaluation (the paper: 20 rollouts per task, T = 50)
     eval_episodes: int
@@ -102,11 +102,12 @@ class DemoPreset:
         from limt_lerobot.tasks import get_task
 
         for name in ("episodes", "sequence_length", "record_workers", "train_steps", "train_batch_size",
-                     "n_rollout", "episode_steps", "steps_per_epoch", "online_batch_size", "online_eval_episodes",
+                     "n_rollout", "episode_steps", "steps_per_epoch", "online_batch_size",
                      "envs_per_task", "eval_episodes", "eval_steps"):
             if int(getattr(self, name)) < 1:
                 raise DemoError(f"preset {self.name!r}: {name} must be >= 1, got {getattr(self, name)!r}")
-        if self.epochs < 0 or min(self.tokenizer_steps, self.world_model_steps, self.filtered_steps) < 0:
+        if self.epochs < 0 or self.online_eval_episodes < 0 or min(self.tokenizer_steps, self.world_model_steps,
+                                                                    self.filtered_steps) < 0:
             raise DemoError(f"preset {self.name!r}: epochs and stage steps must be >= 0")
         for t in self.tasks or ():
             get_task(t)
@@ -270,8 +271,8 @@ class Demo:
                         f"world model {p.world_model_steps}, filtered {p.filtered_steps}, then actor-critic)",
             "online": f"train-online, {p.epochs} epochs x ({p.n_rollout} rollouts of {p.episode_steps} steps, "
                       f"{p.steps_per_epoch} updates)",
-            "evaluate": f"random / pretrained / final, {p.eval_episodes} rollouts per task x {p.eval_steps} steps, "
-                        "validation instructions",
+            "evaluate": f"random / pretrained{' / every epoch' if p.online_eval_episodes == 0 and p.epochs > 1 else ''}"
+                        f" / final, {p.eval_episodes} rollouts per task x {p.eval_steps} steps, validation instructions",
         }[name]
 
     def _say(self, text: str) -> None:
@@ -416,8 +417,23 @@ class Demo:
     def _eval_file(self, name: str) -> Path:
         return self.eval_dir / f"{name}.json"
 
+    def _epoch_models(self) -> list[tuple[str, Path]]:
+        """(name, model) of the online epochs before the last ("epoch_k"), when train-online does not evaluate each
+        epoch: the evaluate phase measures them for the curve, as it measures the others."""
+        from limt_lerobot.online.loop import _complete, read_loop_state
+
+        if self.preset.online_eval_episodes > 0 or not (self.online_dir / "checkpoints").is_dir():
+            return []
+        out = []
+        for d in sorted((self.online_dir / "checkpoints").iterdir(), key=lambda d: d.name):
+            if d.name.isdigit() and not d.is_symlink() and _complete(d):
+                epoch = int(read_loop_state(d)["epoch"])
+                if 0 < epoch < self.preset.epochs:
+                    out.append((f"epoch_{epoch}", d / "pretrained_model"))
+        return out
+
     def _evaluate_done(self) -> bool:
-        return all(self._eval_file(n).is_file() for n in POLICIES)
+        return all(self._eval_file(n).is_file() for n in [*POLICIES, *(n for n, _ in self._epoch_models())])
 
     def _evaluate(self) -> None:
         import torch
@@ -433,7 +449,8 @@ class Demo:
             torch.set_num_threads(p.torch_threads)
         seed = p.seed + EVAL_SEED_OFFSET
         try:
-            for name, path in (("random", None), ("pretrained", self.offline_model), ("final", self.final_model)):
+            for name, path in (("random", None), ("pretrained", self.offline_model), *self._epoch_models(),
+                               ("final", self.final_model)):
                 if self._eval_file(name).is_file():
                     continue
                 if path is None:
@@ -462,6 +479,11 @@ class Demo:
         evals = {n: json.loads(self._eval_file(n).read_text()) for n in POLICIES}
         metrics_path = self.online_dir / "metrics.json"
         history = json.loads(metrics_path.read_text()).get("history", []) if metrics_path.is_file() else []
+        if p.online_eval_episodes == 0:  # the curve: this phase's evaluations of every epoch's policy
+            measured = {0: evals["pretrained"], p.epochs: evals["final"]}
+            measured.update({int(n.split("_")[1]): json.loads(self._eval_file(n).read_text())
+                             for n, _ in self._epoch_models()})
+            history = [{**h, "eval": measured.get(int(h["epoch"]))} for h in history]
         curves = plot_success_curves(history, self.out / CURVES_FILE, baseline=evals["random"],
                                      title="LIMT demo: online fine-tuning, success with validation instructions")
         phases = self.state["phases"]
@@ -488,8 +510,11 @@ class Demo:
         lines.append("| **multi-task** | " + " | ".join(f"**{evals[n]['multi_task']:.3f}**" for n in POLICIES) + " |")
         lines += ["", "## Online fine-tuning", "",
                   f"![success curves]({curves.name})", "",
-                  f"Per epoch: {p.online_eval_episodes} validation rollouts per task (epoch 0 = the pretrained "
-                  "policy; the dashed line is the random policy above).", ""]
+                  (f"Per epoch: {p.online_eval_episodes} validation rollouts per task (epoch 0 = the pretrained "
+                   "policy; the dashed line is the random policy above)." if p.online_eval_episodes else
+                   f"Per epoch: the policy after that epoch under the evaluation above ({p.eval_episodes} rollouts per "
+                   "task, the same start states; epoch 0 = the pretrained policy, the last = the final one; the "
+                   "dashed line is the random policy)."), ""]
         if history:
             lines += ["| epoch | updates | online episodes | multi-task success |", "|---|---|---|---|"]
             for h in history:

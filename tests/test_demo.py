@@ -48,14 +48,18 @@ def test_demo_runs_the_pipeline_and_writes_the_report(tiny_run):
     for cmd in ("limt-dataset record-play", "limt-dataset filter", "lerobot-train --config_path=",
                 "limt train-online", "limt eval"):
         assert cmd in text, cmd
-    # the same evaluation for the three policies: validation instructions, same seed and rollouts
-    evals = {n: json.loads((out / "eval" / f"{n}.json").read_text()) for n in POLICIES}
+    # the same evaluation for the three policies and every epoch between (the curve's points): validation
+    # instructions, same seed and rollouts
+    assert preset.online_eval_episodes == 0 and preset.epochs == 2
+    evals = {n: json.loads((out / "eval" / f"{n}.json").read_text()) for n in (*POLICIES, "epoch_1")}
     assert {e["seed"] for e in evals.values()} == {evals["random"]["seed"]}
     for e in evals.values():
         assert e["split"] == "val" and e["episodes_per_task"] == preset.eval_episodes
         assert set(e["per_task"]) == set(preset.task_list)
     assert evals["pretrained"]["path"].endswith("pretrain/checkpoints/last/pretrained_model")  # lerobot-train
     assert evals["final"]["path"].endswith("online/checkpoints/last/pretrained_model")
+    assert "/online/checkpoints/" in evals["epoch_1"]["path"] and "last" not in evals["epoch_1"]["path"]
+    assert "the policy after that epoch under the evaluation above" in text
     # the phases' own outputs
     step = json.loads((out / "pretrain/checkpoints/last/training_state/training_step.json").read_text())["step"]
     assert step == preset.train_steps

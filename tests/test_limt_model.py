@@ -79,7 +79,7 @@ def test_cached_dataset_gives_lerobots_loss_in_every_stage(play_dataset):
             losses.append(loss.item())
         assert losses[0] == pytest.approx(losses[1], rel=1e-5, abs=1e-6), (stage, losses)
         assert losses[1] == pytest.approx(losses[2], rel=1e-5, abs=1e-6), (stage, losses)
-    assert cached.dataset_cache is not None and cached.dataset_cache.tokens is not None  # frozen-tokenizer stages cached tokens
+    assert cached.dataset_cache is not None and cached.token_cache.tokens is not None  # frozen-tokenizer stages cached tokens
     # relabeling and D_filtered ran on these batches
     cached.config.online = False
     torch.manual_seed(1)
@@ -92,7 +92,7 @@ def test_a_training_batch_of_the_wrong_dataset_is_refused(play_dataset):
 
     meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
     p = _policy(meta, cache=True)
-    with pytest.raises(KeyError, match="not in the cached dataset"):
+    with pytest.raises(KeyError, match="not in the dataset held in memory"):
         p.forward({"index": torch.tensor([10**7])})
     with pytest.raises(KeyError, match="no 'index'"):
         p.forward({"task": ["open the drawer"]})

@@ -265,6 +265,47 @@ def test_mixture_batches_train_limt_online(tmp_path, offline_root, rollouts):
     assert any(not torch.equal(a, b) for a, b in zip(target, now))
 
 
+def test_in_memory_mixture_gives_the_disk_batches_and_the_same_online_loss(tmp_path, offline_root, rollouts):
+    """``in_memory`` (the online phase with ``cache_dataset``): the same windows as reading them from disk, for the
+    same draws, online chunks included; the frames are named, and the policy's loss with cached tokens is the same."""
+    from limt_lerobot.evaluation import make_policy_processors
+    from limt_lerobot.frame_memory import FRAME_ID_KEY
+    from limt_lerobot.online.sampling import with_sampler_keys
+
+    policy = make_tiny_policy(bc_weight=1.0, online_frozen=("tokenizer", "world_model"))
+    cfg = policy.config
+    cfg.online = True
+    buf = OnlineBuffer(tmp_path / "buf", n_max=8)
+    for epoch in (1, 2):
+        buf.append(as_episodes(rollouts), tag={"epoch": epoch})
+    disk = MixtureSampler(open_offline_dataset(offline_root, cfg), buf, cfg, p_max=0.5, seed=3)
+    mem = MixtureSampler(open_offline_dataset(offline_root, cfg), buf, cfg, p_max=0.5, seed=3, in_memory=True)
+    pre, _ = make_policy_processors(policy)
+    policy.train()
+    seen: dict[int, torch.Tensor] = {}
+    for i in range(6):
+        a, b = disk.sample(5), mem.sample(5)
+        assert disk.last_online == mem.last_online
+        assert set(a) <= set(b) and set(b) - set(a) == {FRAME_ID_KEY}
+        for k in a:
+            if isinstance(a[k], torch.Tensor):
+                assert a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]), k
+            else:
+                assert a[k] == b[k], k
+        # one id, one frame, across batches and sources
+        ids, images = b[FRAME_ID_KEY].reshape(-1), b["observation.images.static"].flatten(0, 1)
+        for j, fid in enumerate(ids.tolist()):
+            assert torch.equal(seen.setdefault(fid, images[j]), images[j])
+        losses = []
+        for batch, raw in ((a, a), (b, b), (b, b)):  # the second in-memory batch reads its tokens back
+            torch.manual_seed(i)
+            random.seed(i)
+            losses.append(policy.forward(with_sampler_keys(pre(dict(batch)), raw))[0].item())
+        assert losses[0] == pytest.approx(losses[1], rel=1e-5, abs=1e-6) == pytest.approx(losses[2], rel=1e-5, abs=1e-6)
+    assert mem.last_online > 0 or disk.p_online > 0
+    assert policy.token_cache.tokens is not None
+
+
 def test_collection_samples_actions_evaluation_takes_the_mode():
     """The policy hook the loop collects with: ``select_action(batch, sample=True)``; the default is unchanged."""
     policy = make_tiny_policy()

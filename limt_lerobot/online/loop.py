@@ -116,7 +116,7 @@ class TrainOnlineConfig:
     n_max: int | None = None  # online buffer cap, episodes (paper 5000)
     p_max: float | None = None  # maximum online share (paper 0.5)
     tasks: list[str] | None = None  # target tasks (default: the policy's)
-    eval_episodes: int = 20  # per task (paper 20)
+    eval_episodes: int = 20  # per task (paper 20); 0: no evaluation per epoch (evaluate the checkpoints instead)
     eval_steps: int | None = None  # default T
     eval_at_start: bool = True  # evaluate the pretrained policy as epoch 0
     random_baseline: bool = True  # evaluate a random policy once, the same way
@@ -183,8 +183,8 @@ def resolve(cfg: TrainOnlineConfig, policy_cfg) -> Resolved:
     for name in ("n_rollout", "episode_steps", "steps_per_epoch", "batch_size", "n_max", "eval_steps"):
         if getattr(r, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(r, name)}")
-    if cfg.epochs < 0 or cfg.eval_episodes < 1 or cfg.envs_per_task < 1:
-        raise ValueError("epochs must be >= 0, eval_episodes and envs_per_task >= 1")
+    if cfg.epochs < 0 or cfg.eval_episodes < 0 or cfg.envs_per_task < 1:
+        raise ValueError("epochs and eval_episodes must be >= 0 (0: no evaluation per epoch), envs_per_task >= 1")
     return r
 
 
@@ -363,11 +363,14 @@ def make_learner(policy, policy_cfg) -> Learner:
     return factory(policy_cfg) if callable(factory) else Learner(policy, policy_cfg)
 
 
-def make_sampler(offline, buffer, policy_cfg, p_max: float, seed: int, online_ratio: float | None):
-    """The mixture sampler; with ``online_ratio`` the online share is fixed once the buffer holds episodes."""
+def make_sampler(offline, buffer, policy_cfg, p_max: float, seed: int, online_ratio: float | None,
+                 in_memory: bool = False):
+    """The mixture sampler; with ``online_ratio`` the online share is fixed once the buffer holds episodes;
+    ``in_memory``: frames decoded once and held in memory."""
     if online_ratio is None:
-        return MixtureSampler(offline, buffer, policy_cfg, p_max, seed=seed)
-    return FixedRatioSampler(offline, buffer, policy_cfg, p_max, seed=seed, online_ratio=online_ratio)
+        return MixtureSampler(offline, buffer, policy_cfg, p_max, seed=seed, in_memory=in_memory)
+    return FixedRatioSampler(offline, buffer, policy_cfg, p_max, seed=seed, online_ratio=online_ratio,
+                             in_memory=in_memory)
 
 
 class FixedRatioSampler(MixtureSampler):
@@ -450,8 +453,10 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
     res = resolve(cfg, policy_cfg)
     if hasattr(policy_cfg, "online"):
         policy_cfg.online = True
-    if getattr(policy_cfg, "cache_dataset", False):
-        policy_cfg.cache_dataset = False  # online batches mix in the growing buffer: windows come from the loader
+    in_memory = bool(getattr(policy_cfg, "cache_dataset", False))
+    if in_memory:
+        # the sampler holds the offline data and the buffer's chunks in memory and builds the windows itself
+        policy_cfg.cache_dataset = False
     for name in ("n_rollout", "episode_steps", "steps_per_epoch", "n_max", "p_max"):
         if hasattr(policy_cfg, name):
             setattr(policy_cfg, name, getattr(res, name))
@@ -479,7 +484,8 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
         if "observation.images.static" in offline.meta.features else 64
     buffer = OnlineBuffer(out / BUFFER_DIR, res.n_max, image_size=image_size,
                           geometry=getattr(cfg.env, "reward_geometry", None))
-    sampler = make_sampler(offline, buffer, policy_cfg, res.p_max, cfg.seed + 7 + step, learner.online_ratio)
+    sampler = make_sampler(offline, buffer, policy_cfg, res.p_max, cfg.seed + 7 + step, learner.online_ratio,
+                           in_memory=in_memory)
 
     history: list[dict] = list(state["history"]) if state else []
     baseline = state.get("random_baseline") if state else None
@@ -503,24 +509,27 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
     try:
         train_envs = TaskEnvs(cfg.env, res.tasks, max(1, min(cfg.envs_per_task, per_task_max)), split="train",
                               max_steps=res.episode_steps, use_async_envs=cfg.use_async_envs)
-        eval_envs = TaskEnvs(cfg.env, res.tasks, min(cfg.eval_envs_per_task or cfg.envs_per_task, cfg.eval_episodes),
-                             split="val", max_steps=res.eval_steps, use_async_envs=cfg.use_async_envs)
+        if cfg.eval_episodes > 0:
+            eval_envs = TaskEnvs(cfg.env, res.tasks, min(cfg.eval_envs_per_task or cfg.envs_per_task, cfg.eval_episodes),
+                                 split="val", max_steps=res.eval_steps, use_async_envs=cfg.use_async_envs)
         collector = learner.actor(train_envs.env_cfg, preprocessor, postprocessor, sample=cfg.rollout_sampling)
-        evaluator = learner.actor(eval_envs.env_cfg, preprocessor, postprocessor)
+        evaluator = learner.actor((eval_envs or train_envs).env_cfg, preprocessor, postprocessor)
         eval_seed = cfg.seed + EVAL_SEED_OFFSET
 
         def run_eval(actor, desc):
+            if eval_envs is None:
+                return None
             r = evaluate(actor, eval_envs, cfg.eval_episodes, res.eval_steps, eval_seed, progress=cfg.progress, desc=desc)
             return r.as_dict()
 
         if state is None:  # a fresh run: epoch 0 = the pretrained policy (and the random baseline)
             progress(epoch=0, phase="eval", step=step)
             entry = {"epoch": 0, "step": 0, "buffer_episodes": 0, "p_online": 0.0}
-            if cfg.eval_at_start:
+            if cfg.eval_at_start and eval_envs is not None:
                 entry["eval"] = run_eval(evaluator, "eval epoch 0 (pretrained)")
                 log.info("epoch 0 (pretrained): multi-task success %.3f %s", entry["eval"]["multi_task"],
                          _fmt(entry["eval"]["per_task"]))
-            if cfg.random_baseline:
+            if cfg.random_baseline and eval_envs is not None:
                 baseline = run_eval(RandomActor(cfg.seed), "eval random policy")
                 log.info("random policy: multi-task success %.3f %s", baseline["multi_task"], _fmt(baseline["per_task"]))
             history.append(entry)
@@ -594,9 +603,10 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
                      "p_online": sampler.p_online, "online_sample_share": n_online / max(1, len(rows) * res.batch_size),
                      "rollout_success": rollout_success, "train": _mean_metrics(rows), "eval": ev, "times": times}
             history.append(entry)
-            log.info("epoch %d: multi-task success %.3f %s | buffer %d, p_online %.3f, loss %.4f, %.2fs/update",
-                     epoch, ev["multi_task"], _fmt(ev["per_task"]), buffer.num_episodes, sampler.p_online,
-                     entry["train"].get("loss", float("nan")), times["update_s"])
+            log.info("epoch %d: multi-task success %s %s | buffer %d, p_online %.3f, loss %.4f, %.2fs/update",
+                     epoch, "n/a" if ev is None else f"{ev['multi_task']:.3f}", "" if ev is None else _fmt(ev["per_task"]),
+                     buffer.num_episodes, sampler.p_online, entry["train"].get("loss", float("nan")),
+                     times["update_s"])
             # ---- 4. checkpoint, then the metrics files
             progress(epoch=epoch, phase="checkpoint", step=step)
             save_checkpoint(out, step, policy, learner.optimizer, preprocessor, postprocessor,

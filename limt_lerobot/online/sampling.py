@@ -31,8 +31,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from limt_lerobot.dataset_contract import IMITATE_KEY
+from limt_lerobot.frame_memory import FRAME_ID_KEY, FrameMemory, concat_batches
 from limt_lerobot.online.buffer import OnlineBuffer
 
 # shares of (first half, third quarter, last quarter)
@@ -81,6 +83,8 @@ class _Source:
     lengths: np.ndarray
     # per episode: frames before this index have actions worth imitating (None: every frame)
     imitate_until: np.ndarray | None = None
+    memory: FrameMemory | None = None  # the dataset's frames in memory (``in_memory``)
+    id_offset: int = 0  # added to its rows in FRAME_ID_KEY (unique over the sampler's sources)
 
 
 def _episode_table(dataset) -> tuple[np.ndarray, np.ndarray]:
@@ -132,7 +136,7 @@ def with_sampler_keys(processed: dict, raw: dict) -> dict:
     """``processed`` (a LeRobot preprocessor's output) with the keys the sampler adds (``IMITATE_KEY``) put back:
     LeRobot's pipeline keeps only the keys it knows (observations, action, reward, padding, task)."""
     dev = processed["action"].device if isinstance(processed.get("action"), torch.Tensor) else None
-    for k in (IMITATE_KEY,):
+    for k in (IMITATE_KEY, FRAME_ID_KEY):
         if k in raw and k not in processed:
             processed[k] = raw[k].to(dev) if dev is not None else raw[k]
     return processed
@@ -147,10 +151,15 @@ class MixtureSampler:
         policy_config: the policy's ``PreTrainedConfig`` (its delta indices give the online windows).
         p_max: maximum online share; ``n_max`` comes from the buffer.
         seed: seed of the sampler's own generator (episode, start and mixture draws).
+        in_memory: hold every source's frames in memory (decoded once; ``limt_lerobot.frame_memory``) and name each
+            window frame in ``FRAME_ID_KEY``; the same batches as reading them from disk, for the same draws.
     """
 
-    def __init__(self, offline, buffer: OnlineBuffer | None, policy_config, p_max: float, seed: int = 0):
-        self.offline = _Source(offline, *_episode_table(offline))
+    def __init__(self, offline, buffer: OnlineBuffer | None, policy_config, p_max: float, seed: int = 0,
+                 in_memory: bool = False):
+        self.in_memory = bool(in_memory)
+        self._next_id = 0
+        self.offline = self._source(offline, *_episode_table(offline))
         if len(self.offline.starts) == 0:
             raise ValueError("the offline dataset has no episodes")
         self.buffer = buffer
@@ -163,6 +172,16 @@ class MixtureSampler:
         self._opened: dict[int, object] = {}
         self.last_online = 0
         self.refresh()
+
+    def _source(self, dataset, starts, lengths, imitate_until=None) -> _Source:
+        if not self.in_memory:
+            return _Source(dataset, starts, lengths, imitate_until)
+        memory = getattr(dataset, "_limt_memory", None)
+        if memory is None:
+            memory = FrameMemory(dataset)
+            dataset._limt_memory = memory  # a chunk's source is rebuilt on every refresh; its frames are not
+            dataset._limt_id_offset, self._next_id = self._next_id, self._next_id + len(memory)
+        return _Source(dataset, starts, lengths, imitate_until, memory, dataset._limt_id_offset)
 
     @property
     def n_online(self) -> int:
@@ -184,8 +203,8 @@ class MixtureSampler:
             if info.seq not in self._opened:
                 self._opened[info.seq] = self.buffer.open_chunk(info.seq, policy_config=self.policy_config)
             n = info.num_episodes - first
-            sources.append(_Source(self._opened[info.seq], np.asarray(info.starts[first:], np.int64),
-                                   np.asarray(info.lengths[first:], np.int64), _imitate_until(info)[first:]))
+            sources.append(self._source(self._opened[info.seq], np.asarray(info.starts[first:], np.int64),
+                                        np.asarray(info.lengths[first:], np.int64), _imitate_until(info)[first:]))
             index.extend((len(sources) - 1, e) for e in range(n))
         self._online = sources
         self._online_index = np.asarray(index, np.int64).reshape(-1, 2)
@@ -199,14 +218,20 @@ class MixtureSampler:
             raise ValueError("the online buffer is empty")
         return self.rng.choice(len(self._online_index), size=n, p=self._online_probs)
 
-    def _window(self, source: _Source, episode: int) -> dict:
+    @staticmethod
+    def _imitate(source: _Source, episode: int, start: int, n: int) -> Tensor:
+        if source.imitate_until is None:  # offline play: every recorded action (padding is flagged apart)
+            return torch.ones(n, dtype=torch.bool)
+        return torch.arange(start, start + n) < int(source.imitate_until[episode])
+
+    def _window(self, source: _Source, episode: int) -> dict | tuple[_Source, int, int]:
+        """A window starting at a uniform frame of the episode: read from disk, or (source, episode, start)."""
         start = int(self.rng.integers(int(source.lengths[episode])))
+        if source.memory is not None:
+            return source, episode, start
         item = source.dataset[int(source.starts[episode]) + start]
         n = item["action"].shape[0] if item["action"].dim() > 1 else 1
-        if source.imitate_until is None:  # offline play: every recorded action (padding is flagged apart)
-            item[IMITATE_KEY] = torch.ones(n, dtype=torch.bool)
-        else:
-            item[IMITATE_KEY] = torch.arange(start, start + n) < int(source.imitate_until[episode])
+        item[IMITATE_KEY] = self._imitate(source, episode, start, n)
         return item
 
     def sample(self, batch_size: int) -> dict:
@@ -219,4 +244,18 @@ class MixtureSampler:
             s, e = self._online_index[i]
             items.append(self._window(self._online[s], int(e)))
         self.last_online = n_on
-        return collate(items)
+        return self._memory_batch(items) if self.in_memory else collate(items)
+
+    def _memory_batch(self, draws: list[tuple[_Source, int, int]]) -> dict:
+        groups: dict[int, list[int]] = {}
+        for pos, (src, _, _) in enumerate(draws):
+            groups.setdefault(id(src), []).append(pos)
+        parts = []
+        for positions in groups.values():
+            src = draws[positions[0]][0]
+            index = np.asarray([int(src.starts[draws[p][1]]) + draws[p][2] for p in positions], np.int64)
+            b = src.memory.batch(src.memory.rows_of(index), id_offset=src.id_offset)
+            n = b["action"].shape[1] if b["action"].dim() > 2 else 1
+            b[IMITATE_KEY] = torch.stack([self._imitate(src, draws[p][1], draws[p][2], n) for p in positions])
+            parts.append((b, positions))
+        return concat_batches(parts, len(draws))

@@ -21,6 +21,7 @@ from limt_lerobot.models.limt import STAGES, LIMTBatch, LIMTModel
 from limt_lerobot.processing import resize_images
 
 from .configuration_limt import STATE_KEY, LIMTConfig
+from .dataset_cache import FRAME_ID_KEY, TokenCache
 
 log = logging.getLogger(__name__)
 LEGACY_TOP_LEVEL = ("tokenizer.", "world_model.", "actor_critic.", "scene_probe.", "proprio_mean", "proprio_std",
@@ -45,6 +46,7 @@ class LIMTPolicy(PreTrainedPolicy):
         self._relabel_reason = _check_dataset(config, spec, dataset_meta)
         self._notices: set[str] = set()
         self._cache = None  # DatasetWindows, built on the first cached forward
+        self._token_cache = TokenCache()  # tokens of frames the batches name (FRAME_ID_KEY)
         self._tokenizer_version = 0  # advanced by every update that trains the tokenizer
         self.reset()
 
@@ -84,15 +86,15 @@ class LIMTPolicy(PreTrainedPolicy):
 
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         stage = self.stage
-        rows = None
         if self.config.cache_dataset:
-            batch, rows = self._cached_windows(batch)
+            batch = self._cached_windows(batch)
         mb = self.model_batch(batch)
-        if rows is not None and not self.model.tokenizer_trains(stage) and stage != "tokenizer":
+        ids = batch.get(FRAME_ID_KEY)
+        if ids is not None and ids.shape == mb.valid.shape and stage != "tokenizer" \
+                and not self.model.tokenizer_trains(stage):
             model = self.model
-            mb.tokens = self._cache.tokens_for(rows, self._tokenizer_version,
-                                               lambda im, st: model.tokenize(im, model.normalize_proprio(st)),
-                                               model.proprio_mean.device)
+            mb.tokens = self._token_cache.tokens_for(ids, self._tokenizer_version, mb.images, mb.state,
+                                                     lambda im, st: model.tokenize(im, model.normalize_proprio(st)))
         loss, metrics = self.model.compute_loss(mb, stage, update=int(self.train_step))
         metrics.update({"stage": float(STAGES.index(stage)), "train_step": float(int(self.train_step))})
         return loss, metrics
@@ -127,7 +129,7 @@ class LIMTPolicy(PreTrainedPolicy):
                          rewards=rewards, scene=None if scene is None else scene.float(),
                          imitate=None if imitate is None else imitate.reshape(b, -1).bool())
 
-    def _cached_windows(self, batch: dict) -> tuple[dict, object]:
+    def _cached_windows(self, batch: dict) -> dict:
         if "index" not in batch:
             raise KeyError("cache_dataset reads each sample's window by its frame index: the batch has no 'index' "
                            "(LeRobot datasets provide it)")
@@ -146,13 +148,18 @@ class LIMTPolicy(PreTrainedPolicy):
         return self._cache.windows(batch["index"], self.model.proprio_mean.device)
 
     @property
+    def token_cache(self) -> TokenCache:
+        """Tokens of the frames batches name in ``FRAME_ID_KEY``, kept while the tokenizer does not change."""
+        return self._token_cache
+
+    @property
     def dataset_cache(self):
         """The in-memory training dataset of ``cache_dataset`` (None until the first cached forward)."""
         return self._cache
 
     def attach_dataset(self, dataset_meta) -> None:
         """The dataset ``cache_dataset`` reads (lerobot-train passes it at construction)."""
-        self._dataset_meta, self._cache = dataset_meta, None
+        self._dataset_meta, self._cache, self._token_cache = dataset_meta, None, TokenCache()
 
     def _check_batch(self, batch: dict, keys: list[str]) -> None:
         missing = [k for k in keys if k not in batch]
