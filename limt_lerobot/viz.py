@@ -52,7 +52,8 @@ def plot_success_curves(history: Sequence[dict], out: str | Path, baseline: dict
     ax.set_ylim(-3, 103)
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)

@@ -1,0 +1,96 @@
+"""Seconds per online update of LIMT: the sampler's windows from memory (``cache_dataset``) against from disk.
+
+Loads a pretrained checkpoint as ``limt train-online`` does (online stage, tokenizer and world model frozen),
+fills an online buffer with a few rollouts, and times, for each mode on the same draws, the sampler's batch
+(``data_s``) and one ``update_step`` (``update_s``: the loss, the backward pass, the optimiser step). The
+in-memory mode reads the offline dataset and the buffer's chunks from memory and the policy's token cache.
+
+    .venv/bin/python bench/online_update_speed.py --policy-path outputs/demo/pretrain/checkpoints/last/pretrained_model \
+        --dataset outputs/demo/data/play_filtered [--updates 30] [--batch-size 32]
+
+Writes outputs/bench/online_update_speed.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_mode(policy_path: Path, dataset: Path, in_memory: bool, updates: int, batch_size: int, buffer_root: Path,
+             seed: int) -> dict:
+    import torch
+
+    from limt_lerobot.evaluation import ensure_plugins, load_policy, make_policy_processors
+    from limt_lerobot.online.buffer import OnlineBuffer
+    from limt_lerobot.online.loop import make_learner, make_sampler
+    from limt_lerobot.online.sampling import open_offline_dataset, with_sampler_keys
+    from lerobot.configs.policies import PreTrainedConfig
+
+    ensure_plugins()
+    cfg = PreTrainedConfig.from_pretrained(policy_path)
+    cfg.online, cfg.cache_dataset, cfg.online_frozen = True, False, ("tokenizer", "world_model")
+    torch.manual_seed(seed)
+    policy = load_policy(policy_path, config=cfg)
+    pre, _ = make_policy_processors(policy)
+    learner = make_learner(policy, cfg)
+    buffer = OnlineBuffer(buffer_root, 150)
+    t0 = time.perf_counter()
+    sampler = make_sampler(open_offline_dataset(dataset, cfg), buffer, cfg, 0.5, seed, None, in_memory=in_memory)
+    setup_s = time.perf_counter() - t0
+    data, upd = [], []
+    policy.train()
+    for i in range(updates):
+        t0 = time.perf_counter()
+        raw = sampler.sample(batch_size)
+        batch = with_sampler_keys(pre(raw), raw)
+        t1 = time.perf_counter()
+        learner.update(batch)
+        t2 = time.perf_counter()
+        if i >= 2:  # the first updates fill the token cache
+            data.append(t1 - t0)
+            upd.append(t2 - t1)
+    return {"in_memory": in_memory, "setup_s": round(setup_s, 2), "data_s": round(statistics.median(data), 4),
+            "update_s": round(statistics.median(upd), 4),
+            "seconds_per_update": round(statistics.median(data) + statistics.median(upd), 4),
+            "updates_timed": len(upd)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--policy-path", required=True, type=Path)
+    ap.add_argument("--dataset", required=True, type=Path, help="D_filtered (limt-dataset filter)")
+    ap.add_argument("--updates", type=int, default=30)
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench" / "online_update_speed.json")
+    args = ap.parse_args(argv)
+    import tempfile
+
+    rows = []
+    for in_memory in (False, True):
+        with tempfile.TemporaryDirectory() as tmp:
+            row = run_mode(args.policy_path, args.dataset, in_memory, args.updates, args.batch_size, Path(tmp) / "buf", 0)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    disk, mem = rows
+    doc = {"policy_path": str(args.policy_path), "dataset": str(args.dataset), "batch_size": args.batch_size,
+           "updates": args.updates, "modes": rows,
+           "speedup": round(disk["seconds_per_update"] / mem["seconds_per_update"], 2),
+           "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+           "note": "offline windows only (an empty buffer): the cost per window is the same for the buffer's chunks"}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(doc, indent=2))
+    print(f"online update: {disk['seconds_per_update']:.3f} s from disk, {mem['seconds_per_update']:.3f} s in memory "
+          f"({doc['speedup']}x); {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
