@@ -26,6 +26,7 @@ it does not know, so the loop puts it back with ``with_sampler_keys``.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,6 +37,8 @@ from torch import Tensor
 from limt_lerobot.dataset_contract import IMITATE_KEY
 from limt_lerobot.frame_memory import FRAME_ID_KEY, FrameMemory, concat_batches
 from limt_lerobot.online.buffer import OnlineBuffer
+
+log = logging.getLogger(__name__)
 
 # shares of (first half, third quarter, last quarter)
 QUARTER_SHARES = (0.25, 0.25, 0.5)
@@ -158,8 +161,13 @@ class MixtureSampler:
     def __init__(self, offline, buffer: OnlineBuffer | None, policy_config, p_max: float, seed: int = 0,
                  in_memory: bool = False):
         self.in_memory = bool(in_memory)
+        if self.in_memory and offline.meta.video_keys:
+            log.warning("the offline dataset stores %s as videos: windows are read from disk, not from memory",
+                        offline.meta.video_keys)
+            self.in_memory = False
+        self._memory: dict[object, tuple[FrameMemory, int]] = {}  # "offline" / chunk seq -> (frames, id offset)
         self._next_id = 0
-        self.offline = self._source(offline, *_episode_table(offline))
+        self.offline = self._source("offline", offline, *_episode_table(offline))
         if len(self.offline.starts) == 0:
             raise ValueError("the offline dataset has no episodes")
         self.buffer = buffer
@@ -173,15 +181,17 @@ class MixtureSampler:
         self.last_online = 0
         self.refresh()
 
-    def _source(self, dataset, starts, lengths, imitate_until=None) -> _Source:
+    def _source(self, key, dataset, starts, lengths, imitate_until=None) -> _Source:
+        """The source of ``dataset`` (``key``: "offline" or the chunk's seq); in memory, its frames are decoded on
+        its first use only (a chunk's source is rebuilt on every refresh)."""
         if not self.in_memory:
             return _Source(dataset, starts, lengths, imitate_until)
-        memory = getattr(dataset, "_limt_memory", None)
-        if memory is None:
+        if key not in self._memory:
             memory = FrameMemory(dataset)
-            dataset._limt_memory = memory  # a chunk's source is rebuilt on every refresh; its frames are not
-            dataset._limt_id_offset, self._next_id = self._next_id, self._next_id + len(memory)
-        return _Source(dataset, starts, lengths, imitate_until, memory, dataset._limt_id_offset)
+            self._memory[key] = (memory, self._next_id)
+            self._next_id += len(memory)
+        memory, offset = self._memory[key]
+        return _Source(dataset, starts, lengths, imitate_until, memory, offset)
 
     @property
     def n_online(self) -> int:
@@ -198,12 +208,13 @@ class MixtureSampler:
         live = self.buffer.live_chunks()
         keep = {info.seq for info, _ in live}
         self._opened = {s: d for s, d in self._opened.items() if s in keep}
+        self._memory = {k: m for k, m in self._memory.items() if k == "offline" or k in keep}
         sources, index = [], []
         for info, first in live:
             if info.seq not in self._opened:
                 self._opened[info.seq] = self.buffer.open_chunk(info.seq, policy_config=self.policy_config)
             n = info.num_episodes - first
-            sources.append(self._source(self._opened[info.seq], np.asarray(info.starts[first:], np.int64),
+            sources.append(self._source(info.seq, self._opened[info.seq], np.asarray(info.starts[first:], np.int64),
                                         np.asarray(info.lengths[first:], np.int64), _imitate_until(info)[first:]))
             index.extend((len(sources) - 1, e) for e in range(n))
         self._online = sources
