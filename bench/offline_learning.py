@@ -45,7 +45,8 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=str(ROOT / "configs" / "cpu.json"))
     ap.add_argument("--steps", type=int, default=None, help="override the config's total updates")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--extra", nargs="*", default=[], help="extra lerobot-train overrides, e.g. --policy.actor_critic.bc_weight=0")
+    ap.add_argument("--extra", action="append", default=[],
+                    help="one more lerobot-train override per use, e.g. --extra=--policy.actor_critic.bc_weight=0")
     ap.add_argument("--skip-train", action="store_true", help="only evaluate an existing run in --out")
     args = ap.parse_args(argv)
 
@@ -58,6 +59,9 @@ def main(argv=None) -> int:
     train_dir = out / "train"
     cfg = json.loads(Path(args.config).read_text())
     steps = args.steps or cfg["steps"]
+    if args.skip_train:  # the run's own count, not the config's
+        state = train_dir / "checkpoints" / "last" / "training_state" / "training_step.json"
+        steps = json.loads(state.read_text())["step"] if state.is_file() else steps
     t0 = time.time()
     if not args.skip_train:
         cmd = [str(VENV_BIN / "lerobot-train"), f"--config_path={args.config}", "--dataset.repo_id=local/play_train",
