@@ -312,12 +312,12 @@ class LIMTModel(nn.Module):
                                        scene[:, 1:].float(), scene[:, :-1].float(), self.config.reward_geometry)
         return rewards
 
-    def world_model_loss(self, batch: LIMTBatch, stage: str, metrics: dict) -> Tensor:
-        """The world model's losses; ``world_model``: relabeling of non-target samples, ``filtered``: target-task
-        samples only. Both need the registry (``batch.relabel_off`` None); without it the batch is used as is.
-        The first ``world_model.batch_size`` windows of the batch are used."""
-        batch = batch.head(self.config.world_model.batch_size)
-        tokens = self.batch_tokens(batch)
+    def world_model_targets(self, batch: LIMTBatch, stage: str, metrics: dict | None = None):
+        """Rewards, ends, step validity, task ids and instructions the world model learns from in ``stage``:
+        ``world_model`` relabels non-target samples to a target task (one of its training instructions, rewards
+        recomputed by the registry), ``filtered`` keeps target-task samples only. Both need the registry
+        (``batch.relabel_off`` None); without it the batch is used as is."""
+        metrics = {} if metrics is None else metrics
         rewards, ends, step_valid = self.step_rewards(batch)
         task_ids, texts = batch.task_ids, list(batch.texts)
         is_target = torch.isin(task_ids, self.target_ids)
@@ -335,6 +335,14 @@ class LIMTModel(nn.Module):
         elif stage == "filtered" and not batch.relabel_off:
             step_valid = step_valid & is_target[:, None]
             metrics["filtered_frac"] = float(is_target.float().mean())
+        return rewards, ends, step_valid, task_ids, texts
+
+    def world_model_loss(self, batch: LIMTBatch, stage: str, metrics: dict) -> Tensor:
+        """The world model's losses on :meth:`world_model_targets`; the first ``world_model.batch_size`` windows
+        of the batch are used."""
+        batch = batch.head(self.config.world_model.batch_size)
+        tokens = self.batch_tokens(batch)
+        rewards, ends, step_valid, task_ids, texts = self.world_model_targets(batch, stage, metrics)
         if not bool(step_valid.any()):
             return batch.state.new_zeros(())
         step_valid = torch.cumprod(step_valid.long(), 1).bool()  # a step is valid only if all earlier ones are

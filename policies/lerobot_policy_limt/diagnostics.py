@@ -17,6 +17,7 @@ Used by tests/test_policy.py (tiny) and bench/offline_learning.py (the cpu confi
 from __future__ import annotations
 
 import math
+import random
 from pathlib import Path
 
 import numpy as np
@@ -86,23 +87,49 @@ def tokenizer_report(policy: LIMTPolicy, batch: dict) -> dict:
     }
 
 
-def _tokens_actions_lang(policy: LIMTPolicy, batch: dict):
-    valid = ~batch[f"{STATE_KEY}_is_pad"]
-    proprio_n = policy.model.normalize_proprio(batch[STATE_KEY])
-    tokens = policy.model.tokenize(batch[IMAGE_KEY], proprio_n)
-    lang = policy.model.embed_instructions(list(batch["task"]))
-    return valid, proprio_n, tokens, lang
-
-
 @torch.no_grad()
 def world_model_report(policy: LIMTPolicy, batch: dict, seed: int = 0, png_path: str | Path | None = None) -> dict:
-    """Teacher-forced metrics, open-loop effector tracking and expert-vs-random ranking on held-out windows."""
+    """Teacher-forced metrics, open-loop effector tracking and expert-vs-random ranking on held-out windows.
+
+    The windows are scored as the world-model stage trains on them (``LIMTModel.world_model_targets``):
+    target-task windows with their own instruction and reward, the others relabeled to a target task with the
+    registry's reward. The headline figures are over all windows; ``by_group`` splits them, and
+    ``as_recorded`` scores every window with its own (possibly non-target) instruction, a world the
+    relabeling stage never shows the model."""
     policy.eval()
+    model = policy.model
+    mb = policy.model_batch(batch)
+    torch.manual_seed(seed)
+    random.seed(seed)
+    rewards, ends, step_valid, task_ids, texts = model.world_model_targets(mb, "world_model")
+    step_valid = torch.cumprod(step_valid.long(), 1).bool()
+    proprio_n = model.normalize_proprio(batch[STATE_KEY])
+    tokens = model.tokenize(batch[IMAGE_KEY], proprio_n)
+    is_target = torch.isin(mb.task_ids, model.target_ids)
+    out = _world_model_scores(policy, batch, tokens, proprio_n, model.embed_instructions(texts, task_ids), rewards,
+                              ends, step_valid, seed, png_path)
+    out["windows_target_task"] = int(is_target.sum())
+    out["by_group"] = {}
+    for name, mask in (("target_task", is_target), ("relabeled", ~is_target)):
+        if int(mask.sum()) >= 2:
+            sub = {k: v[mask] if isinstance(v, torch.Tensor) else v for k, v in batch.items() if k != "task"}
+            out["by_group"][name] = _world_model_scores(
+                policy, sub, tokens[mask], proprio_n[mask], model.embed_instructions(
+                    [t for t, m in zip(texts, mask.tolist()) if m], task_ids[mask]),
+                rewards[mask], ends[mask], step_valid[mask], seed, None)
+    rec_rewards, rec_ends, rec_valid = model.step_rewards(mb)
+    rec_valid = torch.cumprod(rec_valid.long(), 1).bool()
+    rec = _world_model_scores(policy, batch, tokens, proprio_n, model.embed_instructions(list(batch["task"])),
+                              rec_rewards, rec_ends, rec_valid, seed, None)
+    out["as_recorded"] = {k: rec[k] for k in ("reward_mse_over_variance", "imagined_return_expert",
+                                               "true_return_expert", "expert_ranked_above_random") if k in rec}
+    return out
+
+
+def _world_model_scores(policy, batch, tokens, proprio_n, lang, rewards, ends, step_valid, seed, png_path) -> dict:
     cfg = policy.config
     h = cfg.horizon
-    valid, proprio_n, tokens, lang = _tokens_actions_lang(policy, batch)
-    rewards, ends, step_valid = policy.model.step_rewards(policy.model_batch(batch))
-    step_valid = torch.cumprod(step_valid.long(), 1).bool()
+    valid = ~batch[f"{STATE_KEY}_is_pad"]
     actions = batch["action"][:, : valid.shape[1]]
     proprio_next = torch.cat([proprio_n[:, 1:], torch.full_like(proprio_n[:, :1], float("nan"))], 1)
     _, m = policy.world_model.compute_loss(tokens, actions, lang, rewards, ends, step_valid, proprio_next=proprio_next)
@@ -117,7 +144,7 @@ def world_model_report(policy: LIMTPolicy, batch: dict, seed: int = 0, png_path:
     out["reward_mse_over_variance"] = out["reward_mse"] / max(out["reward_variance"], 1e-9)
 
     # open loop: H imagined steps with the recorded actions, from the window's first frame
-    full = step_valid.all(1)
+    full = step_valid[:, :h].all(1) & valid[:, h]
     if full.sum() >= 2:
         sel = full.nonzero().flatten()
         start, acts = tokens[sel, 0], actions[sel, :h]
