@@ -19,7 +19,7 @@ final epoch, mean +- std over the finished seeds, with the budget), with ``succe
 epochs per task, mean and std over seeds), ``tsne_instructions.png`` (MiniLM embeddings of the training and
 validation instructions) and ``imagined_trajectories.png`` (a LIMT checkpoint's imagination under its actor,
 decoded to images; ``imagined_open_loop.png`` beside it: open loop with recorded actions, from
-``lerobot_policy_limt.diagnostics``).
+``limt_lerobot.diagnostics``).
 
 The config (JSON; relative paths are relative to the config file) -- see ``configs/experiments/cpu.json``::
 
@@ -342,10 +342,9 @@ def fresh_checkpoint(method: Method, exp: Experiment, seed: int, dest: Path, tok
     limt = None
     extra = {}
     if tokenizer_ckpt is not None:
-        from limt_lerobot.baselines.configuration_mtsac import tokenizer_spec_of
 
         limt = load_policy(tokenizer_ckpt, device="cpu")
-        extra = dict(encoder="token", tokenizer_spec=tokenizer_spec_of(limt.config),
+        extra = dict(encoder="token", tokenizer_spec=limt.config.tokenizer.to_spec(),
                      tokenizer_source=str(tokenizer_ckpt), image_size=int(limt.config.image_size))
     cfg = _policy_config(method, exp, seed, **extra)
     meta = _dataset_meta(exp.offline)
@@ -693,7 +692,7 @@ def _results_markdown(exp: Experiment, doc: dict) -> str:
 def tsne_figure(tasks, out: Path, seed: int = 0) -> Path:
     """MiniLM embeddings of every training and the validation instruction of ``tasks``, in 2-d."""
     from limt_lerobot import viz
-    from limt_lerobot.baselines.common import shared_encoder
+    from limt_lerobot.models.instructions import registry_encoder
     from limt_lerobot.tasks import get_task
 
     texts, labels, held = [], [], []
@@ -703,7 +702,7 @@ def tsne_figure(tasks, out: Path, seed: int = 0) -> Path:
             texts.append(s), labels.append(t), held.append(False)
         if task.val_instruction:
             texts.append(task.val_instruction), labels.append(t), held.append(True)
-    emb = shared_encoder("minilm").encode(texts).numpy()
+    emb = registry_encoder("minilm").encode(texts).numpy()
     return viz.plot_instruction_tsne(emb, labels, out, markers=held, seed=seed,
                                      title="all-MiniLM-L6-v2 instruction embeddings (t-SNE)")
 
@@ -716,11 +715,11 @@ def imagined_figures(ckpt: Path, dataset_root: Path, tasks, out: Path, open_loop
     import torch
 
     from limt_lerobot import viz
-    from limt_lerobot.baselines.common import IMAGE_KEY, STATE_KEY, batch_task_ids
+    from limt_lerobot.dataset_contract import IMAGE_KEY
+    from limt_lerobot.diagnostics import held_out_batch, world_model_report
+    from limt_lerobot.features import STATE_KEY, batch_tasks
     from limt_lerobot.evaluation import load_policy
     from limt_lerobot.tasks import get_task, task_index
-
-    from lerobot_policy_limt.diagnostics import held_out_batch, world_model_report  # the LIMT plugin's own checks
 
     policy = load_policy(ckpt, device="cpu")
     policy.eval()
@@ -730,7 +729,7 @@ def imagined_figures(ckpt: Path, dataset_root: Path, tasks, out: Path, open_loop
     tasks = list(tasks)[:max_tasks]
     k = min(len(tasks), batch[IMAGE_KEY].shape[0])
     # each task starts from a window of its own episodes where there is one (a state where it is feasible)
-    tid = batch_task_ids(batch).tolist()
+    tid = batch_tasks(batch).ids.tolist()
     rows_idx = [next((j for j, v in enumerate(tid) if v == task_index(t)), i) for i, t in enumerate(tasks[:k])]
     images, state = batch[IMAGE_KEY][rows_idx, 0].float(), batch[STATE_KEY][rows_idx, 0].float()
     texts = [get_task(t).val_instruction for t in tasks[:k]]

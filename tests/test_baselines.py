@@ -91,8 +91,8 @@ def mtsac_token():
     """MT-SAC:token holding the frozen tokenizer of a tiny LIMT (the experiment's ``tokenizer_from``)."""
     from test_online import make_tiny_policy
 
-    from limt_lerobot.baselines.configuration_mtsac import mtsac_token_config
-    from limt_lerobot.baselines.modeling_mtsac import MTSACPolicy
+    from lerobot_policy_limt.configuration_mtsac import mtsac_token_config
+    from lerobot_policy_limt.modeling_mtsac import MTSACPolicy
 
     limt = make_tiny_policy()
     limt.model.proprio_mean.fill_(0.3)
@@ -237,8 +237,8 @@ def test_mtsac_relabels_goals_with_rewards_from_the_state():
 
 
 def test_mtsac_token_keeps_the_limt_tokenizer_frozen():
-    from limt_lerobot.baselines.configuration_mtsac import mtsac_token_config
-    from limt_lerobot.baselines.modeling_mtsac import MTSACPolicy
+    from lerobot_policy_limt.configuration_mtsac import mtsac_token_config
+    from lerobot_policy_limt.modeling_mtsac import MTSACPolicy
     from limt_lerobot.online.loop import make_learner
 
     policy, limt = mtsac_token()

@@ -20,7 +20,7 @@ from safetensors.torch import load_file
 
 import lerobot_policy_limt  # noqa: F401  (registers the plugin)
 from lerobot_policy_limt import LIMTConfig, LIMTPolicy
-from lerobot_policy_limt.diagnostics import action_by_instruction, collate, tokenizer_report, window_dataset
+from limt_lerobot.diagnostics import action_by_instruction, collate, tokenizer_report, window_dataset
 from lerobot_policy_limt.hub import HubUnreachableError, push_checkpoint
 
 BIN = Path(sys.executable).parent

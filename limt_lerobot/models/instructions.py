@@ -13,6 +13,8 @@ become. The departures and their measured effects are listed in ``docs/departure
 
 from __future__ import annotations
 
+import random
+import threading
 from dataclasses import dataclass
 
 import torch
@@ -65,20 +67,36 @@ def training_paraphrases() -> list[str]:
     return [text for name in PLAY_TASKS for text in get_task(name).train_instructions]
 
 
+def training_instructions(task_ids: Tensor) -> list[str]:
+    """One random training instruction of each task id (a registry index)."""
+    return [random.choice(get_task(ALL_TASKS[int(i)]).train_instructions) for i in task_ids]
+
+
+def relabel_goals(task_ids: Tensor, texts: list[str], targets: Tensor, weights: Tensor, probability: float
+                  ) -> tuple[Tensor, list[str], Tensor]:
+    """The paper's directive relabeling: non-target samples always, the others with ``probability``, get a target
+    task drawn with ``weights`` and one of its training instructions. Returns (task ids, texts, swapped (B,))."""
+    tid, texts = task_ids.clone(), list(texts)
+    targets = targets.to(tid.device)
+    swap = ~torch.isin(tid, targets) | (torch.rand(tid.shape, device=tid.device) < probability)
+    if bool(swap.any()):
+        draw = torch.multinomial(weights.float(), int(swap.sum()), replacement=True).to(tid.device)
+        tid[swap] = targets[draw]
+        for i, text in zip(swap.nonzero().flatten().tolist(), training_instructions(tid[swap])):
+            texts[i] = text
+    return tid, texts, swap
+
+
 class InstructionFrontEnd:
     """Encoders, the training-paraphrase bank and the snap classifier, built lazily and kept out of checkpoints."""
 
     def __init__(self, config: LanguageConfig):
         self.config = config
-        self._encoders: dict = {}
         self._bank: tuple[Tensor, ...] | None = None
         self._classifier: tuple[Tensor, ...] | None = None
 
     def encoder(self, kind: str):
-        if kind not in self._encoders:
-            # task ids: registry indices, or the dataset's task_index for tasks the registry does not know
-            self._encoders[kind] = InstructionEncoder() if kind == "minilm" else TaskIdEncoder(ALL_TASKS, _registry_task)
-        return self._encoders[kind]
+        return registry_encoder(kind)
 
     def embed(self, texts: list[str], kind: str | None = None, task_ids: Tensor | None = None,
               device: torch.device | str = "cpu") -> Tensor:
@@ -161,9 +179,26 @@ def fit_instruction_classifier(x: Tensor, y: Tensor, n_classes: int, weight_deca
     return mean, std, w.detach(), b.detach()
 
 
+_ENCODERS: dict[str, object] = {}
+_ENCODERS_LOCK = threading.Lock()
+
+
+def registry_encoder(kind: str):
+    """One instruction encoder of ``kind`` for the whole process, shared by LIMT and the baselines: "minilm"
+    (all-MiniLM-L6-v2, loaded once) or "task_id" (the registry's task index; the dataset's task_index for tasks
+    the registry does not know)."""
+    if kind not in ("minilm", "task_id"):
+        raise ValueError(f"instruction encoder must be 'minilm' or 'task_id', got {kind!r}")
+    with _ENCODERS_LOCK:
+        if kind not in _ENCODERS:
+            _ENCODERS[kind] = InstructionEncoder() if kind == "minilm" else TaskIdEncoder(ALL_TASKS, _registry_task)
+        return _ENCODERS[kind]
+
+
 def _registry_task(text: str) -> str:
     name = task_of_instruction(text)
     if name is None:
-        raise ValueError(f"instruction {text!r} is not in the task registry; integer task ids (LIMT:nl/nlac) need a "
-                         "registry instruction or the sample's task id (observation.task_id or LeRobot's task_index)")
+        raise ValueError(f"instruction {text!r} is not in the task registry; integer task ids (LIMT:nl/nlac, the "
+                         "baselines' task-id encoder) need a registry instruction or the sample's task id "
+                         "(observation.task_id or LeRobot's task_index)")
     return name

@@ -19,7 +19,6 @@ loss. Acting: :meth:`act` (the actor, or CEM planning with ``planning.samples``)
 from __future__ import annotations
 
 import dataclasses
-import random
 from dataclasses import dataclass
 
 import torch
@@ -27,11 +26,12 @@ from torch import Tensor, nn
 
 from limt_lerobot.imagination import ImagineOutput, imagine, open_loop_policy
 from limt_lerobot.models.actor_critic import ActorCritic, BCBatch, ImaginedBatch
-from limt_lerobot.models.instructions import InstructionFrontEnd, training_paraphrases
+from limt_lerobot.models.instructions import (InstructionFrontEnd, relabel_goals, training_instructions,
+                                               training_paraphrases)
 from limt_lerobot.models.tokenizer import Tokenizer
 from limt_lerobot.models.world_model import WorldModel
 from limt_lerobot.rewards import reward_torch
-from limt_lerobot.tasks import ALL_TASKS, get_task, task_index
+from limt_lerobot.tasks import task_index
 
 STAGES = ("tokenizer", "world_model", "filtered", "actor_critic", "online")
 SCENE_PROBE_DIMS = 6  # the articulated part of scene_state: drawer, slider, button, switch, lightbulb, LED
@@ -326,7 +326,7 @@ class LIMTModel(nn.Module):
             new = self.target_ids[torch.randint(len(self.target_ids), (int(relabel.sum()),), device=task_ids.device)]
             task_ids = task_ids.clone()
             task_ids[relabel] = new
-            for i, text in zip(relabel.nonzero().flatten().tolist(), self.training_instructions(new)):
+            for i, text in zip(relabel.nonzero().flatten().tolist(), training_instructions(new)):
                 texts[i] = text
             rewards = torch.where(relabel[:, None], self.registry_rewards(batch, task_ids), rewards)
             step_valid = step_valid.clone()
@@ -357,23 +357,13 @@ class LIMTModel(nn.Module):
         metrics.update({f"wm_{k}": v for k, v in m.items()})
         return loss
 
-    def training_instructions(self, task_ids: Tensor) -> list[str]:
-        """One random training instruction of each task id."""
-        return [random.choice(get_task(ALL_TASKS[int(i)]).train_instructions) for i in task_ids]
-
     def goal_instructions(self, batch: LIMTBatch) -> tuple[Tensor, list[str]]:
-        """Non-target samples get a target task, then directive relabeling with probability 1 - p (weights w);
-        tasks the registry does not know keep their own goals."""
-        tid, texts = batch.task_ids.clone(), list(batch.texts)
+        """Directive relabeling (``relabel_goals``) with probability 1 - p, weights w; tasks the registry does not
+        know keep their own goals."""
         if batch.relabel_off:
-            return tid, texts
-        swap = ~torch.isin(tid, self.target_ids) | (torch.rand(tid.shape, device=tid.device)
-                                                    < self.config.relabel_probability)
-        if bool(swap.any()):
-            draw = torch.multinomial(self.task_weights, int(swap.sum()), replacement=True).to(tid.device)
-            tid[swap] = self.target_ids[draw]
-            for i, text in zip(swap.nonzero().flatten().tolist(), self.training_instructions(tid[swap])):
-                texts[i] = text
+            return batch.task_ids.clone(), list(batch.texts)
+        tid, texts, _ = relabel_goals(batch.task_ids, batch.texts, self.target_ids, self.task_weights,
+                                      self.config.relabel_probability)
         return tid, texts
 
     def actor_critic_loss(self, batch: LIMTBatch, metrics: dict) -> Tensor:

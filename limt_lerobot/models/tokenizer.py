@@ -19,6 +19,8 @@ model that shares one embedding table must offset the proprio ids itself.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -120,6 +122,14 @@ class TokenizerConfig:
     def num_tokens(self) -> int:
         """K = K_x + 1."""
         return self.num_image_tokens + 1
+
+    def to_spec(self) -> str:
+        """Every field as sorted JSON: how a frozen tokenizer's architecture travels in another config."""
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_spec(cls, spec: str) -> "TokenizerConfig":
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in json.loads(spec).items()})
 
 
 @dataclass

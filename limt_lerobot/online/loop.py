@@ -31,7 +31,7 @@ they are kept and not collected again; the training steps of that epoch are redo
 and ``actor(env_cfg)`` for rollouts, ``save(ckpt_dir, step)`` / ``load(ckpt_dir)``):
 the default one runs the policy's ``forward`` loss with one Adam over ``get_optim_params()`` (the policy
 preset's learning rates), clips gradients at the preset's norm and calls ``policy.update()`` after every step,
-which is LIMT's training and also that of the baselines in ``limt_lerobot.baselines`` (MT-SAC, MBRL-ST,
+which is LIMT's training and also that of the baselines in the ``lerobot_policy_limt`` plugin (MT-SAC, MBRL-ST,
 LC-BC). A policy may bring its own learner (``policy.make_learner(policy_cfg)``). Its config may set
 ``uses_online_data = False`` (LC-BC: nothing is collected, the updates use the offline dataset only) and
 ``online_ratio`` (MT-SAC: a fixed online share of each batch once the buffer holds episodes, instead of

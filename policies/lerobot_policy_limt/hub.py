@@ -8,7 +8,6 @@ from pathlib import Path
 
 from huggingface_hub import HfApi, ModelCard, ModelCardData
 
-from .configuration_limt import STAGES
 
 # What a LeRobot checkpoint directory holds that belongs on the Hub.
 CHECKPOINT_PATTERNS = ["*.safetensors", "*.json", "*.md"]

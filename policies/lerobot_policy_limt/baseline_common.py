@@ -8,8 +8,6 @@ proprioception repeated b times (the critic of SAC also gets the action, repeate
 
 from __future__ import annotations
 
-import random
-import threading
 
 import torch
 import torch.nn as nn
@@ -20,69 +18,27 @@ from limt_lerobot.dataset_contract import IMAGE_KEY, TASK_ID_KEY
 from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import ResidualMLP
 from limt_lerobot.processing import resize_images
-from limt_lerobot.tasks import ALL_TASKS, PLAY_TASKS, get_task, task_of_instruction
+from limt_lerobot.models.instructions import registry_encoder, training_paraphrases
 
 STATE_KEY = "observation.state"
 SCENE_KEY = "observation.scene_state"
 REWARD_KEY = "next.reward"
 
 __all__ = ["ConvEncoder", "InputMLP", "ProprioNorm", "InstructionInput", "check_features", "observation_inputs",
-           "shared_encoder", "batch_task_ids", "relabel_goals", "binarize_gripper",
+           "batch_task_ids", "binarize_gripper",
            "straight_through_gripper", "env_action", "random_shift", "train_instruction_embeddings", "IMAGE_KEY", "STATE_KEY",
            "SCENE_KEY", "REWARD_KEY", "TASK_ID_KEY"]
 
 # ------------------------------------------------------------------------------------------------ instructions
-_ENCODERS: dict[str, object] = {}
-_LOCK = threading.Lock()
-
-
-def _strict_task_of(text: str) -> str:
-    name = task_of_instruction(text)
-    if name is None:
-        raise ValueError(f"instruction {text!r} is not in the task registry; integer task ids need a registry "
-                         f"instruction or the sample's task id ({TASK_ID_KEY} or LeRobot's task_index)")
-    return name
-
-
-def shared_encoder(kind: str):
-    """One instruction encoder per kind for the whole process ("minilm" loads MiniLM once; "task_id": integer
-    ids repeated to 384, LIMT's encoding for the nl / nlac ablations)."""
-    from limt_lerobot.language import InstructionEncoder, TaskIdEncoder
-
-    if kind not in ("minilm", "task_id"):
-        raise ValueError(f"instruction encoder must be 'minilm' or 'task_id', got {kind!r}")
-    with _LOCK:  # task ids: registry indices, or the dataset's task_index for tasks the registry does not know
-        if kind not in _ENCODERS:
-            _ENCODERS[kind] = InstructionEncoder() if kind == "minilm" else TaskIdEncoder(ALL_TASKS, _strict_task_of)
-        return _ENCODERS[kind]
-
-
 def train_instruction_embeddings(kind: str) -> Tensor:
     """Embeddings of every training paraphrase of the play tasks (never a held-out instruction), (M, 384)."""
-    texts = [t for name in PLAY_TASKS for t in get_task(name).train_instructions]
-    return shared_encoder(kind).encode(texts)
+    return registry_encoder(kind).encode(training_paraphrases())
 
 
 def batch_task_ids(batch: dict, device=None) -> Tensor:
     """(B,) task ids: registry ids from ``observation.task_id`` or the instructions, else LeRobot's task_index
     (``limt_lerobot.features.batch_tasks``, which also says which of the two they are)."""
     return batch_tasks(batch, device).ids
-
-
-def relabel_goals(task_ids: Tensor, texts: list[str], targets: Tensor, weights: Tensor, probability: float
-                  ) -> tuple[Tensor, list[str], Tensor]:
-    """LIMT's directive relabeling: non-target samples always, the others with ``probability``, get a target
-    task drawn with ``weights`` and one of its training instructions. Returns (task ids, texts, swapped (B,))."""
-    tid = task_ids.clone()
-    texts = list(texts)
-    targets = targets.to(tid.device)
-    swap = ~torch.isin(tid, targets) | (torch.rand(tid.shape, device=tid.device) < probability)
-    if bool(swap.any()):
-        draw = torch.multinomial(weights.float(), int(swap.sum()), replacement=True).to(tid.device)
-        tid[swap] = targets[draw]
-        for i in swap.nonzero().flatten().tolist():
-            texts[i] = random.choice(get_task(ALL_TASKS[int(tid[i])]).train_instructions)
-    return tid, texts, swap
 
 
 # ------------------------------------------------------------------------------------------------ actions
@@ -204,9 +160,9 @@ class InstructionInput(nn.Module):
         if isinstance(texts, str):
             texts = [texts]
         if self.kind == "task_id" and task_ids is not None:
-            emb = shared_encoder(self.kind).encode_ids(task_ids).to(self.mean.device)
+            emb = registry_encoder(self.kind).encode_ids(task_ids).to(self.mean.device)
         else:
-            emb = shared_encoder(self.kind).encode(list(texts)).to(self.mean.device)
+            emb = registry_encoder(self.kind).encode(list(texts)).to(self.mean.device)
         if self.standardize:
             if not bool(self.stats_set):
                 e = train_instruction_embeddings(self.kind).to(self.mean.device)

@@ -4,14 +4,14 @@
 import torch
 import torch.nn as nn
 from lerobot.policies.pretrained import PreTrainedPolicy
-from lerobot_policy_limt.modeling_limt import LIMTPolicy
+from .modeling_limt import LIMTPolicy
 from torch import Tensor
 
 from limt_lerobot.tasks import task_index, task_of_instruction
 
 from limt_lerobot.features import batch_tasks
 
-from .common import observation_inputs
+from .baseline_common import observation_inputs
 from .configuration_mbrl_st import MBRLSTConfig
 
 

@@ -90,6 +90,6 @@ class LCBCConfig(PreTrainedConfig):
         return self.binary_gripper if self.binary_gripper is not None else self.inputs.action_dim == 7
 
     def validate_features(self) -> None:
-        from limt_lerobot.baselines.common import check_features
+        from .baseline_common import check_features
 
         check_features(self, "LC-BC")

@@ -21,7 +21,7 @@ import math
 from dataclasses import dataclass
 
 from lerobot.configs import PreTrainedConfig
-from lerobot_policy_limt.configuration_limt import LIMTConfig
+from .configuration_limt import LIMTConfig
 
 
 @PreTrainedConfig.register_subclass("mbrl_st")

@@ -30,8 +30,6 @@ under the online budget only.
 
 from __future__ import annotations
 
-import dataclasses
-import json
 from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
@@ -115,7 +113,7 @@ class MTSACConfig(PreTrainedConfig):
             raise ValueError(f"need num_critics >= 1 and 0 < target_tau <= 1, got {self.num_critics}, {self.target_tau}")
         if self.encoder == "token" and not self.tokenizer_spec:
             raise ValueError("MT-SAC:token (encoder='token') needs tokenizer_spec, the pretrained LIMT tokenizer's "
-                             "config: build it with limt_lerobot.baselines.configuration_mtsac.mtsac_token_config")
+                             "config: build it with lerobot_policy_limt.configuration_mtsac.mtsac_token_config")
         if self.online_ratio is not None and not 0 <= self.online_ratio <= 1:
             raise ValueError(f"online_ratio must lie in [0, 1] or be None, got {self.online_ratio}")
 
@@ -151,7 +149,7 @@ class MTSACConfig(PreTrainedConfig):
         return self.binary_gripper if self.binary_gripper is not None else self.inputs.action_dim == 7
 
     def validate_features(self) -> None:
-        from limt_lerobot.baselines.common import check_features
+        from .baseline_common import check_features
 
         check_features(self, "MT-SAC")
 
@@ -159,13 +157,12 @@ class MTSACConfig(PreTrainedConfig):
         """The frozen tokenizer's ``TokenizerConfig`` (encoder="token")."""
         from limt_lerobot.models.tokenizer import TokenizerConfig
 
-        spec = json.loads(self.tokenizer_spec)
-        return TokenizerConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in spec.items()})
+        return TokenizerConfig.from_spec(self.tokenizer_spec)
 
 
 def tokenizer_spec_of(limt_config) -> str:
     """The JSON ``tokenizer_spec`` of a LIMT config (its ``tokenizer`` config, every field)."""
-    return json.dumps(dataclasses.asdict(limt_config.tokenizer), sort_keys=True)
+    return limt_config.tokenizer.to_spec()
 
 
 def mtsac_token_config(limt_config, **fields) -> MTSACConfig:

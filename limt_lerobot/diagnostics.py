@@ -11,25 +11,24 @@ learns"), each against the obvious baseline:
   recorded (expert) actions above random actions from the same start states;
 * policy: whether ``select_action`` gives different actions for different instructions in one state.
 
+``policy`` is a LIMT policy (``lerobot_policy_limt.LIMTPolicy``, loaded through LeRobot's registry): these
+checks read its ``model`` (``LIMTModel``), ``model_batch`` and ``config``.
+
 Used by tests/test_policy.py (tiny) and bench/offline_learning.py (the cpu config).
 """
 
 from __future__ import annotations
 
-import math
 import random
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from limt_lerobot.dataset_contract import IMAGE_KEY
+from limt_lerobot.features import REWARD_KEY, STATE_KEY
 from limt_lerobot.imagination import imagine, open_loop_policy
 from limt_lerobot.tasks import TARGET_TASKS, get_task
-
-from .configuration_limt import IMAGE_KEY, SCENE_KEY, STATE_KEY, TASK_ID_KEY
-from limt_lerobot.features import REWARD_KEY
-
-from .modeling_limt import LIMTPolicy
 
 
 def window_dataset(root, horizon: int, repo_id: str | None = None, episodes=None):
@@ -58,7 +57,7 @@ def collate(dataset, indices) -> dict:
 
 
 @torch.no_grad()
-def tokenizer_report(policy: LIMTPolicy, batch: dict) -> dict:
+def tokenizer_report(policy, batch: dict) -> dict:
     """Reconstruction of every valid frame of ``batch`` vs the mean-image baseline."""
     valid = ~batch[f"{STATE_KEY}_is_pad"]
     images = batch[IMAGE_KEY][valid]
@@ -88,7 +87,7 @@ def tokenizer_report(policy: LIMTPolicy, batch: dict) -> dict:
 
 
 @torch.no_grad()
-def world_model_report(policy: LIMTPolicy, batch: dict, seed: int = 0, png_path: str | Path | None = None) -> dict:
+def world_model_report(policy, batch: dict, seed: int = 0, png_path: str | Path | None = None) -> dict:
     """Teacher-forced metrics, open-loop effector tracking and expert-vs-random ranking on held-out windows.
 
     The windows are scored as the world-model stage trains on them (``LIMTModel.world_model_targets``):
@@ -184,7 +183,7 @@ def _discounted(rewards: torch.Tensor, gamma: float) -> torch.Tensor:
 
 
 @torch.no_grad()
-def save_imagined_png(policy: LIMTPolicy, real: torch.Tensor, imagined_tokens: torch.Tensor, path) -> Path:
+def save_imagined_png(policy, real: torch.Tensor, imagined_tokens: torch.Tensor, path) -> Path:
     """Rows: recorded frames, then the world model's imagined frames decoded by the tokenizer (per sample)."""
     import matplotlib
 
@@ -214,7 +213,7 @@ def save_imagined_png(policy: LIMTPolicy, real: torch.Tensor, imagined_tokens: t
 
 
 @torch.no_grad()
-def action_by_instruction(policy: LIMTPolicy, batch: dict) -> dict:
+def action_by_instruction(policy, batch: dict) -> dict:
     """Actions for the same observation under each target task's validation instruction."""
     policy.eval()
     obs = {IMAGE_KEY: batch[IMAGE_KEY][:1, 0].expand(len(TARGET_TASKS), -1, -1, -1),
@@ -236,7 +235,7 @@ def held_out_batch(root, horizon: int, n: int = 64, seed: int = 0, repo_id: str 
     return collate(ds, idx)
 
 
-def full_report(policy: LIMTPolicy, heldout_root, n: int = 64, png_path=None, seed: int = 0) -> dict:
+def full_report(policy, heldout_root, n: int = 64, png_path=None, seed: int = 0) -> dict:
     batch = held_out_batch(heldout_root, policy.config.horizon, n=n, seed=seed)
     return {"tokenizer": tokenizer_report(policy, batch),
             "world_model": world_model_report(policy, batch, seed=seed, png_path=png_path),

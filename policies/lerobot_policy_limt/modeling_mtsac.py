@@ -24,8 +24,9 @@ from limt_lerobot.rewards import reward_torch
 from limt_lerobot.tasks import task_index
 
 from limt_lerobot.features import batch_tasks
+from limt_lerobot.models.instructions import relabel_goals
 
-from .common import (
+from .baseline_common import (
     REWARD_KEY,
     STATE_KEY,
     ConvEncoder,
@@ -36,7 +37,6 @@ from .common import (
     acting_task_ids,
     observation_inputs,
     random_shift,
-    relabel_goals,
     straight_through_gripper,
 )
 from .configuration_mtsac import MTSACConfig, tokenizer_spec_of
@@ -122,7 +122,7 @@ class MTSACPolicy(PreTrainedPolicy):
         diff = {k: (mine.get(k), theirs.get(k)) for k in sorted(set(mine) | set(theirs)) if mine.get(k) != theirs.get(k)}
         if diff:
             raise ValueError(f"the MT-SAC tokenizer config differs from the LIMT checkpoint's: {diff}; build the "
-                             "config with limt_lerobot.baselines.configuration_mtsac.mtsac_token_config(limt_config)")
+                             "config with lerobot_policy_limt.configuration_mtsac.mtsac_token_config(limt_config)")
         self.tokenizer.load_state_dict(limt_policy.tokenizer.state_dict())
         self.proprio.mean.copy_(limt_policy.model.proprio_mean)
         self.proprio.std.copy_(limt_policy.model.proprio_std)

@@ -13,7 +13,7 @@ from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import TanhNormal
 from limt_lerobot.processing import resize_images
 
-from .common import (
+from .baseline_common import (
     STATE_KEY,
     ConvEncoder,
     InputMLP,
