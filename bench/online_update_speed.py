@@ -30,7 +30,7 @@ def run_mode(policy_path: Path, dataset: Path, in_memory: bool, updates: int, ba
 
     from limt_lerobot.evaluation import ensure_plugins, load_policy, make_policy_processors
     from limt_lerobot.online.buffer import OnlineBuffer
-    from limt_lerobot.online.loop import make_learner, make_sampler
+    from limt_lerobot.online.learner import make_learner, make_sampler
     from limt_lerobot.online.sampling import open_offline_dataset, with_sampler_keys
     from lerobot.configs.policies import PreTrainedConfig
 

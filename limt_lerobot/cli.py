@@ -164,7 +164,8 @@ def _main(argv: list[str] | None = None) -> int:
         return 0
     cmd, rest = args[0], args[1:]
     if cmd == "train-online":
-        from limt_lerobot.online.loop import TrainOnlineConfig, train_online
+        from limt_lerobot.online.config import TrainOnlineConfig
+        from limt_lerobot.online.trainer import train_online
 
         _draccus(train_online, TrainOnlineConfig, "limt train-online", rest)
         return 0

@@ -390,7 +390,7 @@ class Demo:
         return self.online_dir / "checkpoints" / "last" / "pretrained_model"
 
     def _online_epoch(self) -> int | None:
-        from limt_lerobot.online.loop import find_last_checkpoint, read_loop_state
+        from limt_lerobot.online.checkpoints import find_last_checkpoint, read_loop_state
 
         ckpt = find_last_checkpoint(self.online_dir)
         return None if ckpt is None else int(read_loop_state(ckpt)["epoch"])
@@ -420,13 +420,13 @@ class Demo:
     def _epoch_models(self) -> list[tuple[str, Path]]:
         """(name, model) of the online epochs before the last ("epoch_k"), when train-online does not evaluate each
         epoch: the evaluate phase measures them for the curve, as it measures the others."""
-        from limt_lerobot.online.loop import _complete, read_loop_state
+        from limt_lerobot.online.checkpoints import checkpoint_complete, read_loop_state
 
         if self.preset.online_eval_episodes > 0 or not (self.online_dir / "checkpoints").is_dir():
             return []
         out = []
         for d in sorted((self.online_dir / "checkpoints").iterdir(), key=lambda d: d.name):
-            if d.name.isdigit() and not d.is_symlink() and _complete(d):
+            if d.name.isdigit() and not d.is_symlink() and checkpoint_complete(d):
                 epoch = int(read_loop_state(d)["epoch"])
                 if 0 < epoch < self.preset.epochs:
                     out.append((f"epoch_{epoch}", d / "pretrained_model"))

@@ -6,7 +6,7 @@ For every seed, then every method (so that a partial experiment already compares
    MBRL-ST, LC-BC), resumed with ``--resume`` after a kill; without it the policy is initialised fresh from
    the dataset's features (MT-SAC); ``tokenizer_from`` copies the frozen tokenizer of another method's
    pretrained LIMT of the same seed (MT-SAC:token); ``pretrained`` names an existing checkpoint instead;
-2. **online phase**: ``limt train-online`` in-process (``limt_lerobot.online.loop.train_online``) with the
+2. **online phase**: ``limt train-online`` in-process (``limt_lerobot.online.trainer.train_online``) with the
    experiment's budget, the same for every method: epochs x (``n_rollout`` rollouts of ``episode_steps``
    steps, ``steps_per_epoch`` updates of ``batch_size``), evaluating every epoch with the held-out validation
    instructions (``eval_episodes`` per task) from start states fixed per seed (the same for every method);
@@ -458,7 +458,8 @@ class Runner:
         from lerobot.envs.configs import EnvConfig
 
         from limt_lerobot.evaluation import ensure_plugins, load_policy_config
-        from limt_lerobot.online.loop import OfflineDatasetConfig, TrainOnlineConfig, train_online
+        from limt_lerobot.online.config import OfflineDatasetConfig, TrainOnlineConfig
+        from limt_lerobot.online.trainer import train_online
 
         exp = self.exp
         ensure_plugins()  # the env and policy registries (limt_playtable, limt, the baselines)

@@ -115,7 +115,7 @@ CASES = {
 @pytest.mark.parametrize("case", list(CASES))
 def test_each_baseline_updates_acts_and_reloads(case, tmp_path):
     from limt_lerobot.evaluation import load_policy, make_policy_processors
-    from limt_lerobot.online.loop import make_learner
+    from limt_lerobot.online.learner import make_learner
 
     policy, t = CASES[case]()
     learner = make_learner(policy, policy.config)
@@ -149,7 +149,7 @@ def test_each_baseline_updates_acts_and_reloads(case, tmp_path):
 
 
 def test_learner_interface_and_sampling_rules():
-    from limt_lerobot.online.loop import FixedRatioSampler, Learner, make_learner
+    from limt_lerobot.online.learner import FixedRatioSampler, Learner, make_learner
 
     sac, bc = make("mtsac", **TINY_SAC), make("lcbc", **TINY_SAC)
     assert isinstance(make_learner(sac, sac.config), Learner)
@@ -171,7 +171,7 @@ def test_learner_interface_and_sampling_rules():
 def _bandit(steps: int, seed: int = 0):
     """A fixed buffer of one-step transitions from one state: r = +a_0 for open_drawer, -a_0 for turn_on_led
     (the best actions are opposite). Returns the policy, the critic losses and the modes per task."""
-    from limt_lerobot.online.loop import make_learner
+    from limt_lerobot.online.learner import make_learner
 
     size = 32
     policy = make("mtsac", size=size, image_size=size, conv_channels=(4, 4, 8), hidden_layers=2, hidden_dim=64,
@@ -208,7 +208,7 @@ def test_mtsac_learns_task_conditioned_actions():
 
 def test_mtsac_critic_bootstraps_to_the_discounted_return():
     """Constant reward 1, no entropy term: Q must rise to 1 / (1 - gamma) through the target critics."""
-    from limt_lerobot.online.loop import make_learner
+    from limt_lerobot.online.learner import make_learner
 
     size = 32
     policy = make("mtsac", size=size, image_size=size, conv_channels=(4, 4, 8), hidden_layers=1, hidden_dim=32,
@@ -239,7 +239,7 @@ def test_mtsac_relabels_goals_with_rewards_from_the_state():
 def test_mtsac_token_keeps_the_limt_tokenizer_frozen():
     from lerobot_policy_limt.configuration_mtsac import mtsac_token_config
     from lerobot_policy_limt.modeling_mtsac import MTSACPolicy
-    from limt_lerobot.online.loop import make_learner
+    from limt_lerobot.online.learner import make_learner
 
     policy, limt = mtsac_token()
     assert torch.equal(policy.proprio.mean, limt.model.proprio_mean)
@@ -261,7 +261,7 @@ def test_mtsac_token_keeps_the_limt_tokenizer_frozen():
 
 # ------------------------------------------------------------------------------------------------ LC-BC, MBRL-ST
 def test_lcbc_clones_task_conditioned_actions():
-    from limt_lerobot.online.loop import make_learner
+    from limt_lerobot.online.learner import make_learner
 
     size = 32
     policy = make("lcbc", size=size, image_size=size, conv_channels=(4, 4, 8), hidden_layers=2, hidden_dim=64,
@@ -278,7 +278,7 @@ def test_lcbc_clones_task_conditioned_actions():
 
 
 def test_mbrl_st_trains_only_the_model_of_each_samples_task():
-    from limt_lerobot.online.loop import make_learner
+    from limt_lerobot.online.learner import make_learner
 
     policy = make("mbrl_st", **tiny_limt_fields(online=True))
     assert [m.config.target_tasks for m in policy.members] == [(t,) for t in TASKS]

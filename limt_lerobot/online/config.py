@@ -1,0 +1,135 @@
+"""``limt train-online``'s configuration: the draccus config, and the settings a run resolves from it, the
+policy config and the paper's values."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+log = logging.getLogger("limt.train_online")
+
+# values used when neither the command line nor the policy config gives one (the paper's)
+PAPER_DEFAULTS = {"n_rollout": 120, "episode_steps": 50, "steps_per_epoch": 200, "n_max": 5000, "p_max": 0.5}
+
+try:  # the config classes need LeRobot; the rest of this module's helpers do not
+    from lerobot.configs import parser
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.envs.configs import EnvConfig
+    from lerobot.optim.schedulers import LRSchedulerConfig
+except ImportError:  # pragma: no cover
+    parser = PreTrainedConfig = EnvConfig = LRSchedulerConfig = None
+
+
+@dataclass
+class OfflineDatasetConfig:
+    """The offline dataset mixed with the online buffer: D_filtered (``limt-dataset filter``)."""
+
+    root: str | None = None
+    repo_id: str | None = None
+    video_backend: str = "pyav"
+
+
+@dataclass
+class TrainOnlineConfig:
+    """``limt train-online`` (draccus, LeRobot's style: ``--policy.path``, ``--env.type``, ``--dataset.root``).
+
+    Fields left at None take the policy config's value (LIMT's ``n_rollout``, ``episode_steps``,
+    ``steps_per_epoch``, ``n_max``, ``p_max``, ``ac_batch_size``, ``target_tasks``), else the paper's.
+    """
+
+    env: EnvConfig | None = None
+    dataset: OfflineDatasetConfig = field(default_factory=OfflineDatasetConfig)
+    policy: PreTrainedConfig | None = None
+    output_dir: Path | None = None
+    resume: bool = False
+    seed: int = 1000
+    epochs: int = 100
+    n_rollout: int | None = None  # rollouts per epoch (paper 120)
+    episode_steps: int | None = None  # T (paper 50)
+    steps_per_epoch: int | None = None  # updates per epoch (paper 200)
+    batch_size: int | None = None  # windows per update (LIMT: ac_batch_size, paper 120)
+    n_max: int | None = None  # online buffer cap, episodes (paper 5000)
+    p_max: float | None = None  # maximum online share (paper 0.5)
+    tasks: list[str] | None = None  # target tasks (default: the policy's)
+    eval_episodes: int = 20  # per task (paper 20); 0: no evaluation per epoch (evaluate the checkpoints instead)
+    eval_steps: int | None = None  # default T
+    eval_at_start: bool = True  # evaluate the pretrained policy as epoch 0
+    random_baseline: bool = True  # evaluate a random policy once, the same way
+    envs_per_task: int = 2  # parallel sub-envs per task while collecting
+    eval_envs_per_task: int | None = None  # default: envs_per_task
+    use_async_envs: bool = False
+    rollout_sampling: bool = True  # collect with sampled actions (IRIS/Dreamer); False: the actor's mode
+    keep_checkpoints: int = 0  # keep the newest k epoch checkpoints (0: all)
+    # LeRobot's learning-rate schedulers over the run's epochs x steps_per_epoch updates, scaling every param
+    # group's rate (e.g. ``--scheduler.type=cosine_annealing_with_warmup --scheduler.num_warmup_steps=0``);
+    # None: constant rates, as in the paper.
+    scheduler: LRSchedulerConfig | None = None
+    # torch intra-op threads (0: torch's default). On a shared 2-core machine 1 thread ran the tiny update
+    # ~10x faster than 2 (0.25 s vs 2-5 s at load average 8): spinning threads fight the other processes.
+    torch_threads: int = 0
+    progress: bool = True
+    log_freq: int = 50
+
+    def __post_init__(self):
+        # LeRobot's pattern (EvalPipelineConfig): --policy.path is taken off the command line by parser.wrap
+        # and loaded here with the --policy.* overrides.
+        if self.policy is None and parser is not None:
+            path = parser.get_path_arg("policy")
+            if path:
+                overrides = parser.get_cli_overrides("policy") or []
+                self.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=overrides)
+                self.policy.pretrained_path = Path(path)
+
+    @classmethod
+    def __get_path_fields__(cls) -> list[str]:
+        return ["policy"]
+
+
+@dataclass
+class Resolved:
+    """The effective loop settings of a run (config, else policy config, else the paper's)."""
+
+    n_rollout: int
+    episode_steps: int
+    steps_per_epoch: int
+    batch_size: int
+    n_max: int
+    p_max: float
+    tasks: tuple[str, ...]
+    eval_steps: int
+
+
+def resolve(cfg: TrainOnlineConfig, policy_cfg) -> Resolved:
+    def pick(name):
+        v = getattr(cfg, name)
+        if v is None:
+            v = getattr(policy_cfg, name, None)
+        return PAPER_DEFAULTS[name] if v is None else v
+
+    from limt_lerobot.tasks import TARGET_TASKS, get_task
+
+    tasks = tuple(cfg.tasks or getattr(policy_cfg, "target_tasks", None) or TARGET_TASKS)
+    for t in tasks:
+        get_task(t)
+    batch = cfg.batch_size or getattr(getattr(policy_cfg, "actor_critic", None), "batch_size", None) or 32
+    r = Resolved(int(pick("n_rollout")), int(pick("episode_steps")), int(pick("steps_per_epoch")), int(batch),
+                 int(pick("n_max")), float(pick("p_max")), tasks, 0)
+    r.eval_steps = int(cfg.eval_steps or r.episode_steps)
+    for name in ("n_rollout", "episode_steps", "steps_per_epoch", "batch_size", "n_max", "eval_steps"):
+        if getattr(r, name) < 1:
+            raise ValueError(f"{name} must be >= 1, got {getattr(r, name)}")
+    if cfg.epochs < 0 or cfg.eval_episodes < 0 or cfg.envs_per_task < 1:
+        raise ValueError("epochs and eval_episodes must be >= 0 (0: no evaluation per epoch), envs_per_task >= 1")
+    return r
+
+
+def dump_config(cfg: TrainOnlineConfig, path: Path) -> None:
+    import draccus
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with open(path, "w") as f, draccus.config_type("json"):
+            draccus.dump(cfg, f, indent=2)
+    except Exception as exc:  # noqa: BLE001 - the config file is informational; never fail a run on it
+        log.warning("could not write %s (%s: %s)", path, type(exc).__name__, exc)
