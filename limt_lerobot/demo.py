@@ -34,15 +34,27 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import os
 import shutil
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from limt_lerobot.phases import (
+    Phase,
+    PhaseError,
+    PhaseRunner,
+    console_command,
+    fingerprint,
+    format_seconds,
+    lerobot_train,
+    lerobot_train_step,
+    offline_env,
+    run_logged,
+    write_json,
+)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = REPO_ROOT / "configs"
@@ -154,25 +166,6 @@ def load_preset(name_or_path: str = "default", overrides: dict | None = None) ->
         raise DemoError(f"{path}: {exc}") from None
 
 
-# ------------------------------------------------------------------------------------------------ state
-def _fingerprint(*parts) -> str:
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-def _write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
-
-
-def _fmt_seconds(s: float | None) -> str:
-    if s is None:
-        return "-"
-    m, sec = divmod(int(round(s)), 60)
-    return f"{m}m{sec:02d}s" if m else f"{sec}s"
-
-
 class Demo:
     """One demo run in ``out`` with ``preset``; ``run()`` does the phases that are not complete."""
 
@@ -187,78 +180,48 @@ class Demo:
         self.online_dir = self.out / "online"
         self.eval_dir = self.out / "eval"
         self.logs = self.out / "logs"
-        self.state_path = self.out / STATE_FILE
-        self.state = json.loads(self.state_path.read_text()) if self.state_path.is_file() else {}
-        self.state.setdefault("phases", {})
+        self.runner = PhaseRunner(self.out / STATE_FILE, say=self._say,
+                                  extra_state=lambda: {"preset": dataclasses.asdict(self.preset)})
+        self.state = self.runner.state
         self.fingerprints = self._fingerprints()
 
     # ------------------------------------------------------------ fingerprints: a phase's settings + its inputs'
     def _fingerprints(self) -> dict[str, str]:
         p = self.preset
         cfg_text = p.train_config_path().read_text() if p.train_config_path().is_file() else p.train_config
-        fp = {"record": _fingerprint("record", p.episodes, p.sequence_length, p.seed)}
-        fp["filter"] = _fingerprint("filter", fp["record"])
-        fp["pretrain"] = _fingerprint("pretrain", fp["record"], cfg_text, p.train_steps, p.tokenizer_steps,
+        fp = {"record": fingerprint("record", p.episodes, p.sequence_length, p.seed)}
+        fp["filter"] = fingerprint("filter", fp["record"])
+        fp["pretrain"] = fingerprint("pretrain", fp["record"], cfg_text, p.train_steps, p.tokenizer_steps,
                                       p.world_model_steps, p.filtered_steps, p.train_batch_size,
                                       p.train_overrides, p.seed)
-        fp["online"] = _fingerprint("online", fp["pretrain"], fp["filter"], p.online_overrides, p.epochs, p.n_rollout, p.episode_steps,
+        fp["online"] = fingerprint("online", fp["pretrain"], fp["filter"], p.online_overrides, p.epochs, p.n_rollout, p.episode_steps,
                                     p.steps_per_epoch, p.online_batch_size, p.online_eval_episodes,
                                     p.envs_per_task, p.task_list, p.seed)
-        fp["evaluate"] = _fingerprint("evaluate", fp["online"], p.eval_episodes, p.eval_steps, p.task_list, p.seed)
+        fp["evaluate"] = fingerprint("evaluate", fp["online"], p.eval_episodes, p.eval_steps, p.task_list, p.seed)
         return fp
-
-    def _save_state(self) -> None:
-        self.state["preset"] = dataclasses.asdict(self.preset)
-        _write_json(self.state_path, self.state)
 
     def _phase_outputs(self, name: str) -> list[Path]:
         return {"record": [self.out / "data"], "filter": [self.filtered], "pretrain": [self.pretrain_dir],
                 "online": [self.online_dir], "evaluate": [self.eval_dir]}[name]
 
     # ------------------------------------------------------------ the run
+    def phases(self) -> list[Phase]:
+        steps = {"record": (self._record, self._record_done), "filter": (self._filter, self._filter_done),
+                 "pretrain": (self._pretrain, self._pretrain_done), "online": (self._online, self._online_done),
+                 "evaluate": (self._evaluate, self._evaluate_done)}
+        return [Phase(name, run, done, self.fingerprints[name], self._phase_outputs(name), self._describe(name))
+                for name, (run, done) in steps.items()]
+
     def run(self) -> Path:
         self.out.mkdir(parents=True, exist_ok=True)
         self.logs.mkdir(exist_ok=True)
         t_start = time.perf_counter()
-        steps = [("record", self._record, self._record_done), ("filter", self._filter, self._filter_done),
-                 ("pretrain", self._pretrain, self._pretrain_done),
-                 ("online", self._online, self._online_done),
-                 ("evaluate", self._evaluate, self._evaluate_done)]
-        for i, (name, fn, done) in enumerate(steps, 1):
-            entry = self.state["phases"].get(name, {})
-            fresh = entry.get("fingerprint") == self.fingerprints[name]
-            if fresh and done():  # complete with these settings (maybe killed just before it was marked so)
-                if not entry.get("done"):
-                    entry.update(done=True, seconds=entry.get("seconds_so_far"))
-                    self._save_state()
-                self._say(f"[{i}/{len(steps)}] {name}: complete, skipped (ran in {_fmt_seconds(entry.get('seconds'))})")
-                continue
-            if not fresh:
-                for path in self._phase_outputs(name):
-                    if path.exists():
-                        self._say(f"[{i}/{len(steps)}] {name}: settings changed since {path} was written; redoing it")
-                        shutil.rmtree(path)
-            self.state["phases"][name] = {"fingerprint": self.fingerprints[name], "done": False,
-                                          "seconds_before": entry.get("seconds_so_far", 0.0) if fresh else 0.0,
-                                          "commands": entry.get("commands", []) if fresh else []}
-            self._save_state()
-            self._say(f"[{i}/{len(steps)}] {name}: {self._describe(name)}")
-            t0 = time.perf_counter()
-            try:
-                fn()
-            finally:
-                spent = time.perf_counter() - t0
-                ph = self.state["phases"][name]
-                ph["seconds_so_far"] = ph.get("seconds_before", 0.0) + spent
-                self._save_state()
-            if not done():
-                raise DemoError(f"phase {name} finished but its output is incomplete; see {self.logs}")
-            ph = self.state["phases"][name]
-            ph.update(done=True, seconds=ph["seconds_so_far"], finished=time.strftime("%Y-%m-%d %H:%M:%S"))
-            self._save_state()
-            self._say(f"[{i}/{len(steps)}] {name}: done in {_fmt_seconds(ph['seconds'])}")
+        try:
+            self.runner.run(self.phases())
+        except PhaseError as exc:
+            raise DemoError(f"{exc}\nRerun the same `limt demo` command to resume.") from exc
         report = self._report()
-        self._say(f"demo finished in {_fmt_seconds(time.perf_counter() - t_start)} (this run); report: {report}")
+        self._say(f"demo finished in {format_seconds(time.perf_counter() - t_start)} (this run); report: {report}")
         return report
 
     def _describe(self, name: str) -> str:
@@ -280,49 +243,13 @@ class Demo:
 
     # ------------------------------------------------------------ subprocesses
     def _env(self) -> dict:
-        env = dict(os.environ)
-        env.setdefault("HF_HUB_OFFLINE", "1")  # nothing from a hub at run time
-        env.setdefault("TRANSFORMERS_OFFLINE", "1")
-        env.setdefault("PYTHONUNBUFFERED", "1")  # the phase logs follow their commands line by line
-        if self.preset.torch_threads > 0:
-            n = str(self.preset.torch_threads)
-            env.update(OMP_NUM_THREADS=n, MKL_NUM_THREADS=n)
-        return env
-
-    def _tool(self, script: str, module: str) -> list[str]:
-        exe = self.bin / script
-        return [str(exe)] if exe.is_file() else [sys.executable, "-m", module]
+        return offline_env(self.preset.torch_threads)
 
     def _run(self, phase: str, script: str, module: str, args: list[str]) -> None:
-        """Run ``script args`` (the venv's console script, else ``python -m module``), its output to the
-        terminal and ``OUT/logs/<phase>.log``."""
-        argv = self._tool(script, module) + list(args)
-        command = " ".join([script, *args])
-        if not self.state["phases"][phase]["commands"]:  # the first command of the phase (a resume keeps it)
-            self.state["phases"][phase]["commands"].append(command)
-        log = self.logs / f"{phase}.log"
-        with open(log, "ab") as f:
-            f.write(f"\n$ {' '.join(argv)}\n".encode())
-            proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=self._env(),
-                                    cwd=REPO_ROOT)
-            try:
-                for chunk in iter(lambda: proc.stdout.read1(65536), b""):
-                    f.write(chunk)
-                    if self.verbose:
-                        sys.stdout.write(chunk.decode(errors="replace"))
-                        sys.stdout.flush()
-                rc = proc.wait()
-            except BaseException:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                raise
-        if rc != 0:
-            tail = log.read_text(errors="replace").splitlines()[-25:]
-            raise DemoError(f"phase {phase} failed (exit {rc}): {script} ...\n" + "\n".join(tail)
-                            + f"\nFull log: {log}. Rerun the same `limt demo` command to resume.")
+        """Run ``script args``, its output to ``OUT/logs/<phase>.log`` (and the terminal when verbose)."""
+        self.runner.record_command(phase, " ".join([script, *args]))
+        run_logged(console_command(script, module) + list(args), self.logs / f"{phase}.log", env=self._env(),
+                   cwd=REPO_ROOT, echo=self.verbose, what=f"phase {phase}: {script}")
 
     # ------------------------------------------------------------ 1. record
     def _record_done(self) -> bool:
@@ -349,35 +276,23 @@ class Demo:
     def pretrained_model(self) -> Path:
         return self.pretrain_dir / "checkpoints" / "last" / "pretrained_model"
 
-    def _pretrain_step(self) -> int | None:
-        f = self.pretrain_dir / "checkpoints" / "last" / "training_state" / "training_step.json"
-        try:
-            return int(json.loads(f.read_text())["step"])
-        except (OSError, ValueError, KeyError):
-            return None
-
     def _pretrain_done(self) -> bool:
-        return (self._pretrain_step() == self.preset.train_steps
+        return (lerobot_train_step(self.pretrain_dir) == self.preset.train_steps
                 and (self.pretrained_model / "model.safetensors").is_file())
 
     def _pretrain(self) -> None:
         p = self.preset
-        if self._pretrain_step() is not None:  # interrupted: continue from the last checkpoint
-            cfg = self.pretrained_model / "train_config.json"
-            self._say(f"pretrain: resuming from step {self._pretrain_step()}")
-            self._run("pretrain", "lerobot-train", "lerobot.scripts.lerobot_train",
-                      [f"--config_path={cfg}", "--resume=true"])
-            return
-        if self.pretrain_dir.exists():  # started but no checkpoint yet: lerobot-train needs a fresh folder
-            shutil.rmtree(self.pretrain_dir)
-        self._run("pretrain", "lerobot-train", "lerobot.scripts.lerobot_train", [
+        args = [
             f"--config_path={p.train_config_path()}", "--dataset.repo_id=local/play", f"--dataset.root={self.data}",
             "--dataset.video_backend=pyav",  # the demo's datasets hold images; this skips the torchcodec probe
-            f"--output_dir={self.pretrain_dir}", f"--steps={p.train_steps}", f"--batch_size={p.train_batch_size}",
+            f"--steps={p.train_steps}", f"--batch_size={p.train_batch_size}",
             f"--save_freq={max(1, p.train_steps // 4)}", f"--seed={p.seed}", "--wandb.enable=false",
             f"--policy.tokenizer_steps={p.tokenizer_steps}", f"--policy.world_model_steps={p.world_model_steps}",
             f"--policy.filtered_steps={p.filtered_steps}", f"--policy.reward_geometry={p.reward_geometry}",
-            *p.train_overrides])
+            *p.train_overrides]
+        self.runner.record_command("pretrain", " ".join(["lerobot-train", *args, f"--output_dir={self.pretrain_dir}"]))
+        lerobot_train(self.pretrain_dir, args, self.logs / "pretrain.log", env=self._env(), cwd=REPO_ROOT,
+                      echo=self.verbose, say=self._say, what="phase pretrain: lerobot-train")
 
     @property
     def offline_model(self) -> Path:
@@ -460,7 +375,7 @@ class Demo:
                 res = evaluate_policy(actor, env_cfg, tasks=p.task_list, episodes_per_task=p.eval_episodes,
                                       steps=p.eval_steps, seed=seed, n_envs=min(4, p.eval_episodes),
                                       progress=self.verbose, desc=f"eval {name}")
-                _write_json(self._eval_file(name), {"policy": name, "path": str(path) if path else None,
+                write_json(self._eval_file(name), {"policy": name, "path": str(path) if path else None,
                                                     "seed": seed, **res.as_dict()})
                 self._say(f"evaluate {name}: multi-task success {res.multi_task:.3f}")
         finally:
@@ -492,7 +407,7 @@ class Demo:
             f"# LIMT demo: the whole pipeline in {ENV_TITLES[p.env]}",
             "",
             f"Preset `{p.name}` ({p.description or 'see the settings below'}). Machine: {os.cpu_count()} CPUs"
-            f"{', CUDA' if _cuda() else ''}. Wall time of the phases: **{_fmt_seconds(total)}**. "
+            f"{', CUDA' if _cuda() else ''}. Wall time of the phases: **{format_seconds(total)}**. "
             f"Written {time.strftime('%Y-%m-%d %H:%M:%S')}.",
             "",
             "## Success with the held-out validation instructions",
@@ -530,9 +445,9 @@ class Demo:
                    "online": self.final_model, "evaluate": self.eval_dir}
         for n in PHASES:
             ph = phases.get(n, {})
-            lines.append(f"| {n} | {self._describe(n)} | {_fmt_seconds(ph.get('seconds'))} | "
+            lines.append(f"| {n} | {self._describe(n)} | {format_seconds(ph.get('seconds'))} | "
                          f"`{_rel(outputs[n], self.out)}` |")
-        lines += ["", f"Total: {_fmt_seconds(total)} (a phase skipped on a rerun keeps the time it took when it ran).",
+        lines += ["", f"Total: {format_seconds(total)} (a phase skipped on a rerun keeps the time it took when it ran).",
                   "", "## Commands", "", "```bash"]
         for n in PHASES:
             lines += phases.get(n, {}).get("commands", [])

@@ -49,7 +49,6 @@ import math
 import os
 import re
 import shutil
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -57,9 +56,12 @@ from pathlib import Path
 
 import numpy as np
 
+from limt_lerobot.phases import Phase, PhaseError, PhaseRunner, fingerprint, lerobot_train, offline_env
+
 log = logging.getLogger("limt.experiment")
 
 DONE_FILE = "DONE.json"
+RUN_STATE = "run_state.json"
 PRETRAIN_DONE = "PRETRAIN_DONE.json"
 RESULTS_MD = "results.md"
 RESULTS_JSON = "results.json"
@@ -363,14 +365,9 @@ def _lerobot_train(method: Method, exp: Experiment, seed: int, root: Path) -> Pa
     out = root / "train"
     last = out / "checkpoints" / "last" / "pretrained_model"
     steps = int(pre["steps"])
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "TQDM_DISABLE": "1"}
     threads = int(exp.run.get("torch_threads", 0) or 0)
-    if threads > 0:
-        env["OMP_NUM_THREADS"] = str(threads)
-    if (last / "train_config.json").is_file():
-        cmd = [f"--config_path={last / 'train_config.json'}", "--resume=true"]
-    else:
-        shutil.rmtree(out, ignore_errors=True)  # lerobot-train refuses an existing output dir without a checkpoint
+    args = []
+    if not (last / "train_config.json").is_file():
         cfg = _policy_config(method, exp, seed)
         policy_block = {k: v for k, v in _encode_policy(cfg).items() if k not in ("input_features", "output_features")}
         train_cfg = {
@@ -382,21 +379,13 @@ def _lerobot_train(method: Method, exp: Experiment, seed: int, root: Path) -> Pa
             "env_eval_freq": 0, "wandb": {"enable": False},
         }
         _atomic_json(root / "train_config.json", train_cfg)
-        cmd = [f"--config_path={root / 'train_config.json'}"]
-    exe = Path(sys.executable).parent / "lerobot-train"
-    argv = [str(exe)] if exe.is_file() else [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
+        args = [f"--config_path={root / 'train_config.json'}"]
     log.info("%s seed %d: pretraining (%d updates) -> %s", method.name, seed, steps, out)
-    with open(root / "train.log", "a") as logf:
-        logf.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(argv + cmd)}\n")
-        logf.flush()
-        p = subprocess.run(argv + cmd, stdout=logf, stderr=subprocess.STDOUT, env=env, cwd=str(root))
-    if p.returncode != 0:
-        tail = (root / "train.log").read_text()[-4000:]
-        raise RuntimeError(f"{method.name} seed {seed}: lerobot-train failed (exit {p.returncode}); "
-                           f"log {root / 'train.log'}:\n{tail}")
-    if not (last / "model.safetensors").is_file():
-        raise RuntimeError(f"{method.name} seed {seed}: lerobot-train finished without {last}")
-    return last
+    try:
+        return lerobot_train(out, args, root / "train.log", env=offline_env(threads, TQDM_DISABLE="1"), cwd=root,
+                             what=f"{method.name} seed {seed}: lerobot-train")
+    except PhaseError as exc:
+        raise RuntimeError(str(exc)) from exc
 
 
 def _encode_policy(cfg) -> dict:
@@ -428,8 +417,9 @@ class Runner:
         return d
 
     # -------------------------------------------------------------------------------------- stages
-    def start_checkpoint(self, method: Method, seed: int) -> Path:
-        """The checkpoint the online phase starts from (pretraining / initialising it if needed)."""
+    def start_checkpoint(self, method: Method, seed: int, create: bool = True) -> Path | None:
+        """The checkpoint the online phase starts from, pretraining / initialising it if needed (``create``;
+        else None when it is not there yet)."""
         if method.pretrained is not None:
             if not (method.pretrained / "config.json").is_file():
                 raise FileNotFoundError(f"method {method.name!r}: pretrained {method.pretrained} has no config.json")
@@ -438,6 +428,8 @@ class Runner:
         marker = _read_json(root / PRETRAIN_DONE)
         if marker is not None and (root / marker["checkpoint"] / "model.safetensors").is_file():
             return root / marker["checkpoint"]
+        if not create:
+            return None
         root.mkdir(parents=True, exist_ok=True)
         t0 = time.time()
         if method.pretrain is not None:
@@ -482,14 +474,55 @@ class Runner:
         )
         return train_online(cfg)
 
+    def phases(self, method: Method, seed: int, random_baseline: bool) -> tuple[PhaseRunner, list[Phase]]:
+        """One run as resumable phases (``RUN/run_state.json``): pretrain (or initialise), online, record."""
+        from limt_lerobot.online.checkpoints import find_last_checkpoint, read_loop_state
+
+        run_dir = self.run_dir(method, seed)
+        runner = PhaseRunner(run_dir / RUN_STATE, say=lambda text: log.info("%s seed %d: %s", method.name, seed, text),
+                             adopt_unrecorded=True)
+        spec = {k: str(v) if isinstance(v, Path) else v for k, v in vars(method).items()}
+        fp_pre = fingerprint("pretrain", spec, seed, str(self.exp.offline), str(self.exp.filtered),
+                             vars(self.exp.method(method.tokenizer_from)) if method.tokenizer_from else None)
+        fp_online = fingerprint("online", fp_pre, self.exp.budget, list(self.exp.tasks), self.exp.env,
+                                random_baseline)
+        fp_done = fingerprint("done", fp_online)
+
+        def pretrain_done() -> bool:
+            return self.start_checkpoint(method, seed, create=False) is not None
+
+        def online_done() -> bool:
+            ckpt = find_last_checkpoint(run_dir / "online")
+            return (ckpt is not None and int(read_loop_state(ckpt)["epoch"]) == int(self.exp.budget["epochs"])
+                    and (run_dir / "online" / "metrics.json").is_file())
+
+        def online() -> None:
+            self.online(method, seed, self.start_checkpoint(method, seed), random_baseline)
+
+        phases = [
+            Phase("pretrain", lambda: self.start_checkpoint(method, seed), pretrain_done, fp_pre,
+                  [] if method.pretrained is not None else [run_dir / "pretrain"]),
+            Phase("online", online, online_done, fp_online, [run_dir / "online"]),
+            Phase("record", lambda: self.record(method, seed, runner), lambda: (run_dir / DONE_FILE).is_file(),
+                  fp_done, []),
+        ]
+        return runner, phases
+
     def run_one(self, method: Method, seed: int, random_baseline: bool) -> dict:
-        t0 = time.time()
+        runner, phases = self.phases(method, seed, random_baseline)
+        runner.run(phases)
+        return _read_json(self.run_dir(method, seed) / DONE_FILE)
+
+    def record(self, method: Method, seed: int, runner: PhaseRunner) -> dict:
+        """``RUN/DONE.json``: the run's final evaluation, curve, budget and compute, from the online metrics."""
+        run_dir = self.run_dir(method, seed)
         start = self.start_checkpoint(method, seed)
-        t1 = time.time()
-        doc = self.online(method, seed, start, random_baseline)
+        doc = json.loads((run_dir / "online" / "metrics.json").read_text())
         hist = doc["history"]
-        pre = _read_json(self.run_dir(method, seed) / "pretrain" / PRETRAIN_DONE) or {}
+        pre = _read_json(run_dir / "pretrain" / PRETRAIN_DONE) or {}
         train_rows = [h for h in hist if h.get("times")]
+        seconds = {n: float(runner.entry(n).get("seconds") or runner.entry(n).get("seconds_so_far") or 0.0)
+                   for n in ("pretrain", "online")}
         done = {
             "method": method.name, "type": method.type, "seed": seed, "budget": self.exp.budget,
             "final": hist[-1].get("eval"),
@@ -500,10 +533,10 @@ class Runner:
             "pretrain": {"kind": pre.get("kind", "pretrained checkpoint"), "updates": pre.get("updates", 0),
                          "checkpoint": str(start), "seconds": pre.get("seconds")},
             "update_s": float(np.mean([h["times"]["update_s"] for h in train_rows])) if train_rows else None,
-            "online_seconds": time.time() - t1, "seconds": time.time() - t0,
-            "checkpoint": str(self.run_dir(method, seed) / "online" / "checkpoints" / "last" / "pretrained_model"),
+            "online_seconds": seconds["online"], "seconds": seconds["pretrain"] + seconds["online"],
+            "checkpoint": str(run_dir / "online" / "checkpoints" / "last" / "pretrained_model"),
         }
-        _atomic_json(self.run_dir(method, seed) / DONE_FILE, done)
+        _atomic_json(run_dir / DONE_FILE, done)
         return done
 
     def run(self) -> dict:
