@@ -26,7 +26,7 @@ test-all: $(STAMP)
 DEMO_PRESET ?= default
 DEMO_OUT ?= outputs/demo
 demo: $(STAMP)
-	$(VENV)/bin/limt demo --preset $(DEMO_PRESET) --out $(DEMO_OUT)
+	$(VENV)/bin/limt demo --preset=$(DEMO_PRESET) --out=$(DEMO_OUT)
 
 clean-outputs:
 	rm -rf outputs

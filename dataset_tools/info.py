@@ -1,4 +1,4 @@
-"""``limt-dataset info DIR``: episodes and frames per task, instructions, image size (a table, or --json)."""
+"""``limt-dataset info --dir=DIR``: episodes and frames per task, instructions, image size (a table, or --json=true)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""``limt-dataset push DIR --repo-id ID``: upload a dataset with LeRobot's own ``push_to_hub``.
+"""``limt-dataset push --dir=DIR --repo_id=ID``: upload a dataset with LeRobot's own ``push_to_hub``.
 
 Everything under DIR is uploaded the way LeRobot does it (``meta/`` including ``meta/limt.json``,
 ``data/``, ``videos/``), plus LeRobot's dataset card and the ``v3.0`` tag. Failures (no network, no
@@ -38,7 +38,7 @@ def push_dataset(root: str | Path, repo_id: str, private: bool = False, branch: 
     """Push the dataset at ``root`` to the Hub as ``repo_id``; returns its URL. Raises PushError."""
     root = Path(root).absolute()
     if "/" not in repo_id or repo_id.count("/") != 1 or not all(repo_id.split("/")):
-        raise PushError(f"--repo-id must look like 'user/name', got {repo_id!r}")
+        raise PushError(f"--repo_id must look like 'user/name', got {repo_id!r}")
     validate_dataset(root, require_limt=False)
     quiet_libraries()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset

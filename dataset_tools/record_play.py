@@ -7,7 +7,7 @@ with scene D's geometry, and rewards computed with it (``reward_geometry: calvin
 ``scene_info.npy``, ``lang_annotations/auto_lang_ann.npy``), which ``limt-dataset convert-calvin`` reads.
 
 Each play sequence starts from a reset and chains random play tasks: whenever the scripted controller
-has finished one (or ``--max-task-steps`` passed), the next task is drawn uniformly from the play tasks
+has finished one (or ``--max_task_steps`` passed), the next task is drawn uniformly from the play tasks
 that are feasible from the current state (``Task.feasible``), excluding the one just done. The
 controller acts with small Gaussian action noise (``--noise``).
 
@@ -18,11 +18,11 @@ Two datasets come out:
   rule, shortened the way CALVIN does); each becomes one episode with a random training instruction of
   its task. ``--episodes N`` is the number of these annotated episodes: sequences are recorded until
   there are N (the surplus windows of the last sequence are dropped).
-* ``DIR-play`` (``--play-out``): every recorded frame, one episode per play sequence (for tokenizer
+* ``DIR-play`` (``--play_out``): every recorded frame, one episode per play sequence (for tokenizer
   training). Frames carry the task the controller was doing and its instruction; rewards and success
   are those of that sub-task, success measured from the frame it began.
 
-Both are plain LeRobot v3 datasets. Work is sharded (``--shard-episodes`` annotated episodes per shard,
+Both are plain LeRobot v3 datasets. Work is sharded (``--shard_episodes`` annotated episodes per shard,
 each shard seeded from ``--seed`` and its index, so the result does not depend on ``--workers``),
 parallel over processes, resumable and atomic; the play dataset is published first, so an existing
 ``--out`` means both are complete.
@@ -217,11 +217,11 @@ def record_play(out: str | Path, episodes: int, workers: int = 1, seed: int = 0,
     if episodes <= 0:
         raise BadInputError(f"--episodes must be positive, got {episodes}")
     if sequence_length < 64:
-        raise BadInputError(f"--sequence-length must be at least 64 frames, got {sequence_length}")
+        raise BadInputError(f"--sequence_length must be at least 64 frames, got {sequence_length}")
     if image_size < 8:
-        raise BadInputError(f"--image-size must be at least 8, got {image_size}")
+        raise BadInputError(f"--image_size must be at least 8, got {image_size}")
     if play_out == out:
-        raise BadInputError("--play-out must differ from --out")
+        raise BadInputError("--play_out must differ from --out")
     repo_id = repo_id or default_repo_id(out)
     play_repo_id = default_repo_id(play_out) if repo_id == default_repo_id(out) else f"{repo_id}-play"
     n_shards = math.ceil(episodes / max(1, shard_episodes))
@@ -373,7 +373,7 @@ def record_calvin_split(out: str | Path, episodes: int, seed: int = 0, image_siz
     if episodes <= 0:
         raise BadInputError(f"--episodes must be positive, got {episodes}")
     if sequence_length < 64:
-        raise BadInputError(f"--sequence-length must be at least 64 frames, got {sequence_length}")
+        raise BadInputError(f"--sequence_length must be at least 64 frames, got {sequence_length}")
     out = check_output(Path(out).absolute(), overwrite)
     tmp = temp_sibling(out, "record")
     try:

@@ -1,7 +1,8 @@
 """The ``limt`` command: ``limt train-online``, ``limt eval``, ``limt demo``.
 
-``train-online`` and ``eval`` are configured the way LeRobot's own commands are (draccus, through
-``lerobot.configs.parser.wrap``; LeRobot's third-party plugins are imported first, so ``--policy.path``,
+Every subcommand is a draccus config, flags as in LeRobot's own commands (``--field=value``); ``train-online``
+and ``eval`` go through ``lerobot.configs.parser.wrap`` (LeRobot's third-party plugins imported first, so
+``--policy.path``,
 ``--policy.<field>=...``, ``--env.type=limt_playtable`` and ``--env.<field>=...`` work as in
 ``lerobot-train`` / ``lerobot-eval``)::
 
@@ -11,11 +12,11 @@
     limt eval --policy.path=CKPT/pretrained_model --env.type=limt_playtable [--episodes_per_task=20] \\
         [--steps=50] [--random_baseline=true] [--task_switching='[turn_on_lightbulb,move_slider_left,move_slider_right]'] \\
         [--output_dir=outputs/eval]
-    limt experiment CONFIG.json [--output-dir DIR] [--results-only]
+    limt experiment --config=CONFIG.json [--output_dir=DIR] [--results_only=true]
         (methods x seeds under one budget: pretrain, train online, evaluate; results.md; reruns skip finished runs)
-    limt demo [--preset default|tiny|PATH.json] [--out outputs/demo] [--set KEY=VALUE ...]
+    limt demo [--preset=default|tiny|PATH.json] [--out=outputs/demo] [--<preset field>=VALUE ...]
         (the whole pipeline: record play, pretrain, train online, evaluate, report.md; reruns resume)
-    limt demo --scripted [--out outputs/scripted] [--trials 20]     (the scripted controller on the target tasks)
+    limt scripted-demo [--out=outputs/scripted] [--trials=20]     (the scripted controller on the target tasks)
 
 Every flag of a subcommand is listed by ``limt <subcommand> --help``.
 """
@@ -177,15 +178,16 @@ def _main(argv: list[str] | None = None) -> int:
 
         return experiment.main(rest)
     if cmd == "demo":
-        if "--scripted" in rest:  # the scripted-controller demo
-            from limt_lerobot.envs import scripted_demo
-
-            scripted_demo.main([a for a in rest if a != "--scripted"])
-            return 0
         from limt_lerobot import demo
 
         return demo.main(rest)
-    print(f"limt: unknown command {cmd!r}; commands: train-online, eval, experiment, demo (limt --help)", file=sys.stderr)
+    if cmd == "scripted-demo":
+        from limt_lerobot.envs import scripted_demo
+
+        scripted_demo.main(rest)
+        return 0
+    print(f"limt: unknown command {cmd!r}; commands: train-online, eval, experiment, demo, scripted-demo "
+          "(limt --help)", file=sys.stderr)
     return 2
 
 

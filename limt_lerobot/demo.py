@@ -27,12 +27,12 @@ output is complete and whose fingerprint matches is skipped; an interrupted one 
 finished shards, lerobot-train's and train-online's last checkpoints); a phase whose settings changed is
 redone from scratch, and so is everything after it. Rerunning the same command after a kill resumes.
 
-Command line: ``limt demo [--preset default|tiny|PATH.json] [--out outputs/demo] [--set key=value ...]``.
+Command line: ``limt demo [--preset=default|tiny|PATH.json] [--out=outputs/demo] [--<preset field>=VALUE ...]``
+(``limt demo --help`` lists every field).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -260,7 +260,7 @@ class Demo:
         p = self.preset
         self._run("record", "limt-dataset", "dataset_tools.cli", [
             "record-play", "--out", str(self.data), "--episodes", str(p.episodes), "--workers", str(p.record_workers),
-            "--seed", str(p.seed), "--sequence-length", str(p.sequence_length),
+            "--seed", str(p.seed), "--sequence_length", str(p.sequence_length),
             "--env", "calvin" if p.env == "calvin" else "playtable"])
 
     # ------------------------------------------------------------ 2. filter
@@ -488,31 +488,46 @@ def run_demo(preset: DemoPreset | str = "default", out: str | Path = "outputs/de
     return Demo(preset, out, verbose=verbose).run()
 
 
-def _parse_set(items: list[str]) -> dict:
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise DemoError(f"--set {item!r}: expected key=value, e.g. --set epochs=2")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
+@dataclass
+class DemoCommandConfig(DemoPreset):
+    """``limt demo``: a preset's fields (``--preset=default|tiny|calvin|PATH.json``), any of them overridden on
+    the command line (``--seed=1 --epochs=2``), and where the run goes."""
+
+    # output folder; a rerun with the same settings resumes
+    out: Path = Path("outputs/demo")
+    # only the phase lines on the terminal (the commands always log to OUT/logs/)
+    quiet: bool = False
+
+    def preset(self) -> DemoPreset:
+        names = {f.name for f in dataclasses.fields(DemoPreset)}
+        return DemoPreset(**{k: v for k, v in dataclasses.asdict(self).items() if k in names})
+
+
+def parse_demo_args(args: list[str]) -> DemoCommandConfig:
+    """``--preset`` chooses the preset file (as LeRobot's ``--policy.path`` is read before its parser runs);
+    draccus then reads that file and the command line's overrides."""
+    import draccus
+
+    preset, rest = "default", []
+    it = iter(args)
+    for a in it:
+        if a == "--preset":
+            preset = next(it, "default")
+        elif a.startswith("--preset="):
+            preset = a.split("=", 1)[1]
+        else:
+            rest.append(a)
+    path = preset_path(preset)
+    if not path.is_file():
+        load_preset(preset)  # the error that names the known presets
+    return draccus.parse(DemoCommandConfig, config_path=path, args=rest, prog="limt demo")
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="limt demo", description="The whole LIMT pipeline on the built-in play table: "
-                                 "record play, pretrain, train online, evaluate, report. Reruns resume.",
-                                 epilog="The scripted-controller demo: limt demo --scripted [--out outputs/scripted] "
-                                 "[--trials 20] [--seed 0] [--noise 0.0].")
-    ap.add_argument("--preset", default="default", help="default (configs/demo.json), tiny, or a JSON file")
-    ap.add_argument("--out", type=Path, default=Path("outputs/demo"), help="output folder (default outputs/demo)")
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="override preset fields, e.g. epochs=2")
-    ap.add_argument("--quiet", action="store_true", help="only the phase lines (commands log to OUT/logs/)")
-    args = ap.parse_args(argv)
+    args = list(sys.argv[1:] if argv is None else argv)
     try:
-        report = run_demo(load_preset(args.preset, _parse_set(args.set)), args.out, verbose=not args.quiet)
+        cfg = parse_demo_args(args)
+        report = run_demo(cfg.preset(), cfg.out, verbose=not cfg.quiet)
     except DemoError as exc:
         print(f"limt demo: error: {exc}", file=sys.stderr)
         return 2

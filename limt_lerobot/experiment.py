@@ -1,4 +1,4 @@
-"""``limt experiment CONFIG``: methods x seeds under one budget, the paper's results table and figures.
+"""``limt experiment --config=CONFIG``: methods x seeds under one budget, the paper's results table and figures.
 
 For every seed, then every method (so that a partial experiment already compares all methods on seed 0):
 
@@ -797,20 +797,33 @@ def run_experiment(config: str | Path, output_dir: str | Path | None = None, res
     return runner.run()
 
 
-def main(argv: list[str] | None = None) -> int:
-    import argparse
+@dataclass
+class ExperimentCommandConfig:
+    """``limt experiment``: methods x seeds under one budget (pretrain, train online, evaluate), then results.md;
+    a rerun skips finished runs and resumes the one that was cut."""
 
-    ap = argparse.ArgumentParser(prog="limt experiment", description=__doc__.split("\n\n")[0])
-    ap.add_argument("config", help="experiment config (JSON), e.g. configs/experiments/cpu.json")
-    ap.add_argument("--output-dir", default=None, help="override the config's output_dir")
-    ap.add_argument("--results-only", action="store_true", help="only rewrite results.md and the figures")
-    args = ap.parse_args(argv)
+    # the experiment's JSON, e.g. configs/experiments/cpu.json
+    config: str | None = None
+    # override the config's output_dir
+    output_dir: str | None = None
+    # only rewrite results.md and the figures from the finished runs
+    results_only: bool = False
+
+
+def main(argv: list[str] | None = None) -> int:
+    import draccus
+
+    cfg = draccus.parse(ExperimentCommandConfig, args=argv, prog="limt experiment")
+    if not cfg.config:
+        print("limt experiment: error: pass --config=EXPERIMENT.json (e.g. configs/experiments/cpu.json)",
+              file=sys.stderr)
+        return 2
     with contextlib.suppress(Exception):
         from lerobot.utils.utils import init_logging
 
         init_logging()
-    doc = run_experiment(args.config, args.output_dir, args.results_only)
-    out = load_experiment(args.config, args.output_dir).output_dir
+    doc = run_experiment(cfg.config, cfg.output_dir, cfg.results_only)
+    out = load_experiment(cfg.config, cfg.output_dir).output_dir
     print(f"wrote {out / RESULTS_MD} ({sum(len(v) for v in doc['runs'].values())} runs)")
     return 0
 

@@ -118,7 +118,7 @@ def test_calvin_instructions_are_calvins_and_held_out():
 def test_record_play_in_calvin_without_calvin_env_says_how_to_install(no_calvin, tmp_path, capsys):
     from dataset_tools import cli
 
-    rc = cli.main(["record-play", "--env", "calvin", "--out", str(tmp_path / "d"), "--episodes", "1", "--no-progress"])
+    rc = cli.main(["record-play", "--env", "calvin", "--out", str(tmp_path / "d"), "--episodes", "1", "--progress=false"])
     err = capsys.readouterr().err
     assert rc == 2 and "Traceback" not in err and "make calvin" in err
     for phrase in INSTALL_PHRASES:

@@ -284,7 +284,7 @@ def test_kill_and_resume(tmp_path, monkeypatch):
     parts = tmp_path / ".resumed.parts"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     cmd = [sys.executable, "-m", "dataset_tools.cli", "convert-calvin", "--src", str(split), "--out", str(out),
-           "--workers", "2", "--shard-size", "1", "--image-size", "native", "--no-progress"]
+           "--workers", "2", "--shard_size", "1", "--image_size", "native", "--progress=false"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, start_new_session=True,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 120

@@ -27,8 +27,8 @@ def recorded(tmp_path_factory):
     for k in ("TQDM_DISABLE", "HF_DATASETS_DISABLE_PROGRESS_BARS"):  # main() sets them as defaults
         mp.setenv(k, "1")
     try:
-        rc = cli.main(["record-play", "--out", str(out), "--episodes", "3", "--seed", "3", "--sequence-length",
-                       str(SEQ), "--shard-episodes", "2", "--workers", "1", "--no-progress"])
+        rc = cli.main(["record-play", "--out", str(out), "--episodes", "3", "--seed", "3", "--sequence_length",
+                       str(SEQ), "--shard_episodes", "2", "--workers", "1", "--progress=false"])
     finally:
         mp.undo()
     assert rc == 0

@@ -129,12 +129,12 @@ def test_info(annotated, capsys):
     for r in rows:
         assert r["tasks"][0] in per[r["task_name"]]["instructions"]
     assert sum(t["frames"] for t in info["tasks"]) == info["frames"]
-    assert cli.main(["info", str(src)]) == 0
+    assert cli.main(["info", "--dir", str(src)]) == 0
     table = capsys.readouterr().out
     assert rows[0]["task_name"] in table and "64x64" in table
-    assert cli.main(["info", str(src), "--json"]) == 0
+    assert cli.main(["info", "--dir", str(src), "--json=true"]) == 0
     assert json.loads(capsys.readouterr().out)["frames"] == info["frames"]
-    assert cli.main(["info", str(src.parent / "nothing")]) == 2
+    assert cli.main(["info", "--dir", str(src.parent / "nothing")]) == 2
     assert "not a LeRobot dataset" in capsys.readouterr().err
 
 
@@ -178,10 +178,10 @@ def test_push_without_network_is_one_clear_line(annotated, monkeypatch, capsys):
     src, _ = annotated
     with pytest.raises(PushError, match="cannot reach huggingface.co"):
         push_dataset(src, "someone/x")
-    assert cli.main(["push", str(src), "--repo-id", "someone/x"]) == 2
+    assert cli.main(["push", "--dir", str(src), "--repo_id", "someone/x"]) == 2
     err = capsys.readouterr().err.strip()
     assert "Traceback" not in err and len(err.splitlines()) == 1 and "push" in err
-    assert cli.main(["push", str(src), "--repo-id", "no-slash"]) == 2
+    assert cli.main(["push", "--dir", str(src), "--repo_id", "no-slash"]) == 2
 
 
 def test_relabel_refuses_play_dataset(annotated, tmp_path):

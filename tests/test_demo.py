@@ -113,8 +113,6 @@ def test_presets_load_validate_and_override():
     assert default.tokenizer_steps + default.world_model_steps + default.filtered_steps < default.train_steps
     assert default.eval_episodes == 20 and default.eval_steps == 50  # the paper's evaluation protocol
     assert load_preset("tiny", {"epochs": 2}).epochs == 2
-    assert demo._parse_set(["epochs=3", "tasks=[\"open_drawer\"]", "name=x"]) == {
-        "epochs": 3, "tasks": ["open_drawer"], "name": "x"}
     with pytest.raises(DemoError, match="known presets"):
         load_preset("no_such_preset")
     with pytest.raises(DemoError, match="unknown preset keys"):
@@ -129,7 +127,9 @@ def test_limt_demo_command_and_the_scripted_demo(monkeypatch, tmp_path, capsys):
 
     seen = []
     monkeypatch.setattr(scripted_demo, "main", lambda argv: seen.append(argv))
-    assert cli.main(["demo", "--scripted", "--out", str(tmp_path), "--trials", "1"]) == 0
+    assert cli.main(["scripted-demo", "--out", str(tmp_path), "--trials", "1"]) == 0
     assert seen == [["--out", str(tmp_path), "--trials", "1"]]
+    cfg = demo.parse_demo_args(["--preset=tiny", "--seed=3", f"--out={tmp_path}", "--tasks=[open_drawer]"])
+    assert cfg.preset() == load_preset("tiny", {"seed": 3, "tasks": ["open_drawer"]}) and cfg.out == tmp_path
     assert cli.main(["demo", "--preset", "no_such_preset", "--out", str(tmp_path)]) == 2
     assert "known presets" in capsys.readouterr().err

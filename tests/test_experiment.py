@@ -70,7 +70,7 @@ def finished(tmp_path_factory, data_root):
     first = out / "runs" / "LIMT" / "seed0" / "DONE.json"
     t0 = time.perf_counter()
     env = {**os.environ, "TQDM_DISABLE": "1", "HF_HUB_OFFLINE": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "limt_lerobot.cli", "experiment", str(cfg)], cwd=root, env=env,
+    proc = subprocess.Popen([sys.executable, "-m", "limt_lerobot.cli", "experiment", f"--config={cfg}"], cwd=root, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         while not first.is_file():
@@ -85,7 +85,7 @@ def finished(tmp_path_factory, data_root):
         proc.wait()
     killed_first = _stamp(first)
     others_at_kill = sorted(p.relative_to(out).as_posix() for p in out.glob("runs/*/*/DONE.json"))
-    assert cli.main(["experiment", str(cfg)]) == 0
+    assert cli.main(["experiment", f"--config={cfg}"]) == 0
     return cfg, out, killed_first, others_at_kill, time.perf_counter() - t0
 
 
@@ -139,7 +139,7 @@ def test_finished_runs_are_skipped(finished):
     cfg, out, *_ = finished
     stamps = {p: _stamp(p) for p in out.glob("runs/**/*") if p.is_file()}
     t0 = time.perf_counter()
-    assert cli.main(["experiment", str(cfg)]) == 0
+    assert cli.main(["experiment", f"--config={cfg}"]) == 0
     assert time.perf_counter() - t0 < 60
     assert {p: _stamp(p) for p in stamps} == stamps  # nothing under runs/ was touched: no run was redone
     assert "4 of 4 runs finished" in (out / "results.md").read_text()

@@ -9,15 +9,14 @@ steps, and writes under ``out_dir``:
 * ``success.md``: the same as a Markdown table;
 * ``<task>.png``: a strip of 8 frames across the first episode of each task (200x200 renders).
 
-Command line: ``python -m limt_lerobot.envs.scripted_demo --out outputs/scripted [--trials 20]
-[--seed 0] [--noise 0.0]``.
+Command line: ``limt scripted-demo [--out=outputs/scripted] [--trials=20] [--seed=0] [--noise=0.0]``.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -114,17 +113,26 @@ def run_scripted_demo(out_dir: Path, trials: int = 20, seed: int = 0, noise_std:
     return summary
 
 
+@dataclass
+class ScriptedDemoConfig:
+    """``limt scripted-demo``: the scripted controller's success on the play table's target tasks."""
+
+    # output folder
+    out: Path = Path("outputs/scripted")
+    # episodes per task
+    trials: int = 20
+    seed: int = 0
+    # Gaussian action noise (action units)
+    noise: float = 0.0
+
+
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description="Scripted-controller success on the play table's target tasks")
-    parser.add_argument("--out", type=Path, default=Path("outputs/scripted"), help="output folder")
-    parser.add_argument("--trials", type=int, default=20, help="episodes per task")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--noise", type=float, default=0.0, help="Gaussian action noise (action units)")
-    args = parser.parse_args(argv)
-    summary = run_scripted_demo(args.out, trials=args.trials, seed=args.seed, noise_std=args.noise)
-    print((args.out / "success.md").read_text())
-    print(f"wrote {args.out}/success.json, success.md and one PNG strip per task "
-          f"({summary['wall_seconds']} s)")
+    import draccus
+
+    cfg = draccus.parse(ScriptedDemoConfig, args=argv, prog="limt scripted-demo")
+    summary = run_scripted_demo(cfg.out, trials=cfg.trials, seed=cfg.seed, noise_std=cfg.noise)
+    print((cfg.out / "success.md").read_text())
+    print(f"wrote {cfg.out}/success.json, success.md and one PNG strip per task ({summary['wall_seconds']} s)")
 
 
 if __name__ == "__main__":

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import contextlib
 import json
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 from huggingface_hub import HfApi, ModelCard, ModelCardData
@@ -29,7 +31,7 @@ def hub_errors_as_messages(repo_id: str | None):
         raise HubUnreachableError(
             f"push to the Hugging Face Hub failed: cannot reach the Hub for repo {repo_id!r} ({type(e).__name__}). "
             "Check the network (or HF_ENDPOINT), then push the saved checkpoint again with "
-            "`python -m lerobot_policy_limt.hub CHECKPOINT_DIR --repo-id ID`."
+            "`python -m lerobot_policy_limt.hub --checkpoint_dir=DIR --repo_id=ID`."
         ) from None
     except LocalTokenNotFoundError:
         raise HubUnreachableError(f"push to {repo_id!r} failed: not logged in; run `hf auth login` first") from None
@@ -108,15 +110,24 @@ def push_checkpoint(checkpoint_dir: str | Path, repo_id: str, private: bool | No
     return str(getattr(info, "repo_url", repo))
 
 
-def main(argv=None) -> int:
-    import argparse
+@dataclass
+class PushCheckpointConfig:
+    """Push a LIMT checkpoint directory (``.../pretrained_model``) to the Hugging Face Hub."""
 
-    ap = argparse.ArgumentParser(description="Push a LIMT checkpoint directory to the Hugging Face Hub")
-    ap.add_argument("checkpoint_dir")
-    ap.add_argument("--repo-id", required=True)
-    ap.add_argument("--private", action="store_true")
-    args = ap.parse_args(argv)
-    print(push_checkpoint(args.checkpoint_dir, args.repo_id, private=args.private or None))
+    checkpoint_dir: str | None = None
+    # user/name
+    repo_id: str | None = None
+    private: bool = False
+
+
+def main(argv=None) -> int:
+    import draccus
+
+    cfg = draccus.parse(PushCheckpointConfig, args=argv, prog="python -m lerobot_policy_limt.hub")
+    if not cfg.checkpoint_dir or not cfg.repo_id:
+        print("push needs --checkpoint_dir=DIR and --repo_id=USER/NAME", file=sys.stderr)
+        return 2
+    print(push_checkpoint(cfg.checkpoint_dir, cfg.repo_id, private=cfg.private or None))
     return 0
 
 
