@@ -132,7 +132,7 @@ class CalvinSplit:
             indx = list(ann["info"]["indx"])
         except (KeyError, TypeError) as exc:
             raise BadInputError(f"{p}: not CALVIN's annotation structure "
-                                "({'language': {'ann', 'task'}, 'info': {'indx'}}); missing {exc}") from None
+                                f"({{'language': {{'ann', 'task'}}, 'info': {{'indx'}}}}); missing {exc}") from None
         if not (len(texts) == len(tasks) == len(indx)):
             raise BadInputError(f"{p}: {len(texts)} instructions, {len(tasks)} task names and {len(indx)} windows; "
                                 "they must be equally many")
