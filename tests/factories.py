@@ -1,8 +1,11 @@
-"""Test factories: policy configs from field names, flat (the pre-nesting LIMT names) or dotted (``tokenizer.vocab_size``)."""
+"""Test factories, one place for every test module: policy configs from field names (flat pre-nesting LIMT names
+or dotted ``tokenizer.vocab_size``), tiny policies, random rollouts, commands."""
 
 from __future__ import annotations
 
 import dataclasses
+import os
+import subprocess
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -51,3 +54,84 @@ TINY_LIMT = {"horizon": 2, "tokenizer.vocab_size": 16, "tokenizer.embed_dim": 8,
              "world_model.num_heads": 2, "actor_critic.hidden_layers": 1, "actor_critic.hidden_dim": 16,
              "language.encoder": "task_id", "language.actor_critic_encoder": "task_id",
              "tokenizer_steps": 0, "world_model_steps": 0, "filtered_steps": 0}
+
+
+# ------------------------------------------------------------------------------------------------ online tests
+ONLINE_TASKS = ("open_drawer", "turn_on_led")
+ONLINE_T = 6  # rollout length
+ONLINE_HORIZON = 2
+
+
+def make_tiny_policy(horizon: int = ONLINE_HORIZON, **overrides):
+    """A tiny LIMT through LeRobot's registry (integer task ids: no MiniLM; no LPIPS)."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.factory import get_policy_class
+
+    from limt_lerobot.evaluation import ensure_plugins
+
+    ensure_plugins()
+    feats = {"observation.images.static": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
+             "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+             "observation.scene_state": PolicyFeature(FeatureType.STATE, (24,)),
+             "observation.task_id": PolicyFeature(FeatureType.STATE, (1,))}
+    kw = dict(input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+              device="cpu", push_to_hub=False, horizon=horizon, vocab_size=16, tokenizer_embed_dim=8,
+              tokenizer_channels=4, tokenizer_res_blocks=1, tokenizer_attn_resolutions=(), tokenizer_batch_size=8,
+              wm_embed_dim=16, wm_layers=1, wm_heads=2, ac_hidden_layers=1, ac_width=16, perceptual_weight=0.0,
+              instruction_encoder="task_id", actor_critic_instruction="task_id", tokenizer_steps=0,
+              world_model_steps=0, filtered_steps=0)
+    kw.update(overrides)
+    cfg = make_config("limt", **kw)
+    import torch
+
+    torch.manual_seed(0)
+    return get_policy_class("limt")(cfg)
+
+
+def random_rollouts(counts=(2, 2), steps=ONLINE_T, seed=0, split="train", tasks=ONLINE_TASKS):
+    from lerobot.envs.configs import EnvConfig
+
+    from limt_lerobot.evaluation import RandomActor, TaskEnvs, ensure_plugins, run_rollouts
+
+    ensure_plugins()
+    env_cfg = EnvConfig.get_choice_class("limt_playtable")()
+    with TaskEnvs(env_cfg, tasks, 2, split=split, max_steps=steps) as envs:
+        return run_rollouts(envs, RandomActor(seed), list(counts), steps, seed=seed, record=True)
+
+
+def as_episodes(rollouts, **info):
+    """Rollouts as online-buffer episodes."""
+    from limt_lerobot.online.buffer import OnlineEpisode
+
+    return [OnlineEpisode(r.images, r.robot_obs, r.scene_obs, r.actions, r.task, r.instruction, r.success,
+                          {"seed": r.seed, **info}) for r in rollouts]
+
+
+# ------------------------------------------------------------------------------------------------ lerobot-train tests
+# tiny model sizes for lerobot-train runs in the tests
+TINY = [
+    "--policy.tokenizer.vocab_size=32", "--policy.tokenizer.embed_dim=16", "--policy.tokenizer.channels=8",
+    "--policy.tokenizer.num_res_blocks=1", "--policy.tokenizer.batch_size=16", "--policy.tokenizer.perceptual_every=2",
+    "--policy.world_model.embed_dim=32", "--policy.world_model.num_layers=1", "--policy.world_model.num_heads=2", "--policy.actor_critic.hidden_layers=2",
+    "--policy.actor_critic.hidden_dim=32", "--policy.horizon=3", "--policy.actor_critic.bc_weight=1", "--policy.world_model.proprio_head_weight=10",
+]
+TINY_KW = {a.split("=")[0].removeprefix("--policy."): a.split("=")[1] for a in TINY}
+
+
+def tiny_config(**kw):
+    """The tiny LIMT config of the lerobot-train tests (``TINY``), on the project's features."""
+    conv = {k: (float(v) if "." in v or "weight" in k else int(v)) for k, v in TINY_KW.items()}
+    feats = {"observation.images.static": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
+             "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+             "observation.scene_state": PolicyFeature(FeatureType.STATE, (24,)),
+             "observation.task_id": PolicyFeature(FeatureType.STATE, (1,))}
+    return make_config("limt", input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+                       device="cpu", push_to_hub=False, **{**conv, **kw})
+
+
+def run(cmd: list[str], timeout=900) -> subprocess.CompletedProcess:
+    """Run a command offline; fail the test with its output's tail when it fails."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+    assert p.returncode == 0, f"{cmd[0]} failed:\n{p.stdout[-3000:]}\n{p.stderr[-5000:]}"
+    return p

@@ -89,7 +89,7 @@ def tiny_limt_fields(**kw):
 
 def mtsac_token():
     """MT-SAC:token holding the frozen tokenizer of a tiny LIMT (the experiment's ``tokenizer_from``)."""
-    from test_online import make_tiny_policy
+    from factories import make_tiny_policy
 
     from lerobot_policy_limt.configuration_mtsac import mtsac_token_config
     from lerobot_policy_limt.modeling_mtsac import MTSACPolicy

@@ -166,7 +166,7 @@ def test_validation_split_native_size_and_scene_a(tmp_path):
     assert meta["image_size"] == [200, 200]
     # the split is marked as CALVIN's validation split, and policies refuse to train on it unless asked to
     assert meta["source"]["calvin_split"] == "validation" and meta["reward_geometry"] == "calvin_d"
-    from test_policy import tiny_config
+    from factories import tiny_config
 
     from lerobot_policy_limt.modeling_limt import LIMTPolicy
 

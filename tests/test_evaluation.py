@@ -14,7 +14,7 @@ import pytest
 import torch
 
 from limt_lerobot.tasks import get_task, task_of_instruction
-from test_online import make_tiny_policy
+from factories import make_tiny_policy
 
 
 @pytest.fixture(autouse=True, scope="module")

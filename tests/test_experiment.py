@@ -28,7 +28,7 @@ TINY_SAC = dict(conv_channels=[4, 4, 4, 8], hidden_layers=1, hidden_dim=16, inst
 @pytest.fixture(scope="module")
 def data_root(tmp_path_factory):
     """4 random rollouts of the two tasks as a LeRobot dataset in the data contract (offline = filtered here)."""
-    from test_online import as_episodes, random_rollouts
+    from factories import as_episodes, random_rollouts
 
     from limt_lerobot.online.buffer import OnlineBuffer
 

@@ -22,7 +22,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 
 import lerobot_policy_limt  # noqa: F401
 from lerobot_policy_limt import LIMTConfig, LIMTPolicy
-from test_policy import TINY, run
+from factories import TINY, run
 
 BIN = Path(sys.executable).parent
 LIMT_TRAIN = [str(BIN / "lerobot-train"), "--policy.type=limt", "--policy.push_to_hub=false", "--batch_size=4",

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from limt_lerobot.online.buffer import OnlineBuffer, OnlineEpisode
+from limt_lerobot.online.buffer import OnlineBuffer
 from limt_lerobot.online.sampling import (
     MixtureSampler,
     open_offline_dataset,
@@ -33,9 +33,10 @@ from limt_lerobot.online.sampling import (
 from limt_lerobot.rewards import reward_np
 from limt_lerobot.tasks import ALL_TASKS, get_task, task_index
 
-TASKS = ("open_drawer", "turn_on_led")
-T = 6  # rollout length in these tests
-HORIZON = 2
+from factories import ONLINE_HORIZON as HORIZON
+from factories import ONLINE_T as T
+from factories import ONLINE_TASKS as TASKS
+from factories import as_episodes, make_tiny_policy, random_rollouts
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -45,50 +46,6 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
-
-
-# ------------------------------------------------------------------------------------------------ helpers
-def make_tiny_policy(horizon: int = HORIZON, **overrides):
-    """A tiny LIMT through LeRobot's registry (integer task ids: no MiniLM; no LPIPS)."""
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.configs.types import FeatureType, PolicyFeature
-    from lerobot.policies.factory import get_policy_class
-
-    from limt_lerobot.evaluation import ensure_plugins
-
-    ensure_plugins()
-    feats = {"observation.images.static": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
-             "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
-             "observation.scene_state": PolicyFeature(FeatureType.STATE, (24,)),
-             "observation.task_id": PolicyFeature(FeatureType.STATE, (1,))}
-    kw = dict(input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
-              device="cpu", push_to_hub=False, horizon=horizon, vocab_size=16, tokenizer_embed_dim=8,
-              tokenizer_channels=4, tokenizer_res_blocks=1, tokenizer_attn_resolutions=(), tokenizer_batch_size=8,
-              wm_embed_dim=16, wm_layers=1, wm_heads=2, ac_hidden_layers=1, ac_width=16, perceptual_weight=0.0,
-              instruction_encoder="task_id", actor_critic_instruction="task_id", tokenizer_steps=0,
-              world_model_steps=0, filtered_steps=0)
-    kw.update(overrides)
-    from factories import make_config
-
-    cfg = make_config("limt", **kw)
-    torch.manual_seed(0)
-    return get_policy_class("limt")(cfg)
-
-
-def random_rollouts(counts=(2, 2), steps=T, seed=0, split="train"):
-    from lerobot.envs.configs import EnvConfig
-
-    from limt_lerobot.evaluation import RandomActor, TaskEnvs, ensure_plugins, run_rollouts
-
-    ensure_plugins()
-    env_cfg = EnvConfig.get_choice_class("limt_playtable")()
-    with TaskEnvs(env_cfg, TASKS, 2, split=split, max_steps=steps) as envs:
-        return run_rollouts(envs, RandomActor(seed), list(counts), steps, seed=seed, record=True)
-
-
-def as_episodes(rollouts, **info):
-    return [OnlineEpisode(r.images, r.robot_obs, r.scene_obs, r.actions, r.task, r.instruction, r.success,
-                          {"seed": r.seed, **info}) for r in rollouts]
 
 
 @pytest.fixture(scope="module")

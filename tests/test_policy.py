@@ -7,51 +7,22 @@ sizes and real MiniLM / LPIPS weights.
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from lerobot.configs.types import FeatureType, PolicyFeature
 from safetensors.torch import load_file
 
 import lerobot_policy_limt  # noqa: F401  (registers the plugin)
-from lerobot_policy_limt import LIMTConfig, LIMTPolicy
+from lerobot_policy_limt import LIMTPolicy
 from limt_lerobot.diagnostics import action_by_instruction, collate, tokenizer_report, window_dataset
 from lerobot_policy_limt.hub import HubUnreachableError, push_checkpoint
 
+from factories import TINY, TINY_KW, run, tiny_config  # noqa: F401
+
 BIN = Path(sys.executable).parent
-TINY = [
-    "--policy.tokenizer.vocab_size=32", "--policy.tokenizer.embed_dim=16", "--policy.tokenizer.channels=8",
-    "--policy.tokenizer.num_res_blocks=1", "--policy.tokenizer.batch_size=16", "--policy.tokenizer.perceptual_every=2",
-    "--policy.world_model.embed_dim=32", "--policy.world_model.num_layers=1", "--policy.world_model.num_heads=2", "--policy.actor_critic.hidden_layers=2",
-    "--policy.actor_critic.hidden_dim=32", "--policy.horizon=3", "--policy.actor_critic.bc_weight=1", "--policy.world_model.proprio_head_weight=10",
-]
-TINY_KW = {a.split("=")[0].removeprefix("--policy."): a.split("=")[1] for a in TINY}
-
-
-def tiny_config(**kw) -> LIMTConfig:
-    conv = {k: (float(v) if "." in v or "weight" in k else int(v)) for k, v in TINY_KW.items()}
-    feats = {"observation.images.static": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
-             "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
-             "observation.scene_state": PolicyFeature(FeatureType.STATE, (24,)),
-             "observation.task_id": PolicyFeature(FeatureType.STATE, (1,))}
-    from factories import make_config
-
-    return make_config("limt", input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
-                       device="cpu", push_to_hub=False, **{**conv, **kw})
-
-
-def run(cmd: list[str], timeout=900) -> subprocess.CompletedProcess:
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
-    assert p.returncode == 0, f"{cmd[0]} failed:\n{p.stdout[-3000:]}\n{p.stderr[-5000:]}"
-    return p
-
-
 @pytest.fixture(scope="module")
 def trained(play_dataset, tmp_path_factory):
     """lerobot-train through all four stages (2 updates each), saving every 4 updates."""
