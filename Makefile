@@ -3,7 +3,7 @@ SHELL := /bin/bash
 VENV := .venv
 STAMP := $(VENV)/.limt-setup-done
 
-.PHONY: test test-all demo setup calvin clean-outputs
+.PHONY: test test-all lint format demo setup calvin clean-outputs
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	@bash scripts/setup.sh
@@ -20,6 +20,15 @@ test: $(STAMP)
 
 test-all: $(STAMP)
 	$(VENV)/bin/python -m pytest -q tests
+
+# ruff (configured in pyproject.toml: LeRobot's line length 110); `make format` rewrites the tree in its style
+lint: $(STAMP)
+	$(VENV)/bin/ruff check limt_lerobot policies dataset_tools tests bench
+	$(VENV)/bin/ruff format --check limt_lerobot policies dataset_tools tests bench
+
+format: $(STAMP)
+	$(VENV)/bin/ruff format limt_lerobot policies dataset_tools tests bench
+	$(VENV)/bin/ruff check --fix limt_lerobot policies dataset_tools tests bench
 
 # The whole pipeline (record play, pretrain, train online, evaluate) -> outputs/demo/report.md; a rerun
 # resumes. `make demo DEMO_PRESET=tiny DEMO_OUT=outputs/demo_tiny`: the test's seconds-sized preset.
