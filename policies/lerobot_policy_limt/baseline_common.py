@@ -24,7 +24,7 @@ STATE_KEY = "observation.state"
 SCENE_KEY = "observation.scene_state"
 REWARD_KEY = "next.reward"
 
-__all__ = ["ConvEncoder", "InputMLP", "ProprioNorm", "InstructionInput", "check_features", "observation_inputs",
+__all__ = ["ConvEncoder", "InputMLP", "ProprioNorm", "InstructionInput", "observation_inputs",
            "batch_task_ids", "binarize_gripper",
            "straight_through_gripper", "env_action", "random_shift", "train_instruction_embeddings", "IMAGE_KEY", "STATE_KEY",
            "SCENE_KEY", "REWARD_KEY", "TASK_ID_KEY"]
@@ -171,12 +171,6 @@ class InstructionInput(nn.Module):
                 self.stats_set.fill_(True)
             emb = (emb - self.mean) / self.scale
         return emb
-
-
-def check_features(config, name: str) -> None:
-    """The inputs every baseline reads: one camera (any size; ``image_key`` or the first visual feature), the
-    robot state and the action (any sizes). A ValueError names what is missing."""
-    config.inputs
 
 
 def observation_inputs(batch: dict, image_key: str = IMAGE_KEY, image_size: int | None = None

@@ -17,10 +17,13 @@ from lerobot.optim import AdamConfig
 
 from limt_lerobot.tasks import TARGET_TASKS
 
+from .config_inputs import FeatureInputs
+
 
 @PreTrainedConfig.register_subclass("lcbc")
 @dataclass
-class LCBCConfig(PreTrainedConfig):
+class LCBCConfig(FeatureInputs, PreTrainedConfig):
+    method_name = "LC-BC"  # in the errors of missing features
     uses_online_data = False  # class attribute (not a field): the online loop skips collection for LC-BC
 
     n_obs_steps: int = 1
@@ -77,19 +80,3 @@ class LCBCConfig(PreTrainedConfig):
 
     def get_scheduler_preset(self):
         return None
-
-    @property
-    def inputs(self):
-        """Camera key, state / action sizes read from the features (``limt_lerobot.features``)."""
-        from limt_lerobot.features import resolve_inputs
-
-        return resolve_inputs(self, "LC-BC", self.image_key)
-
-    @property
-    def gripper_is_binary(self) -> bool:
-        return self.binary_gripper if self.binary_gripper is not None else self.inputs.action_dim == 7
-
-    def validate_features(self) -> None:
-        from .baseline_common import check_features
-
-        check_features(self, "LC-BC")

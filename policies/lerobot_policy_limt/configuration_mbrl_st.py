@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass
 
 from lerobot.configs import PreTrainedConfig
+
 from .configuration_limt import LIMTConfig
 
 

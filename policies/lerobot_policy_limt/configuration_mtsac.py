@@ -37,12 +37,15 @@ from lerobot.optim import AdamConfig
 
 from limt_lerobot.tasks import TARGET_TASKS, TASK_WEIGHTS
 
+from .config_inputs import FeatureInputs
+
 ENCODERS = ("raw", "token")
 
 
 @PreTrainedConfig.register_subclass("mtsac")
 @dataclass
-class MTSACConfig(PreTrainedConfig):
+class MTSACConfig(FeatureInputs, PreTrainedConfig):
+    method_name = "MT-SAC"  # in the errors of missing features
     n_obs_steps: int = 1
     n_action_steps: int = 1
     image_size: int = 64
@@ -136,22 +139,6 @@ class MTSACConfig(PreTrainedConfig):
 
     def get_scheduler_preset(self):
         return None
-
-    @property
-    def inputs(self):
-        """Camera key, state / action sizes read from the features (``limt_lerobot.features``)."""
-        from limt_lerobot.features import resolve_inputs
-
-        return resolve_inputs(self, "MT-SAC", self.image_key)
-
-    @property
-    def gripper_is_binary(self) -> bool:
-        return self.binary_gripper if self.binary_gripper is not None else self.inputs.action_dim == 7
-
-    def validate_features(self) -> None:
-        from .baseline_common import check_features
-
-        check_features(self, "MT-SAC")
 
     def tokenizer_config(self):
         """The frozen tokenizer's ``TokenizerConfig`` (encoder="token")."""
