@@ -168,6 +168,10 @@ def test_limt_command_dispatch(capsys):
 
     assert cli.main(["--help"]) == 0 and "train-online" in capsys.readouterr().out
     assert cli.main(["no-such-command"]) == 2
-    with pytest.raises(SystemExit) as exc:  # demo: the pipeline's argparse (its help names the --scripted form)
-        cli.main(["demo", "--help"])
-    assert exc.value.code == 0 and "--trials" in capsys.readouterr().out
+    capsys.readouterr()
+    for command, fields in (("demo", ("--epochs", "--out", "--train_overrides")), ("scripted-demo", ("--trials",)),
+                            ("experiment", ("--config", "--results_only"))):
+        with pytest.raises(SystemExit) as exc:  # draccus: --help lists every field
+            cli.main([command, "--help"])
+        said = capsys.readouterr().out
+        assert exc.value.code == 0 and all(f in said for f in fields), (command, said[-2000:])
