@@ -14,13 +14,14 @@ batch) and the evaluation (validation instructions).
   decide them; their rewards have a distance term and, where one scene value measures progress, a
   progress term.
 
-Success rules follow CALVIN (``calvin_env/envs/tasks.py`` semantics, reference/calvin.md §2.2) and
-are relative to the state at the start of the episode (or at the last task switch).
+Each task holds its rule object (``limt_lerobot.task_rules``: door, light, push, rotate, lift or
+contact), which decides success (CALVIN's semantics, relative to the state at the start of the episode
+or at the last task switch), feasibility from a start state and the play table's start-state draw; the
+env and the scripted controller read the rule, not the task's name.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -28,13 +29,9 @@ import numpy as np
 
 from limt_lerobot import scene as S
 from limt_lerobot.geometry import GEOMETRIES, Geometry, get_geometry
-
-# CALVIN's thresholds
-DOOR_THRESHOLDS = {"drawer": 0.12, "slider": 0.15}
-PUSH_DISTANCE = 0.10
-ROTATE_DEGREES = 60.0
-LIFT_HEIGHT = 0.05
-ON_SURFACE_TOLERANCE = 0.02  # a pushed block must stay on the surface (no lifting)
+from limt_lerobot.task_rules import (
+    DOOR_THRESHOLDS, NO_STATE_RULE, ContactRule, DoorRule, LiftRule, LightRule, PushRule, RotateRule, Rule,
+)
 
 
 @dataclass(frozen=True)
@@ -73,7 +70,7 @@ class Task:
     rewards: dict[str, RewardSpec] = field(repr=False)  # geometry name -> the reward in that environment
     is_target: bool = False
     in_playtable: bool = True
-    _rule: tuple = field(default=(), repr=False)
+    rule: Rule = field(default_factory=ContactRule)  # success, feasibility, start states (task_rules)
 
     @property
     def reward(self) -> RewardSpec:
@@ -93,66 +90,20 @@ class Task:
         start = np.asarray(start_scene_obs, dtype=np.float64)
         now = np.asarray(scene_obs, dtype=np.float64)
         if start.shape[-1] != S.SCENE_OBS_DIM or now.shape[-1] != S.SCENE_OBS_DIM:
-            raise ValueError(f"{self.name}: scene_obs must have {S.SCENE_OBS_DIM} values, got {start.shape} and {now.shape}")
-        kind = self._rule[0] if self._rule else None
-        if kind == "door":  # move_door_rel: 0 < th < end - start, or 0 > th > end - start
-            _, idx, th = self._rule
-            delta = now[..., idx] - start[..., idx]
-            return delta > th if th > 0 else delta < th
-        if kind == "light":  # toggle_light: state `frm` at start and `to` now
-            _, idx, frm, to = self._rule
-            return (np.round(start[..., idx]) == frm) & (np.round(now[..., idx]) == to)
-        if kind == "push":
-            _, sl, direction = self._rule
-            dx = now[..., sl.start] - start[..., sl.start]
-            on_surface = np.abs(now[..., sl.start + 2] - start[..., sl.start + 2]) < ON_SURFACE_TOLERANCE
-            return (direction * dx > PUSH_DISTANCE) & on_surface
-        if kind == "rotate":
-            _, sl, direction = self._rule
-            dyaw = _wrap(now[..., sl.start + 5] - start[..., sl.start + 5])
-            return direction * np.degrees(dyaw) > ROTATE_DEGREES
-        if kind == "lift":
-            _, sl = self._rule
-            return now[..., sl.start + 2] - start[..., sl.start + 2] > LIFT_HEIGHT
-        raise ValueError(
-            f"task {self.name!r} has no state-based success rule: CALVIN decides it with contact "
-            "information, so its success comes from the dataset's annotations"
-        )
+            raise ValueError(f"{self.name}: scene_obs must have {S.SCENE_OBS_DIM} values, got {start.shape} "
+                             f"and {now.shape}")
+        if not self.rule.state_based:
+            raise ValueError(f"task {self.name!r} has {NO_STATE_RULE}")
+        return self.rule.success(start, now)
 
     def feasible(self, scene_obs: np.ndarray, geometry: str | Geometry | None = None) -> bool:
         """Whether a start state ``scene_obs`` (24,) lets this task succeed under its rule, in ``geometry``'s
         environment (the play table's by default)."""
-        s = np.asarray(scene_obs, dtype=np.float64)
-        geo = get_geometry(geometry)
-        kind = self._rule[0] if self._rule else None
-        if kind == "door":
-            _, idx, th = self._rule
-            lo, hi = S.JOINT_RANGES["drawer" if idx == S.DRAWER else "slider"]
-            margin = geo.door_margin
-            return bool(s[idx] + th < hi - margin) if th > 0 else bool(s[idx] + th > lo + margin)
-        if kind == "light":
-            _, idx, frm, _ = self._rule
-            return bool(round(s[idx]) == frm)
-        if kind == "push":
-            # start areas that leave 0.1 m of reachable desk in the push direction and keep the hand clear
-            # of the button and the switch (Geometry.push_start_areas)
-            sl, direction = self._rule[1], self._rule[2]
-            (x0, x1), (y0, y1) = geo.push_start_areas["left" if direction < 0 else "right"]
-            return bool(x0 <= s[sl.start] <= x1 and y0 <= s[sl.start + 1] <= y1)
-        if kind in ("rotate", "lift"):
-            sl = self._rule[1]
-            (x0, x1), (y0, y1) = geo.block_areas["table"]
-            x, y = s[sl.start], s[sl.start + 1]
-            return bool(x0 - 0.05 <= x <= x1 + 0.05 and y0 - 0.05 <= y <= y1 + 0.05)
-        return True
+        return self.rule.feasible(np.asarray(scene_obs, dtype=np.float64), get_geometry(geometry))
 
     @property
     def instructions(self) -> tuple[str, ...]:
         return self.train_instructions + ((self.val_instruction,) if self.val_instruction else ())
-
-
-def _wrap(angle):
-    return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
 # ------------------------------------------------------------------------------ reward specs
@@ -345,23 +296,26 @@ def _build() -> dict[str, Task]:
     def fixture(kind, goal, scene_index, desired):
         return lambda geo: _spec(kind, _goals(geo)[goal], scene_index, desired)
 
+    # start ranges: where the play table puts the joint, clear of the threshold and of the far end
     drawer_hi, slider_hi = S.JOINT_RANGES["drawer"][1], S.JOINT_RANGES["slider"][1]
+    switch_hi = S.JOINT_RANGES["switch"][1]
+    drawer_th, slider_th = DOOR_THRESHOLDS["drawer"], DOOR_THRESHOLDS["slider"]
     add("open_drawer", fixture("continuous", "drawer", S.DRAWER, drawer_hi),
-        ("door", S.DRAWER, DOOR_THRESHOLDS["drawer"]), _INSTRUCTIONS["open_drawer"])
+        DoorRule("drawer", drawer_th, (0.0, 0.05)), _INSTRUCTIONS["open_drawer"])
     add("close_drawer", fixture("continuous", "drawer", S.DRAWER, 0.0),
-        ("door", S.DRAWER, -DOOR_THRESHOLDS["drawer"]), _INSTRUCTIONS["close_drawer"])
+        DoorRule("drawer", -drawer_th, (0.17, drawer_hi)), _INSTRUCTIONS["close_drawer"])
     add("move_slider_left", fixture("continuous", "slider_left", S.SLIDER, slider_hi),
-        ("door", S.SLIDER, DOOR_THRESHOLDS["slider"]), _INSTRUCTIONS["move_slider_left"])
+        DoorRule("slider", slider_th, (0.0, 0.07)), _INSTRUCTIONS["move_slider_left"])
     add("move_slider_right", fixture("continuous", "slider_right", S.SLIDER, 0.0),
-        ("door", S.SLIDER, -DOOR_THRESHOLDS["slider"]), _INSTRUCTIONS["move_slider_right"])
+        DoorRule("slider", -slider_th, (0.21, slider_hi)), _INSTRUCTIONS["move_slider_right"])
     add("turn_on_lightbulb", fixture("boolean", "switch", S.LIGHTBULB, 1.0),
-        ("light", S.LIGHTBULB, 0, 1), _INSTRUCTIONS["turn_on_lightbulb"])
+        LightRule("lightbulb", 0, 1, (0.0, 0.025)), _INSTRUCTIONS["turn_on_lightbulb"])
     add("turn_on_led", fixture("boolean", "button", S.LED, 1.0),
-        ("light", S.LED, 0, 1), _INSTRUCTIONS["turn_on_led"])
+        LightRule("led", 0, 1), _INSTRUCTIONS["turn_on_led"])
     add("turn_off_lightbulb", fixture("boolean", "switch_down", S.LIGHTBULB, 0.0),
-        ("light", S.LIGHTBULB, 1, 0), _INSTRUCTIONS["turn_off_lightbulb"])
+        LightRule("lightbulb", 1, 0, (0.065, switch_hi)), _INSTRUCTIONS["turn_off_lightbulb"])
     add("turn_off_led", fixture("boolean", "button", S.LED, 0.0),
-        ("light", S.LED, 1, 0), _INSTRUCTIONS["turn_off_led"])
+        LightRule("led", 1, 0), _INSTRUCTIONS["turn_off_led"])
     for color in S.BLOCKS:
         sl = S.BLOCK_SLICES[color]
         for side, direction in (("left", -1.0), ("right", 1.0)):
@@ -369,7 +323,7 @@ def _build() -> dict[str, Task]:
             add(f"push_{color}_block_{side}",
                 lambda geo, c=color, d=direction, i=sl.start: _spec(
                     "continuous", _block_goal(geo, c, -d * 0.04, 0.01), i, d * 10.0),
-                ("push", sl, direction), _push_instructions(color, side))
+                PushRule(color, direction), _push_instructions(color, side))
     # CALVIN-only names (no play-table instructions)
     for color in S.BLOCKS:
         sl = S.BLOCK_SLICES[color]
@@ -377,13 +331,14 @@ def _build() -> dict[str, Task]:
             add(f"rotate_{color}_block_{side}",
                 lambda geo, c=color, d=direction, i=sl.start + 5: _spec(
                     "continuous", _block_goal(geo, c, 0.0, 0.02), i, d * 10.0),
-                ("rotate", sl, direction), in_playtable=False)
+                RotateRule(color, direction), in_playtable=False)
         for surface in ("table", "slider", "drawer"):
             add(f"lift_{color}_block_{surface}",
                 lambda geo, c=color, i=sl.start + 2: _spec("continuous", _block_goal(geo, c, 0.0, 0.0), i, 10.0),
-                ("lift", sl), in_playtable=False)
+                LiftRule(color), in_playtable=False)
     for name in ("place_in_slider", "place_in_drawer", "stack_block", "unstack_block", "push_into_drawer"):
-        add(name, lambda geo: _spec("continuous", _goals(geo)["neutral"]), (), in_playtable=False)
+        add(name, lambda geo: _spec("continuous", _goals(geo)["neutral"]), ContactRule(),
+            in_playtable=False)
     return t
 
 

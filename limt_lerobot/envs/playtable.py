@@ -47,6 +47,7 @@ from pybullet_utils.bullet_client import BulletClient
 
 from limt_lerobot import scene as S
 from limt_lerobot import tasks as task_registry
+from limt_lerobot.task_rules import Rule, StartDraw
 
 GYM_ID = "limt/PlayTable-v0"
 DEFAULT_MAX_EPISODE_STEPS = 360  # CALVIN's EP_LEN
@@ -507,7 +508,7 @@ class PlayTableEnv(gym.Env):
             self._task = self._play_task(options["task"])
         rng = self.np_random
         for _ in range(100):
-            fixtures, led, blocks = self._sample_scene(self._task.name, rng)
+            fixtures, led, blocks = self._sample_scene(self._task.rule, rng)
             joints = np.asarray(NEUTRAL_JOINTS) + rng.uniform(-self.robot_noise, self.robot_noise, 7)
             self.scene.set_state(joints, fixtures, led, blocks)
             self._robot, self._scene_obs = self.scene.read()
@@ -571,41 +572,23 @@ class PlayTableEnv(gym.Env):
         return np.clip(a, -1.0, 1.0)
 
     # ------------------------------------------------------------ start-state sampling
-    def _sample_scene(self, task: str, rng: np.random.Generator):
-        """Fixture joints (slider, drawer, button, switch), LED state and block poses for ``task``:
-        the task's own part is drawn where the task is feasible, the rest uniformly."""
+    def _sample_scene(self, rule: Rule, rng: np.random.Generator):
+        """Fixture joints (slider, drawer, button, switch), LED state and block poses: uniform, then
+        changed by the task's ``rule`` (``Rule.start_draw``) where the task needs it to be feasible."""
         R = S.JOINT_RANGES
-        slider = rng.uniform(*R["slider"])
-        drawer = rng.uniform(*R["drawer"])
-        switch = rng.uniform(*R["switch"])
-        led = int(rng.integers(2))
-        if task == "open_drawer":
-            drawer = rng.uniform(0.0, 0.05)
-        elif task == "close_drawer":
-            drawer = rng.uniform(0.17, R["drawer"][1])
-        elif task == "move_slider_left":
-            slider = rng.uniform(0.0, 0.07)
-        elif task == "move_slider_right":
-            slider = rng.uniform(0.21, R["slider"][1])
-        elif task == "turn_on_lightbulb":
-            switch = rng.uniform(0.0, 0.025)
-        elif task == "turn_off_lightbulb":
-            switch = rng.uniform(0.065, R["switch"][1])
-        elif task == "turn_on_led":
-            led = 0
-        elif task == "turn_off_led":
-            led = 1
+        draw = StartDraw(slider=rng.uniform(*R["slider"]), drawer=rng.uniform(*R["drawer"]),
+                         switch=rng.uniform(*R["switch"]), led=int(rng.integers(2)))
+        draw = rule.start_draw(draw, rng)
+        switch = draw.switch
         if abs(switch - S.SWITCH_THRESHOLD) < 0.01:  # no switch resting right at the threshold
             switch = S.SWITCH_THRESHOLD + math.copysign(0.01, switch - S.SWITCH_THRESHOLD)
-        push = task.startswith("push_")
-        pushed = task.split("_")[1] if push else None
-        blocks = self._sample_blocks(rng, pushed, task.endswith("_left"))
-        return (slider, drawer, 0.0, switch), led, blocks
+        blocks = self._sample_blocks(rng, draw.pushed, draw.push_side)
+        return (draw.slider, draw.drawer, 0.0, switch), draw.led, blocks
 
     @staticmethod
-    def _sample_blocks(rng, pushed: str | None, left: bool):
+    def _sample_blocks(rng, pushed: str | None, push_side: str | None):
         """Non-overlapping block poses on scene D's spawn areas (uniform yaw); a block to push starts in
-        ``scene.PUSH_START_AREAS`` (room to move 0.1 m that way), the others go into the cabinet."""
+        ``scene.PUSH_START_AREAS[push_side]`` (room to move 0.1 m that way), the others in the cabinet."""
         placed: list[tuple[float, float]] = []
         poses = []
         areas = tuple(S.BLOCK_AREAS)
@@ -617,7 +600,7 @@ class PlayTableEnv(gym.Env):
                     area = areas[int(rng.integers(len(areas)))]
                 (x0, x1), (y0, y1) = S.BLOCK_AREAS[area]
                 if name == pushed:
-                    (x0, x1), (y0, y1) = S.PUSH_START_AREAS["left" if left else "right"]
+                    (x0, x1), (y0, y1) = S.PUSH_START_AREAS[push_side]
                 x, y = rng.uniform(x0, x1), rng.uniform(y0, y1)
                 yaw = rng.uniform(-math.pi, math.pi)
                 if not _block_footprint_ok(name, x, y, yaw, _BLOCK_CONTAINERS[area]):

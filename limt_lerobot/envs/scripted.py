@@ -35,6 +35,7 @@ from limt_lerobot import scene as S
 from limt_lerobot import tasks as task_registry
 from limt_lerobot.envs.playtable import DEFAULT_MAX_TARGET_LEAD, WORKSPACE_HIGH, WORKSPACE_LOW
 from limt_lerobot.geometry import Geometry, get_geometry
+from limt_lerobot.task_rules import DoorRule, LightRule, PushRule
 
 OPEN, CLOSE = 1.0, -1.0
 FINGER_HALF_X = 0.026  # closed finger pair, half extent along the closing direction (world x)
@@ -187,28 +188,7 @@ class ScriptedController:
     def _plan(self, robot: np.ndarray, scene: np.ndarray) -> None:
         self._attempt += 1
         self._steps = 0
-        name = self.task
-        if name in ("open_drawer", "close_drawer"):
-            body = self._drawer(scene, name == "open_drawer")
-            grip = CLOSE
-        elif name in ("move_slider_left", "move_slider_right"):
-            body = self._slider(scene, name == "move_slider_left")
-            grip = CLOSE
-        elif name == "turn_on_lightbulb":
-            body = self._switch_up()
-            grip = OPEN if self.geo.switch_grasp else CLOSE
-        elif name == "turn_off_lightbulb":
-            body = self._switch_down()
-            grip = CLOSE
-        elif name in ("turn_on_led", "turn_off_led"):
-            body = self._button()
-            grip = CLOSE
-        elif name.startswith("push_"):
-            _, color, _, side = name.split("_")
-            body = self._push(scene, color, side == "left")
-            grip = CLOSE
-        else:  # pragma: no cover - every PLAY_TASK is handled above
-            raise ValueError(f"no scripted plan for task {name!r}")
+        body, grip = self._body(scene)
         gripper_now = OPEN if robot[S.GRIPPER_ACTION] >= 0 else CLOSE
         hold = robot[:3].copy()
         self._phases = []
@@ -222,6 +202,23 @@ class ScriptedController:
             self._phases.append(Phase("clear", lambda r, s, h=hold: np.array([h[0], h[1], safe_z]), grip,
                                       tol=0.03, max_steps=30))
         self._phases.extend(body)
+
+    def _body(self, scene: np.ndarray) -> tuple[list[Phase], float]:
+        """The task's own phases and the gripper state it travels with, chosen by its rule."""
+        match self._task.rule:
+            case DoorRule(door="drawer") as rule:
+                return self._drawer(scene, rule.opening), CLOSE
+            case DoorRule(door="slider") as rule:
+                return self._slider(scene, rule.opening), CLOSE
+            case LightRule(light="lightbulb", to=1):
+                return self._switch_up(), OPEN if self.geo.switch_grasp else CLOSE
+            case LightRule(light="lightbulb", to=0):
+                return self._switch_down(), CLOSE
+            case LightRule(light="led"):
+                return self._button(), CLOSE
+            case PushRule() as rule:
+                return self._push(scene, rule.block, rule.direction < 0), CLOSE
+        raise ValueError(f"no scripted plan for task {self.task!r}")  # pragma: no cover - play tasks have one
 
     # ------------------------------------------------------------ per-task plans
     def _drawer(self, scene: np.ndarray, opening: bool) -> list[Phase]:
