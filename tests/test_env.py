@@ -12,6 +12,7 @@ from gymnasium.utils.env_checker import check_env
 from limt_lerobot import scene as S
 from limt_lerobot.envs import PLAYTABLE_GYM_ID
 from limt_lerobot.envs.playtable import PlayTableEnv
+from limt_lerobot.task_rules import ContactRule
 from limt_lerobot.tasks import PLAY_TASKS, TARGET_TASKS, get_task
 
 
@@ -122,6 +123,30 @@ def test_play_task_resets_are_feasible(env):
         obs, info = env.reset(seed=5, options={"task": task})
         assert get_task(task).feasible(obs["scene_obs"]), task
         assert not info["is_success"]
+
+
+def _drawn_scene(sample) -> np.ndarray:
+    """The scene_obs (24,) of a start draw that ``PlayTableEnv._sample_scene`` returns (before physics)."""
+    fixtures, led, blocks = sample
+    s = np.zeros(S.SCENE_OBS_DIM)
+    s[[S.SLIDER, S.DRAWER, S.BUTTON, S.SWITCH]] = fixtures
+    s[S.LIGHTBULB], s[S.LED] = float(fixtures[3] > S.SWITCH_THRESHOLD), led
+    for name, (pos, euler) in zip(S.BLOCKS, blocks):
+        s[S.BLOCK_SLICES[name]] = (*pos, *euler)
+    return s
+
+
+def test_rule_start_draws_make_every_play_task_feasible(env):
+    """The env's start draw shaped by a task's rule is feasible at once; the uniform draw alone (a rule that
+    changes nothing) often is not, so the rule's ``start_draw`` is what makes resets feasible."""
+    rng = np.random.default_rng(0)
+    for name in PLAY_TASKS:
+        task = get_task(name)
+        for _ in range(20):
+            s = _drawn_scene(env._sample_scene(task.rule, rng))
+            assert task.feasible(s) and not task.success(s, s), name
+        uniform = [_drawn_scene(env._sample_scene(ContactRule(), rng)) for _ in range(40)]
+        assert not all(task.feasible(s) for s in uniform), name
 
 
 def test_instruction_options_and_validation_split():

@@ -7,7 +7,12 @@ import pytest
 import torch
 
 from limt_lerobot import scene as S
+from limt_lerobot.geometry import GEOMETRIES
 from limt_lerobot.rewards import BETA_B, BETA_C, F_S, reward_np, reward_torch, task_ids
+from limt_lerobot.task_rules import (
+    LIFT_HEIGHT, PUSH_DISTANCE, ROTATE_DEGREES, ContactRule, DoorRule, LiftRule, LightRule, PushRule,
+    RotateRule,
+)
 from limt_lerobot.tasks import (
     ALL_TASKS, CALVIN_ONLY_TASKS, PLAY_TASKS, TARGET_TASKS, get_task, task_index, task_of_instruction,
 )
@@ -70,6 +75,67 @@ def test_push_rule_and_feasibility():
     assert not get_task("open_drawer").feasible(_scene(drawer=0.12))
     assert not get_task("move_slider_left").feasible(_scene(slider=0.2))
     assert get_task("turn_on_led").feasible(_scene(led=0)) and not get_task("turn_on_led").feasible(_scene(led=1))
+
+
+def _done_by(rule, geo, fraction: float):
+    """(start, after): a feasible start state for ``rule`` in ``geo`` and the state after ``fraction`` of the
+    change the rule asks for (> 1: done, < 1: short of it, < 0: the other way)."""
+    start = np.zeros(S.SCENE_OBS_DIM)
+    start[S.BLOCK_SLICES["red"]] = (0.2, -0.1, 0.46, 0.0, 0.0, 0.3)
+    if isinstance(rule, DoorRule):
+        start[rule.index] = sum(rule.start) / 2
+        after = start.copy()
+        after[rule.index] += fraction * rule.threshold
+    elif isinstance(rule, LightRule):
+        start[rule.index] = rule.frm
+        after = start.copy()
+        after[rule.index] = rule.to if fraction >= 1 else rule.frm
+    else:
+        areas = geo.push_start_areas[rule.side] if isinstance(rule, PushRule) else geo.block_areas["table"]
+        start[rule.sl.start: rule.sl.start + 2] = [sum(r) / 2 for r in areas]
+        start[rule.sl.start + 2] = 0.46
+        after = start.copy()
+        if isinstance(rule, PushRule):
+            after[rule.sl.start] += fraction * rule.direction * PUSH_DISTANCE
+        elif isinstance(rule, RotateRule):
+            after[rule.sl.start + 5] += fraction * rule.direction * math.radians(ROTATE_DEGREES)
+        else:
+            after[rule.sl.start + 2] += fraction * LIFT_HEIGHT
+    return start, after
+
+
+STATE_RULE_TASKS = tuple(n for n in ALL_TASKS if get_task(n).rule.state_based)
+
+
+@pytest.mark.parametrize("name", STATE_RULE_TASKS)
+@pytest.mark.parametrize("geometry", sorted(GEOMETRIES))
+def test_each_rule_succeeds_on_a_state_built_to_satisfy_it(name, geometry):
+    task, geo = get_task(name), GEOMETRIES[geometry]
+    start, done = _done_by(task.rule, geo, 1.1)
+    assert task.feasible(start, geometry) and not task.success(start, start)
+    assert task.success(start, done)
+    _, short = _done_by(task.rule, geo, 0.9)
+    _, backwards = _done_by(task.rule, geo, -1.1)
+    assert not task.success(start, short) and not task.success(start, backwards)
+    assert task.success_batch(np.stack([start] * 4), np.stack([done, short, backwards, start])).tolist() == [
+        True, False, False, False]
+    if isinstance(task.rule, PushRule):  # a lifted block was not pushed
+        done[task.rule.sl.start + 2] += 0.05
+        assert not task.success(start, done)
+
+
+def test_rule_kinds_of_the_registry():
+    assert set(TARGET_TASKS) <= set(STATE_RULE_TASKS)
+    for name in PLAY_TASKS:
+        assert isinstance(get_task(name).rule, (DoorRule, LightRule, PushRule)), name
+    kinds = {get_task(n).rule.kind for n in ALL_TASKS}
+    assert kinds == {"door", "light", "push", "rotate", "lift", "contact"}
+    assert isinstance(get_task("lift_red_block_table").rule, LiftRule)
+    for name in set(ALL_TASKS) - set(STATE_RULE_TASKS):
+        task = get_task(name)
+        assert isinstance(task.rule, ContactRule) and task.feasible(np.zeros(S.SCENE_OBS_DIM))
+        with pytest.raises(ValueError, match=f"task {name!r} has no state-based success rule"):
+            task.success(np.zeros(S.SCENE_OBS_DIM), np.zeros(S.SCENE_OBS_DIM))
 
 
 def test_reward_formulas_by_hand():
