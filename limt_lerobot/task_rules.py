@@ -38,7 +38,7 @@ NO_STATE_RULE = ("no state-based success rule: CALVIN decides it with contact in
 @dataclass(frozen=True)
 class StartDraw:
     """The play table's start state before physics: fixture joints, the LED state and, for a push task,
-    the block that starts in a push start area (``push_side``: which of ``Geometry.push_start_areas``)."""
+    the block that starts in the push start area of ``push_side`` (``"left"`` or ``"right"``)."""
 
     slider: float
     drawer: float

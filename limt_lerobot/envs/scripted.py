@@ -1,7 +1,8 @@
 """Scripted controller of the play table: performs every play task from any state.
 
 ``ScriptedController`` is a waypoint state machine on privileged state (``robot_obs`` and
-``scene_obs`` from the observation): for each task it plans phases (prepare the gripper, clear
+``scene_obs`` from the observation): from the task's rule (``limt_lerobot.task_rules``: which door
+and which way, which light, which block to push) it plans phases (prepare the gripper, clear
 upwards, approach above the contact point, make contact, push / pull / lift / press until the scene
 shows the effect, release, retreat). Waypoints follow the scene (a drawer handle moves with the
 drawer), so the plan stays valid while the fixture moves. Each action is a proportional step towards
