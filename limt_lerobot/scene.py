@@ -111,3 +111,15 @@ def contact_point(fixture: tuple, joint_value: float) -> tuple[float, float, flo
     """World position of a fixture's contact point when its joint is at ``joint_value``."""
     (px, py, pz), (dx, dy, dz) = fixture
     return (px + dx * joint_value, py + dy * joint_value, pz + dz * joint_value)
+
+# ---------------------------------------------------------------- action (7,): relative TCP motion, gripper
+ACTION_GRIPPER = 6
+GRIPPER_OPEN = 1.0
+GRIPPER_CLOSE = -1.0
+
+
+def gripper_command(g):
+    """The gripper command a continuous value ``g`` means: open (+1) where ``g >= 0``, else close (-1, NaN
+    included), the only values calvin_env's robot accepts. For floats, numpy arrays and torch tensors alike
+    (the same kind back: bools times floats), so every boundary (env, dataset, policy) applies one rule."""
+    return (g >= 0) * (GRIPPER_OPEN - GRIPPER_CLOSE) + GRIPPER_CLOSE
