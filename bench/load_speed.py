@@ -219,7 +219,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "load_speed.json"))
     args = ap.parse_args()
 
-    from limt_lerobot.dataset_contract import quiet_libraries
+    from limt_lerobot.data import quiet_libraries
 
     quiet_libraries()
     work = Path(tempfile.mkdtemp(prefix="limt_load_bench_"))

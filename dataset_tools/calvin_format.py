@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from limt_lerobot.dataset_contract import BadInputError
+from limt_lerobot.data import BadInputError
 from limt_lerobot import scene as S
 from limt_lerobot.safe_pickle import UnsafePickleError, restricted_load_npy
 from limt_lerobot.tasks import ALL_TASKS

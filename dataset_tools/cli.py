@@ -19,7 +19,7 @@ import json
 import os
 import sys
 
-from limt_lerobot.dataset_contract import DEFAULT_IMAGE_SIZE, DatasetToolError
+from limt_lerobot.data import DEFAULT_IMAGE_SIZE, DatasetToolError
 
 
 def _workers(value: str) -> int:

@@ -2,13 +2,13 @@
 
 Each annotated window of ``lang_annotations/auto_lang_ann.npy`` becomes one episode whose ``task`` is
 CALVIN's own instruction for it (training or validation split alike) and whose ``observation.task_id`` is
-its canonical task name's index. Rewards and success come from the task registry (``limt_lerobot.dataset_contract``'s
+its canonical task name's index. Rewards and success come from the task registry (``limt_lerobot.data.contract``'s
 docstring). Images are area-resized to 64x64 unless ``--image-size native``. Block poses are reordered to
 scene D's red, blue, pink (scenes A and C store them in another order; ``scene_info.npy`` says which
 scene a frame is from; ``--scene`` overrides it, e.g. for old D splits whose scene_info wrongly said A).
 
 The conversion streams window by window (memory bounded by one window), writes image datasets directly in
-LeRobot v3's layout (``dataset_contract.LeRobotV3Writer``; ``--video`` goes through LeRobot's writer),
+LeRobot v3's layout (``limt_lerobot.data.LeRobotV3Writer``; ``--video`` goes through LeRobot's writer),
 runs shards of windows in parallel processes, and is resumable and atomic (``sharding``).
 """
 
@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from dataset_tools.calvin_format import CalvinSplit, Window, block_permutation, read_frame
-from limt_lerobot.dataset_contract import (
+from limt_lerobot.data import (
     DEFAULT_IMAGE_SIZE,
     WRITER_FORMAT,
     BadInputError,

@@ -12,7 +12,7 @@ from collections import Counter
 from collections.abc import Sequence
 from pathlib import Path
 
-from limt_lerobot.dataset_contract import (
+from limt_lerobot.data import (
     VIDEO_BACKEND,
     BadInputError,
     Summary,

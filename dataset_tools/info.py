@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from limt_lerobot.dataset_contract import IMAGE_KEY, TASK_ID_KEY, read_columns, read_light_meta, read_limt_meta, task_names_of
+from limt_lerobot.data import IMAGE_KEY, TASK_ID_KEY, read_columns, read_light_meta, read_limt_meta, task_names_of
 from limt_lerobot.tasks import TARGET_TASKS
 
 

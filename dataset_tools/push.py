@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from limt_lerobot.dataset_contract import VIDEO_BACKEND, DatasetToolError, quiet_libraries, scratch_hf_cache, validate_dataset
+from limt_lerobot.data import VIDEO_BACKEND, DatasetToolError, quiet_libraries, scratch_hf_cache, validate_dataset
 
 
 class PushError(DatasetToolError):

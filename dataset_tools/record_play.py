@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from dataset_tools.annotate import annotate
-from limt_lerobot.dataset_contract import (
+from limt_lerobot.data import (
     DEFAULT_IMAGE_SIZE,
     BadInputError,
     WRITER_FORMAT,
@@ -368,7 +368,7 @@ def record_calvin_split(out: str | Path, episodes: int, seed: int = 0, image_siz
                         progress: bool = True) -> Summary:
     """``record-play --format calvin``: at least ``episodes`` annotated windows written in CALVIN's raw layout at
     ``out``, published atomically (a temporary sibling renamed into place once complete)."""
-    from limt_lerobot.dataset_contract import check_output, publish, temp_sibling
+    from limt_lerobot.data import check_output, publish, temp_sibling
 
     if episodes <= 0:
         raise BadInputError(f"--episodes must be positive, got {episodes}")

@@ -2,7 +2,7 @@
 
 Every episode whose task is not a target task is given a target task (each with equal probability), a
 random training instruction of that task, and the rewards and success of that task recomputed from its
-stored ``observation.state`` and ``observation.scene_state`` (``limt_lerobot.dataset_contract.compute_labels``; success
+stored ``observation.state`` and ``observation.scene_state`` (``limt_lerobot.data.compute_labels``; success
 measured from the episode's first frame, no annotation). Target-task episodes are kept as they are.
 The same ``--seed`` on the same source gives the same dataset.
 
@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from limt_lerobot.dataset_contract import (
+from limt_lerobot.data import (
     TASK_ID_KEY,
     BadInputError,
     Summary,

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from limt_lerobot.dataset_contract import (
+from limt_lerobot.data import (
     CHUNKS_SIZE,
     DATA_FILES_SIZE_MB,
     EPISODES_PATH,
@@ -51,6 +51,7 @@ from limt_lerobot.dataset_contract import (
     write_stats,
     write_tasks,
 )
+from limt_lerobot.io import atomic_write_json
 
 # progress(n): report n more units done
 Progress = Callable[[int], None]
@@ -129,9 +130,7 @@ def _run_shard(worker: Worker, spec: Any, index: int, parts: str, outputs: Seque
         summary = validate_dataset(d, require_limt=False)
         counts[name] = {"episodes": summary["episodes"], "frames": summary["frames"]}
     marker = parts_dir / f"shard-{index:05d}.done.json"
-    tmp = marker.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result))
-    os.replace(tmp, marker)
+    atomic_write_json(marker, result, indent=None)
     return result
 
 

@@ -44,6 +44,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from limt_lerobot.io import atomic_write_json
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = REPO_ROOT / "configs"
 STATE_FILE = "demo_state.json"
@@ -159,13 +161,6 @@ def _fingerprint(*parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-def _write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
-
-
 def _fmt_seconds(s: float | None) -> str:
     if s is None:
         return "-"
@@ -209,7 +204,7 @@ class Demo:
 
     def _save_state(self) -> None:
         self.state["preset"] = dataclasses.asdict(self.preset)
-        _write_json(self.state_path, self.state)
+        atomic_write_json(self.state_path, self.state)
 
     def _phase_outputs(self, name: str) -> list[Path]:
         return {"record": [self.out / "data"], "filter": [self.filtered], "pretrain": [self.pretrain_dir],
@@ -460,8 +455,8 @@ class Demo:
                 res = evaluate_policy(actor, env_cfg, tasks=p.task_list, episodes_per_task=p.eval_episodes,
                                       steps=p.eval_steps, seed=seed, n_envs=min(4, p.eval_episodes),
                                       progress=self.verbose, desc=f"eval {name}")
-                _write_json(self._eval_file(name), {"policy": name, "path": str(path) if path else None,
-                                                    "seed": seed, **res.as_dict()})
+                atomic_write_json(self._eval_file(name), {"policy": name, "path": str(path) if path else None,
+                                                          "seed": seed, **res.as_dict()})
                 self._say(f"evaluate {name}: multi-task success {res.multi_task:.3f}")
         finally:
             torch.set_num_threads(threads)

@@ -57,6 +57,8 @@ from pathlib import Path
 
 import numpy as np
 
+from limt_lerobot.io import atomic_write_json, atomic_write_text
+
 log = logging.getLogger("limt.experiment")
 
 DONE_FILE = "DONE.json"
@@ -234,21 +236,6 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
 
 
 # ------------------------------------------------------------------------------------------------ files
-def _atomic_json(path: Path, obj) -> None:
-    from limt_lerobot.dataset_contract import json_default
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=json_default) + "\n")
-    os.replace(tmp, path)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def _read_json(path: Path) -> dict | None:
     try:
         return json.loads(Path(path).read_text())
@@ -382,7 +369,7 @@ def _lerobot_train(method: Method, exp: Experiment, seed: int, root: Path) -> Pa
             "save_freq": int(pre.get("save_freq") or max(1, steps // 5)), "log_freq": int(pre.get("log_freq", 25)),
             "env_eval_freq": 0, "wandb": {"enable": False},
         }
-        _atomic_json(root / "train_config.json", train_cfg)
+        atomic_write_json(root / "train_config.json", train_cfg)
         cmd = [f"--config_path={root / 'train_config.json'}"]
     exe = Path(sys.executable).parent / "lerobot-train"
     argv = [str(exe)] if exe.is_file() else [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
@@ -450,9 +437,9 @@ class Runner:
                 tok = self.start_checkpoint(self.exp.method(method.tokenizer_from), seed)
             ckpt = fresh_checkpoint(method, self.exp, seed, root / "init", tokenizer_ckpt=tok)
             kind = "fresh" if tok is None else f"fresh + tokenizer of {method.tokenizer_from}"
-        _atomic_json(root / PRETRAIN_DONE, {"checkpoint": str(ckpt.relative_to(root)), "kind": kind,
-                                            "seconds": time.time() - t0,
-                                            "updates": int(method.pretrain["steps"]) if method.pretrain else 0})
+        atomic_write_json(root / PRETRAIN_DONE, {"checkpoint": str(ckpt.relative_to(root)), "kind": kind,
+                                                 "seconds": time.time() - t0,
+                                                 "updates": int(method.pretrain["steps"]) if method.pretrain else 0})
         return ckpt
 
     def online(self, method: Method, seed: int, start: Path, random_baseline: bool) -> dict:
@@ -503,7 +490,7 @@ class Runner:
             "online_seconds": time.time() - t1, "seconds": time.time() - t0,
             "checkpoint": str(self.run_dir(method, seed) / "online" / "checkpoints" / "last" / "pretrained_model"),
         }
-        _atomic_json(self.run_dir(method, seed) / DONE_FILE, done)
+        atomic_write_json(self.run_dir(method, seed) / DONE_FILE, done)
         return done
 
     def run(self) -> dict:
@@ -553,8 +540,8 @@ class Runner:
         if figures:
             figs = self.figures(got, curves, random_row)
         doc["figures"] = figs or (_read_json(self.out / RESULTS_JSON) or {}).get("figures", {})
-        _atomic_json(self.out / RESULTS_JSON, doc)
-        _atomic_text(self.out / RESULTS_MD, _results_markdown(exp, doc))
+        atomic_write_json(self.out / RESULTS_JSON, doc)
+        atomic_write_text(self.out / RESULTS_MD, _results_markdown(exp, doc))
         return doc
 
     def figures(self, got: dict, curves: dict, random_row: dict | None) -> dict:

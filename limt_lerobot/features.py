@@ -27,13 +27,9 @@ import torch
 from torch import Tensor
 
 from limt_lerobot import scene as S
+from limt_lerobot.data.keys import REWARD_KEY, SCENE_KEYS, STATE_KEY, TASK_ID_KEY, TASK_INDEX_KEY
 from limt_lerobot.tasks import ALL_TASKS, task_index, task_of_instruction
 
-STATE_KEY = "observation.state"
-SCENE_KEYS = ("observation.scene_state", "observation.environment_state")  # the project's name, LeRobot's
-REWARD_KEY = "next.reward"
-TASK_ID_KEY = "observation.task_id"
-TASK_INDEX_KEY = "task_index"  # LeRobot's per-frame index into the dataset's task table
 REGISTRY_STATE_DIM = S.PROPRIO_DIM  # 7: what the registry's rewards read from the state
 SCENE_DIM = S.SCENE_OBS_DIM  # 24
 

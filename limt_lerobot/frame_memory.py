@@ -16,10 +16,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-log = logging.getLogger(__name__)
+from limt_lerobot.data.keys import FRAME_ID_KEY
 
-FRAME_ID_KEY = "limt.frame_id"
-"""(B, T) int64: the row each window frame was read from (with the owner's offset, unique within a sampler)."""
+log = logging.getLogger(__name__)
 
 _LANGUAGE_COLUMNS = ("task",)
 

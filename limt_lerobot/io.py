@@ -8,11 +8,11 @@ import os
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 
 def json_default(x: Any):
     """``json.dumps``' fallback for the numpy scalars and arrays and the paths the project's records hold."""
+    import numpy as np  # here, so that writing a file needs no numpy
+
     if isinstance(x, (np.integer,)):
         return int(x)
     if isinstance(x, (np.floating,)):

@@ -33,7 +33,7 @@ def source_window(split_dir: Path, start: int, end: int) -> dict[str, np.ndarray
 
 
 def data_columns(root: Path, columns: list[str]) -> dict[str, np.ndarray]:
-    from limt_lerobot.dataset_contract import read_columns
+    from limt_lerobot.data import read_columns
 
     return read_columns(root, columns)
 

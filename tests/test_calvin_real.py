@@ -182,7 +182,7 @@ def test_record_in_calvin_d_round_trips_through_convert_calvin(tmp_path):
     from dataset_tools.calvin_format import CalvinSplit
     from dataset_tools.convert_calvin import convert_calvin
     from dataset_tools.record_play import record_calvin_split
-    from limt_lerobot.dataset_contract import read_columns, read_limt_meta
+    from limt_lerobot.data import read_columns, read_limt_meta
 
     raw = tmp_path / "calvin_raw"
     rec = record_calvin_split(raw, episodes=2, seed=4, image_size=96, sequence_length=120, progress=False)
@@ -202,7 +202,7 @@ def test_record_in_calvin_d_round_trips_through_convert_calvin(tmp_path):
 
 def test_record_play_lerobot_in_calvin_d(tmp_path):
     from dataset_tools.record_play import record_play
-    from limt_lerobot.dataset_contract import episode_table, read_limt_meta
+    from limt_lerobot.data import episode_table, read_limt_meta
 
     out = tmp_path / "play_calvin"
     summary = record_play(out, episodes=2, seed=2, sequence_length=100, progress=False, env="calvin")
@@ -221,7 +221,7 @@ def test_limt_eval_lerobot_eval_and_train_online_run_in_calvin_d(tiny_ckpt, tmp_
 
     from dataset_tools.record_play import record_play
     from limt_lerobot import cli
-    from limt_lerobot.dataset_contract import read_limt_meta
+    from limt_lerobot.data import read_limt_meta
     from limt_lerobot.evaluation import load_policy_config
 
     out = tmp_path / "eval"

@@ -22,7 +22,7 @@ import pytest
 from dataset_helpers import data_columns, hidden_siblings, load_dataset, source_window, tree_snapshot
 from dataset_tools import convert_calvin as cc
 from dataset_tools.calvin_format import ANN_FILE, frame_path, write_frame, write_split_meta
-from limt_lerobot.dataset_contract import BadInputError, OutputExistsError, resize_image, validate_dataset
+from limt_lerobot.data import BadInputError, OutputExistsError, resize_image, validate_dataset
 from dataset_tools.synthetic import make_synthetic_split
 from limt_lerobot import scene as S
 from limt_lerobot.rewards import episode_rewards
@@ -327,7 +327,7 @@ def test_fast_merge_matches_lerobot_aggregate(tiny_split, tmp_path):
     from lerobot.datasets.aggregate import aggregate_datasets
 
     from dataset_tools.calvin_format import CalvinSplit
-    from limt_lerobot.dataset_contract import scratch_hf_cache
+    from limt_lerobot.data import scratch_hf_cache
     from dataset_tools.sharding import concat_image_shards
 
     split = CalvinSplit(tiny_split[0])

@@ -10,7 +10,7 @@ import pytest
 from dataset_helpers import data_columns, hidden_siblings, load_dataset
 from dataset_tools import cli
 from dataset_tools.annotate import annotate
-from limt_lerobot.dataset_contract import episode_table, validate_dataset
+from limt_lerobot.data import episode_table, validate_dataset
 from dataset_tools.synthetic import scripted_states
 from limt_lerobot.rewards import reward_np
 from limt_lerobot.tasks import ALL_TASKS, PLAY_TASKS, get_task

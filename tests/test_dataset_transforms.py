@@ -11,7 +11,7 @@ import pytest
 
 from dataset_helpers import data_columns, hidden_siblings, load_dataset, tree_snapshot
 from dataset_tools import cli
-from limt_lerobot.dataset_contract import BadInputError, episode_table, read_limt_meta, validate_dataset
+from limt_lerobot.data import BadInputError, episode_table, read_limt_meta, validate_dataset
 from dataset_tools.convert_calvin import convert_calvin
 from dataset_tools.filter import filter_dataset
 from dataset_tools.info import dataset_info

@@ -1,4 +1,4 @@
-"""The direct LeRobot v3 writer (``dataset_contract.LeRobotV3Writer``) against LeRobot's own writer, its
+"""The direct LeRobot v3 writer (``limt_lerobot.data.LeRobotV3Writer``) against LeRobot's own writer, its
 statistics helpers, file rotation and merging of many files, and the fast npz reader.
 
 LeRobot's writer is the reference: the same episodes written both ways must give the same info.json,
@@ -22,8 +22,8 @@ from dataset_helpers import data_columns, load_dataset
 from dataset_tools.calvin_format import CalvinSplit, frame_path, read_frame, read_npz_fast
 from dataset_tools.convert_calvin import convert_calvin, read_window
 from dataset_tools.synthetic import make_synthetic_split
-from limt_lerobot import dataset_contract as dc
-from limt_lerobot.dataset_contract import EpisodeWriter, validate_dataset
+from limt_lerobot import data as dc
+from limt_lerobot.data import EpisodeWriter, validate_dataset
 
 
 @pytest.fixture(scope="module")

@@ -166,7 +166,7 @@ def test_buffer_cap_keeps_newest_and_survives_kills(tmp_path, rollouts):
     shutil.rmtree(root / "chunks" / "000007")
 
     # the live episodes as one LeRobot dataset (LeRobot's aggregate_datasets; the partly dead chunk trimmed)
-    from limt_lerobot.dataset_contract import episode_table, validate_dataset
+    from limt_lerobot.data import episode_table, validate_dataset
 
     exported = buf.export(tmp_path / "exported")
     assert validate_dataset(exported, expect_episodes=6)["kind"] == "online"
@@ -187,7 +187,7 @@ def test_buffer_cap_keeps_newest_and_survives_kills(tmp_path, rollouts):
 
 
 def test_buffer_episodes_follow_the_data_contract(offline_root, rollouts):
-    from limt_lerobot.dataset_contract import read_columns, validate_dataset
+    from limt_lerobot.data import read_columns, validate_dataset
 
     summary = validate_dataset(offline_root)
     assert summary["episodes"] == len(rollouts) and summary["kind"] == "online"
@@ -448,7 +448,7 @@ def test_kill_and_resume(tmp_path, one_epoch_run, tiny_ckpt, offline_root):
 
 def test_online_imitation_mask_and_frozen_modules(tmp_path, offline_root, rollouts):
     """Online rollouts are imitated only before their success; online_frozen keeps tokenizer and world model fixed."""
-    from limt_lerobot.dataset_contract import IMITATE_KEY
+    from limt_lerobot.data.keys import IMITATE_KEY
     from limt_lerobot.evaluation import make_policy_processors
 
     policy = make_tiny_policy(bc_weight=1.0, online_frozen=("tokenizer", "world_model"))

@@ -16,15 +16,12 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from limt_lerobot.dataset_contract import IMAGE_KEY, TASK_ID_KEY
+from limt_lerobot import scene as S
+from limt_lerobot.data.keys import IMAGE_KEY, REWARD_KEY, SCENE_KEY, STATE_KEY, TASK_ID_KEY
 from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import ResidualMLP
 from limt_lerobot.processing import resize_images
 from limt_lerobot.tasks import ALL_TASKS, PLAY_TASKS, get_task, task_of_instruction
-
-STATE_KEY = "observation.state"
-SCENE_KEY = "observation.scene_state"
-REWARD_KEY = "next.reward"
 
 __all__ = ["ConvEncoder", "InputMLP", "ProprioNorm", "InstructionInput", "check_features", "observation_inputs",
            "shared_encoder", "batch_task_ids", "relabel_goals", "binarize_gripper",
@@ -87,9 +84,9 @@ def relabel_goals(task_ids: Tensor, texts: list[str], targets: Tensor, weights: 
 
 # ------------------------------------------------------------------------------------------------ actions
 def binarize_gripper(action: Tensor) -> Tensor:
-    """The env boundary's rule: gripper >= 0 -> +1 (open), else -1 (close)."""
+    """The env boundary's rule (``S.gripper_command``) on the last action value: >= 0 -> +1, else -1."""
     a = action.clone()
-    a[..., -1] = torch.where(a[..., -1] >= 0, 1.0, -1.0)
+    a[..., -1] = S.gripper_command(a[..., -1])
     return a
 
 

@@ -8,7 +8,7 @@ import torch.nn as nn
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
-from limt_lerobot.dataset_contract import check_training_dataset
+from limt_lerobot.data import check_training_dataset
 from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import TanhNormal
 from limt_lerobot.processing import resize_images

@@ -197,9 +197,10 @@ def calvin_oracle():
 
 
 def binarize_gripper(action: np.ndarray) -> np.ndarray:
-    """(7,) float64 copy with the gripper exactly +1 (>= 0) or -1, as calvin_env's robot asserts."""
+    """(7,) float64 copy with the gripper exactly +1 or -1 (``S.gripper_command``), as calvin_env's robot
+    asserts."""
     a = np.array(action, dtype=np.float64)
-    a[6] = 1.0 if a[6] >= 0 else -1.0
+    a[S.ACTION_GRIPPER] = S.gripper_command(a[S.ACTION_GRIPPER])
     return a
 
 
@@ -349,7 +350,7 @@ class CalvinEnv(gym.Env):
 
     # ------------------------------------------------------------ helpers
     def _read(self, obs: dict) -> None:
-        from limt_lerobot.dataset_contract import resize_image
+        from limt_lerobot.data import resize_image
 
         self._robot = np.asarray(obs["robot_obs"], np.float32)[: S.ROBOT_OBS_DIM].copy()
         self._scene_obs = self._to_project_order(obs["scene_obs"])

@@ -47,6 +47,7 @@ from pybullet_utils.bullet_client import BulletClient
 
 from limt_lerobot import scene as S
 from limt_lerobot import tasks as task_registry
+from limt_lerobot.io import atomic_write_text
 
 GYM_ID = "limt/PlayTable-v0"
 DEFAULT_MAX_EPISODE_STEPS = 360  # CALVIN's EP_LEN
@@ -127,9 +128,7 @@ def _write_cached(name: str, text: str) -> str:
     digest = hashlib.sha256(text.encode()).hexdigest()[:16]
     path = _cache_dir() / f"{name}_{digest}.urdf"
     if not path.exists():
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
+        atomic_write_text(path, text)
     return str(path)
 
 
@@ -340,7 +339,7 @@ class PlayScene:
         """Position targets for the arm (7,) and the fingers (open for action >= 0, closed otherwise)."""
         p = self.p
         if gripper_action is not None:
-            self.gripper_action = 1.0 if gripper_action >= 0 else -1.0
+            self.gripper_action = float(S.gripper_command(gripper_action))
         p.setJointMotorControlArray(self.robot, ARM_JOINTS, p.POSITION_CONTROL, targetPositions=list(joints[:7]),
                                     forces=ARM_FORCES)
         width = FINGER_OPEN if self.gripper_action > 0 else 0.0

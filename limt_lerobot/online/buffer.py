@@ -25,7 +25,7 @@ and a kill before ``finalize`` leaves files without footers; deleting the oldest
 rewriting the whole dataset. Each chunk is a plain LeRobot dataset (``LeRobotDataset(root=...)`` loads
 it), and ``export()`` merges the live episodes into one with LeRobot's ``aggregate_datasets``.
 
-Episodes follow the data contract: ``limt_lerobot.dataset_contract.episode_frames`` computes ``next.reward`` with
+Episodes follow the data contract: ``limt_lerobot.data.episode_frames`` computes ``next.reward`` with
 ``limt_lerobot.rewards`` (the paper's R_b / R_c of the episode's task), ``next.success`` with the task
 registry's rule from the episode's first frame, ``observation.task_id`` and the instruction as LeRobot's
 ``task`` (the contract's only implementation, shared with ``dataset_tools``).
@@ -45,7 +45,8 @@ from typing import Iterator
 
 import numpy as np
 
-from limt_lerobot.dataset_contract import pid_alive
+from limt_lerobot.data import pid_alive
+from limt_lerobot.io import atomic_write_json
 from limt_lerobot.tasks import get_task, task_index
 
 log = logging.getLogger(__name__)
@@ -105,12 +106,6 @@ class EpisodeRef:
     start: int
     length: int
     task: str
-
-
-def _atomic_write_json(path: Path, obj) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
 
 
 @contextlib.contextmanager
@@ -184,7 +179,7 @@ class OnlineBuffer:
 
     @staticmethod
     def _read_chunk(seq: int, root: Path) -> ChunkInfo:
-        from limt_lerobot.dataset_contract import read_light_meta, read_limt_meta
+        from limt_lerobot.data import read_light_meta, read_limt_meta
 
         meta = read_light_meta(root)
         limt = read_limt_meta(root) or {}
@@ -250,7 +245,7 @@ class OnlineBuffer:
     # ------------------------------------------------------------------ writing
     def append(self, episodes: list[OnlineEpisode], tag: dict | None = None, progress: bool = False) -> ChunkInfo:
         """Write ``episodes`` as one new chunk (atomic), then drop what falls outside the newest ``n_max``."""
-        from limt_lerobot.dataset_contract import EpisodeData, EpisodeWriter, validate_dataset
+        from limt_lerobot.data import EpisodeData, EpisodeWriter, validate_dataset
 
         if not episodes:
             raise ValueError("append() needs at least one episode")
@@ -311,7 +306,7 @@ class OnlineBuffer:
 
     def _write_summary(self) -> None:
         chunks = self.live_chunks()
-        _atomic_write_json(self.root / SUMMARY_FILE, {
+        atomic_write_json(self.root / SUMMARY_FILE, {
             "format_version": FORMAT_VERSION,
             "kind": KIND,
             "n_max": self.n_max,
@@ -331,7 +326,7 @@ class OnlineBuffer:
         from lerobot.datasets.factory import resolve_delta_timestamps
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-        from limt_lerobot.dataset_contract import quiet_libraries, read_light_meta
+        from limt_lerobot.data import quiet_libraries, read_light_meta
 
         quiet_libraries()
         root = self.chunk_root(seq)
@@ -350,7 +345,7 @@ class OnlineBuffer:
         """Merge the live episodes into one LeRobot dataset at ``out`` (which must not exist)."""
         from lerobot.datasets.aggregate import aggregate_datasets
 
-        from limt_lerobot.dataset_contract import LIMT_META, atomic_dataset, quiet_libraries, read_limt_meta, scratch_hf_cache
+        from limt_lerobot.data import LIMT_META, atomic_dataset, quiet_libraries, read_limt_meta, scratch_hf_cache
 
         quiet_libraries()
         out = Path(out).absolute()
@@ -413,8 +408,8 @@ def _check_episode(ep: OnlineEpisode, i: int, image_size: int) -> None:
 def _write_chunk_meta(root: Path, seq: int, episodes: list[OnlineEpisode], tag: dict, repo_id: str,
                       image_size: int, geometry: str = "playtable") -> None:
     """``meta/limt.json`` of a chunk: the common fields of every project dataset plus the episodes' tasks."""
-    from limt_lerobot.dataset_contract import FORMAT_VERSION as LIMT_FORMAT
-    from limt_lerobot.dataset_contract import FPS, IMAGE_KEY, LIMT_META, TASK_ID_KEY
+    from limt_lerobot.data import FORMAT_VERSION as LIMT_FORMAT
+    from limt_lerobot.data import FPS, IMAGE_KEY, LIMT_META, REWARD_RULE, TASK_ID_KEY
     from limt_lerobot.tasks import ALL_TASKS
 
     per_task: dict[str, int] = {}
@@ -429,7 +424,7 @@ def _write_chunk_meta(root: Path, seq: int, episodes: list[OnlineEpisode], tag: 
         "image_key": IMAGE_KEY,
         "image_size": [image_size, image_size],
         "fps": FPS,
-        "reward": "next.reward[t] = R(task, state[t+1], scene[t+1], scene[t]); the last frame uses itself as t+1",
+        "reward": REWARD_RULE,
         "reward_geometry": geometry,
         "repo_id": f"{repo_id}_{seq:06d}",
         "tag": tag,

@@ -57,7 +57,8 @@ from pathlib import Path
 
 import numpy as np
 
-from limt_lerobot.dataset_contract import json_default
+from limt_lerobot.data.keys import IMAGE_KEY
+from limt_lerobot.io import atomic_write_json
 from limt_lerobot.online.buffer import OnlineBuffer, OnlineEpisode
 from limt_lerobot.online.sampling import MixtureSampler, open_offline_dataset, with_sampler_keys
 
@@ -189,13 +190,6 @@ def resolve(cfg: TrainOnlineConfig, policy_cfg) -> Resolved:
 
 
 # ------------------------------------------------------------------------------------------------ files
-def _atomic_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=json_default) + "\n")
-    os.replace(tmp, path)
-
-
 def _complete(ckpt: Path) -> bool:
     return ((ckpt / "pretrained_model" / "config.json").is_file()
             and (ckpt / "pretrained_model" / "model.safetensors").is_file()
@@ -248,7 +242,7 @@ def save_checkpoint(output_dir: Path, step: int, policy, optimizer, preprocessor
         postprocessor.save_pretrained(pm)
     if train_config is not None:
         _dump_config(train_config, pm / CONFIG_FILE)
-    _atomic_json(tmp / "training_state" / LOOP_STATE, loop_state)
+    atomic_write_json(tmp / "training_state" / LOOP_STATE, loop_state)
     final = ckdir / name
     if final.exists():
         shutil.rmtree(final)
@@ -391,7 +385,7 @@ class _Progress:
         self.path = Path(output_dir) / PROGRESS_FILE
 
     def __call__(self, **state) -> None:
-        _atomic_json(self.path, {"time": time.time(), "pid": os.getpid(), **state})
+        atomic_write_json(self.path, {"time": time.time(), "pid": os.getpid(), **state})
 
 
 def _rollouts_to_episodes(rollouts, epoch: int) -> list[OnlineEpisode]:
@@ -480,8 +474,7 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
         log.info("resuming from %s: epoch %d, step %d", ckpt, state["epoch"], step)
 
     offline = open_offline_dataset(cfg.dataset.root, policy_cfg, cfg.dataset.repo_id, cfg.dataset.video_backend)
-    image_size = int(offline.meta.features["observation.images.static"]["shape"][0]) \
-        if "observation.images.static" in offline.meta.features else 64
+    image_size = int(offline.meta.features[IMAGE_KEY]["shape"][0]) if IMAGE_KEY in offline.meta.features else 64
     buffer = OnlineBuffer(out / BUFFER_DIR, res.n_max, image_size=image_size,
                           geometry=getattr(cfg.env, "reward_geometry", None))
     sampler = make_sampler(offline, buffer, policy_cfg, res.p_max, cfg.seed + 7 + step, learner.online_ratio,
@@ -496,7 +489,7 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
 
     def write_metrics():
         doc = {"config": doc_config, "random_baseline": baseline, "history": history}
-        _atomic_json(out / METRICS_FILE, doc)
+        atomic_write_json(out / METRICS_FILE, doc)
         try:
             plot_success_curves(history, out / CURVES_FILE, baseline=baseline)
         except Exception as exc:  # noqa: BLE001 - a plot must never stop training

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from limt_lerobot.dataset_contract import IMITATE_KEY
+from limt_lerobot.data.keys import IMITATE_KEY
 from limt_lerobot.frame_memory import FRAME_ID_KEY, FrameMemory, concat_batches
 from limt_lerobot.online.buffer import OnlineBuffer
 

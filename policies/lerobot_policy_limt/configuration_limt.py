@@ -22,6 +22,7 @@ from draccus.parsers import decoding as _draccus_decoding
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 
+from limt_lerobot.data.keys import STATE_KEY
 from limt_lerobot.features import InputSpec, resolve_inputs
 from limt_lerobot.models.actor_critic import ActorCriticConfig
 from limt_lerobot.models.instructions import LanguageConfig
@@ -30,10 +31,6 @@ from limt_lerobot.models.tokenizer import TokenizerConfig
 from limt_lerobot.models.world_model import WorldModelConfig
 from limt_lerobot.tasks import TARGET_TASKS, TASK_WEIGHTS
 
-IMAGE_KEY = "observation.images.static"  # the camera of the project's own datasets (any camera works: image_key)
-STATE_KEY = "observation.state"
-SCENE_KEY = "observation.scene_state"
-TASK_ID_KEY = "observation.task_id"
 __all__ = ["LIMTConfig", "LEGACY_FIELDS", "migrate_flat_config", "STAGES", "SCENE_PROBE_DIMS"]
 
 # The flat fields of configs written before the nested layout -> their nested path (None: dropped / derived).

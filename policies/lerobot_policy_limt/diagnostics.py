@@ -23,11 +23,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from limt_lerobot.data.keys import IMAGE_KEY, REWARD_KEY, STATE_KEY
 from limt_lerobot.imagination import imagine, open_loop_policy
 from limt_lerobot.tasks import TARGET_TASKS, get_task
-
-from .configuration_limt import IMAGE_KEY, SCENE_KEY, STATE_KEY, TASK_ID_KEY
-from limt_lerobot.features import REWARD_KEY
 
 from .modeling_limt import LIMTPolicy
 

@@ -23,14 +23,13 @@ import gymnasium as gym
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.processor import PolicyProcessorPipeline, RenameObservationsProcessorStep
-from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_IMAGES, OBS_STATE, OBS_STR
+from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE, OBS_STR
+
+from limt_lerobot.data.keys import IMAGE_KEY, SCENE_KEY
 
 # GYM_ID = "limt/PlayTable-v0". make_playtable_env is a light module-level factory: AsyncVectorEnv's
 # forkserver workers unpickle it without importing this plugin package (and with it the policy).
 from limt_lerobot.envs.playtable import GYM_ID, make_playtable_env
-
-IMAGE_KEY = f"{OBS_IMAGES}.static"
-SCENE_KEY = f"{OBS_STR}.scene_state"
 
 
 def _target_tasks() -> tuple[str, ...]:

@@ -15,12 +15,13 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from safetensors.torch import load_file
 from torch import Tensor
 
-from limt_lerobot.dataset_contract import IMITATE_KEY, check_training_dataset
-from limt_lerobot.features import REWARD_KEY, TASK_ID_KEY, TASK_INDEX_KEY, batch_tasks, relabel_unavailable
+from limt_lerobot.data import check_training_dataset
+from limt_lerobot.data.keys import IMITATE_KEY, REWARD_KEY, STATE_KEY, TASK_ID_KEY, TASK_INDEX_KEY
+from limt_lerobot.features import batch_tasks, relabel_unavailable
 from limt_lerobot.models.limt import STAGES, LIMTBatch, LIMTModel
 from limt_lerobot.processing import resize_images
 
-from .configuration_limt import STATE_KEY, LIMTConfig
+from .configuration_limt import LIMTConfig
 from .dataset_cache import FRAME_ID_KEY, TokenCache
 
 log = logging.getLogger(__name__)
