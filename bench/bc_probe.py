@@ -46,6 +46,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     torch.manual_seed(0)
 
+    from limt_lerobot import scene as S
     from limt_lerobot.envs.playtable import make_playtable_env
     from limt_lerobot.tasks import ALL_TASKS, TARGET_TASKS, task_index
 
@@ -83,7 +84,7 @@ def main(argv=None) -> int:
                 inp = torch.cat([torch.as_tensor(obs["agent_pos"]), torch.as_tensor(obs["scene_obs"][:SCENE_DIMS])]).float()
                 with torch.no_grad():
                     act = net(features(inp[None], torch.tensor([task_index(task)])))[0].clamp(-1, 1).numpy()
-                act[-1] = 1.0 if act[-1] >= 0 else -1.0
+                act[-1] = S.gripper_command(act[-1])
                 obs, _, _, _, info = env.step(act)
                 if info["is_success"]:
                     ok += 1

@@ -533,7 +533,7 @@ class PlayTableEnv(gym.Env):
                                              -5 * lead, 5 * lead)
         sc = self.scene
         quat = sc.p.getQuaternionFromEuler(self._target_euler)
-        sc.command_joints(sc.ik(self._target_pos, quat), 1.0 if a[6] >= 0 else -1.0)
+        sc.command_joints(sc.ik(self._target_pos, quat), float(S.gripper_command(a[S.ACTION_GRIPPER])))
         sc.simulate()
         self._robot, self._scene_obs = sc.read()
         self._success = self._task.success(self._start_scene, self._scene_obs)

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from limt_lerobot import scene as S
 from limt_lerobot.imagination import ImagineOutput, imagine, open_loop_policy
 from limt_lerobot.models.actor_critic import ActorCritic, BCBatch, ImaginedBatch
 from limt_lerobot.models.instructions import InstructionFrontEnd, training_paraphrases
@@ -226,7 +227,7 @@ class LIMTModel(nn.Module):
         """The env boundary: binarised gripper (>= 0 -> +1) for CALVIN-layout actions, else clamped to [-1, 1]."""
         if self.config.gripper_is_binary:
             a = action.clone()
-            a[..., -1] = torch.where(a[..., -1] >= 0, 1.0, -1.0)
+            a[..., -1] = S.gripper_command(a[..., -1])
             return a
         return action.clamp(-1, 1)
 

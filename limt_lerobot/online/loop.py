@@ -474,7 +474,8 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
         log.info("resuming from %s: epoch %d, step %d", ckpt, state["epoch"], step)
 
     offline = open_offline_dataset(cfg.dataset.root, policy_cfg, cfg.dataset.repo_id, cfg.dataset.video_backend)
-    image_size = int(offline.meta.features[IMAGE_KEY]["shape"][0]) if IMAGE_KEY in offline.meta.features else 64
+    image_size = int(offline.meta.features[IMAGE_KEY]["shape"][0]) \
+        if IMAGE_KEY in offline.meta.features else 64
     buffer = OnlineBuffer(out / BUFFER_DIR, res.n_max, image_size=image_size,
                           geometry=getattr(cfg.env, "reward_geometry", None))
     sampler = make_sampler(offline, buffer, policy_cfg, res.p_max, cfg.seed + 7 + step, learner.online_ratio,
