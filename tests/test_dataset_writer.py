@@ -201,7 +201,7 @@ def test_small_file_limit_rotates_and_merges(tmp_path, monkeypatch):
     the episode metadata all follow the rows to their files)."""
     from dataset_tools.filter import filter_dataset
 
-    monkeypatch.setattr(dc, "DATA_FILES_SIZE_MB", 0.03)
+    monkeypatch.setattr(dc.schema, "DATA_FILES_SIZE_MB", 0.03)
     split = tmp_path / "split"
     info = make_synthetic_split(split, 2, 160, seed=6, compressed=False, extra_keys=False)
     out = tmp_path / "out"

@@ -12,8 +12,8 @@ from limt_lerobot.data.contract import FPS, contract_features
 from limt_lerobot.data.episodes import EpisodeData, episode_columns, episode_frames
 from limt_lerobot.data.lerobot_patch import use_batched_image_embedding
 from limt_lerobot.data.libraries import VIDEO_BACKEND, quiet_libraries
+from limt_lerobot.data import schema
 from limt_lerobot.data.schema import (
-    DATA_FILES_SIZE_MB,
     DATA_PATH,
     EPISODES_PATH,
     INFO_PATH,
@@ -50,9 +50,9 @@ class LeRobotV3Writer:
 
     The files are what ``LeRobotDataset.create`` + ``add_frame``/``save_episode`` + ``finalize`` write:
     ``data/chunk-CCC/file-FFF.parquet`` (one row group per episode, images embedded as PNG in
-    ``{"bytes", "path"}`` structs, a new file when one reaches ``DATA_FILES_SIZE_MB``), ``meta/episodes/...``
-    (LeRobot's columns, per-episode statistics included), ``meta/tasks.parquet``, ``meta/stats.json`` and,
-    written last by ``finalize``, ``meta/info.json``. Differences, all within the format: PNGs at
+    ``{"bytes", "path"}`` structs, a new file when one reaches ``schema.DATA_FILES_SIZE_MB``),
+    ``meta/episodes/...`` (LeRobot's columns, per-episode statistics included), ``meta/tasks.parquet``,
+    ``meta/stats.json`` and, written last by ``finalize``, ``meta/info.json``. Differences, all within the format: PNGs at
     ``PNG_COMPRESS_LEVEL``, exact statistics (see ``numeric_stats``/``image_stats``), tasks numbered in
     first-seen order. Memory holds one episode.
     """
@@ -131,7 +131,7 @@ class LeRobotV3Writer:
         table = pa.Table.from_arrays(arrays, schema=self.schema)
 
         size = table.nbytes
-        if self._data is not None and self._data_bytes + size >= DATA_FILES_SIZE_MB * 2**20:
+        if self._data is not None and self._data_bytes + size >= self._file_limit():
             self._data.close()
             self._data = None
             self._data_cf = next_chunk_file(*self._data_cf)
@@ -158,6 +158,12 @@ class LeRobotV3Writer:
         self.frames += T
         return T
 
+    @staticmethod
+    def _file_limit() -> float:
+        """Bytes after which a new data (or episode metadata) file starts: ``schema.DATA_FILES_SIZE_MB``, read
+        when used, so that the one setting governs these files and the info.json that merges follow."""
+        return schema.DATA_FILES_SIZE_MB * 2**20
+
     def _flush_meta(self) -> None:
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -166,7 +172,7 @@ class LeRobotV3Writer:
             return
         table = pa.Table.from_pylist(self._meta_rows, schema=pa.schema(list(self.meta_schema)[:-2]))
         self._meta_rows = []
-        if self._meta is not None and self._meta_bytes + table.nbytes >= DATA_FILES_SIZE_MB * 2**20:
+        if self._meta is not None and self._meta_bytes + table.nbytes >= self._file_limit():
             self._meta.close()
             self._meta = None
             self._meta_cf = next_chunk_file(*self._meta_cf)
