@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
+from limt_lerobot.data import schema
 from limt_lerobot.data.contract import FPS, contract_features
 from limt_lerobot.data.episodes import EpisodeData, episode_columns, episode_frames
 from limt_lerobot.data.lerobot_patch import use_batched_image_embedding
 from limt_lerobot.data.libraries import VIDEO_BACKEND, quiet_libraries
-from limt_lerobot.data import schema
 from limt_lerobot.data.schema import (
     DATA_PATH,
     EPISODES_PATH,
@@ -52,9 +52,9 @@ class LeRobotV3Writer:
     ``data/chunk-CCC/file-FFF.parquet`` (one row group per episode, images embedded as PNG in
     ``{"bytes", "path"}`` structs, a new file when one reaches ``schema.DATA_FILES_SIZE_MB``),
     ``meta/episodes/...`` (LeRobot's columns, per-episode statistics included), ``meta/tasks.parquet``,
-    ``meta/stats.json`` and, written last by ``finalize``, ``meta/info.json``. Differences, all within the format: PNGs at
-    ``PNG_COMPRESS_LEVEL``, exact statistics (see ``numeric_stats``/``image_stats``), tasks numbered in
-    first-seen order. Memory holds one episode.
+    ``meta/stats.json`` and, written last by ``finalize``, ``meta/info.json``. Differences, all within the
+    format: PNGs at ``PNG_COMPRESS_LEVEL``, exact statistics (see ``numeric_stats``/``image_stats``), tasks
+    numbered in first-seen order. Memory holds one episode.
     """
 
     META_BATCH = 256  # episode metadata rows per row group
