@@ -1,7 +1,7 @@
 """The data contract: what every dataset the project writes holds (the dataset tools and the online buffer),
 its ``meta/limt.json``, and what a policy checks of a dataset a user brings (``check_training_dataset``).
 
-Every key is per frame (DESIGN.md, "Data contract"; the keys are ``limt_lerobot.data.keys``'):
+Every key is per frame (DESIGN.md, "Data contract"; the names are defined in ``limt_lerobot.data.keys``):
 
 =========================  ===============  ============================================================
 key                        dtype, shape     meaning
@@ -11,7 +11,7 @@ observation.state          float32 (7,)     robot_obs[:7]: TCP position, TCP eul
 observation.robot_obs      float32 (15,)    CALVIN's robot_obs
 observation.scene_state    float32 (24,)    CALVIN's scene_obs (blocks in scene D order red, blue, pink)
 observation.task_id        int64 (1,)       ``tasks.task_index(name)`` of the frame's canonical task
-action                     float32 (7,)     relative Cartesian action, gripper exactly -1 or +1
+action                     float32 (7,)     relative Cartesian action, gripper -1 or +1 (``gripper_command``)
 next.reward                float32 (1,)     the paper's reward of the frame's task (see below)
 next.done                  bool (1,)        True on the episode's last frame
 next.success               bool (1,)        the task's success rule holds after the step (see below)
