@@ -27,7 +27,7 @@ from dataset_tools.record_play import (
     DEFAULT_SEQUENCE_LENGTH,
     DEFAULT_SHARD_EPISODES,
 )
-from limt_lerobot.dataset_contract import DEFAULT_IMAGE_SIZE, DatasetToolError
+from limt_lerobot.data import DEFAULT_IMAGE_SIZE, DatasetToolError
 
 
 def _choice(name: str, value, choices) -> None:

@@ -53,8 +53,8 @@ from limt_lerobot.phases import (
     lerobot_train_step,
     offline_env,
     run_logged,
-    write_json,
 )
+from limt_lerobot.io import atomic_write_json
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = REPO_ROOT / "configs"
@@ -375,8 +375,8 @@ class Demo:
                 res = evaluate_policy(actor, env_cfg, tasks=p.task_list, episodes_per_task=p.eval_episodes,
                                       steps=p.eval_steps, seed=seed, n_envs=min(4, p.eval_episodes),
                                       progress=self.verbose, desc=f"eval {name}")
-                write_json(self._eval_file(name), {"policy": name, "path": str(path) if path else None,
-                                                    "seed": seed, **res.as_dict()})
+                atomic_write_json(self._eval_file(name), {"policy": name, "path": str(path) if path else None,
+                                                          "seed": seed, **res.as_dict()})
                 self._say(f"evaluate {name}: multi-task success {res.multi_task:.3f}")
         finally:
             torch.set_num_threads(threads)

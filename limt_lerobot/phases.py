@@ -22,6 +22,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from limt_lerobot.io import atomic_write_json
+
 
 class PhaseError(RuntimeError):
     """A phase or a command it ran failed; the message says what, where the log is, and how to resume."""
@@ -30,14 +32,6 @@ class PhaseError(RuntimeError):
 def fingerprint(*parts) -> str:
     """A short stable hash of JSON-able parts (settings, other fingerprints)."""
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-def write_json(path: Path, obj) -> None:
-    """Write ``obj`` as JSON through a temporary file renamed into place (never half-written)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=str) + "\n")
-    os.replace(tmp, path)
 
 
 def format_seconds(s: float | None) -> str:
@@ -77,7 +71,7 @@ class PhaseRunner:
 
     def save(self) -> None:
         self.state.update(self.extra_state())
-        write_json(self.state_path, self.state)
+        atomic_write_json(self.state_path, self.state)
 
     def entry(self, name: str) -> dict:
         return self.state["phases"].setdefault(name, {})

@@ -47,6 +47,7 @@ from pybullet_utils.bullet_client import BulletClient
 
 from limt_lerobot import scene as S
 from limt_lerobot import tasks as task_registry
+from limt_lerobot.io import atomic_write_text
 from limt_lerobot.task_rules import Rule, StartDraw
 
 GYM_ID = "limt/PlayTable-v0"
@@ -128,9 +129,7 @@ def _write_cached(name: str, text: str) -> str:
     digest = hashlib.sha256(text.encode()).hexdigest()[:16]
     path = _cache_dir() / f"{name}_{digest}.urdf"
     if not path.exists():
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)
+        atomic_write_text(path, text)
     return str(path)
 
 
@@ -341,7 +340,7 @@ class PlayScene:
         """Position targets for the arm (7,) and the fingers (open for action >= 0, closed otherwise)."""
         p = self.p
         if gripper_action is not None:
-            self.gripper_action = 1.0 if gripper_action >= 0 else -1.0
+            self.gripper_action = float(S.gripper_command(gripper_action))
         p.setJointMotorControlArray(self.robot, ARM_JOINTS, p.POSITION_CONTROL, targetPositions=list(joints[:7]),
                                     forces=ARM_FORCES)
         width = FINGER_OPEN if self.gripper_action > 0 else 0.0
@@ -535,7 +534,7 @@ class PlayTableEnv(gym.Env):
                                              -5 * lead, 5 * lead)
         sc = self.scene
         quat = sc.p.getQuaternionFromEuler(self._target_euler)
-        sc.command_joints(sc.ik(self._target_pos, quat), 1.0 if a[6] >= 0 else -1.0)
+        sc.command_joints(sc.ik(self._target_pos, quat), float(S.gripper_command(a[S.ACTION_GRIPPER])))
         sc.simulate()
         self._robot, self._scene_obs = sc.read()
         self._success = self._task.success(self._start_scene, self._scene_obs)

@@ -9,18 +9,11 @@ import os
 import shutil
 from pathlib import Path
 
-from limt_lerobot.dataset_contract import json_default
+from limt_lerobot.io import atomic_write_json
 from limt_lerobot.online.config import dump_config
 
 LOOP_STATE = "loop_state.json"
 CONFIG_FILE = "train_online_config.json"
-
-
-def atomic_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=json_default) + "\n")
-    os.replace(tmp, path)
 
 
 def checkpoint_complete(ckpt: Path) -> bool:
@@ -76,7 +69,7 @@ def save_checkpoint(output_dir: Path, step: int, policy, optimizer, preprocessor
         postprocessor.save_pretrained(pm)
     if train_config is not None:
         dump_config(train_config, pm / CONFIG_FILE)
-    atomic_json(tmp / "training_state" / LOOP_STATE, loop_state)
+    atomic_write_json(tmp / "training_state" / LOOP_STATE, loop_state)
     final = ckdir / name
     if final.exists():
         shutil.rmtree(final)

@@ -53,10 +53,11 @@ from pathlib import Path
 
 import numpy as np
 
+from limt_lerobot.data.keys import IMAGE_KEY
+from limt_lerobot.io import atomic_write_json
 from limt_lerobot.online.buffer import OnlineBuffer, OnlineEpisode
 from limt_lerobot.online.checkpoints import (
     CONFIG_FILE,
-    atomic_json,
     find_last_checkpoint,
     prune_checkpoints,
     read_loop_state,
@@ -157,8 +158,7 @@ class OnlineTrainer:
             log.info("resuming from %s: epoch %d, step %d", ckpt, state["epoch"], step)
 
         offline = open_offline_dataset(cfg.dataset.root, policy_cfg, cfg.dataset.repo_id, cfg.dataset.video_backend)
-        image_size = int(offline.meta.features["observation.images.static"]["shape"][0]) \
-            if "observation.images.static" in offline.meta.features else 64
+        image_size = int(offline.meta.features[IMAGE_KEY]["shape"][0]) if IMAGE_KEY in offline.meta.features else 64
         buffer = OnlineBuffer(out / BUFFER_DIR, res.n_max, image_size=image_size,
                               geometry=getattr(cfg.env, "reward_geometry", None))
         sampler = make_sampler(offline, buffer, policy_cfg, res.p_max, cfg.seed + 7 + step, learner.online_ratio,
@@ -348,7 +348,7 @@ class OnlineTrainer:
         from limt_lerobot.viz import plot_success_curves
 
         doc = self.metrics_doc()
-        atomic_json(self.out / METRICS_FILE, doc)
+        atomic_write_json(self.out / METRICS_FILE, doc)
         try:
             plot_success_curves(self.history, self.out / CURVES_FILE, baseline=self.baseline)
         except Exception as exc:  # noqa: BLE001 - a plot must never stop training
@@ -357,7 +357,7 @@ class OnlineTrainer:
 
     def progress(self, **state) -> None:
         """``OUTPUT/progress.json``: what the run is doing (epoch, phase, step)."""
-        atomic_json(self.out / PROGRESS_FILE, {"time": time.time(), "pid": os.getpid(), **state})
+        atomic_write_json(self.out / PROGRESS_FILE, {"time": time.time(), "pid": os.getpid(), **state})
 
 
 def train_online(cfg: TrainOnlineConfig) -> dict:

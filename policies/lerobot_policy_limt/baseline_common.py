@@ -14,15 +14,12 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from limt_lerobot.dataset_contract import IMAGE_KEY, TASK_ID_KEY
+from limt_lerobot import scene as S
+from limt_lerobot.data.keys import IMAGE_KEY, REWARD_KEY, SCENE_KEY, STATE_KEY, TASK_ID_KEY
 from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import ResidualMLP
 from limt_lerobot.processing import resize_images
 from limt_lerobot.models.instructions import registry_encoder, training_paraphrases
-
-STATE_KEY = "observation.state"
-SCENE_KEY = "observation.scene_state"
-REWARD_KEY = "next.reward"
 
 __all__ = ["ConvEncoder", "InputMLP", "ProprioNorm", "InstructionInput", "observation_inputs",
            "batch_task_ids", "binarize_gripper",
@@ -43,9 +40,9 @@ def batch_task_ids(batch: dict, device=None) -> Tensor:
 
 # ------------------------------------------------------------------------------------------------ actions
 def binarize_gripper(action: Tensor) -> Tensor:
-    """The env boundary's rule: gripper >= 0 -> +1 (open), else -1 (close)."""
+    """The env boundary's rule (``S.gripper_command``) on the last action value: >= 0 -> +1, else -1."""
     a = action.clone()
-    a[..., -1] = torch.where(a[..., -1] >= 0, 1.0, -1.0)
+    a[..., -1] = S.gripper_command(a[..., -1])
     return a
 
 
