@@ -735,9 +735,9 @@ def imagined_figures(ckpt: Path, dataset_root: Path, tasks, out: Path, open_loop
     import torch
 
     from limt_lerobot import viz
-    from limt_lerobot.dataset_contract import IMAGE_KEY
+    from limt_lerobot.data.keys import IMAGE_KEY, STATE_KEY
     from limt_lerobot.diagnostics import held_out_batch, world_model_report
-    from limt_lerobot.features import STATE_KEY, batch_tasks
+    from limt_lerobot.features import batch_tasks
     from limt_lerobot.evaluation import load_policy
     from limt_lerobot.tasks import get_task, task_index
 
