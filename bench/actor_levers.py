@@ -45,15 +45,21 @@ VARIANTS = {
 def evaluate(policy, episodes: int, split: str, seed: int = 10_000) -> dict:
     from lerobot.envs.configs import EnvConfig
 
-    from limt_lerobot.evaluation import PolicyActor, TaskEnvs, evaluate as run_eval
+    from limt_lerobot.evaluation import PolicyActor, TaskEnvs
+    from limt_lerobot.evaluation import evaluate as run_eval
     from limt_lerobot.tasks import TARGET_TASKS
 
     env_cfg = EnvConfig.get_choice_class("limt_playtable")()
     actor = PolicyActor(policy, env_cfg)
     with TaskEnvs(env_cfg, TARGET_TASKS, min(episodes, 5), split=split, max_steps=50) as envs:
         r = run_eval(actor, envs, episodes, 50, seed=seed, progress=False)
-    return {"multi_task": round(r.multi_task, 4), "per_task": {k: round(v, 3) for k, v in r.per_task.items()},
-            "episodes_per_task": episodes, "split": split, "seconds": round(r.seconds, 1)}
+    return {
+        "multi_task": round(r.multi_task, 4),
+        "per_task": {k: round(v, 3) for k, v in r.per_task.items()},
+        "episodes_per_task": episodes,
+        "split": split,
+        "seconds": round(r.seconds, 1),
+    }
 
 
 def set_option(config, key: str, value) -> None:
@@ -73,13 +79,18 @@ def train_actor_critic(policy, meta, steps: int, batch_size: int, seed: int = 0)
     c.cache_dataset = True
     policy.attach_dataset(meta)
     policy.train_step.fill_(c.stage_boundaries[2])  # the actor-critic stage
-    opt = torch.optim.Adam(policy.model.actor_critic_parameters(), lr=c.actor_critic.learning_rate,
-                           betas=tuple(c.adam_betas))
+    opt = torch.optim.Adam(
+        policy.model.actor_critic_parameters(), lr=c.actor_critic.learning_rate, betas=tuple(c.adam_betas)
+    )
     gen = torch.Generator().manual_seed(seed)
     log, t0 = [], time.time()
     for step in range(1, steps + 1):
-        row = update_step(policy, opt, {"index": torch.randint(meta.total_frames, (batch_size,), generator=gen)},
-                          c.max_grad_norm)
+        row = update_step(
+            policy,
+            opt,
+            {"index": torch.randint(meta.total_frames, (batch_size,), generator=gen)},
+            c.max_grad_norm,
+        )
         if step % 50 == 0 or step == steps:
             log.append({"step": step, "elapsed_s": round(time.time() - t0, 1), **row})
             print(f"[actor_levers] step {step}/{steps} loss {row['loss']:.4f}", flush=True)
@@ -89,22 +100,31 @@ def train_actor_critic(policy, meta, steps: int, batch_size: int, seed: int = 0)
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--policy-path", default=str(ROOT / "outputs" / "bench" / "ol_cached" / "cached_extended"))
+    ap.add_argument(
+        "--policy-path", default=str(ROOT / "outputs" / "bench" / "ol_cached" / "cached_extended")
+    )
     ap.add_argument("--train-data", default=str(ROOT / "outputs" / "bench" / "data" / "play_train"))
     ap.add_argument("--variants", nargs="+", default=["base", "scene"], choices=sorted(VARIANTS))
     ap.add_argument("--steps", type=int, default=600, help="actor-critic updates per variant")
-    ap.add_argument("--batch-size", type=int, default=32, help="windows per update (start states: actor_critic.batch_size)")
+    ap.add_argument(
+        "--batch-size",
+        type=int,
+        default=32,
+        help="windows per update (start states: actor_critic.batch_size)",
+    )
     ap.add_argument("--episodes", type=int, default=10, help="evaluation rollouts per task and split")
-    ap.add_argument("--plan", type=int, default=0, help="also evaluate acting by CEM planning with this many samples")
+    ap.add_argument(
+        "--plan", type=int, default=0, help="also evaluate acting by CEM planning with this many samples"
+    )
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "actor_levers"))
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
 
-    import lerobot_policy_limt  # noqa: F401
-    from lerobot_policy_limt import LIMTPolicy
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
+    import lerobot_policy_limt  # noqa: F401
+    from lerobot_policy_limt import LIMTPolicy
     from limt_lerobot.evaluation import ensure_plugins
 
     ensure_plugins()
@@ -114,7 +134,11 @@ def main(argv=None) -> int:
     root = Path(args.train_data)
     meta = LeRobotDatasetMetadata(f"local/{root.name}", root=root)
     scene = meta.stats.get("observation.scene_state")
-    scene_stats = None if scene is None else {"mean": torch.as_tensor(scene["mean"]), "std": torch.as_tensor(scene["std"])}
+    scene_stats = (
+        None
+        if scene is None
+        else {"mean": torch.as_tensor(scene["mean"]), "std": torch.as_tensor(scene["std"])}
+    )
     results = {}
     for name in args.variants:
         path = out / f"{name}.json"
@@ -131,9 +155,15 @@ def main(argv=None) -> int:
         log = train_actor_critic(policy, meta, args.steps, args.batch_size)
         train_s = time.time() - t1
         policy.eval()
-        res = {"variant": name, "options": VARIANTS[name], "steps": args.steps, "train_s": round(train_s, 1),
-               "last_log": log[-1] if log else None,
-               "val": evaluate(policy, args.episodes, "val"), "train": evaluate(policy, args.episodes, "train")}
+        res = {
+            "variant": name,
+            "options": VARIANTS[name],
+            "steps": args.steps,
+            "train_s": round(train_s, 1),
+            "last_log": log[-1] if log else None,
+            "val": evaluate(policy, args.episodes, "val"),
+            "train": evaluate(policy, args.episodes, "train"),
+        }
         # the instruction front-end (``instruction_snap``) needs no retraining: training paraphrases map to themselves
         snap = policy.config.language.snap
         policy.config.language.snap = True
@@ -147,13 +177,27 @@ def main(argv=None) -> int:
         policy.save_pretrained(out / f"{name}_model")
         path.write_text(json.dumps(res, indent=2))
         results[name] = res
-        print(f"[actor_levers] {name}: val {res['val']['multi_task']:.3f} train {res['train']['multi_task']:.3f} "
-              f"({train_s:.0f} s training)", flush=True)
-    summary = {"policy_path": args.policy_path, "machine_cpus": os.cpu_count(),
-               "threads": args.threads, "results": results}
+        print(
+            f"[actor_levers] {name}: val {res['val']['multi_task']:.3f} train {res['train']['multi_task']:.3f} "
+            f"({train_s:.0f} s training)",
+            flush=True,
+        )
+    summary = {
+        "policy_path": args.policy_path,
+        "machine_cpus": os.cpu_count(),
+        "threads": args.threads,
+        "results": results,
+    }
     (out / "actor_levers.json").write_text(json.dumps(summary, indent=2))
-    print(json.dumps({k: {s: v[s]["multi_task"] for s in ("val", "train", "val_snap", "val_planning") if s in v}
-                      for k, v in results.items()}, indent=2))
+    print(
+        json.dumps(
+            {
+                k: {s: v[s]["multi_task"] for s in ("val", "train", "val_snap", "val_planning") if s in v}
+                for k, v in results.items()
+            },
+            indent=2,
+        )
+    )
     return 0
 
 

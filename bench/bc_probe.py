@@ -30,8 +30,12 @@ def load(root: Path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset(f"local/{root.name}", root=root)
-    d = ds.hf_dataset.select_columns(["observation.state", "observation.scene_state", "observation.task_id", "action"])[:]
-    x = torch.cat([torch.stack(d["observation.state"]), torch.stack(d["observation.scene_state"])[:, :SCENE_DIMS]], 1)
+    d = ds.hf_dataset.select_columns(
+        ["observation.state", "observation.scene_state", "observation.task_id", "action"]
+    )[:]
+    x = torch.cat(
+        [torch.stack(d["observation.state"]), torch.stack(d["observation.scene_state"])[:, :SCENE_DIMS]], 1
+    )
     return x.float(), torch.stack(d["observation.task_id"]).long().flatten(), torch.stack(d["action"]).float()
 
 
@@ -58,8 +62,13 @@ def main(argv=None) -> int:
     def features(xs, ts):
         return torch.cat([(xs - mu) / sd, torch.nn.functional.one_hot(ts, n_tasks).float()], 1)
 
-    net = torch.nn.Sequential(torch.nn.Linear(x.shape[1] + n_tasks, 512), torch.nn.ELU(), torch.nn.Linear(512, 512),
-                              torch.nn.ELU(), torch.nn.Linear(512, 7))
+    net = torch.nn.Sequential(
+        torch.nn.Linear(x.shape[1] + n_tasks, 512),
+        torch.nn.ELU(),
+        torch.nn.Linear(512, 512),
+        torch.nn.ELU(),
+        torch.nn.Linear(512, 7),
+    )
     opt = torch.optim.Adam(net.parameters(), 1e-3)
     feats, feats_h = features(x, tid), features(xh, tidh)
     t0 = time.time()
@@ -81,7 +90,9 @@ def main(argv=None) -> int:
         for ep in range(args.episodes):
             obs, _ = env.reset(seed=10_000 + ep)
             for _ in range(50):
-                inp = torch.cat([torch.as_tensor(obs["agent_pos"]), torch.as_tensor(obs["scene_obs"][:SCENE_DIMS])]).float()
+                inp = torch.cat(
+                    [torch.as_tensor(obs["agent_pos"]), torch.as_tensor(obs["scene_obs"][:SCENE_DIMS])]
+                ).float()
                 with torch.no_grad():
                     act = net(features(inp[None], torch.tensor([task_index(task)])))[0].clamp(-1, 1).numpy()
                 act[-1] = S.gripper_command(act[-1])
@@ -92,12 +103,16 @@ def main(argv=None) -> int:
         env.close()
         success[task] = ok / args.episodes
     report = {
-        "inputs": f"proprio (7) + scene_state[:{SCENE_DIMS}] + one-hot task id", "train_frames": len(feats),
-        "steps": args.steps, "train_s": round(train_s, 1),
+        "inputs": f"proprio (7) + scene_state[:{SCENE_DIMS}] + one-hot task id",
+        "train_frames": len(feats),
+        "steps": args.steps,
+        "train_s": round(train_s, 1),
         "heldout_action_mse": [round(float(v), 4) for v in mse],
         "mean_action_baseline_mse": [round(float(v), 4) for v in base],
-        "success_per_task": success, "multi_task_success": float(np.mean(list(success.values()))),
-        "episodes_per_task": args.episodes, "steps_per_episode": 50,
+        "success_per_task": success,
+        "multi_task_success": float(np.mean(list(success.values()))),
+        "episodes_per_task": args.episodes,
+        "steps_per_episode": 50,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=2))

@@ -32,15 +32,20 @@ def run(tasks, trials: int, noise: float, seed: int, max_steps: int = 360) -> di
                 ctrl = backend.make_controller(noise, seed + i)
                 ctrl.reset(task)
                 success = False
-                for t in range(max_steps):
+                for _ in range(max_steps):
                     obs, _, _, _, info = env.step(ctrl.act(obs))
                     success |= bool(info["is_success"])
                     if success or ctrl.done:
                         break
                 ok += success
                 steps.append(t + 1)
-            out[task] = {"success": ok / trials, "successes": ok, "trials": trials, "mean_steps": float(np.mean(steps)),
-                         "seconds": round(time.perf_counter() - t0, 1)}
+            out[task] = {
+                "success": ok / trials,
+                "successes": ok,
+                "trials": trials,
+                "mean_steps": float(np.mean(steps)),
+                "seconds": round(time.perf_counter() - t0, 1),
+            }
             print(f"{task:20s} noise {noise:.2f}: {ok}/{trials}  mean steps {np.mean(steps):.0f}", flush=True)
     finally:
         env.close()

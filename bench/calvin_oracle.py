@@ -28,13 +28,15 @@ def compare(episodes_per_task: int, seed: int, expert_steps: int = 150, random_s
     env = backend.make_env(64)
     oracle = calvin_oracle()
     names = set(CALVIN_TASKS)
-    rows = {t: {"transitions": 0, "agree": 0, "registry_success": 0, "oracle_success": 0} for t in CALVIN_TASKS}
+    rows = {
+        t: {"transitions": 0, "agree": 0, "registry_success": 0, "oracle_success": 0} for t in CALVIN_TASKS
+    }
     rng = np.random.default_rng(seed)
     disagreements = []
     t0 = time.perf_counter()
     try:
         for task in CALVIN_TASKS:
-            for k in range(episodes_per_task):
+            for _k in range(episodes_per_task):
                 obs, _ = env.reset(seed=int(rng.integers(2**31)), options={"task": task})
                 ctrl = backend.make_controller(0.1, int(rng.integers(2**31)))
                 ctrl.reset(task)
@@ -55,16 +57,29 @@ def compare(episodes_per_task: int, seed: int, expert_steps: int = 150, random_s
                         r["registry_success"] += int(ours)
                         r["oracle_success"] += int(theirs)
                         if ours != theirs and len(disagreements) < 20:
-                            disagreements.append({"task": name, "episode_task": task, "step": t, "registry": ours,
-                                                  "oracle": theirs, "start": start_scene[:6].round(4).tolist(),
-                                                  "now": obs["scene_obs"][:6].round(4).tolist()})
+                            disagreements.append(
+                                {
+                                    "task": name,
+                                    "episode_task": task,
+                                    "step": t,
+                                    "registry": ours,
+                                    "oracle": theirs,
+                                    "start": start_scene[:6].round(4).tolist(),
+                                    "now": obs["scene_obs"][:6].round(4).tolist(),
+                                }
+                            )
             print(f"{task:20s} done ({time.perf_counter() - t0:.0f}s)", flush=True)
     finally:
         env.close()
     for r in rows.values():
         r["agreement"] = r["agree"] / max(1, r["transitions"])
-    return {"episodes_per_task": episodes_per_task, "seed": seed, "per_task": rows, "disagreements": disagreements,
-            "seconds": round(time.perf_counter() - t0, 1)}
+    return {
+        "episodes_per_task": episodes_per_task,
+        "seed": seed,
+        "per_task": rows,
+        "disagreements": disagreements,
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
 
 
 def main(argv=None) -> dict:
@@ -76,8 +91,10 @@ def main(argv=None) -> dict:
     result = compare(args.episodes_per_task, args.seed)
     print(f"{'task':20s} {'transitions':>11s} {'registry+':>9s} {'oracle+':>8s} {'agreement':>9s}")
     for name, r in result["per_task"].items():
-        print(f"{name:20s} {r['transitions']:11d} {r['registry_success']:9d} {r['oracle_success']:8d} "
-              f"{r['agreement']:9.4f}")
+        print(
+            f"{name:20s} {r['transitions']:11d} {r['registry_success']:9d} {r['oracle_success']:8d} "
+            f"{r['agreement']:9.4f}"
+        )
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result, indent=2) + "\n")

@@ -15,8 +15,12 @@ import subprocess
 from collections import Counter
 from pathlib import Path
 
-PACKAGES = {"limt_lerobot": "limt_lerobot", "lerobot_policy_limt": "policies", "dataset_tools": "dataset_tools",
-            "bench": "bench"}
+PACKAGES = {
+    "limt_lerobot": "limt_lerobot",
+    "lerobot_policy_limt": "policies",
+    "dataset_tools": "dataset_tools",
+    "bench": "bench",
+}
 DIRS = ("limt_lerobot", "policies", "dataset_tools", "bench")
 
 
@@ -63,12 +67,19 @@ def main(argv=None) -> int:
     functions = [f for f in functions if not f[1].split()[-2] == "class"]
     dup = None
     if shutil.which("duplicates"):
-        res = subprocess.run(["duplicates", "--repo", str(repo), "--most", "1", "--seconds", "120"],
-                             capture_output=True, text=True)
+        res = subprocess.run(
+            ["duplicates", "--repo", str(repo), "--most", "1", "--seconds", "120"],
+            capture_output=True,
+            text=True,
+        )
         m = re.search(r"(\d+) pairs?", res.stdout)
-        dup = {"first_line": res.stdout.splitlines()[0] if res.stdout else "", "pairs": int(m.group(1)) if m else 0}
+        dup = {
+            "first_line": res.stdout.splitlines()[0] if res.stdout else "",
+            "pairs": int(m.group(1)) if m else 0,
+        }
     report = {
-        "python_lines": sum(n for n, _ in files), "python_files": len(files),
+        "python_lines": sum(n for n, _ in files),
+        "python_files": len(files),
         "largest_files": [f"{n:5d} {p}" for n, p in sorted(files, reverse=True)[:10]],
         "largest_functions": [f"{n:5d} {p}" for n, p in sorted(functions, reverse=True)[:10]],
         "import_arrows": dict(sorted(arrows.items())),

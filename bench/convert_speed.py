@@ -46,12 +46,20 @@ def make_split(root: Path, n_frames: int, distinct: int, seed: int = 0) -> dict:
         rng = np.random.default_rng(seed)
         scene, robot, act = scripted_states(distinct, rng)
         for t in range(distinct):
-            write_frame(base, t, synthetic_image(t, scene[t]), act[t], robot[t], scene[t], extra={
-                "actions": np.concatenate([robot[t, :6], act[t, 6:]]),
-                "rgb_gripper": np.full((84, 84, 3), t % 255, np.uint8),
-                "depth_static": np.full((200, 200), 0.5 + t / distinct, np.float32),
-                "depth_gripper": np.full((84, 84), 0.1, np.float32),
-            })
+            write_frame(
+                base,
+                t,
+                synthetic_image(t, scene[t]),
+                act[t],
+                robot[t],
+                scene[t],
+                extra={
+                    "actions": np.concatenate([robot[t, :6], act[t, 6:]]),
+                    "rgb_gripper": np.full((84, 84, 3), t % 255, np.uint8),
+                    "depth_static": np.full((200, 200), 0.5 + t / distinct, np.float32),
+                    "depth_gripper": np.full((84, 84), 0.1, np.float32),
+                },
+            )
     for i in range(n_frames):
         os.link(frame_path(base, i % distinct), frame_path(root, i))
     windows = []
@@ -60,8 +68,11 @@ def make_split(root: Path, n_frames: int, distinct: int, seed: int = 0) -> dict:
         task = TASK_CYCLE[k % len(TASK_CYCLE)]
         windows.append((start, end, f"instruction {k % 7} for {task}", task))
     write_split_meta(root, [(0, n_frames - 1)], windows)
-    return {"frames": n_frames, "windows": len(windows), "bytes": sum(f.stat().st_size for f in base.glob("*.npz"))
-            * n_frames // distinct}
+    return {
+        "frames": n_frames,
+        "windows": len(windows),
+        "bytes": sum(f.stat().st_size for f in base.glob("*.npz")) * n_frames // distinct,
+    }
 
 
 def read_only(root: Path, n_frames: int) -> dict:
@@ -102,8 +113,15 @@ def run_conversion(src: Path, out: Path, workers: int) -> dict:
                 cpu_seen[p.pid] = ct.user + ct.system
                 if p.pid not in roles:  # workers are the forkserver's children; other helpers are ours
                     cmd = " ".join(p.cmdline())
-                    roles[p.pid] = ("main" if p.pid == proc.pid else "worker" if p.ppid() != proc.pid
-                                    else "forkserver" if "forkserver" in cmd else "helper")
+                    roles[p.pid] = (
+                        "main"
+                        if p.pid == proc.pid
+                        else "worker"
+                        if p.ppid() != proc.pid
+                        else "forkserver"
+                        if "forkserver" in cmd
+                        else "helper"
+                    )
                 mi = p.memory_full_info()
                 rss += mi.rss
                 pss += getattr(mi, "pss", mi.rss)
@@ -129,8 +147,13 @@ def run_conversion(src: Path, out: Path, workers: int) -> dict:
     child["cpu_by_role_s"] = {k: round(v, 2) for k, v in sorted(by_role.items())}
     child["cpu_ms_per_frame"] = round(1e3 * cpu_tree / child["frames"], 3)
     child["capacity_fps_2_idle_cores"] = round(child["frames"] / (cpu_tree / min(2, max(1, workers))), 1)
-    return {**child, "end_to_end_s": round(e2e, 2), "peak_rss_sum_mb": round(peak_rss / mb, 1),
-            "peak_pss_sum_mb": round(peak_pss / mb, 1), "peak_process_hwm_mb": round(hwm / mb, 1)}
+    return {
+        **child,
+        "end_to_end_s": round(e2e, 2),
+        "peak_rss_sum_mb": round(peak_rss / mb, 1),
+        "peak_pss_sum_mb": round(peak_pss / mb, 1),
+        "peak_process_hwm_mb": round(hwm / mb, 1),
+    }
 
 
 def _child(src: str, out: str, workers: int) -> None:
@@ -144,10 +167,21 @@ def _child(src: str, out: str, workers: int) -> None:
     ch = resource.getrusage(resource.RUSAGE_CHILDREN)
     timing = s.extra.get("timing", {})
     steady = s.frames / timing["shards_s"] if timing.get("shards_s") else None
-    print(json.dumps({"frames": s.frames, "episodes": s.episodes, "workers": workers, "convert_s": round(dt, 2),
-                      "phase_s": timing, "shard_phase_fps": round(steady, 1) if steady else None,
-                      "convert_fps": round(s.frames / dt, 1), "cpu_self_s": round(time.process_time() - c0, 2),
-                      "cpu_waited_children_s": round(ch.ru_utime + ch.ru_stime, 2)}))
+    print(
+        json.dumps(
+            {
+                "frames": s.frames,
+                "episodes": s.episodes,
+                "workers": workers,
+                "convert_s": round(dt, 2),
+                "phase_s": timing,
+                "shard_phase_fps": round(steady, 1) if steady else None,
+                "convert_fps": round(s.frames / dt, 1),
+                "cpu_self_s": round(time.process_time() - c0, 2),
+                "cpu_waited_children_s": round(ch.ru_utime + ch.ru_stime, 2),
+            }
+        )
+    )
 
 
 def main() -> None:
@@ -157,16 +191,26 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000])
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--also-one-worker", action=argparse.BooleanOptionalAction, default=True,
-                    help="also convert the smallest size with 1 worker")
+    ap.add_argument(
+        "--also-one-worker",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also convert the smallest size with 1 worker",
+    )
     ap.add_argument("--distinct", type=int, default=300, help="distinct frames generated (then hard-linked)")
     ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "convert_speed.json"))
     ap.add_argument("--workdir", default=None, help="where to generate (default: a temp dir, removed)")
     args = ap.parse_args()
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="limt_convert_bench_"))
-    results = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
-                           "loadavg_start": list(os.getloadavg())}, "runs": []}
+    results = {
+        "machine": {
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "loadavg_start": list(os.getloadavg()),
+        },
+        "runs": [],
+    }
     try:
         for n in args.sizes:
             split = work / f"split_{n}"
@@ -174,13 +218,20 @@ def main() -> None:
             gen = make_split(split, n, args.distinct)
             gen["generate_s"] = round(time.perf_counter() - t0, 2)
             ro = read_only(split, n)
-            plan = [args.workers] + ([1] if args.also_one_worker and n == min(args.sizes) and args.workers != 1 else [])
+            plan = [args.workers] + (
+                [1] if args.also_one_worker and n == min(args.sizes) and args.workers != 1 else []
+            )
             for w in plan:
                 out = work / f"out_{n}_{w}"
                 conv = run_conversion(split, out, w)
                 shutil.rmtree(out, ignore_errors=True)
-                row = {"input_frames": n, "windows": gen["windows"], "input_mb": round(gen["bytes"] / 2**20, 1),
-                       "read_only": ro, **conv}
+                row = {
+                    "input_frames": n,
+                    "windows": gen["windows"],
+                    "input_mb": round(gen["bytes"] / 2**20, 1),
+                    "read_only": ro,
+                    **conv,
+                }
                 row["read_share_of_convert"] = round(ro["seconds"] / (conv["convert_s"] * w), 3)
                 results["runs"].append(row)
                 print(json.dumps(row))
@@ -196,10 +247,14 @@ def main() -> None:
         "peak_pss_sum_mb": {str(r["input_frames"]): r["peak_pss_sum_mb"] for r in main_runs},
         "floor_fps": floor,
         "meets_floor": all(r["convert_fps"] >= floor for r in main_runs),
-        "capacity_fps_2_idle_cores": {str(r["input_frames"]): r.get("capacity_fps_2_idle_cores") for r in main_runs},
-        "note": ("2-core machine shared with other jobs: compare loadavg. cpu_tree_s is the CPU time of the "
-                 "conversion's whole process tree; capacity_fps_2_idle_cores = frames / (cpu_tree_s / 2) is "
-                 "what two idle cores would give with perfect overlap"),
+        "capacity_fps_2_idle_cores": {
+            str(r["input_frames"]): r.get("capacity_fps_2_idle_cores") for r in main_runs
+        },
+        "note": (
+            "2-core machine shared with other jobs: compare loadavg. cpu_tree_s is the CPU time of the "
+            "conversion's whole process tree; capacity_fps_2_idle_cores = frames / (cpu_tree_s / 2) is "
+            "what two idle cores would give with perfect overlap"
+        ),
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(results, indent=2) + "\n")

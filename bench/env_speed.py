@@ -34,7 +34,6 @@ import sys
 import time
 from pathlib import Path
 
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import pybullet  # noqa: E402
@@ -59,7 +58,10 @@ def bench_size(size: int, steps: int, repeats: int, seed: int = 0) -> dict:
     # contacts, same pixels covered by the arm) and only the wrapper's work differs.
     commands = []
     original = scene.command_joints
-    scene.command_joints = lambda joints, grip=None: (commands.append((list(joints[:7]), grip)), original(joints, grip))
+    scene.command_joints = lambda joints, grip=None: (
+        commands.append((list(joints[:7]), grip)),
+        original(joints, grip),
+    )
     env.reset(seed=seed)
     for a in actions:
         env.step(a)
@@ -122,8 +124,12 @@ def bench_calvin(steps: int, repeats: int, size: int = 64, seed: int = 0) -> dic
             best[name] = max(best[name], _timed(env_step if name == "env" else bare_step, steps))
     env.close()
     fig = _figures(best)
-    return {"env": "calvin_env scene D (static camera only)", "image_size": size, **fig,
-            "wrapper_overhead_cpu": round(fig["bare_steps_per_cpu_s"] / fig["env_steps_per_cpu_s"] - 1.0, 3)}
+    return {
+        "env": "calvin_env scene D (static camera only)",
+        "image_size": size,
+        **fig,
+        "wrapper_overhead_cpu": round(fig["bare_steps_per_cpu_s"] / fig["env_steps_per_cpu_s"] - 1.0, 3),
+    }
 
 
 def main(argv=None) -> dict:
@@ -132,7 +138,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--repeats", type=int, default=3, help="rounds per loop (best kept)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[64, 200])
     parser.add_argument("--out", type=Path, default=Path("outputs/bench/env_speed.json"))
-    parser.add_argument("--no-calvin", action="store_true", help="skip CALVIN (also skipped without calvin_env)")
+    parser.add_argument(
+        "--no-calvin", action="store_true", help="skip CALVIN (also skipped without calvin_env)"
+    )
     args = parser.parse_args(argv)
     results = [bench_size(s, args.steps, args.repeats) for s in args.sizes]
     from limt_lerobot.envs.calvin import calvin_available
@@ -153,15 +161,21 @@ def main(argv=None) -> dict:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2) + "\n")
     for r in results:
-        print(f"{r['image_size']}x{r['image_size']}: env {r['env_steps_per_s']:.0f} steps/s "
-              f"(per CPU s {r['env_steps_per_cpu_s']:.0f}), bare loop {r['bare_steps_per_s']:.0f} "
-              f"(per CPU s {r['bare_steps_per_cpu_s']:.0f}), ratio {r['ratio']:.2f} (CPU {r['ratio_cpu']:.2f})")
+        print(
+            f"{r['image_size']}x{r['image_size']}: env {r['env_steps_per_s']:.0f} steps/s "
+            f"(per CPU s {r['env_steps_per_cpu_s']:.0f}), bare loop {r['bare_steps_per_s']:.0f} "
+            f"(per CPU s {r['bare_steps_per_cpu_s']:.0f}), ratio {r['ratio']:.2f} (CPU {r['ratio_cpu']:.2f})"
+        )
     if calvin:
-        print(f"CALVIN D {calvin['image_size']}x{calvin['image_size']}: env {calvin['env_steps_per_s']:.1f} steps/s "
-              f"(per CPU s {calvin['env_steps_per_cpu_s']:.1f}), bare calvin_env {calvin['bare_steps_per_s']:.1f} "
-              f"(per CPU s {calvin['bare_steps_per_cpu_s']:.1f}); wrapper overhead {100 * calvin['wrapper_overhead_cpu']:.1f}% "
-              "of CPU time")
-    print(f"pybullet numpy: {report['pybullet_numpy']}, load average {report['load_average_1m']}; wrote {args.out}")
+        print(
+            f"CALVIN D {calvin['image_size']}x{calvin['image_size']}: env {calvin['env_steps_per_s']:.1f} steps/s "
+            f"(per CPU s {calvin['env_steps_per_cpu_s']:.1f}), bare calvin_env {calvin['bare_steps_per_s']:.1f} "
+            f"(per CPU s {calvin['bare_steps_per_cpu_s']:.1f}); wrapper overhead {100 * calvin['wrapper_overhead_cpu']:.1f}% "
+            "of CPU time"
+        )
+    print(
+        f"pybullet numpy: {report['pybullet_numpy']}, load average {report['load_average_1m']}; wrote {args.out}"
+    )
     return report
 
 

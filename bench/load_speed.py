@@ -40,8 +40,14 @@ def build_dataset(work: Path, frames: int) -> Path:
     from dataset_tools.synthetic import make_synthetic_split
 
     recordings = max(1, frames // 400)
-    make_synthetic_split(work / "split", n_recordings=recordings, frames_per_recording=400, seed=0,
-                         compressed=False, extra_keys=False)
+    make_synthetic_split(
+        work / "split",
+        n_recordings=recordings,
+        frames_per_recording=400,
+        seed=0,
+        compressed=False,
+        extra_keys=False,
+    )
     out = work / "dataset"
     convert_calvin(work / "split", out, progress=False)
     return out
@@ -57,9 +63,15 @@ def open_dataset(root: Path, fps: int = 30):
 def measure_loader(ds, batch_size: int, batches: int, workers: int, warmup: int = 2) -> dict:
     import torch
 
-    loader = torch.utils.data.DataLoader(ds, batch_size=batch_size, shuffle=True, num_workers=workers,
-                                         drop_last=True, persistent_workers=workers > 0,
-                                         generator=torch.Generator().manual_seed(0))
+    loader = torch.utils.data.DataLoader(
+        ds,
+        batch_size=batch_size,
+        shuffle=True,
+        num_workers=workers,
+        drop_last=True,
+        persistent_workers=workers > 0,
+        generator=torch.Generator().manual_seed(0),
+    )
     it = iter(loader)
     for _ in range(warmup):
         next(it)
@@ -75,9 +87,15 @@ def measure_loader(ds, batch_size: int, batches: int, workers: int, warmup: int 
     dt = time.perf_counter() - t0
     shape = tuple(b["observation.images.static"].shape)
     del it, loader
-    return {"num_workers": workers, "batch_size": batch_size, "batches": batches, "seconds": round(dt, 3),
-            "windows_per_s": round(n / dt, 1), "loader_s_per_batch": round(dt / batches, 4),
-            "image_batch_shape": list(shape)}
+    return {
+        "num_workers": workers,
+        "batch_size": batch_size,
+        "batches": batches,
+        "seconds": round(dt, 3),
+        "windows_per_s": round(n / dt, 1),
+        "loader_s_per_batch": round(dt / batches, 4),
+        "image_batch_shape": list(shape),
+    }
 
 
 def grouped_query_patch():
@@ -98,7 +116,11 @@ def grouped_query_patch():
         for key, q_idx in query_indices.items():
             if key in self._meta.video_keys:
                 continue
-            rel = q_idx if self._absolute_to_relative_idx is None else [self._absolute_to_relative_idx[i] for i in q_idx]
+            rel = (
+                q_idx
+                if self._absolute_to_relative_idx is None
+                else [self._absolute_to_relative_idx[i] for i in q_idx]
+            )
             groups.setdefault(tuple(rel), []).append(key)
         result = {}
         for rel, keys in groups.items():
@@ -111,8 +133,12 @@ def grouped_query_patch():
     return lambda: setattr(dr.DatasetReader, "_query_hf_dataset", original)
 
 
-POLICY_FEATURES = {"observation.images.static": ("VISUAL", (3, 64, 64)), "observation.state": ("STATE", (7,)),
-                   "observation.scene_state": ("STATE", (24,)), "observation.task_id": ("STATE", (1,))}
+POLICY_FEATURES = {
+    "observation.images.static": ("VISUAL", (3, 64, 64)),
+    "observation.state": ("STATE", (7,)),
+    "observation.scene_state": ("STATE", (24,)),
+    "observation.task_id": ("STATE", (1,)),
+}
 
 
 def cpu_policy(config_path: Path, dataset_stats: dict | None):
@@ -130,13 +156,21 @@ def cpu_policy(config_path: Path, dataset_stats: dict | None):
     top = json.loads(Path(config_path).read_text())
     fields = {k: v for k, v in top["policy"].items() if k != "type"}
     cfg = draccus.decode(PreTrainedConfig, {"type": top["policy"]["type"], **fields, "device": "cpu"})
-    cfg.input_features = {k: PolicyFeature(FeatureType[t], shape) for k, (t, shape) in POLICY_FEATURES.items()}
+    cfg.input_features = {
+        k: PolicyFeature(FeatureType[t], shape) for k, (t, shape) in POLICY_FEATURES.items()
+    }
     cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
     return get_policy_class(cfg.type)(cfg, dataset_stats=dataset_stats), cfg, top
 
 
-def measure_train_step(root: Path, steps: int = 8, warmup: int = 1, config_path: Path | None = None,
-                       batch_size: int | None = None, seed: int = 0) -> tuple[float | None, dict]:
+def measure_train_step(
+    root: Path,
+    steps: int = 8,
+    warmup: int = 1,
+    config_path: Path | None = None,
+    batch_size: int | None = None,
+    seed: int = 0,
+) -> tuple[float | None, dict]:
     """Seconds per LIMT training step of ``configs/cpu.json`` in the world-model stage, on real batches.
 
     The policy is built as ``cpu_policy`` does and put in stage 1 (``train_step`` = ``tokenizer_steps``:
@@ -151,10 +185,10 @@ def measure_train_step(root: Path, steps: int = 8, warmup: int = 1, config_path:
     config_path = Path(config_path or ROOT / "configs" / "cpu.json")
     try:
         import torch
-        import lerobot_policy_limt  # noqa: F401
         from lerobot.datasets.factory import resolve_delta_timestamps
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+        import lerobot_policy_limt  # noqa: F401
         from limt_lerobot.evaluation import make_policy_processors
     except ImportError as exc:
         return None, {"why": f"the LIMT policy does not import ({exc})"}
@@ -166,8 +200,14 @@ def measure_train_step(root: Path, steps: int = 8, warmup: int = 1, config_path:
     bs = int(batch_size or top.get("batch_size", 8))
     delta = resolve_delta_timestamps(cfg, plain.meta)
     ds = LeRobotDataset(f"local/{root.name}", root=root, delta_timestamps=delta, video_backend="pyav")
-    loader = torch.utils.data.DataLoader(ds, batch_size=bs, shuffle=True, drop_last=True, num_workers=0,
-                                         generator=torch.Generator().manual_seed(seed))
+    loader = torch.utils.data.DataLoader(
+        ds,
+        batch_size=bs,
+        shuffle=True,
+        drop_last=True,
+        num_workers=0,
+        generator=torch.Generator().manual_seed(seed),
+    )
     it = iter(loader)
     batches = []
     for _ in range(warmup + steps):
@@ -194,12 +234,19 @@ def measure_train_step(root: Path, steps: int = 8, warmup: int = 1, config_path:
             stages.add(int(metrics["stage"]))
     step = sum(times) / len(times)
     frames = len(delta[next(iter(delta))]) if delta else 1
-    return step, {"source": f"measured: {config_path.relative_to(ROOT) if config_path.is_relative_to(ROOT) else config_path}, "
-                            "world-model stage, forward + backward + clip + optimiser step + update()",
-                  "batch_size": bs, "window_frames": frames, "steps_timed": len(times), "warmup_steps": warmup,
-                  "stages": sorted(stages), "step_s_min": round(min(times), 4), "step_s_max": round(max(times), 4),
-                  "torch_threads": torch.get_num_threads(),
-                  "windows_per_s_needed": round(bs / step, 2)}
+    return step, {
+        "source": f"measured: {config_path.relative_to(ROOT) if config_path.is_relative_to(ROOT) else config_path}, "
+        "world-model stage, forward + backward + clip + optimiser step + update()",
+        "batch_size": bs,
+        "window_frames": frames,
+        "steps_timed": len(times),
+        "warmup_steps": warmup,
+        "stages": sorted(stages),
+        "step_s_min": round(min(times), 4),
+        "step_s_max": round(max(times), 4),
+        "torch_threads": torch.get_num_threads(),
+        "windows_per_s_needed": round(bs / step, 2),
+    }
 
 
 def main() -> None:
@@ -209,13 +256,25 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--batches", type=int, default=20)
     ap.add_argument("--workers", type=int, nargs="+", default=[0, 2])
-    ap.add_argument("--train-step-seconds", type=float, default=None,
-                    help="seconds per training step to compare with (default: measure it if the policy imports)")
-    ap.add_argument("--config", default=None, help="the lerobot-train config of the policy (default configs/cpu.json)")
-    ap.add_argument("--train-steps", type=int, default=8, help="training steps timed (after one warm-up step)")
+    ap.add_argument(
+        "--train-step-seconds",
+        type=float,
+        default=None,
+        help="seconds per training step to compare with (default: measure it if the policy imports)",
+    )
+    ap.add_argument(
+        "--config", default=None, help="the lerobot-train config of the policy (default configs/cpu.json)"
+    )
+    ap.add_argument(
+        "--train-steps", type=int, default=8, help="training steps timed (after one warm-up step)"
+    )
     ap.add_argument("--train-batch-size", type=int, default=None, help="default: the config's batch_size")
-    ap.add_argument("--grouped-query", action=argparse.BooleanOptionalAction, default=True,
-                    help="also measure a reader that fetches each window's rows once (see grouped_query_patch)")
+    ap.add_argument(
+        "--grouped-query",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also measure a reader that fetches each window's rows once (see grouped_query_patch)",
+    )
     ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "load_speed.json"))
     args = ap.parse_args()
 
@@ -231,13 +290,22 @@ def main() -> None:
     try:
         root = Path(args.dataset) if args.dataset else build_dataset(work, args.frames)
         ds = open_dataset(root)
-        result = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
-                              "loadavg_start": list(os.getloadavg())},
-                  "dataset": {"root": str(root) if args.dataset else "(generated)", "frames": len(ds),
-                              "episodes": ds.meta.total_episodes,
-                              "image_shape": list(ds.meta.features["observation.images.static"]["shape"]),
-                              "storage": ds.meta.features["observation.images.static"]["dtype"]},
-                  "window": {"frames": H, "keys": list(KEYS)}, "loader": []}
+        result = {
+            "machine": {
+                "cpus": os.cpu_count(),
+                "python": platform.python_version(),
+                "loadavg_start": list(os.getloadavg()),
+            },
+            "dataset": {
+                "root": str(root) if args.dataset else "(generated)",
+                "frames": len(ds),
+                "episodes": ds.meta.total_episodes,
+                "image_shape": list(ds.meta.features["observation.images.static"]["shape"]),
+                "storage": ds.meta.features["observation.images.static"]["dtype"],
+            },
+            "window": {"frames": H, "keys": list(KEYS)},
+            "loader": [],
+        }
         for w in args.workers:
             r = measure_loader(ds, args.batch_size, args.batches, w)
             result["loader"].append(r)
@@ -246,19 +314,24 @@ def main() -> None:
             undo = grouped_query_patch()
             try:
                 for w in args.workers:
-                    r = {**measure_loader(open_dataset(root), args.batch_size, args.batches, w),
-                         "reader": "grouped query (candidate LeRobot fix; not what lerobot-train runs)"}
+                    r = {
+                        **measure_loader(open_dataset(root), args.batch_size, args.batches, w),
+                        "reader": "grouped query (candidate LeRobot fix; not what lerobot-train runs)",
+                    }
                     result.setdefault("loader_grouped_query", []).append(r)
                     print(json.dumps(r))
             finally:
                 undo()
         if args.train_step_seconds is not None:
-            step, detail = args.train_step_seconds, {"source": "given by --train-step-seconds",
-                                                     "batch_size": args.train_batch_size or 8}
+            step, detail = (
+                args.train_step_seconds,
+                {"source": "given by --train-step-seconds", "batch_size": args.train_batch_size or 8},
+            )
             detail["windows_per_s_needed"] = round(detail["batch_size"] / step, 2)
         else:
-            step, detail = measure_train_step(root, steps=args.train_steps, config_path=args.config,
-                                              batch_size=args.train_batch_size)
+            step, detail = measure_train_step(
+                root, steps=args.train_steps, config_path=args.config, batch_size=args.train_batch_size
+            )
         result["train_step"] = {"seconds": None if step is None else round(step, 4), **detail}
         if step is not None:
             result["comparison"] = compare(root, result, args)
@@ -269,11 +342,19 @@ def main() -> None:
         shutil.rmtree(work, ignore_errors=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
-    print(json.dumps({"train_step": result["train_step"],
-                      "windows_per_s": {r["num_workers"]: r["windows_per_s"] for r in result["loader"]},
-                      "windows_per_s_grouped_query": {r["num_workers"]: r["windows_per_s"]
-                                                      for r in result.get("loader_grouped_query", [])},
-                      "comparison": result.get("comparison", {}).get("summary")}, indent=2))
+    print(
+        json.dumps(
+            {
+                "train_step": result["train_step"],
+                "windows_per_s": {r["num_workers"]: r["windows_per_s"] for r in result["loader"]},
+                "windows_per_s_grouped_query": {
+                    r["num_workers"]: r["windows_per_s"] for r in result.get("loader_grouped_query", [])
+                },
+                "comparison": result.get("comparison", {}).get("summary"),
+            },
+            indent=2,
+        )
+    )
 
 
 def compare(root: Path, result: dict, args) -> dict:
@@ -298,18 +379,30 @@ def compare(root: Path, result: dict, args) -> dict:
         ds = LeRobotDataset(f"local/{root.name}", root=root, delta_timestamps=delta, video_backend="pyav")
         r = measure_loader(ds, bs, max(args.batches, 10), w)
         provided = r["windows_per_s"]
-        rows.append({"num_workers": w, "window_frames": len(next(iter(delta.values()))), "batch_size": bs,
-                     "windows_per_s_provided": provided, "windows_per_s_needed": needed,
-                     "headroom": round(provided / needed, 2),
-                     "keeps_up_with_training": provided >= needed})
+        rows.append(
+            {
+                "num_workers": w,
+                "window_frames": len(next(iter(delta.values()))),
+                "batch_size": bs,
+                "windows_per_s_provided": provided,
+                "windows_per_s_needed": needed,
+                "headroom": round(provided / needed, 2),
+                "keeps_up_with_training": provided >= needed,
+            }
+        )
         del ds
     best = max(rows, key=lambda r: r["windows_per_s_provided"])
-    return {"rows": rows, "summary": {
-        "train_step_s": result["train_step"]["seconds"], "windows_per_s_needed": needed,
-        "windows_per_s_provided": {r["num_workers"]: r["windows_per_s_provided"] for r in rows},
-        "loading_starves_training": not best["keeps_up_with_training"],
-        "note": "provided is measured alone; with loader workers and training sharing 2 cores, "
-                "a headroom near 1 still slows training"}}
+    return {
+        "rows": rows,
+        "summary": {
+            "train_step_s": result["train_step"]["seconds"],
+            "windows_per_s_needed": needed,
+            "windows_per_s_provided": {r["num_workers"]: r["windows_per_s_provided"] for r in rows},
+            "loading_starves_training": not best["keeps_up_with_training"],
+            "note": "provided is measured alone; with loader workers and training sharing 2 cores, "
+            "a headroom near 1 still slows training",
+        },
+    }
 
 
 if __name__ == "__main__":

@@ -30,8 +30,18 @@ def record(out: Path, episodes: int, seed: int, workers: int) -> None:
     if (out / "meta" / "info.json").is_file():
         print(f"[offline_learning] reusing {out}")
         return
-    cmd = [str(VENV_BIN / "limt-dataset"), "record-play", "--out", str(out), "--episodes", str(episodes),
-           "--workers", str(workers), "--seed", str(seed)]
+    cmd = [
+        str(VENV_BIN / "limt-dataset"),
+        "record-play",
+        "--out",
+        str(out),
+        "--episodes",
+        str(episodes),
+        "--workers",
+        str(workers),
+        "--seed",
+        str(seed),
+    ]
     print("[offline_learning]", " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True)
 
@@ -45,8 +55,12 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default=str(ROOT / "configs" / "cpu.json"))
     ap.add_argument("--steps", type=int, default=None, help="override the config's total updates")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--extra", action="append", default=[],
-                    help="one more lerobot-train override per use, e.g. --extra=--policy.actor_critic.bc_weight=0")
+    ap.add_argument(
+        "--extra",
+        action="append",
+        default=[],
+        help="one more lerobot-train override per use, e.g. --extra=--policy.actor_critic.bc_weight=0",
+    )
     ap.add_argument("--skip-train", action="store_true", help="only evaluate an existing run in --out")
     args = ap.parse_args(argv)
 
@@ -64,11 +78,23 @@ def main(argv=None) -> int:
         steps = json.loads(state.read_text())["step"] if state.is_file() else steps
     t0 = time.time()
     if not args.skip_train:
-        cmd = [str(VENV_BIN / "lerobot-train"), f"--config_path={args.config}", "--dataset.repo_id=local/play_train",
-               f"--dataset.root={train_root}", f"--output_dir={train_dir}", f"--steps={steps}", *args.extra]
-        resume = (train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json")
+        cmd = [
+            str(VENV_BIN / "lerobot-train"),
+            f"--config_path={args.config}",
+            "--dataset.repo_id=local/play_train",
+            f"--dataset.root={train_root}",
+            f"--output_dir={train_dir}",
+            f"--steps={steps}",
+            *args.extra,
+        ]
+        resume = train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
         if resume.is_file():
-            cmd = [str(VENV_BIN / "lerobot-train"), f"--config_path={resume}", "--resume=true", f"--steps={steps}"]
+            cmd = [
+                str(VENV_BIN / "lerobot-train"),
+                f"--config_path={resume}",
+                "--resume=true",
+                f"--steps={steps}",
+            ]
         print("[offline_learning]", " ".join(cmd), flush=True)
         subprocess.run(cmd, check=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     train_wall = time.time() - t0
@@ -84,9 +110,14 @@ def main(argv=None) -> int:
     report = full_report(policy, heldout_root, n=96, png_path=out / "imagined_trajectory.png")
     c = policy.config
     report["budget"] = {
-        "train_wall_s": round(train_wall, 1), "steps": steps, "batch_size": cfg["batch_size"],
-        "stage_boundaries": list(c.stage_boundaries), "config": str(Path(args.config).relative_to(ROOT)),
-        "machine_cpus": os.cpu_count(), "train_episodes": args.episodes, "heldout_episodes": args.heldout_episodes,
+        "train_wall_s": round(train_wall, 1),
+        "steps": steps,
+        "batch_size": cfg["batch_size"],
+        "stage_boundaries": list(c.stage_boundaries),
+        "config": str(Path(args.config).relative_to(ROOT)),
+        "machine_cpus": os.cpu_count(),
+        "train_episodes": args.episodes,
+        "heldout_episodes": args.heldout_episodes,
         "overrides": args.extra,
     }
     tok, wm = report["tokenizer"], report["world_model"]

@@ -30,31 +30,54 @@ DATA = ROOT / "outputs" / "bench" / "data"
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--policy-path", default=str(ROOT / "outputs" / "bench" / "ol_cached" / "cached_extended"))
+    ap.add_argument(
+        "--policy-path", default=str(ROOT / "outputs" / "bench" / "ol_cached" / "cached_extended")
+    )
     ap.add_argument("--train-data", default=str(DATA / "play_train"))
     ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "online_learning"))
     ap.add_argument("--epochs", type=int, default=8)
-    ap.add_argument("--n-rollout", type=int, default=36, help="rollouts per epoch, spread over the target tasks")
+    ap.add_argument(
+        "--n-rollout", type=int, default=36, help="rollouts per epoch, spread over the target tasks"
+    )
     ap.add_argument("--steps-per-epoch", type=int, default=100, help="updates per epoch")
     ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--eval-episodes", type=int, default=10, help="per task and epoch, validation instructions")
+    ap.add_argument(
+        "--eval-episodes", type=int, default=10, help="per task and epoch, validation instructions"
+    )
     ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--extra", action="append", default=[],
-                    help="one extra train-online override per flag, e.g. --extra=--policy.actor_critic.bc_weight=0 --extra=--n_max=150")
+    ap.add_argument(
+        "--extra",
+        action="append",
+        default=[],
+        help="one extra train-online override per flag, e.g. --extra=--policy.actor_critic.bc_weight=0 --extra=--n_max=150",
+    )
     args = ap.parse_args(argv)
 
     train_root = Path(args.train_data)
     filtered = train_root.with_name(train_root.name + "_filtered")
     if not (filtered / "meta" / "info.json").is_file():
-        subprocess.run([str(VENV_BIN / "limt-dataset"), "filter", "--src", str(train_root), "--out", str(filtered)],
-                       check=True)
+        subprocess.run(
+            [str(VENV_BIN / "limt-dataset"), "filter", "--src", str(train_root), "--out", str(filtered)],
+            check=True,
+        )
     out = Path(args.out)
     run_dir = out / "run"
-    cmd = [str(VENV_BIN / "limt"), "train-online", f"--policy.path={args.policy_path}", "--env.type=limt_playtable",
-           f"--dataset.root={filtered}", f"--output_dir={run_dir}", f"--epochs={args.epochs}",
-           f"--n_rollout={args.n_rollout}", f"--steps_per_epoch={args.steps_per_epoch}",
-           f"--batch_size={args.batch_size}", f"--eval_episodes={args.eval_episodes}",
-           f"--torch_threads={args.threads}", "--resume=true", *args.extra]
+    cmd = [
+        str(VENV_BIN / "limt"),
+        "train-online",
+        f"--policy.path={args.policy_path}",
+        "--env.type=limt_playtable",
+        f"--dataset.root={filtered}",
+        f"--output_dir={run_dir}",
+        f"--epochs={args.epochs}",
+        f"--n_rollout={args.n_rollout}",
+        f"--steps_per_epoch={args.steps_per_epoch}",
+        f"--batch_size={args.batch_size}",
+        f"--eval_episodes={args.eval_episodes}",
+        f"--torch_threads={args.threads}",
+        "--resume=true",
+        *args.extra,
+    ]
     print("[online_learning]", " ".join(cmd), flush=True)
     t0 = time.time()
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": str(args.threads)}
@@ -67,15 +90,28 @@ def main(argv=None) -> int:
     best = max(hist, key=lambda h: h["eval"]["multi_task"])
     per_task = final["per_task"]
     report = {
-        "pretrained": pre, "final": final, "best_epoch": best["epoch"], "best": best["eval"],
+        "pretrained": pre,
+        "final": final,
+        "best_epoch": best["epoch"],
+        "best": best["eval"],
         "random": doc["random_baseline"],
-        "success_by_epoch": [{"epoch": h["epoch"], "multi_task": h["eval"]["multi_task"], **h["eval"]["per_task"]}
-                             for h in hist],
-        "budget": {"wall_s_this_invocation": round(wall, 1), "epochs": args.epochs, "n_rollout": args.n_rollout,
-                   "steps_per_epoch": args.steps_per_epoch, "batch_size": args.batch_size,
-                   "eval_episodes_per_task": args.eval_episodes, "torch_threads": args.threads,
-                   "env_steps": args.epochs * args.n_rollout * doc["config"]["resolved"].get("episode_steps", 50),
-                   "policy_path": args.policy_path, "overrides": args.extra, "machine_cpus": os.cpu_count()},
+        "success_by_epoch": [
+            {"epoch": h["epoch"], "multi_task": h["eval"]["multi_task"], **h["eval"]["per_task"]}
+            for h in hist
+        ],
+        "budget": {
+            "wall_s_this_invocation": round(wall, 1),
+            "epochs": args.epochs,
+            "n_rollout": args.n_rollout,
+            "steps_per_epoch": args.steps_per_epoch,
+            "batch_size": args.batch_size,
+            "eval_episodes_per_task": args.eval_episodes,
+            "torch_threads": args.threads,
+            "env_steps": args.epochs * args.n_rollout * doc["config"]["resolved"].get("episode_steps", 50),
+            "policy_path": args.policy_path,
+            "overrides": args.extra,
+            "machine_cpus": os.cpu_count(),
+        },
         "checks": {
             "multi_task_at_least_30pct": final["multi_task"] >= 0.30,
             "two_tasks_at_least_50pct": sum(v >= 0.5 for v in per_task.values()) >= 2,

@@ -24,15 +24,22 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_mode(policy_path: Path, dataset: Path, in_memory: bool, updates: int, batch_size: int, buffer_root: Path,
-             seed: int) -> dict:
+def run_mode(
+    policy_path: Path,
+    dataset: Path,
+    in_memory: bool,
+    updates: int,
+    batch_size: int,
+    buffer_root: Path,
+    seed: int,
+) -> dict:
     import torch
+    from lerobot.configs.policies import PreTrainedConfig
 
     from limt_lerobot.evaluation import ensure_plugins, load_policy, make_policy_processors
     from limt_lerobot.online.buffer import OnlineBuffer
     from limt_lerobot.online.learner import make_learner, make_sampler
     from limt_lerobot.online.sampling import open_offline_dataset, with_sampler_keys
-    from lerobot.configs.policies import PreTrainedConfig
 
     ensure_plugins()
     cfg = PreTrainedConfig.from_pretrained(policy_path)
@@ -43,7 +50,9 @@ def run_mode(policy_path: Path, dataset: Path, in_memory: bool, updates: int, ba
     learner = make_learner(policy, cfg)
     buffer = OnlineBuffer(buffer_root, 150)
     t0 = time.perf_counter()
-    sampler = make_sampler(open_offline_dataset(dataset, cfg), buffer, cfg, 0.5, seed, None, in_memory=in_memory)
+    sampler = make_sampler(
+        open_offline_dataset(dataset, cfg), buffer, cfg, 0.5, seed, None, in_memory=in_memory
+    )
     setup_s = time.perf_counter() - t0
     data, upd = [], []
     policy.train()
@@ -57,10 +66,14 @@ def run_mode(policy_path: Path, dataset: Path, in_memory: bool, updates: int, ba
         if i >= 2:  # the first updates fill the token cache
             data.append(t1 - t0)
             upd.append(t2 - t1)
-    return {"in_memory": in_memory, "setup_s": round(setup_s, 2), "data_s": round(statistics.median(data), 4),
-            "update_s": round(statistics.median(upd), 4),
-            "seconds_per_update": round(statistics.median(data) + statistics.median(upd), 4),
-            "updates_timed": len(upd)}
+    return {
+        "in_memory": in_memory,
+        "setup_s": round(setup_s, 2),
+        "data_s": round(statistics.median(data), 4),
+        "update_s": round(statistics.median(upd), 4),
+        "seconds_per_update": round(statistics.median(data) + statistics.median(upd), 4),
+        "updates_timed": len(upd),
+    }
 
 
 def main(argv=None) -> int:
@@ -76,19 +89,28 @@ def main(argv=None) -> int:
     rows = []
     for in_memory in (False, True):
         with tempfile.TemporaryDirectory() as tmp:
-            row = run_mode(args.policy_path, args.dataset, in_memory, args.updates, args.batch_size, Path(tmp) / "buf", 0)
+            row = run_mode(
+                args.policy_path, args.dataset, in_memory, args.updates, args.batch_size, Path(tmp) / "buf", 0
+            )
         rows.append(row)
         print(json.dumps(row), flush=True)
     disk, mem = rows
-    doc = {"policy_path": str(args.policy_path), "dataset": str(args.dataset), "batch_size": args.batch_size,
-           "updates": args.updates, "modes": rows,
-           "speedup": round(disk["seconds_per_update"] / mem["seconds_per_update"], 2),
-           "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-           "note": "offline windows only (an empty buffer): the cost per window is the same for the buffer's chunks"}
+    doc = {
+        "policy_path": str(args.policy_path),
+        "dataset": str(args.dataset),
+        "batch_size": args.batch_size,
+        "updates": args.updates,
+        "modes": rows,
+        "speedup": round(disk["seconds_per_update"] / mem["seconds_per_update"], 2),
+        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "note": "offline windows only (an empty buffer): the cost per window is the same for the buffer's chunks",
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=2))
-    print(f"online update: {disk['seconds_per_update']:.3f} s from disk, {mem['seconds_per_update']:.3f} s in memory "
-          f"({doc['speedup']}x); {args.out}")
+    print(
+        f"online update: {disk['seconds_per_update']:.3f} s from disk, {mem['seconds_per_update']:.3f} s in memory "
+        f"({doc['speedup']}x); {args.out}"
+    )
     return 0
 
 

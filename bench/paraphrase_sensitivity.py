@@ -41,8 +41,13 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--policy-path", required=True)
     ap.add_argument("--episodes", type=int, default=8, help="rollouts per wording")
-    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                    help="policy config override, e.g. --set instruction_snap=true")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="policy config override, e.g. --set instruction_snap=true",
+    )
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "paraphrases.json"))
     args = ap.parse_args(argv)
@@ -62,25 +67,46 @@ def main(argv=None) -> int:
     for name in TARGET_TASKS:
         task = get_task(name)
         with TaskEnvs(env_cfg, [name], min(args.episodes, 4), split="val", max_steps=50) as envs:
-            train = {text: evaluate(FixedInstruction(actor, text), envs, args.episodes, 50, progress=False).per_task[name]
-                     for text in task.train_instructions}
-            held = evaluate(FixedInstruction(actor, task.val_instruction), envs, args.episodes, 50,
-                            progress=False).per_task[name]
+            train = {
+                text: evaluate(
+                    FixedInstruction(actor, text), envs, args.episodes, 50, progress=False
+                ).per_task[name]
+                for text in task.train_instructions
+            }
+            held = evaluate(
+                FixedInstruction(actor, task.val_instruction), envs, args.episodes, 50, progress=False
+            ).per_task[name]
         rates = list(train.values())
-        per_task[name] = {"train_paraphrases": train, "validation": {task.val_instruction: held},
-                          "train_mean": round(statistics.mean(rates), 3), "train_min": min(rates),
-                          "train_max": max(rates), "train_std": round(statistics.pstdev(rates), 3)}
-        print(f"[paraphrases] {name}: training paraphrases mean {per_task[name]['train_mean']:.2f} "
-              f"(min {min(rates):.2f}, max {max(rates):.2f}), held-out {held:.2f}", flush=True)
-    doc = {"policy_path": args.policy_path, "overrides": args.set, "episodes_per_wording": args.episodes,
-           "seconds": round(time.time() - t0, 1), "machine_cpus": os.cpu_count(), "threads": args.threads,
-           "per_task": per_task,
-           "mean_within_task_std": round(statistics.mean(v["train_std"] for v in per_task.values()), 3)}
+        per_task[name] = {
+            "train_paraphrases": train,
+            "validation": {task.val_instruction: held},
+            "train_mean": round(statistics.mean(rates), 3),
+            "train_min": min(rates),
+            "train_max": max(rates),
+            "train_std": round(statistics.pstdev(rates), 3),
+        }
+        print(
+            f"[paraphrases] {name}: training paraphrases mean {per_task[name]['train_mean']:.2f} "
+            f"(min {min(rates):.2f}, max {max(rates):.2f}), held-out {held:.2f}",
+            flush=True,
+        )
+    doc = {
+        "policy_path": args.policy_path,
+        "overrides": args.set,
+        "episodes_per_wording": args.episodes,
+        "seconds": round(time.time() - t0, 1),
+        "machine_cpus": os.cpu_count(),
+        "threads": args.threads,
+        "per_task": per_task,
+        "mean_within_task_std": round(statistics.mean(v["train_std"] for v in per_task.values()), 3),
+    }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=2))
-    print(f"[paraphrases] mean within-task std of success over paraphrases {doc['mean_within_task_std']:.3f}; "
-          f"wrote {out}")
+    print(
+        f"[paraphrases] mean within-task std of success over paraphrases {doc['mean_within_task_std']:.3f}; "
+        f"wrote {out}"
+    )
     return 0
 
 

@@ -29,26 +29,47 @@ STAGES = ("tokenizer", "world_model", "filtered", "actor_critic")
 
 
 def run(dataset: Path, out: Path, cache: bool, n: int, batch: int, extra: list[str]) -> dict:
-    cmd = [str(BIN / "lerobot-train"), f"--config_path={ROOT / 'configs' / 'cpu.json'}",
-           f"--dataset.repo_id=local/{dataset.name}", f"--dataset.root={dataset}", f"--output_dir={out}",
-           f"--steps={4 * n}", f"--batch_size={batch}", f"--save_freq={10 * n}", "--log_freq=1", "--wandb.enable=false",
-           f"--policy.tokenizer_steps={n}", f"--policy.world_model_steps={n}", f"--policy.filtered_steps={n}",
-           f"--policy.cache_dataset={str(cache).lower()}", *extra]
+    cmd = [
+        str(BIN / "lerobot-train"),
+        f"--config_path={ROOT / 'configs' / 'cpu.json'}",
+        f"--dataset.repo_id=local/{dataset.name}",
+        f"--dataset.root={dataset}",
+        f"--output_dir={out}",
+        f"--steps={4 * n}",
+        f"--batch_size={batch}",
+        f"--save_freq={10 * n}",
+        "--log_freq=1",
+        "--wandb.enable=false",
+        f"--policy.tokenizer_steps={n}",
+        f"--policy.world_model_steps={n}",
+        f"--policy.filtered_steps={n}",
+        f"--policy.cache_dataset={str(cache).lower()}",
+        *extra,
+    ]
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
     wall = time.perf_counter() - t0
     if p.returncode != 0:
         raise RuntimeError(f"lerobot-train failed:\n{p.stderr[-3000:]}")
     rows = {s: {"updt_s": [], "data_s": []} for s in STAGES}
-    for m in re.finditer(r"step:(\d+) .*?updt_s:([\d.]+) data_s:([\d.]+).*?stage:([\d.]+)", p.stdout + p.stderr):
+    for m in re.finditer(
+        r"step:(\d+) .*?updt_s:([\d.]+) data_s:([\d.]+).*?stage:([\d.]+)", p.stdout + p.stderr
+    ):
         step, stage = int(m.group(1)), STAGES[int(float(m.group(4)))]
         if (step - 1) % n < 2:  # the first two updates of a stage build caches and warm up
             continue
         rows[stage]["updt_s"].append(float(m.group(2)))
         rows[stage]["data_s"].append(float(m.group(3)))
-    per = {s: {"update_s": round(statistics.median(r["updt_s"]), 4), "data_wait_s": round(statistics.median(r["data_s"]), 4),
-               "seconds_per_update": round(statistics.median(r["updt_s"]) + statistics.median(r["data_s"]), 4),
-               "updates_timed": len(r["updt_s"])} for s, r in rows.items() if r["updt_s"]}
+    per = {
+        s: {
+            "update_s": round(statistics.median(r["updt_s"]), 4),
+            "data_wait_s": round(statistics.median(r["data_s"]), 4),
+            "seconds_per_update": round(statistics.median(r["updt_s"]) + statistics.median(r["data_s"]), 4),
+            "updates_timed": len(r["updt_s"]),
+        }
+        for s, r in rows.items()
+        if r["updt_s"]
+    }
     return {"cache_dataset": cache, "wall_s": round(wall, 1), "per_stage": per}
 
 
@@ -68,13 +89,22 @@ def main(argv=None) -> int:
             import shutil
 
             shutil.rmtree(d)
-        res["cache_dataset" if cache else "lerobot_windows"] = run(Path(a.dataset).absolute(), d, cache,
-                                                                    a.steps_per_stage, a.batch_size, a.extra)
+        res["cache_dataset" if cache else "lerobot_windows"] = run(
+            Path(a.dataset).absolute(), d, cache, a.steps_per_stage, a.batch_size, a.extra
+        )
         print(json.dumps(res, indent=1), flush=True)
     c, w = res["cache_dataset"]["per_stage"], res["lerobot_windows"]["per_stage"]
-    res["speedup"] = {s: round(w[s]["seconds_per_update"] / c[s]["seconds_per_update"], 2) for s in c if s in w}
-    res["setup"] = {"dataset": str(a.dataset), "steps_per_stage": a.steps_per_stage, "batch_size": a.batch_size,
-                    "config": "configs/cpu.json", "cpus": os.cpu_count(), "extra": a.extra}
+    res["speedup"] = {
+        s: round(w[s]["seconds_per_update"] / c[s]["seconds_per_update"], 2) for s in c if s in w
+    }
+    res["setup"] = {
+        "dataset": str(a.dataset),
+        "steps_per_stage": a.steps_per_stage,
+        "batch_size": a.batch_size,
+        "config": "configs/cpu.json",
+        "cpus": os.cpu_count(),
+        "extra": a.extra,
+    }
     path = ROOT / "outputs" / "bench" / "train_path_speed.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(res, indent=2))

@@ -76,11 +76,18 @@ def train_throughput(cfg: WorldModelConfig, batch: int, steps: int, peak: float)
     best, med = min(times), sorted(times)[len(times) // 2]
     tokens = batch * (cfg.horizon + 1) * cfg.block_size
     return {
-        "embed_dim": cfg.embed_dim, "layers": cfg.num_layers, "heads": cfg.num_heads, "batch_windows": batch,
-        "tokens_per_batch": tokens, "params": sum(p.numel() for p in wm.parameters()),
-        "step_s_median": round(med, 4), "step_s_best": round(best, 4),
-        "windows_per_s": round(batch / med, 2), "tokens_per_s": round(tokens / med, 1),
-        "flops_per_step": flops, "gflop_per_s": round(flops / med / 1e9, 2),
+        "embed_dim": cfg.embed_dim,
+        "layers": cfg.num_layers,
+        "heads": cfg.num_heads,
+        "batch_windows": batch,
+        "tokens_per_batch": tokens,
+        "params": sum(p.numel() for p in wm.parameters()),
+        "step_s_median": round(med, 4),
+        "step_s_best": round(best, 4),
+        "windows_per_s": round(batch / med, 2),
+        "tokens_per_s": round(tokens / med, 1),
+        "flops_per_step": flops,
+        "gflop_per_s": round(flops / med / 1e9, 2),
         "fraction_of_matmul_peak": round(flops / med / peak, 3),
     }
 
@@ -107,10 +114,17 @@ def imagination_speed(cfg: WorldModelConfig, batch: int, reps: int) -> dict:
     t_cache, a = timed(imagine)
     t_full, b = timed(imagine_without_cache)
     same = bool(torch.equal(a.tokens, b.tokens)) and bool(torch.allclose(a.rewards, b.rewards, atol=1e-4))
-    return {"embed_dim": cfg.embed_dim, "layers": cfg.num_layers, "batch": batch, "horizon": h,
-            "kv_cache_s": round(t_cache, 4), "recompute_s": round(t_full, 4),
-            "speedup": round(t_full / t_cache, 2), "same_outputs": same,
-            "ms_per_imagined_trajectory_cached": round(1000 * t_cache / batch, 3)}
+    return {
+        "embed_dim": cfg.embed_dim,
+        "layers": cfg.num_layers,
+        "batch": batch,
+        "horizon": h,
+        "kv_cache_s": round(t_cache, 4),
+        "recompute_s": round(t_full, 4),
+        "speedup": round(t_full / t_cache, 2),
+        "same_outputs": same,
+        "ms_per_imagined_trajectory_cached": round(1000 * t_cache / batch, 3),
+    }
 
 
 def main(argv=None) -> int:
@@ -123,11 +137,20 @@ def main(argv=None) -> int:
     cpu_cfg = json.loads((ROOT / "configs" / "cpu.json").read_text())["policy"]
     common = dict(vocab_size=512, image_tokens=16, proprio_tokens=1, horizon=8)
     paper = WorldModelConfig(**common)
-    cpu = WorldModelConfig(vocab_size=cpu_cfg["vocab_size"], image_tokens=16, proprio_tokens=1, horizon=cpu_cfg["horizon"],
-                           embed_dim=cpu_cfg["wm_embed_dim"], num_layers=cpu_cfg["wm_layers"], num_heads=cpu_cfg["wm_heads"])
+    cpu = WorldModelConfig(
+        vocab_size=cpu_cfg["vocab_size"],
+        image_tokens=16,
+        proprio_tokens=1,
+        horizon=cpu_cfg["horizon"],
+        embed_dim=cpu_cfg["wm_embed_dim"],
+        num_layers=cpu_cfg["wm_layers"],
+        num_heads=cpu_cfg["wm_heads"],
+    )
     peak = matmul_peak()
     result = {
-        "torch_threads": torch.get_num_threads(), "cpus": os.cpu_count(), "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "cpus": os.cpu_count(),
+        "torch": torch.__version__,
         "matmul_peak_gflop_s": round(peak / 1e9, 1),
         "train_cpu_width": train_throughput(cpu, args.cpu_batch, args.steps, peak),
         "train_paper_width": train_throughput(paper, args.paper_batch, args.steps, peak),

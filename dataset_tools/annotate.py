@@ -43,8 +43,13 @@ class AnnotatedWindow:
         return self.end - self.start + 1
 
 
-def annotate(scene_obs: np.ndarray, rng: np.random.Generator, tasks=PLAY_TASKS, max_window: int = MAX_WINDOW,
-             min_len: int = MIN_LEN) -> list[AnnotatedWindow]:
+def annotate(
+    scene_obs: np.ndarray,
+    rng: np.random.Generator,
+    tasks=PLAY_TASKS,
+    max_window: int = MAX_WINDOW,
+    min_len: int = MIN_LEN,
+) -> list[AnnotatedWindow]:
     """Windows of one sequence ``scene_obs`` (T, 24) in which exactly one of ``tasks`` was completed."""
     s = np.asarray(scene_obs, np.float64)
     T = s.shape[0]

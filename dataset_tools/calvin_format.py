@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from limt_lerobot.data import BadInputError
 from limt_lerobot import scene as S
+from limt_lerobot.data import BadInputError
 from limt_lerobot.safe_pickle import UnsafePickleError, restricted_load_npy
 from limt_lerobot.tasks import ALL_TASKS
 
@@ -84,7 +84,7 @@ class Window:
 
 
 def split_kind(root: Path) -> str:
-    """"validation" for a CALVIN validation split (its folder name, or the validation-only
+    """ "validation" for a CALVIN validation split (its folder name, or the validation-only
     ``lang_annotations/embeddings.npy``), else "training"."""
     root = Path(root)
     if root.name == "validation" or (root / "lang_annotations" / "embeddings.npy").is_file():
@@ -96,9 +96,13 @@ def warn_scene_a(path: Path) -> None:
     """Old task_D_D downloads label their frames calvin_scene_A in scene_info.npy (mees/calvin#40, fixed on the
     server in Feb 2023): converted as A, their blocks would be reordered wrongly. Say so loudly."""
     bar = "!" * 100
-    print(f"{bar}\nWARNING: {path} says every frame is calvin_scene_A. Old downloads of task_D_D carry exactly this "
-          "mislabel (mees/calvin#40):\nif this is environment D's data, rerun with --scene D (the block order of A is "
-          f"pink, blue, red; D's is red, blue, pink).\n{bar}", file=sys.stderr, flush=True)
+    print(
+        f"{bar}\nWARNING: {path} says every frame is calvin_scene_A. Old downloads of task_D_D carry exactly this "
+        "mislabel (mees/calvin#40):\nif this is environment D's data, rerun with --scene D (the block order of A is "
+        f"pink, blue, red; D's is red, blue, pink).\n{bar}",
+        file=sys.stderr,
+        flush=True,
+    )
 
 
 class CalvinSplit:
@@ -118,8 +122,10 @@ class CalvinSplit:
     def _read_annotations(self) -> list[Window]:
         p = self.ann_path
         if not p.is_file():
-            raise BadInputError(f"{p}: language annotation file missing (CALVIN's lang_annotations/auto_lang_ann.npy); "
-                                "only annotated windows are converted")
+            raise BadInputError(
+                f"{p}: language annotation file missing (CALVIN's lang_annotations/auto_lang_ann.npy); "
+                "only annotated windows are converted"
+            )
         try:
             ann = restricted_load_npy(p)
         except UnsafePickleError as exc:
@@ -131,17 +137,25 @@ class CalvinSplit:
             tasks = list(ann["language"]["task"])
             indx = list(ann["info"]["indx"])
         except (KeyError, TypeError) as exc:
-            raise BadInputError(f"{p}: not CALVIN's annotation structure "
-                                f"({{'language': {{'ann', 'task'}}, 'info': {{'indx'}}}}); missing {exc}") from None
+            raise BadInputError(
+                f"{p}: not CALVIN's annotation structure "
+                f"({{'language': {{'ann', 'task'}}, 'info': {{'indx'}}}}); missing {exc}"
+            ) from None
         if not (len(texts) == len(tasks) == len(indx)):
-            raise BadInputError(f"{p}: {len(texts)} instructions, {len(tasks)} task names and {len(indx)} windows; "
-                                "they must be equally many")
+            raise BadInputError(
+                f"{p}: {len(texts)} instructions, {len(tasks)} task names and {len(indx)} windows; "
+                "they must be equally many"
+            )
         out = []
         for i, (text, task, win) in enumerate(zip(texts, tasks, indx)):
             if not isinstance(text, str) or not isinstance(task, str):
-                raise BadInputError(f"{p}: window {i}: instruction and task must be strings, got {text!r}, {task!r}")
+                raise BadInputError(
+                    f"{p}: window {i}: instruction and task must be strings, got {text!r}, {task!r}"
+                )
             if task not in ALL_TASKS:
-                raise BadInputError(f"{p}: window {i}: unknown task name {task!r}; known: {', '.join(ALL_TASKS)}")
+                raise BadInputError(
+                    f"{p}: window {i}: unknown task name {task!r}; known: {', '.join(ALL_TASKS)}"
+                )
             try:
                 start, end = (int(win[0]), int(win[1]))
             except (TypeError, ValueError, IndexError):
@@ -179,7 +193,9 @@ class CalvinSplit:
         except (ValueError, OSError, EOFError) as exc:
             raise BadInputError(f"{p}: cannot read ({exc})") from None
         if not isinstance(info, dict):
-            raise BadInputError(f"{p}: expected a dict {{scene_name: [first, last]}}, got {type(info).__name__}")
+            raise BadInputError(
+                f"{p}: expected a dict {{scene_name: [first, last]}}, got {type(info).__name__}"
+            )
         out = []
         for name, rng in info.items():
             letter = scene_letter(name)
@@ -216,24 +232,31 @@ class CalvinSplit:
                         w = Window(w.index, w.start, w.end - 1, w.instruction, w.task)
                         clipped += 1
                     else:
-                        raise BadInputError(f"{self.root / EP_IDS_FILE}: window {w.index} (frames {w.start}..{w.end}) "
-                                            "crosses a recording boundary")
+                        raise BadInputError(
+                            f"{self.root / EP_IDS_FILE}: window {w.index} (frames {w.start}..{w.end}) "
+                            "crosses a recording boundary"
+                        )
             for f in (w.start, w.end):
                 if not frame_path(self.root, f).is_file():
-                    raise BadInputError(f"{frame_path(self.root, f)}: frame file missing "
-                                        f"(needed by window {w.index}, frames {w.start}..{w.end}, {w.task!r})")
+                    raise BadInputError(
+                        f"{frame_path(self.root, f)}: frame file missing "
+                        f"(needed by window {w.index}, frames {w.start}..{w.end}, {w.task!r})"
+                    )
             out.append(w)
         self.windows = out
         self.clipped = clipped
         return clipped
 
     # -------------------------------------------------------------------------------- frames
-    def read_frame(self, index: int, window: Window | None = None, image_hw: tuple[int, int] | None = None) -> dict:
+    def read_frame(
+        self, index: int, window: Window | None = None, image_hw: tuple[int, int] | None = None
+    ) -> dict:
         return read_frame(self.root, index, window, image_hw)
 
 
-def read_frame(split_dir: Path, index: int, window: Window | None = None,
-               image_hw: tuple[int, int] | None = None) -> dict:
+def read_frame(
+    split_dir: Path, index: int, window: Window | None = None, image_hw: tuple[int, int] | None = None
+) -> dict:
     """The four arrays this project uses from frame ``index`` of a split, validated; errors name the file
     (and the window)."""
     p = frame_path(split_dir, index)
@@ -251,7 +274,9 @@ def read_frame(split_dir: Path, index: int, window: Window | None = None,
         except BadInputError:
             raise
         except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError, zlib.error) as exc:
-            raise BadInputError(f"{where}: cannot read (truncated or corrupt npz: {type(exc).__name__}: {exc})") from None
+            raise BadInputError(
+                f"{where}: cannot read (truncated or corrupt npz: {type(exc).__name__}: {exc})"
+            ) from None
     rgb = out["rgb_static"]
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise BadInputError(f"{where}: rgb_static is {rgb.dtype}{rgb.shape}, expected uint8 (H, W, 3)")
@@ -266,7 +291,9 @@ def read_frame(split_dir: Path, index: int, window: Window | None = None,
     return out
 
 
-_NPY_HEADER = re.compile(r"\{'descr': '([<>|=]?[a-z]\d+)', 'fortran_order': (False|True), 'shape': \(([\d, ]*)\), *\}")
+_NPY_HEADER = re.compile(
+    r"\{'descr': '([<>|=]?[a-z]\d+)', 'fortran_order': (False|True), 'shape': \(([\d, ]*)\), *\}"
+)
 
 
 def read_npz_fast(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray] | None:
@@ -287,7 +314,9 @@ def read_npz_fast(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray] | 
         out: dict[str, np.ndarray] = {}
         pos = cd_offset
         for _ in range(n_entries):
-            sig, method, crc, csize, usize, nlen, elen, clen, local = struct.unpack_from("<I6xH4xIIIHHH8xI", data, pos)
+            sig, method, crc, csize, usize, nlen, elen, clen, local = struct.unpack_from(
+                "<I6xH4xIIIHHH8xI", data, pos
+            )
             if sig != 0x02014B50 or 0xFFFFFFFF in (csize, usize, local):  # not a central record, or zip64
                 return None
             name = data[pos + 46 : pos + 46 + nlen].decode("utf-8", "replace")
@@ -332,8 +361,16 @@ def read_npz_fast(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray] | 
 
 
 # ------------------------------------------------------------------------------------------------ writing
-def write_frame(split_dir: Path, index: int, rgb_static: np.ndarray, rel_actions: np.ndarray, robot_obs: np.ndarray,
-                scene_obs: np.ndarray, extra: dict | None = None, compressed: bool = True) -> Path:
+def write_frame(
+    split_dir: Path,
+    index: int,
+    rgb_static: np.ndarray,
+    rel_actions: np.ndarray,
+    robot_obs: np.ndarray,
+    scene_obs: np.ndarray,
+    extra: dict | None = None,
+    compressed: bool = True,
+) -> Path:
     """Write one ``episode_XXXXXXX.npz`` the way CALVIN does (its keys; ``extra`` adds others)."""
     p = frame_path(split_dir, index)
     arrays = {
@@ -347,8 +384,13 @@ def write_frame(split_dir: Path, index: int, rgb_static: np.ndarray, rel_actions
     return p
 
 
-def write_split_meta(split_dir: Path, recordings: list[tuple[int, int]], windows: list[tuple[int, int, str, str]],
-                     scene_info: dict | None = None, emb_dim: int = 384) -> None:
+def write_split_meta(
+    split_dir: Path,
+    recordings: list[tuple[int, int]],
+    windows: list[tuple[int, int, str, str]],
+    scene_info: dict | None = None,
+    emb_dim: int = 384,
+) -> None:
     """Write ``ep_start_end_ids.npy``, ``scene_info.npy`` and ``lang_annotations/auto_lang_ann.npy``.
 
     ``windows``: (start, end inclusive, instruction, task name).
@@ -360,8 +402,11 @@ def write_split_meta(split_dir: Path, recordings: list[tuple[int, int]], windows
         scene_info = {"calvin_scene_D": [0, int(last)]}
     np.save(split_dir / SCENE_INFO_FILE, np.array(scene_info, dtype=object), allow_pickle=True)
     ann = {
-        "language": {"ann": [w[2] for w in windows], "task": [w[3] for w in windows],
-                     "emb": np.zeros((len(windows), 1, emb_dim), np.float32)},
+        "language": {
+            "ann": [w[2] for w in windows],
+            "task": [w[3] for w in windows],
+            "emb": np.zeros((len(windows), 1, emb_dim), np.float32),
+        },
         "info": {"episodes": [], "indx": [(int(w[0]), int(w[1])) for w in windows]},
     }
     (split_dir / "lang_annotations").mkdir(parents=True, exist_ok=True)

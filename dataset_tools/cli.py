@@ -185,26 +185,61 @@ def record_play_command(c: RecordPlayConfig) -> None:
     if c.format == "calvin":
         from dataset_tools.record_play import record_calvin_split
 
-        _print_summary(record_calvin_split(c.out, c.episodes, seed=c.seed, image_size=c.image_size,
-                                           sequence_length=c.sequence_length, noise_std=c.noise,
-                                           max_task_steps=c.max_task_steps, env=c.env, overwrite=c.overwrite,
-                                           progress=c.progress))
+        _print_summary(
+            record_calvin_split(
+                c.out,
+                c.episodes,
+                seed=c.seed,
+                image_size=c.image_size,
+                sequence_length=c.sequence_length,
+                noise_std=c.noise,
+                max_task_steps=c.max_task_steps,
+                env=c.env,
+                overwrite=c.overwrite,
+                progress=c.progress,
+            )
+        )
         return
     from dataset_tools.record_play import record_play
 
-    _print_summary(record_play(c.out, c.episodes, workers=c.workers, seed=c.seed, image_size=c.image_size,
-                               sequence_length=c.sequence_length, noise_std=c.noise, play_out=c.play_out,
-                               overwrite=c.overwrite, repo_id=c.repo_id, video=c.video,
-                               shard_episodes=c.shard_episodes, max_task_steps=c.max_task_steps,
-                               progress=c.progress, env=c.env))
+    _print_summary(
+        record_play(
+            c.out,
+            c.episodes,
+            workers=c.workers,
+            seed=c.seed,
+            image_size=c.image_size,
+            sequence_length=c.sequence_length,
+            noise_std=c.noise,
+            play_out=c.play_out,
+            overwrite=c.overwrite,
+            repo_id=c.repo_id,
+            video=c.video,
+            shard_episodes=c.shard_episodes,
+            max_task_steps=c.max_task_steps,
+            progress=c.progress,
+            env=c.env,
+        )
+    )
 
 
 def convert_calvin_command(c: ConvertCalvinConfig) -> None:
     from dataset_tools.convert_calvin import DEFAULT_SHARD_SIZE, convert_calvin, parse_image_size
 
-    _print_summary(convert_calvin(c.src, c.out, image_size=parse_image_size(c.image_size), workers=c.workers,
-                                  repo_id=c.repo_id, overwrite=c.overwrite, video=c.video, scene=c.scene,
-                                  shard_size=c.shard_size or DEFAULT_SHARD_SIZE, progress=c.progress))
+    _print_summary(
+        convert_calvin(
+            c.src,
+            c.out,
+            image_size=parse_image_size(c.image_size),
+            workers=c.workers,
+            repo_id=c.repo_id,
+            overwrite=c.overwrite,
+            video=c.video,
+            scene=c.scene,
+            shard_size=c.shard_size or DEFAULT_SHARD_SIZE,
+            progress=c.progress,
+        )
+    )
 
 
 def filter_command(c: FilterConfig) -> None:
@@ -252,8 +287,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     command, rest = args[0], args[1:]
     if command not in COMMANDS:
-        print(f"limt-dataset: unknown command {command!r}; commands: {', '.join(COMMANDS)} (limt-dataset --help)",
-              file=sys.stderr)
+        print(
+            f"limt-dataset: unknown command {command!r}; commands: {', '.join(COMMANDS)} (limt-dataset --help)",
+            file=sys.stderr,
+        )
         return 2
     # our own progress bar reports; LeRobot's and datasets' per-file bars would only add noise
     os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")
@@ -273,8 +310,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"limt-dataset {command}: error: {exc}", file=sys.stderr)  # how to install it, no traceback
         return 2
     except KeyboardInterrupt:
-        print(f"limt-dataset {command}: interrupted; nothing was published. Rerun the same command to resume "
-              "(finished shards are kept).", file=sys.stderr)
+        print(
+            f"limt-dataset {command}: interrupted; nothing was published. Rerun the same command to resume "
+            "(finished shards are kept).",
+            file=sys.stderr,
+        )
         return 130
     except BrokenPipeError:  # e.g. `limt-dataset info --dir=DIR | head`
         with open(os.devnull, "w") as devnull:

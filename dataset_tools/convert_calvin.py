@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from dataset_tools.calvin_format import CalvinSplit, Window, block_permutation, read_frame
+from dataset_tools.sharding import ShardJob, run_sharded, split_evenly
 from limt_lerobot.data import (
     DEFAULT_IMAGE_SIZE,
     WRITER_FORMAT,
@@ -32,7 +33,6 @@ from limt_lerobot.data import (
     resize_image,
     write_limt_meta,
 )
-from dataset_tools.sharding import ShardJob, run_sharded, split_evenly
 
 # Rewards of converted CALVIN data use scene D's positions (limt_lerobot.geometry.CALVIN_D); CALVIN's scenes
 # A-C place the fixtures elsewhere, so their rewards' distance terms are approximate.
@@ -56,9 +56,18 @@ def parse_image_size(value) -> int | None:
     return size
 
 
-def convert_calvin(src: str | Path, out: str | Path, image_size: int | str | None = DEFAULT_IMAGE_SIZE,
-                   workers: int = 1, repo_id: str | None = None, overwrite: bool = False, video: bool = False,
-                   scene: str = "auto", shard_size: int = DEFAULT_SHARD_SIZE, progress: bool = True) -> Summary:
+def convert_calvin(
+    src: str | Path,
+    out: str | Path,
+    image_size: int | str | None = DEFAULT_IMAGE_SIZE,
+    workers: int = 1,
+    repo_id: str | None = None,
+    overwrite: bool = False,
+    video: bool = False,
+    scene: str = "auto",
+    shard_size: int = DEFAULT_SHARD_SIZE,
+    progress: bool = True,
+) -> Summary:
     """Convert the CALVIN split directory ``src`` into a LeRobot dataset at ``out``; returns a Summary."""
     src, out = Path(src).absolute(), Path(out).absolute()
     size = parse_image_size(image_size) if not isinstance(image_size, int) else image_size
@@ -72,44 +81,88 @@ def convert_calvin(src: str | Path, out: str | Path, image_size: int | str | Non
     repo_id = repo_id or default_repo_id(out)
 
     shards = split_evenly(split.windows, max(1, int(shard_size)))
-    specs = [{"src": str(src), "windows": [dataclasses.astuple(w) for w in ws], "size": size,
-              "native_hw": native_hw, "image_hw": image_hw, "video": video, "scene_ranges": split.scene_ranges,
-              "repo_id": repo_id} for ws in shards]
+    specs = [
+        {
+            "src": str(src),
+            "windows": [dataclasses.astuple(w) for w in ws],
+            "size": size,
+            "native_hw": native_hw,
+            "image_hw": image_hw,
+            "video": video,
+            "scene_ranges": split.scene_ranges,
+            "repo_id": repo_id,
+        }
+        for ws in shards
+    ]
     total = sum(w.length for w in split.windows)
     per_task = Counter(w.task for w in split.windows)
 
     def finalize(name: str, root: Path, results: list[dict]) -> None:
         write_limt_meta(
-            root, "annotated",
-            source={"type": "calvin", "path": str(src), "split": src.name, "windows": len(split.windows),
-                    "scenes": sorted({s for s, _, _ in split.scene_ranges}), "calvin_split": split.split_kind},
-            image_hw=image_hw, reward_geometry=CALVIN_GEOMETRY, repo_id=repo_id,
+            root,
+            "annotated",
+            source={
+                "type": "calvin",
+                "path": str(src),
+                "split": src.name,
+                "windows": len(split.windows),
+                "scenes": sorted({s for s, _, _ in split.scene_ranges}),
+                "calvin_split": split.split_kind,
+            },
+            image_hw=image_hw,
+            reward_geometry=CALVIN_GEOMETRY,
+            repo_id=repo_id,
             episodes_per_task=dict(sorted(per_task.items())),
-            native_image_size=list(native_hw), resize="PIL box (area)" if size is not None else None,
-            block_order="scene D: red, blue, pink", windows_shortened_at_recording_end=clipped,
+            native_image_size=list(native_hw),
+            resize="PIL box (area)" if size is not None else None,
+            block_order="scene D: red, blue, pink",
+            windows_shortened_at_recording_end=clipped,
             created_by="limt-dataset convert-calvin",
         )
 
     job = ShardJob(
-        outputs={"": out}, repo_ids={"": repo_id},
-        fingerprint={"cmd": "convert-calvin", **split.fingerprint(), "size": size, "video": video, "scene": scene,
-                     "shard_size": int(shard_size), "repo_id": repo_id, "writer": WRITER_FORMAT},
-        shards=specs, worker=convert_shard, total=total, unit="frame", desc=f"convert {src.name}",
-        finalize=finalize, uses_lerobot=video,
+        outputs={"": out},
+        repo_ids={"": repo_id},
+        fingerprint={
+            "cmd": "convert-calvin",
+            **split.fingerprint(),
+            "size": size,
+            "video": video,
+            "scene": scene,
+            "shard_size": int(shard_size),
+            "repo_id": repo_id,
+            "writer": WRITER_FORMAT,
+        },
+        shards=specs,
+        worker=convert_shard,
+        total=total,
+        unit="frame",
+        desc=f"convert {src.name}",
+        finalize=finalize,
+        uses_lerobot=video,
     )
     results = run_sharded(job, workers=workers, overwrite=overwrite, progress_bar=progress)
     frames = sum(r["counts"][""]["frames"] for r in results)
-    return Summary(str(out), len(split.windows), frames,
-                   {"episodes_per_task": dict(sorted(per_task.items())), "image_size": list(image_hw),
-                    "timing": job.extra.get("timing", {})})
+    return Summary(
+        str(out),
+        len(split.windows),
+        frames,
+        {
+            "episodes_per_task": dict(sorted(per_task.items())),
+            "image_size": list(image_hw),
+            "timing": job.extra.get("timing", {}),
+        },
+    )
 
 
 def read_window(src: Path, w: Window, size: int | None, native_hw, scene_ranges) -> EpisodeData:
     """Frames ``w.start..w.end`` of a split as one episode (images resized, blocks in scene D order)."""
     scene_letters = {s for s, lo, hi in scene_ranges if not (hi < w.start or lo > w.end)}
     if len(scene_letters) != 1:
-        raise BadInputError(f"{src}: window {w.index} (frames {w.start}..{w.end}) spans scenes {sorted(scene_letters)} "
-                            "in scene_info.npy")
+        raise BadInputError(
+            f"{src}: window {w.index} (frames {w.start}..{w.end}) spans scenes {sorted(scene_letters)} "
+            "in scene_info.npy"
+        )
     perm = block_permutation(scene_letters.pop())
     T = w.length
     h, wd = native_hw if size is None else (size, size)
@@ -129,8 +182,13 @@ def read_window(src: Path, w: Window, size: int | None, native_hw, scene_ranges)
 def convert_shard(spec: dict, dirs: dict[str, Path], progress) -> dict:
     """Worker: write one shard's windows as a LeRobot dataset at ``dirs[""]``."""
     src = Path(spec["src"])
-    writer = EpisodeWriter(dirs[""], spec["repo_id"] + "_shard", tuple(spec["image_hw"]), video=spec["video"],
-                           geometry=CALVIN_GEOMETRY)
+    writer = EpisodeWriter(
+        dirs[""],
+        spec["repo_id"] + "_shard",
+        tuple(spec["image_hw"]),
+        video=spec["video"],
+        geometry=CALVIN_GEOMETRY,
+    )
     frames = 0
     try:
         for fields in spec["windows"]:

@@ -29,8 +29,13 @@ from limt_lerobot.data import (
 from limt_lerobot.tasks import TARGET_TASKS, get_task
 
 
-def filter_dataset(src: str | Path, out: str | Path, tasks: Sequence[str] | None = None, overwrite: bool = False,
-                   repo_id: str | None = None) -> Summary:
+def filter_dataset(
+    src: str | Path,
+    out: str | Path,
+    tasks: Sequence[str] | None = None,
+    overwrite: bool = False,
+    repo_id: str | None = None,
+) -> Summary:
     """Keep the episodes of ``tasks`` (default: the six target tasks) of ``src``; write them to ``out``."""
     src, out = Path(src).absolute(), Path(out).absolute()
     tasks = tuple(TARGET_TASKS if not tasks else tasks)
@@ -42,12 +47,16 @@ def filter_dataset(src: str | Path, out: str | Path, tasks: Sequence[str] | None
     src_summary = validate_dataset(src, require_limt=False)
     meta = read_limt_meta(src) or {}
     if meta.get("kind") == "play":
-        raise BadInputError(f"{src} is an unsegmented play dataset (its episodes mix tasks); filter its annotated "
-                            "sibling instead")
+        raise BadInputError(
+            f"{src} is an unsegmented play dataset (its episodes mix tasks); filter its annotated "
+            "sibling instead"
+        )
     rows = episode_table(src)
     mixed = [r["episode_index"] for r in rows if len(r["task_ids"]) != 1]
     if mixed:
-        raise BadInputError(f"{src}: episodes {mixed[:5]} mix several task ids; filter needs one task per episode")
+        raise BadInputError(
+            f"{src}: episodes {mixed[:5]} mix several task ids; filter needs one task per episode"
+        )
     keep = [r["episode_index"] for r in rows if r["task_name"] in tasks]
     drop = [r["episode_index"] for r in rows if r["task_name"] not in tasks]
     if not keep:
@@ -66,13 +75,26 @@ def filter_dataset(src: str | Path, out: str | Path, tasks: Sequence[str] | None
         else:
             shutil.copytree(src, tmp)
         write_limt_meta(
-            tmp, "filtered",
-            source={"type": "dataset", "path": str(src), "kind": meta.get("kind"), "source": meta.get("source")},
-            image_hw=tuple(src_summary["image_size"]), reward_geometry=reward_geometry_of(meta), repo_id=repo_id,
+            tmp,
+            "filtered",
+            source={
+                "type": "dataset",
+                "path": str(src),
+                "kind": meta.get("kind"),
+                "source": meta.get("source"),
+            },
+            image_hw=tuple(src_summary["image_size"]),
+            reward_geometry=reward_geometry_of(meta),
+            repo_id=repo_id,
             tasks=list(tasks),
-            episodes_per_task=dict(sorted(per_task.items())), source_episodes=keep,
+            episodes_per_task=dict(sorted(per_task.items())),
+            source_episodes=keep,
             created_by="limt-dataset filter",
         )
         summary = validate_dataset(tmp, expect_episodes=len(keep), full=True, lerobot=bool(drop))
-    return Summary(str(out), summary["episodes"], summary["frames"], {"episodes_per_task": dict(sorted(per_task.items())),
-                                                                     "dropped": len(drop)})
+    return Summary(
+        str(out),
+        summary["episodes"],
+        summary["frames"],
+        {"episodes_per_task": dict(sorted(per_task.items())), "dropped": len(drop)},
+    )

@@ -7,7 +7,14 @@ from pathlib import Path
 
 import numpy as np
 
-from limt_lerobot.data import IMAGE_KEY, TASK_ID_KEY, read_columns, read_light_meta, read_limt_meta, task_names_of
+from limt_lerobot.data import (
+    IMAGE_KEY,
+    TASK_ID_KEY,
+    read_columns,
+    read_light_meta,
+    read_limt_meta,
+    task_names_of,
+)
 from limt_lerobot.tasks import TARGET_TASKS
 
 
@@ -34,15 +41,23 @@ def dataset_info(root: str | Path) -> dict:
     frames = Counter(tid.tolist())
     episodes = Counter(t for _, t in set(zip(ep.tolist(), tid.tolist())))
     instr: dict[int, Counter] = defaultdict(Counter)
-    for e, t, i in set(zip(ep.tolist(), tid.tolist(), tix.tolist())):
+    for _e, t, i in set(zip(ep.tolist(), tid.tolist(), tix.tolist())):
         instr[t][text_of.get(i, f"<task_index {i}>")] += 1
     lengths = [int(m["length"]) for m in meta.episodes]
     img = meta.features.get(IMAGE_KEY, {})
     tasks = []
     for t in sorted(frames):
         name = names[t] if 0 <= t < len(names) else f"<task id {t}>"
-        tasks.append({"task": name, "task_id": int(t), "target": name in TARGET_TASKS, "episodes": episodes[t],
-                      "frames": frames[t], "instructions": dict(instr[t].most_common())})
+        tasks.append(
+            {
+                "task": name,
+                "task_id": int(t),
+                "target": name in TARGET_TASKS,
+                "episodes": episodes[t],
+                "frames": frames[t],
+                "instructions": dict(instr[t].most_common()),
+            }
+        )
     return {
         "root": str(root),
         "kind": limt.get("kind"),
@@ -52,8 +67,11 @@ def dataset_info(root: str | Path) -> dict:
         "image_storage": img.get("dtype"),
         "episodes": meta.total_episodes,
         "frames": meta.total_frames,
-        "episode_length": {"min": min(lengths, default=0), "max": max(lengths, default=0),
-                           "mean": round(sum(lengths) / max(1, len(lengths)), 1)},
+        "episode_length": {
+            "min": min(lengths, default=0),
+            "max": max(lengths, default=0),
+            "mean": round(sum(lengths) / max(1, len(lengths)), 1),
+        },
         "instructions_total": len({text_of.get(i) for i in set(tix.tolist())}),
         "tasks": tasks,
         "features": sorted(meta.features),
@@ -64,7 +82,11 @@ def dataset_info(root: str | Path) -> dict:
 def format_info(info: dict, max_instructions: int = 3) -> str:
     """A readable table of ``dataset_info``."""
     src = info.get("source") or {}
-    src_text = src.get("type", "?") + (f" {src.get('path')}" if src.get("path") else "") if isinstance(src, dict) else str(src)
+    src_text = (
+        src.get("type", "?") + (f" {src.get('path')}" if src.get("path") else "")
+        if isinstance(src, dict)
+        else str(src)
+    )
     h, w = info["image_size"]
     lines = [
         f"dataset   {info['root']}",
@@ -75,13 +97,17 @@ def format_info(info: dict, max_instructions: int = 3) -> str:
         "",
     ]
     name_w = max([len("task")] + [len(str(t["task"])) for t in info["tasks"]])
-    lines.append(f"{'task':<{name_w}}  {'id':>3}  {'target':>6}  {'episodes':>8}  {'frames':>7}  instructions (most used)")
+    lines.append(
+        f"{'task':<{name_w}}  {'id':>3}  {'target':>6}  {'episodes':>8}  {'frames':>7}  instructions (most used)"
+    )
     lines.append("-" * (name_w + 40 + 30))
     for t in info["tasks"]:
         instr = list(t["instructions"].items())
         shown = "; ".join(f"{k!r} x{v}" for k, v in instr[:max_instructions])
         more = f" (+{len(instr) - max_instructions} more)" if len(instr) > max_instructions else ""
         tid = "" if t["task_id"] is None else t["task_id"]
-        lines.append(f"{str(t['task']):<{name_w}}  {tid:>3}  {'yes' if t['target'] else '':>6}  {t['episodes']:>8}  "
-                     f"{t['frames']:>7}  {len(instr)}: {shown}{more}")
+        lines.append(
+            f"{str(t['task']):<{name_w}}  {tid:>3}  {'yes' if t['target'] else '':>6}  {t['episodes']:>8}  "
+            f"{t['frames']:>7}  {len(instr)}: {shown}{more}"
+        )
     return "\n".join(lines)

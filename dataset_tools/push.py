@@ -9,7 +9,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from limt_lerobot.data import VIDEO_BACKEND, DatasetToolError, quiet_libraries, scratch_hf_cache, validate_dataset
+from limt_lerobot.data import (
+    VIDEO_BACKEND,
+    DatasetToolError,
+    quiet_libraries,
+    scratch_hf_cache,
+    validate_dataset,
+)
 
 
 class PushError(DatasetToolError):
@@ -26,15 +32,23 @@ def _explain(exc: BaseException) -> str:
         hint = "not logged in to the Hub: run `huggingface-cli login` (or set HF_TOKEN) with a write token"
     elif "403" in low or "forbidden" in low:
         hint = "the token may not write to this repository or organisation"
-    elif any(k in low for k in ("connect", "resolve", "timeout", "timed out", "network", "unreachable", "name or service")):
+    elif any(
+        k in low
+        for k in ("connect", "resolve", "timeout", "timed out", "network", "unreachable", "name or service")
+    ):
         hint = "cannot reach huggingface.co: check the network or proxy settings"
     else:
         hint = "see the message above"
     return f"{name}: {text[:300]} ({hint})"
 
 
-def push_dataset(root: str | Path, repo_id: str, private: bool = False, branch: str | None = None,
-                 tags: list[str] | None = None) -> str:
+def push_dataset(
+    root: str | Path,
+    repo_id: str,
+    private: bool = False,
+    branch: str | None = None,
+    tags: list[str] | None = None,
+) -> str:
     """Push the dataset at ``root`` to the Hub as ``repo_id``; returns its URL. Raises PushError."""
     root = Path(root).absolute()
     if "/" not in repo_id or repo_id.count("/") != 1 or not all(repo_id.split("/")):

@@ -41,10 +41,11 @@ from pathlib import Path
 import numpy as np
 
 from dataset_tools.annotate import annotate
+from dataset_tools.sharding import ShardJob, run_sharded
 from limt_lerobot.data import (
     DEFAULT_IMAGE_SIZE,
-    BadInputError,
     WRITER_FORMAT,
+    BadInputError,
     DatasetToolError,
     EpisodeData,
     EpisodeWriter,
@@ -52,7 +53,6 @@ from limt_lerobot.data import (
     default_repo_id,
     write_limt_meta,
 )
-from dataset_tools.sharding import ShardJob, run_sharded
 from limt_lerobot.tasks import PLAY_TASKS, get_task
 
 ENVS = ("playtable", "calvin")
@@ -106,8 +106,9 @@ class PlayBackend:
         from limt_lerobot.envs.scripted import ScriptedController
 
         if self.name == "calvin":  # CALVIN's robot neither bounds its target pose nor lets it lead
-            return ScriptedController(noise_std=noise_std, seed=seed, geometry=self.geometry, max_target_lead=None,
-                                      workspace=None)
+            return ScriptedController(
+                noise_std=noise_std, seed=seed, geometry=self.geometry, max_target_lead=None, workspace=None
+            )
         return ScriptedController(noise_std=noise_std, seed=seed)
 
     def train_instructions(self, task: str) -> tuple[str, ...]:
@@ -137,8 +138,13 @@ def play_backend(env: str) -> PlayBackend:
     raise BadInputError(f"--env must be one of {', '.join(ENVS)}, got {env!r}")
 
 
-def _pick(rng: np.random.Generator, scene_obs: np.ndarray, exclude: str | None, tasks=PLAY_TASKS,
-          geometry: str | None = None) -> str:
+def _pick(
+    rng: np.random.Generator,
+    scene_obs: np.ndarray,
+    exclude: str | None,
+    tasks=PLAY_TASKS,
+    geometry: str | None = None,
+) -> str:
     feasible = [t for t in tasks if t != exclude and get_task(t).feasible(scene_obs, geometry)]
     if not feasible:
         feasible = [t for t in tasks if t != exclude]
@@ -150,9 +156,15 @@ def _instruction(rng: np.random.Generator, task: str, backend: PlayBackend | Non
     return train[int(rng.integers(len(train)))]
 
 
-def play_sequence(env, controller, rng: np.random.Generator, length: int,
-                  max_task_steps: int = DEFAULT_MAX_TASK_STEPS, tasks=PLAY_TASKS,
-                  backend: PlayBackend | None = None) -> PlaySequence:
+def play_sequence(
+    env,
+    controller,
+    rng: np.random.Generator,
+    length: int,
+    max_task_steps: int = DEFAULT_MAX_TASK_STEPS,
+    tasks=PLAY_TASKS,
+    backend: PlayBackend | None = None,
+) -> PlaySequence:
     """Record ``length`` frames of chained play tasks in ``env`` (a PlayTableEnv, or a CalvinEnv with the
     calvin ``backend``, whose tasks and instructions are then used)."""
     if backend is not None:
@@ -205,11 +217,23 @@ def _quiet_stdout():
 
 
 # ------------------------------------------------------------------------------------------------ the command
-def record_play(out: str | Path, episodes: int, workers: int = 1, seed: int = 0, image_size: int = DEFAULT_IMAGE_SIZE,
-                sequence_length: int = DEFAULT_SEQUENCE_LENGTH, noise_std: float = DEFAULT_NOISE,
-                play_out: str | Path | None = None, overwrite: bool = False, repo_id: str | None = None,
-                video: bool = False, shard_episodes: int = DEFAULT_SHARD_EPISODES,
-                max_task_steps: int = DEFAULT_MAX_TASK_STEPS, progress: bool = True, env: str = "playtable") -> Summary:
+def record_play(
+    out: str | Path,
+    episodes: int,
+    workers: int = 1,
+    seed: int = 0,
+    image_size: int = DEFAULT_IMAGE_SIZE,
+    sequence_length: int = DEFAULT_SEQUENCE_LENGTH,
+    noise_std: float = DEFAULT_NOISE,
+    play_out: str | Path | None = None,
+    overwrite: bool = False,
+    repo_id: str | None = None,
+    video: bool = False,
+    shard_episodes: int = DEFAULT_SHARD_EPISODES,
+    max_task_steps: int = DEFAULT_MAX_TASK_STEPS,
+    progress: bool = True,
+    env: str = "playtable",
+) -> Summary:
     """Record ``episodes`` annotated episodes (and the play they come from) in ``env``; see the module docstring."""
     backend = play_backend(env)
     out = Path(out).absolute()
@@ -226,38 +250,81 @@ def record_play(out: str | Path, episodes: int, workers: int = 1, seed: int = 0,
     play_repo_id = default_repo_id(play_out) if repo_id == default_repo_id(out) else f"{repo_id}-play"
     n_shards = math.ceil(episodes / max(1, shard_episodes))
     quotas = [episodes // n_shards + (1 if i < episodes % n_shards else 0) for i in range(n_shards)]
-    params = {"image_size": int(image_size), "sequence_length": int(sequence_length), "noise_std": float(noise_std),
-              "max_task_steps": int(max_task_steps), "video": bool(video), "env": backend.name}
-    specs = [{"seed": int(seed), "shard": i, "quota": q, "repo_id": repo_id, **params} for i, q in enumerate(quotas)]
+    params = {
+        "image_size": int(image_size),
+        "sequence_length": int(sequence_length),
+        "noise_std": float(noise_std),
+        "max_task_steps": int(max_task_steps),
+        "video": bool(video),
+        "env": backend.name,
+    }
+    specs = [
+        {"seed": int(seed), "shard": i, "quota": q, "repo_id": repo_id, **params}
+        for i, q in enumerate(quotas)
+    ]
 
     def finalize(name: str, root: Path, results: list[dict]) -> None:
         per_task = Counter()
         for r in results:
             per_task.update(r["per_task"])
         sequences = sum(r["sequences"] for r in results)
-        source = {"type": backend.name, "seed": int(seed), "sequences": sequences, "shards": n_shards, **params}
+        source = {
+            "type": backend.name,
+            "seed": int(seed),
+            "sequences": sequences,
+            "shards": n_shards,
+            **params,
+        }
         if name == "annotated":
-            write_limt_meta(root, "annotated", source=source, image_hw=(image_size, image_size),
-                            reward_geometry=backend.geometry, repo_id=repo_id,
-                            episodes_per_task=dict(sorted(per_task.items())), play_dataset=str(play_out),
-                            annotation="CALVIN-style windows (dataset_tools.annotate)",
-                            created_by="limt-dataset record-play")
+            write_limt_meta(
+                root,
+                "annotated",
+                source=source,
+                image_hw=(image_size, image_size),
+                reward_geometry=backend.geometry,
+                repo_id=repo_id,
+                episodes_per_task=dict(sorted(per_task.items())),
+                play_dataset=str(play_out),
+                annotation="CALVIN-style windows (dataset_tools.annotate)",
+                created_by="limt-dataset record-play",
+            )
         else:
             attempts = Counter()
             succeeded = Counter()
             for r in results:
                 attempts.update(r["attempts"])
                 succeeded.update(r["succeeded"])
-            write_limt_meta(root, "play", source=source, image_hw=(image_size, image_size),
-                            reward_geometry=backend.geometry, repo_id=play_repo_id,
-                            annotated_dataset=str(out), task_attempts=dict(sorted(attempts.items())),
-                            task_successes=dict(sorted(succeeded.items())), created_by="limt-dataset record-play")
+            write_limt_meta(
+                root,
+                "play",
+                source=source,
+                image_hw=(image_size, image_size),
+                reward_geometry=backend.geometry,
+                repo_id=play_repo_id,
+                annotated_dataset=str(out),
+                task_attempts=dict(sorted(attempts.items())),
+                task_successes=dict(sorted(succeeded.items())),
+                created_by="limt-dataset record-play",
+            )
 
     job = ShardJob(
-        outputs={"play": play_out, "annotated": out}, repo_ids={"play": play_repo_id, "annotated": repo_id},
-        fingerprint={"cmd": "record-play", "episodes": int(episodes), "seed": int(seed), "shards": n_shards,
-                     "repo_id": repo_id, **params, "writer": WRITER_FORMAT},
-        shards=specs, worker=record_shard, total=int(episodes), unit="episode", desc="record-play", finalize=finalize,
+        outputs={"play": play_out, "annotated": out},
+        repo_ids={"play": play_repo_id, "annotated": repo_id},
+        fingerprint={
+            "cmd": "record-play",
+            "episodes": int(episodes),
+            "seed": int(seed),
+            "shards": n_shards,
+            "repo_id": repo_id,
+            **params,
+            "writer": WRITER_FORMAT,
+        },
+        shards=specs,
+        worker=record_shard,
+        total=int(episodes),
+        unit="episode",
+        desc="record-play",
+        finalize=finalize,
         uses_lerobot=bool(video),
     )
     results = run_sharded(job, workers=workers, overwrite=overwrite, progress_bar=progress)
@@ -266,9 +333,17 @@ def record_play(out: str | Path, episodes: int, workers: int = 1, seed: int = 0,
         per_task.update(r["per_task"])
     frames = sum(r["counts"]["annotated"]["frames"] for r in results)
     play_frames = sum(r["counts"]["play"]["frames"] for r in results)
-    return Summary(str(out), int(episodes), frames, {
-        "play_out": str(play_out), "play_frames": play_frames, "sequences": sum(r["sequences"] for r in results),
-        "episodes_per_task": dict(sorted(per_task.items()))})
+    return Summary(
+        str(out),
+        int(episodes),
+        frames,
+        {
+            "play_out": str(play_out),
+            "play_frames": play_frames,
+            "sequences": sum(r["sequences"] for r in results),
+            "episodes_per_task": dict(sorted(per_task.items())),
+        },
+    )
 
 
 def record_shard(spec: dict, dirs: dict[str, Path], progress) -> dict:
@@ -279,28 +354,55 @@ def record_shard(spec: dict, dirs: dict[str, Path], progress) -> dict:
     env = backend.make_env(size)
     ctrl = backend.make_controller(spec["noise_std"], int(rng.integers(2**31)))
     geo = backend.geometry
-    ann = EpisodeWriter(dirs["annotated"], spec["repo_id"] + "_shard", (size, size), video=spec["video"], geometry=geo)
-    play = EpisodeWriter(dirs["play"], spec["repo_id"] + "-play_shard", (size, size), video=spec["video"], geometry=geo)
+    ann = EpisodeWriter(
+        dirs["annotated"], spec["repo_id"] + "_shard", (size, size), video=spec["video"], geometry=geo
+    )
+    play = EpisodeWriter(
+        dirs["play"], spec["repo_id"] + "-play_shard", (size, size), video=spec["video"], geometry=geo
+    )
     got, sequences = 0, 0
     per_task, attempts, succeeded = Counter(), Counter(), Counter()
     max_sequences = 10 + 10 * spec["quota"]
     try:
         while got < spec["quota"]:
             if sequences >= max_sequences:
-                raise DatasetToolError(f"record-play: {sequences} play sequences gave only {got} annotated windows; "
-                                       "the scripted controller is not completing tasks")
-            seq = play_sequence(env, ctrl, rng, spec["sequence_length"], spec["max_task_steps"], backend=backend)
+                raise DatasetToolError(
+                    f"record-play: {sequences} play sequences gave only {got} annotated windows; "
+                    "the scripted controller is not completing tasks"
+                )
+            seq = play_sequence(
+                env, ctrl, rng, spec["sequence_length"], spec["max_task_steps"], backend=backend
+            )
             sequences += 1
             for task, _, _, ok in seq.attempts:
                 attempts[task] += 1
                 succeeded[task] += int(ok)
-            play.add_episode(EpisodeData(seq.images, seq.robot_obs, seq.scene_obs, seq.actions, seq.task_names,
-                                         seq.instructions, seq.segment_start, annotated=False))
+            play.add_episode(
+                EpisodeData(
+                    seq.images,
+                    seq.robot_obs,
+                    seq.scene_obs,
+                    seq.actions,
+                    seq.task_names,
+                    seq.instructions,
+                    seq.segment_start,
+                    annotated=False,
+                )
+            )
             for w in annotate(seq.scene_obs, rng, tasks=backend.tasks)[: spec["quota"] - got]:
                 sl = slice(w.start, w.end + 1)
                 text = _instruction(rng, w.task, backend)
-                ann.add_episode(EpisodeData(seq.images[sl], seq.robot_obs[sl], seq.scene_obs[sl], seq.actions[sl],
-                                            [w.task] * w.length, [text] * w.length, annotated=True))
+                ann.add_episode(
+                    EpisodeData(
+                        seq.images[sl],
+                        seq.robot_obs[sl],
+                        seq.scene_obs[sl],
+                        seq.actions[sl],
+                        [w.task] * w.length,
+                        [text] * w.length,
+                        annotated=True,
+                    )
+                )
                 per_task[w.task] += 1
                 got += 1
                 progress(1)
@@ -312,15 +414,29 @@ def record_shard(spec: dict, dirs: dict[str, Path], progress) -> dict:
         raise
     finally:
         env.close()
-    return {"units": got, "sequences": sequences, "per_task": dict(per_task), "attempts": dict(attempts),
-            "succeeded": dict(succeeded)}
+    return {
+        "units": got,
+        "sequences": sequences,
+        "per_task": dict(per_task),
+        "attempts": dict(attempts),
+        "succeeded": dict(succeeded),
+    }
 
 
 # ------------------------------------------------------------------------------------------------ CALVIN export
-def export_calvin_split(root: str | Path, sequences: int = 2, sequence_length: int = 200, seed: int = 0,
-                        image_size: int = 200, instruction_set: str = "train", noise_std: float = DEFAULT_NOISE,
-                        max_task_steps: int = DEFAULT_MAX_TASK_STEPS, env: str = "playtable",
-                        min_windows: int = 0, progress: bool = False) -> dict:
+def export_calvin_split(
+    root: str | Path,
+    sequences: int = 2,
+    sequence_length: int = 200,
+    seed: int = 0,
+    image_size: int = 200,
+    instruction_set: str = "train",
+    noise_std: float = DEFAULT_NOISE,
+    max_task_steps: int = DEFAULT_MAX_TASK_STEPS,
+    env: str = "playtable",
+    min_windows: int = 0,
+    progress: bool = False,
+) -> dict:
     """Write rollouts of ``env`` in CALVIN's raw format (frames, ep_start_end_ids, scene_info, annotations from
     the registry's success rules); returns {"windows": [(start, end, instruction, task)], "frames": N}.
 
@@ -339,20 +455,35 @@ def export_calvin_split(root: str | Path, sequences: int = 2, sequence_length: i
     sim = backend.make_env(image_size)
     ctrl = backend.make_controller(noise_std, int(rng.integers(2**31)))
     frame, recordings, windows = 0, [], []
-    bar = tqdm(total=max(sequences, 1), unit="sequence", desc=f"record {env} (CALVIN layout)", disable=not progress)
+    bar = tqdm(
+        total=max(sequences, 1), unit="sequence", desc=f"record {env} (CALVIN layout)", disable=not progress
+    )
     try:
         while len(recordings) < sequences or len(windows) < min_windows:
             if len(recordings) >= 10 * max(sequences, 1) + 10 * min_windows:
-                raise DatasetToolError(f"{len(recordings)} play sequences gave only {len(windows)} annotated windows")
+                raise DatasetToolError(
+                    f"{len(recordings)} play sequences gave only {len(windows)} annotated windows"
+                )
             seq = play_sequence(sim, ctrl, rng, sequence_length, max_task_steps, backend=backend)
             start = frame
             for t in range(sequence_length):
-                write_frame(root, frame, seq.images[t], seq.actions[t], seq.robot_obs[t], seq.scene_obs[t],
-                            extra={"actions": np.concatenate([seq.robot_obs[t, :6], seq.actions[t, 6:]])})
+                write_frame(
+                    root,
+                    frame,
+                    seq.images[t],
+                    seq.actions[t],
+                    seq.robot_obs[t],
+                    seq.scene_obs[t],
+                    extra={"actions": np.concatenate([seq.robot_obs[t, :6], seq.actions[t, 6:]])},
+                )
                 frame += 1
             recordings.append((start, frame - 1))
             for w in annotate(seq.scene_obs, rng, tasks=backend.tasks):
-                text = backend.val_instruction(w.task) if instruction_set == "val" else _instruction(rng, w.task, backend)
+                text = (
+                    backend.val_instruction(w.task)
+                    if instruction_set == "val"
+                    else _instruction(rng, w.task, backend)
+                )
                 windows.append((start + w.start, start + w.end, text, w.task))
             bar.update(1)
     finally:
@@ -362,10 +493,18 @@ def export_calvin_split(root: str | Path, sequences: int = 2, sequence_length: i
     return {"windows": windows, "frames": frame, "recordings": recordings}
 
 
-def record_calvin_split(out: str | Path, episodes: int, seed: int = 0, image_size: int = 200,
-                        sequence_length: int = DEFAULT_SEQUENCE_LENGTH, noise_std: float = DEFAULT_NOISE,
-                        max_task_steps: int = DEFAULT_MAX_TASK_STEPS, env: str = "calvin", overwrite: bool = False,
-                        progress: bool = True) -> Summary:
+def record_calvin_split(
+    out: str | Path,
+    episodes: int,
+    seed: int = 0,
+    image_size: int = 200,
+    sequence_length: int = DEFAULT_SEQUENCE_LENGTH,
+    noise_std: float = DEFAULT_NOISE,
+    max_task_steps: int = DEFAULT_MAX_TASK_STEPS,
+    env: str = "calvin",
+    overwrite: bool = False,
+    progress: bool = True,
+) -> Summary:
     """``record-play --format calvin``: at least ``episodes`` annotated windows written in CALVIN's raw layout at
     ``out``, published atomically (a temporary sibling renamed into place once complete)."""
     from limt_lerobot.data import check_output, publish, temp_sibling
@@ -377,9 +516,18 @@ def record_calvin_split(out: str | Path, episodes: int, seed: int = 0, image_siz
     out = check_output(Path(out).absolute(), overwrite)
     tmp = temp_sibling(out, "record")
     try:
-        info = export_calvin_split(tmp, sequences=1, sequence_length=sequence_length, seed=seed, image_size=image_size,
-                                   noise_std=noise_std, max_task_steps=max_task_steps, env=env, min_windows=episodes,
-                                   progress=progress)
+        info = export_calvin_split(
+            tmp,
+            sequences=1,
+            sequence_length=sequence_length,
+            seed=seed,
+            image_size=image_size,
+            noise_std=noise_std,
+            max_task_steps=max_task_steps,
+            env=env,
+            min_windows=episodes,
+            progress=progress,
+        )
         publish(tmp, out, overwrite)
     except BaseException:
         import shutil
@@ -387,6 +535,14 @@ def record_calvin_split(out: str | Path, episodes: int, seed: int = 0, image_siz
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     per_task = Counter(task for _, _, _, task in info["windows"])
-    return Summary(str(out), len(info["windows"]), info["frames"], {
-        "format": "calvin", "env": env, "recordings": len(info["recordings"]),
-        "episodes_per_task": dict(sorted(per_task.items()))})
+    return Summary(
+        str(out),
+        len(info["windows"]),
+        info["frames"],
+        {
+            "format": "calvin",
+            "env": env,
+            "recordings": len(info["recordings"]),
+            "episodes_per_task": dict(sorted(per_task.items())),
+        },
+    )

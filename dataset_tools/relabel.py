@@ -46,7 +46,9 @@ from limt_lerobot.tasks import ALL_TASKS, TARGET_TASKS, get_task
 CHANGED = (TASK_ID_KEY, "next.reward", "next.success")
 
 
-def relabel_plan(rows: list[dict], seed: int, targets: Sequence[str] = TARGET_TASKS) -> dict[int, tuple[str, str, str]]:
+def relabel_plan(
+    rows: list[dict], seed: int, targets: Sequence[str] = TARGET_TASKS
+) -> dict[int, tuple[str, str, str]]:
     """{episode: (old task, new task, new instruction)} for the non-target episodes, drawn from ``seed``."""
     rng = np.random.default_rng(seed)
     plan = {}
@@ -59,8 +61,14 @@ def relabel_plan(rows: list[dict], seed: int, targets: Sequence[str] = TARGET_TA
     return plan
 
 
-def relabel_dataset(src: str | Path, out: str | Path, seed: int = 0, overwrite: bool = False,
-                    repo_id: str | None = None, targets: Sequence[str] | None = None) -> Summary:
+def relabel_dataset(
+    src: str | Path,
+    out: str | Path,
+    seed: int = 0,
+    overwrite: bool = False,
+    repo_id: str | None = None,
+    targets: Sequence[str] | None = None,
+) -> Summary:
     """Write ``src`` relabeled (see the module docstring) to ``out``."""
     src, out = Path(src).absolute(), Path(out).absolute()
     targets = tuple(targets or TARGET_TASKS)
@@ -74,30 +82,53 @@ def relabel_dataset(src: str | Path, out: str | Path, seed: int = 0, overwrite: 
     if meta.get("kind") == "play":
         raise BadInputError(f"{src} is an unsegmented play dataset; relabel its annotated sibling instead")
     if tuple(meta.get("task_names", ALL_TASKS)) != ALL_TASKS:
-        raise BadInputError(f"{src}: its task-name table differs from this registry's; cannot recompute rewards")
+        raise BadInputError(
+            f"{src}: its task-name table differs from this registry's; cannot recompute rewards"
+        )
     rows = episode_table(src)
     mixed = [r["episode_index"] for r in rows if len(r["task_ids"]) != 1]
     if mixed:
-        raise BadInputError(f"{src}: episodes {mixed[:5]} mix several task ids; relabel needs one task per episode")
+        raise BadInputError(
+            f"{src}: episodes {mixed[:5]} mix several task ids; relabel needs one task per episode"
+        )
     plan = relabel_plan(rows, seed, targets)
     repo_id = repo_id or default_repo_id(out)
     with atomic_dataset(out, overwrite, src=src) as tmp:
         shutil.copytree(src, tmp)
         if plan:
             _apply(tmp, plan, reward_geometry_of(meta))
-        final_tasks = Counter(plan[r["episode_index"]][1] if r["episode_index"] in plan else r["task_name"] for r in rows)
+        final_tasks = Counter(
+            plan[r["episode_index"]][1] if r["episode_index"] in plan else r["task_name"] for r in rows
+        )
         write_limt_meta(
-            tmp, "relabeled",
-            source={"type": "dataset", "path": str(src), "kind": meta.get("kind"), "source": meta.get("source")},
-            image_hw=tuple(summary["image_size"]), reward_geometry=reward_geometry_of(meta), repo_id=repo_id,
-            seed=int(seed), targets=list(targets),
+            tmp,
+            "relabeled",
+            source={
+                "type": "dataset",
+                "path": str(src),
+                "kind": meta.get("kind"),
+                "source": meta.get("source"),
+            },
+            image_hw=tuple(summary["image_size"]),
+            reward_geometry=reward_geometry_of(meta),
+            repo_id=repo_id,
+            seed=int(seed),
+            targets=list(targets),
             episodes_per_task=dict(sorted(final_tasks.items())),
-            relabeled={str(e): {"from": o, "to": n, "instruction": i} for e, (o, n, i) in sorted(plan.items())},
+            relabeled={
+                str(e): {"from": o, "to": n, "instruction": i} for e, (o, n, i) in sorted(plan.items())
+            },
             created_by="limt-dataset relabel",
         )
-        result = validate_dataset(tmp, expect_episodes=summary["episodes"], expect_frames=summary["frames"], full=True)
-    return Summary(str(out), result["episodes"], result["frames"],
-                   {"relabeled": len(plan), "episodes_per_task": dict(sorted(final_tasks.items()))})
+        result = validate_dataset(
+            tmp, expect_episodes=summary["episodes"], expect_frames=summary["frames"], full=True
+        )
+    return Summary(
+        str(out),
+        result["episodes"],
+        result["frames"],
+        {"relabeled": len(plan), "episodes_per_task": dict(sorted(final_tasks.items()))},
+    )
 
 
 def _apply(root: Path, plan: dict[int, tuple[str, str, str]], geometry: str) -> None:
@@ -127,7 +158,9 @@ def _apply(root: Path, plan: dict[int, tuple[str, str, str]], geometry: str) -> 
         if not np.isin(ep, list(plan)).any():
             continue
         state = np.stack(table.column("observation.state").to_numpy(zero_copy_only=False)).astype(np.float32)
-        scene = np.stack(table.column("observation.scene_state").to_numpy(zero_copy_only=False)).astype(np.float32)
+        scene = np.stack(table.column("observation.scene_state").to_numpy(zero_copy_only=False)).astype(
+            np.float32
+        )
         cols = {k: table.column(k).to_numpy(zero_copy_only=False).copy() for k in (*CHANGED, "task_index")}
         for e in np.unique(ep):
             if int(e) not in plan:
@@ -140,8 +173,11 @@ def _apply(root: Path, plan: dict[int, tuple[str, str, str]], geometry: str) -> 
             cols["next.reward"][sel] = labels["next.reward"]
             cols["next.success"][sel] = labels["next.success"]
             cols["task_index"][sel] = text_index[instr]
-            ep_stats[int(e)] = {TASK_ID_KEY: numeric_stats(tid), "next.reward": numeric_stats(labels["next.reward"]),
-                                "next.success": numeric_stats(labels["next.success"])}
+            ep_stats[int(e)] = {
+                TASK_ID_KEY: numeric_stats(tid),
+                "next.reward": numeric_stats(labels["next.reward"]),
+                "next.success": numeric_stats(labels["next.success"]),
+            }
         for k, v in cols.items():
             i = table.schema.get_field_index(k)
             table = table.set_column(i, table.schema.field(i), pa.array(v, type=table.schema.field(i).type))
@@ -164,7 +200,9 @@ def _apply(root: Path, plan: dict[int, tuple[str, str, str]], geometry: str) -> 
             if e in plan:
                 tasks_col[j] = [plan[e][2]]
         i = table.schema.get_field_index("tasks")
-        table = table.set_column(i, table.schema.field(i), pa.array(tasks_col, type=table.schema.field(i).type))
+        table = table.set_column(
+            i, table.schema.field(i), pa.array(tasks_col, type=table.schema.field(i).type)
+        )
         for key in CHANGED:
             for stat in ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"):
                 name = f"stats/{key}/{stat}"
@@ -175,7 +213,9 @@ def _apply(root: Path, plan: dict[int, tuple[str, str, str]], geometry: str) -> 
                 for j, e in enumerate(eps):
                     if e in ep_stats and stat in ep_stats[e][key]:
                         vals[j] = np.asarray(ep_stats[e][key][stat]).reshape(-1).tolist()
-                table = table.set_column(i, table.schema.field(i), pa.array(vals, type=table.schema.field(i).type))
+                table = table.set_column(
+                    i, table.schema.field(i), pa.array(vals, type=table.schema.field(i).type)
+                )
         tmp = f.with_suffix(".relabel.tmp")
         pq.write_table(table, tmp)
         tmp.replace(f)
@@ -185,9 +225,16 @@ def _apply(root: Path, plan: dict[int, tuple[str, str, str]], geometry: str) -> 
     for f in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
         t = pq.ParquetFile(f).read().to_pylist()
         for row in t:
-            per_episode.append({key: {stat: np.asarray(row[f"stats/{key}/{stat}"])
-                                      for stat in ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
-                                      if row.get(f"stats/{key}/{stat}") is not None} for key in CHANGED})
+            per_episode.append(
+                {
+                    key: {
+                        stat: np.asarray(row[f"stats/{key}/{stat}"])
+                        for stat in ("min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99")
+                        if row.get(f"stats/{key}/{stat}") is not None
+                    }
+                    for key in CHANGED
+                }
+            )
     stats = read_stats(root) or {}
     stats.update(aggregate_stats(per_episode))
     write_stats(stats, root)

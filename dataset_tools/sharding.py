@@ -117,8 +117,14 @@ def _child_progress(n: int) -> None:
         _QUEUE.put(n)
 
 
-def _run_shard(worker: Worker, spec: Any, index: int, parts: str, outputs: Sequence[str],
-               progress: Progress | None = None) -> dict:
+def _run_shard(
+    worker: Worker,
+    spec: Any,
+    index: int,
+    parts: str,
+    outputs: Sequence[str],
+    progress: Progress | None = None,
+) -> dict:
     parts_dir = Path(parts)
     shard_root = parts_dir / f"shard-{index:05d}"
     shutil.rmtree(shard_root, ignore_errors=True)  # a partial shard from an interrupted run
@@ -148,8 +154,9 @@ def _locked(parts: Path):
         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         fh.close()
-        raise DatasetToolError(f"another limt-dataset run is writing {parts} (its lock is held); "
-                               "wait for it or stop it first") from None
+        raise DatasetToolError(
+            f"another limt-dataset run is writing {parts} (its lock is held); wait for it or stop it first"
+        ) from None
     try:
         yield
     finally:
@@ -165,14 +172,18 @@ def _valid_done(parts: Path, index: int, outputs: Sequence[str]) -> dict | None:
         for name in outputs:
             d = parts / f"shard-{index:05d}" / (name or "data")
             want = result["counts"][name]
-            validate_dataset(d, expect_episodes=want["episodes"], expect_frames=want["frames"], require_limt=False)
+            validate_dataset(
+                d, expect_episodes=want["episodes"], expect_frames=want["frames"], require_limt=False
+            )
         return result
     except Exception:  # noqa: BLE001 - anything wrong: redo the shard
         marker.unlink(missing_ok=True)
         return None
 
 
-def run_sharded(job: ShardJob, workers: int = 1, overwrite: bool = False, progress_bar: bool = True) -> list[dict]:
+def run_sharded(
+    job: ShardJob, workers: int = 1, overwrite: bool = False, progress_bar: bool = True
+) -> list[dict]:
     """Run ``job``; returns the shard results. Raises DatasetToolError (outputs untouched) on failure."""
     from tqdm.auto import tqdm
 
@@ -186,8 +197,10 @@ def run_sharded(job: ShardJob, workers: int = 1, overwrite: bool = False, progre
         if job_file.is_file():
             old = json.loads(job_file.read_text())
             if old != fingerprint:
-                print(f"limt-dataset: the job changed since {parts} was written; discarding its shards",
-                      file=sys.stderr)
+                print(
+                    f"limt-dataset: the job changed since {parts} was written; discarding its shards",
+                    file=sys.stderr,
+                )
                 for p in parts.iterdir():
                     if p.name != ".lock":
                         shutil.rmtree(p) if p.is_dir() else p.unlink()
@@ -203,14 +216,23 @@ def run_sharded(job: ShardJob, workers: int = 1, overwrite: bool = False, progre
         t_start = time.perf_counter()
         timing.update(shards=len(job.shards), shards_skipped=len(results))
         done_units = sum(r.get("units", 0) for r in results.values())
-        bar = tqdm(total=job.total, initial=min(done_units, job.total), unit=job.unit, desc=job.desc,
-                   disable=not progress_bar, dynamic_ncols=True, smoothing=0.1)
+        bar = tqdm(
+            total=job.total,
+            initial=min(done_units, job.total),
+            unit=job.unit,
+            desc=job.desc,
+            disable=not progress_bar,
+            dynamic_ncols=True,
+            smoothing=0.1,
+        )
         if results and pending:
             bar.write(f"limt-dataset: resuming; {len(results)} of {len(job.shards)} shards already done")
         try:
             if workers <= 1 or len(pending) <= 1:
                 for i in pending:
-                    results[i] = _run_shard(job.worker, job.shards[i], i, str(parts), names, progress=bar.update)
+                    results[i] = _run_shard(
+                        job.worker, job.shards[i], i, str(parts), names, progress=bar.update
+                    )
             else:
                 results.update(_run_pool(job, pending, parts, names, workers, bar))
         finally:
@@ -242,19 +264,28 @@ def run_sharded(job: ShardJob, workers: int = 1, overwrite: bool = False, progre
     return ordered
 
 
-def _run_pool(job: ShardJob, pending: list[int], parts: Path, names: list[str], workers: int, bar) -> dict[int, dict]:
+def _run_pool(
+    job: ShardJob, pending: list[int], parts: Path, names: list[str], workers: int, bar
+) -> dict[int, dict]:
     # forkserver: workers fork from a clean server process that imported the worker's module and its
     # writer's libraries once, instead of each paying the imports (spawn) or inheriting our threads
     # (fork). pyarrow imports pandas on its first pa.array call, hence pandas.
     ctx = mp.get_context("forkserver")
-    preload = (["lerobot.datasets.lerobot_dataset"] if job.uses_lerobot
-               else ["pyarrow.parquet", "pandas", "PIL.PngImagePlugin"])
+    preload = (
+        ["lerobot.datasets.lerobot_dataset"]
+        if job.uses_lerobot
+        else ["pyarrow.parquet", "pandas", "PIL.PngImagePlugin"]
+    )
     with contextlib.suppress(Exception):
         ctx.set_forkserver_preload([job.worker.__module__, *preload])
     q = ctx.Queue()
     results: dict[int, dict] = {}
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=ctx,
-                               initializer=_init_worker, initargs=(os.getpid(), q))
+    pool = ProcessPoolExecutor(
+        max_workers=min(workers, len(pending)),
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(os.getpid(), q),
+    )
     futures = {pool.submit(_run_shard, job.worker, job.shards[i], i, str(parts), names): i for i in pending}
     # import what the merge needs while the workers run (it would otherwise add its import time after
     # the last shard): LeRobot's aggregate_datasets for video, else pyarrow's compute and pandas shim
@@ -391,8 +422,9 @@ def concat_image_shards(shard_dirs: list[Path], dst: Path) -> None:
         try:
             return table.select(schema.names).cast(schema)
         except (KeyError, ValueError, pa.ArrowInvalid) as exc:
-            raise DatasetToolError(f"{where}: its columns differ from the first shard's; cannot merge "
-                                   f"({exc})") from None
+            raise DatasetToolError(
+                f"{where}: its columns differ from the first shard's; cannot merge ({exc})"
+            ) from None
 
     class Packer:
         """Appends tables to files at ``template`` (one open ParquetWriter), a new file at the size limit."""
@@ -439,13 +471,19 @@ def concat_image_shards(shard_dirs: list[Path], dst: Path) -> None:
                 t = pq.ParquetFile(src).read()
                 t = shifted(t, "episode_index", ep_off)
                 t = shifted(shifted(t, "dataset_from_index", fr_off), "dataset_to_index", fr_off)
-                keys = list(zip(t.column("data/chunk_index").to_pylist(), t.column("data/file_index").to_pylist()))
+                keys = list(
+                    zip(t.column("data/chunk_index").to_pylist(), t.column("data/file_index").to_pylist())
+                )
                 t = put(t, "data/chunk_index", [file_map[k][0] for k in keys])
                 t = put(t, "data/file_index", [file_map[k][1] for k in keys])
                 t = _shift_bookkeeping_stats(t, ep_off, fr_off, tasks)
                 mc, mf = episodes.start(t.nbytes / 2**20, t.schema)
                 t = conform(t, episodes.schema, src)
-                t = put(put(t, "meta/episodes/chunk_index", [mc] * len(t)), "meta/episodes/file_index", [mf] * len(t))
+                t = put(
+                    put(t, "meta/episodes/chunk_index", [mc] * len(t)),
+                    "meta/episodes/file_index",
+                    [mf] * len(t),
+                )
                 episodes.writer.write_table(t)
             ep_off += int(inf["total_episodes"])
             fr_off += int(inf["total_frames"])
@@ -457,7 +495,9 @@ def concat_image_shards(shard_dirs: list[Path], dst: Path) -> None:
     shard_stats = [st for st in (read_stats(d) for d in shard_dirs) if st]
     write_stats(aggregate_stats(shard_stats) if shard_stats else {}, dst)
     info = dict(base)
-    info.update(total_episodes=ep_off, total_frames=fr_off, total_tasks=len(tasks), splits={"train": f"0:{ep_off}"})
+    info.update(
+        total_episodes=ep_off, total_frames=fr_off, total_tasks=len(tasks), splits={"train": f"0:{ep_off}"}
+    )
     write_json(dst / "meta" / "info.json", info)
 
 
@@ -478,7 +518,9 @@ def _shift_bookkeeping_stats(t, ep_off: int, fr_off: int, tasks: dict[str, int])
         for stat in _SHIFT_STATS:
             col = f"stats/{name}/{stat}"
             if col in t.schema.names and off:
-                t = put(t, col, [None if v is None else [x + off for x in v] for v in t.column(col).to_pylist()])
+                t = put(
+                    t, col, [None if v is None else [x + off for x in v] for v in t.column(col).to_pylist()]
+                )
     ids = [np.asarray([tasks[x] for x in row], np.float64) for row in t.column("tasks").to_pylist()]
     for stat in ("min", "max", "mean", "std", *_QUANTILES):
         col = f"stats/task_index/{stat}"
@@ -503,4 +545,4 @@ def split_evenly(items: Sequence[Any], max_per_shard: int, min_shards: int = 1) 
         return []
     k = max(min(min_shards, n), -(-n // max_per_shard))
     bounds = [round(j * n / k) for j in range(k + 1)]
-    return [list(items[bounds[j]:bounds[j + 1]]) for j in range(k)]
+    return [list(items[bounds[j] : bounds[j + 1]]) for j in range(k)]

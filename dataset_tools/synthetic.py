@@ -89,10 +89,19 @@ def synthetic_image(frame: int, scene_obs: np.ndarray, size: int = 200) -> np.nd
     return img
 
 
-def make_synthetic_split(root: Path, n_recordings: int = 2, frames_per_recording: int = 200, seed: int = 0,
-                         image_size: int = 200, calvin_only_window: bool = True, instruction_set: str = "train",
-                         image_pool: int | None = None, extra_keys: bool = True,
-                         compressed: bool = True, scene_info: dict | None = None) -> dict:
+def make_synthetic_split(
+    root: Path,
+    n_recordings: int = 2,
+    frames_per_recording: int = 200,
+    seed: int = 0,
+    image_size: int = 200,
+    calvin_only_window: bool = True,
+    instruction_set: str = "train",
+    image_pool: int | None = None,
+    extra_keys: bool = True,
+    compressed: bool = True,
+    scene_info: dict | None = None,
+) -> dict:
     """Write a CALVIN split at ``root``; returns {"windows": [(start, end, instruction, task)], "frames": N}.
 
     ``instruction_set`` "train" draws each window's instruction from the task's training list, "val" uses
@@ -117,16 +126,21 @@ def make_synthetic_split(root: Path, n_recordings: int = 2, frames_per_recording
             img = pool[frame % len(pool)] if pool else synthetic_image(frame, scene[t], image_size)
             extra = None
             if extra_keys:
-                extra = {"actions": np.concatenate([robot[t, :6], act[t, 6:]]),
-                         "rgb_gripper": np.zeros((84, 84, 3), np.uint8),
-                         "depth_static": np.zeros((image_size, image_size), np.float32)}
+                extra = {
+                    "actions": np.concatenate([robot[t, :6], act[t, 6:]]),
+                    "rgb_gripper": np.zeros((84, 84, 3), np.uint8),
+                    "depth_static": np.zeros((image_size, image_size), np.float32),
+                }
             write_frame(root, frame, img, act[t], robot[t], scene[t], extra=extra, compressed=compressed)
             frame += 1
         recordings.append((start, frame - 1))
         for w in annotate(scene, rng):
             task = get_task(w.task)
-            text = task.val_instruction if instruction_set == "val" else task.train_instructions[
-                int(rng.integers(len(task.train_instructions)))]
+            text = (
+                task.val_instruction
+                if instruction_set == "val"
+                else task.train_instructions[int(rng.integers(len(task.train_instructions)))]
+            )
             windows.append((start + w.start, start + w.end, text, w.task))
     if calvin_only_window and frame >= 40:
         windows.append((frame - 40, frame - 1, "stack the blocks on top of each other", "stack_block"))

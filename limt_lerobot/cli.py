@@ -31,7 +31,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-
 try:
     from lerobot.configs import parser
     from lerobot.configs.policies import PreTrainedConfig
@@ -53,7 +52,9 @@ class EvalCommandConfig:
     seed: int = 1000
     envs_per_task: int = 4
     random_baseline: bool = False  # also evaluate a random policy the same way
-    task_switching: list[str] | None = None  # a task sequence, e.g. [turn_on_lightbulb,move_slider_left,move_slider_right]
+    task_switching: list[str] | None = (
+        None  # a task sequence, e.g. [turn_on_lightbulb,move_slider_left,move_slider_right]
+    )
     switch_steps: int | None = None  # steps per task of the sequence (default: steps)
     switch_repeats: int = 1
     switch_figure: str = "task_switching.png"  # .png strip or .gif, under output_dir
@@ -64,7 +65,9 @@ class EvalCommandConfig:
         if self.policy is None and parser is not None:
             path = parser.get_path_arg("policy")
             if path:
-                self.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=parser.get_cli_overrides("policy") or [])
+                self.policy = PreTrainedConfig.from_pretrained(
+                    path, cli_overrides=parser.get_cli_overrides("policy") or []
+                )
                 self.policy.pretrained_path = Path(path)
 
     @classmethod
@@ -92,26 +95,52 @@ def run_eval(cfg: EvalCommandConfig) -> dict:
     if cfg.policy is not None:
         policy = load_policy(cfg.policy.pretrained_path, config=cfg.policy)
         actor, policy_type = PolicyActor(policy, cfg.env), cfg.policy.type
-    tasks = tuple(cfg.tasks or (getattr(cfg.policy, "target_tasks", None) if cfg.policy is not None else None)
-                  or TARGET_TASKS)
-    doc: dict = {"policy": str(cfg.policy.pretrained_path) if cfg.policy is not None else None,
-                 "policy_type": policy_type, "env": cfg.env.type, "tasks": list(tasks),
-                 "episodes_per_task": cfg.episodes_per_task, "steps": cfg.steps, "seed": cfg.seed}
-    kw = dict(tasks=tasks, episodes_per_task=cfg.episodes_per_task, steps=cfg.steps, seed=cfg.seed,
-              n_envs=min(cfg.envs_per_task, cfg.episodes_per_task), progress=cfg.progress)
+    tasks = tuple(
+        cfg.tasks
+        or (getattr(cfg.policy, "target_tasks", None) if cfg.policy is not None else None)
+        or TARGET_TASKS
+    )
+    doc: dict = {
+        "policy": str(cfg.policy.pretrained_path) if cfg.policy is not None else None,
+        "policy_type": policy_type,
+        "env": cfg.env.type,
+        "tasks": list(tasks),
+        "episodes_per_task": cfg.episodes_per_task,
+        "steps": cfg.steps,
+        "seed": cfg.seed,
+    }
+    kw = dict(
+        tasks=tasks,
+        episodes_per_task=cfg.episodes_per_task,
+        steps=cfg.steps,
+        seed=cfg.seed,
+        n_envs=min(cfg.envs_per_task, cfg.episodes_per_task),
+        progress=cfg.progress,
+    )
     if actor is not None:
         doc["eval"] = evaluate_policy(actor, cfg.env, desc="eval policy", **kw).as_dict()
         print(f"policy: multi-task success {doc['eval']['multi_task']:.3f}  {_fmt(doc['eval']['per_task'])}")
     if actor is None or cfg.random_baseline:
-        doc["random_baseline"] = evaluate_policy(RandomActor(cfg.seed), cfg.env, desc="eval random", **kw).as_dict()
-        print(f"random: multi-task success {doc['random_baseline']['multi_task']:.3f}  "
-              f"{_fmt(doc['random_baseline']['per_task'])}")
+        doc["random_baseline"] = evaluate_policy(
+            RandomActor(cfg.seed), cfg.env, desc="eval random", **kw
+        ).as_dict()
+        print(
+            f"random: multi-task success {doc['random_baseline']['multi_task']:.3f}  "
+            f"{_fmt(doc['random_baseline']['per_task'])}"
+        )
     if cfg.task_switching:
-        doc["task_switching"] = task_switching(actor or RandomActor(cfg.seed), cfg.env, cfg.task_switching,
-                                               steps_per_task=cfg.switch_steps or cfg.steps,
-                                               repeats=cfg.switch_repeats, seed=cfg.seed + 7,
-                                               out=out / cfg.switch_figure)
-        print(f"task switching: {doc['task_switching']['segment_success']} -> {doc['task_switching']['figure']}")
+        doc["task_switching"] = task_switching(
+            actor or RandomActor(cfg.seed),
+            cfg.env,
+            cfg.task_switching,
+            steps_per_task=cfg.switch_steps or cfg.steps,
+            repeats=cfg.switch_repeats,
+            seed=cfg.seed + 7,
+            out=out / cfg.switch_figure,
+        )
+        print(
+            f"task switching: {doc['task_switching']['segment_success']} -> {doc['task_switching']['figure']}"
+        )
     (out / "eval.json").write_text(json.dumps(doc, indent=2) + "\n")
     print(f"wrote {out / 'eval.json'}")
     return doc
@@ -153,7 +182,10 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return _main(argv)
-    except (CalvinNotInstalledError, CalvinAssetsError) as exc:  # an install instruction or a named path, no traceback
+    except (
+        CalvinNotInstalledError,
+        CalvinAssetsError,
+    ) as exc:  # an install instruction or a named path, no traceback
         print(f"limt: {exc}", file=sys.stderr)
         return 2
 
@@ -186,8 +218,11 @@ def _main(argv: list[str] | None = None) -> int:
 
         scripted_demo.main(rest)
         return 0
-    print(f"limt: unknown command {cmd!r}; commands: train-online, eval, experiment, demo, scripted-demo "
-          "(limt --help)", file=sys.stderr)
+    print(
+        f"limt: unknown command {cmd!r}; commands: train-online, eval, experiment, demo, scripted-demo "
+        "(limt --help)",
+        file=sys.stderr,
+    )
     return 2
 
 

@@ -42,6 +42,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from limt_lerobot.io import atomic_write_json
 from limt_lerobot.phases import (
     Phase,
     PhaseError,
@@ -54,7 +55,6 @@ from limt_lerobot.phases import (
     offline_env,
     run_logged,
 )
-from limt_lerobot.io import atomic_write_json
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = REPO_ROOT / "configs"
@@ -96,7 +96,9 @@ class DemoPreset:
     episode_steps: int  # T of a rollout
     steps_per_epoch: int  # updates per epoch
     online_batch_size: int  # windows per update
-    online_eval_episodes: int  # per task, train-online's curve; 0: the evaluate phase measures every epoch's policy
+    online_eval_episodes: (
+        int  # per task, train-online's curve; 0: the evaluate phase measures every epoch's policy
+    )
     envs_per_task: int
     # 5. evaluation (the paper: 20 rollouts per task, T = 50)
     eval_episodes: int
@@ -105,7 +107,9 @@ class DemoPreset:
     train_config: str = "configs/cpu.json"  # relative to the repository root
     train_overrides: list[str] = field(default_factory=list)  # extra lerobot-train flags
     tasks: list[str] | None = None  # default: the six target tasks
-    env: str = "limt_playtable"  # where to record, fine-tune and evaluate: limt_playtable or calvin (make calvin)
+    env: str = (
+        "limt_playtable"  # where to record, fine-tune and evaluate: limt_playtable or calvin (make calvin)
+    )
     seed: int = 0
     torch_threads: int = 0  # torch intra-op threads in every phase (0: torch's default)
     description: str = ""
@@ -113,13 +117,27 @@ class DemoPreset:
     def __post_init__(self):
         from limt_lerobot.tasks import get_task
 
-        for name in ("episodes", "sequence_length", "record_workers", "train_steps", "train_batch_size",
-                     "n_rollout", "episode_steps", "steps_per_epoch", "online_batch_size",
-                     "envs_per_task", "eval_episodes", "eval_steps"):
+        for name in (
+            "episodes",
+            "sequence_length",
+            "record_workers",
+            "train_steps",
+            "train_batch_size",
+            "n_rollout",
+            "episode_steps",
+            "steps_per_epoch",
+            "online_batch_size",
+            "envs_per_task",
+            "eval_episodes",
+            "eval_steps",
+        ):
             if int(getattr(self, name)) < 1:
                 raise DemoError(f"preset {self.name!r}: {name} must be >= 1, got {getattr(self, name)!r}")
-        if self.epochs < 0 or self.online_eval_episodes < 0 or min(self.tokenizer_steps, self.world_model_steps,
-                                                                    self.filtered_steps) < 0:
+        if (
+            self.epochs < 0
+            or self.online_eval_episodes < 0
+            or min(self.tokenizer_steps, self.world_model_steps, self.filtered_steps) < 0
+        ):
             raise DemoError(f"preset {self.name!r}: epochs and stage steps must be >= 0")
         for t in self.tasks or ():
             get_task(t)
@@ -152,8 +170,12 @@ def preset_path(name_or_path: str) -> Path:
 def load_preset(name_or_path: str = "default", overrides: dict | None = None) -> DemoPreset:
     path = preset_path(name_or_path)
     if not path.is_file():
-        known = sorted(p.stem.replace("demo_", "").replace("demo", "default") for p in CONFIG_DIR.glob("demo*.json"))
-        raise DemoError(f"no demo preset {name_or_path!r} ({path} does not exist); known presets: {', '.join(known)}")
+        known = sorted(
+            p.stem.replace("demo_", "").replace("demo", "default") for p in CONFIG_DIR.glob("demo*.json")
+        )
+        raise DemoError(
+            f"no demo preset {name_or_path!r} ({path} does not exist); known presets: {', '.join(known)}"
+        )
     data = json.loads(path.read_text())
     data.update(overrides or {})
     names = {f.name for f in dataclasses.fields(DemoPreset)}
@@ -180,8 +202,11 @@ class Demo:
         self.online_dir = self.out / "online"
         self.eval_dir = self.out / "eval"
         self.logs = self.out / "logs"
-        self.runner = PhaseRunner(self.out / STATE_FILE, say=self._say,
-                                  extra_state=lambda: {"preset": dataclasses.asdict(self.preset)})
+        self.runner = PhaseRunner(
+            self.out / STATE_FILE,
+            say=self._say,
+            extra_state=lambda: {"preset": dataclasses.asdict(self.preset)},
+        )
         self.state = self.runner.state
         self.fingerprints = self._fingerprints()
 
@@ -191,26 +216,60 @@ class Demo:
         cfg_text = p.train_config_path().read_text() if p.train_config_path().is_file() else p.train_config
         fp = {"record": fingerprint("record", p.episodes, p.sequence_length, p.seed)}
         fp["filter"] = fingerprint("filter", fp["record"])
-        fp["pretrain"] = fingerprint("pretrain", fp["record"], cfg_text, p.train_steps, p.tokenizer_steps,
-                                      p.world_model_steps, p.filtered_steps, p.train_batch_size,
-                                      p.train_overrides, p.seed)
-        fp["online"] = fingerprint("online", fp["pretrain"], fp["filter"], p.online_overrides, p.epochs, p.n_rollout, p.episode_steps,
-                                    p.steps_per_epoch, p.online_batch_size, p.online_eval_episodes,
-                                    p.envs_per_task, p.task_list, p.seed)
-        fp["evaluate"] = fingerprint("evaluate", fp["online"], p.eval_episodes, p.eval_steps, p.task_list, p.seed)
+        fp["pretrain"] = fingerprint(
+            "pretrain",
+            fp["record"],
+            cfg_text,
+            p.train_steps,
+            p.tokenizer_steps,
+            p.world_model_steps,
+            p.filtered_steps,
+            p.train_batch_size,
+            p.train_overrides,
+            p.seed,
+        )
+        fp["online"] = fingerprint(
+            "online",
+            fp["pretrain"],
+            fp["filter"],
+            p.online_overrides,
+            p.epochs,
+            p.n_rollout,
+            p.episode_steps,
+            p.steps_per_epoch,
+            p.online_batch_size,
+            p.online_eval_episodes,
+            p.envs_per_task,
+            p.task_list,
+            p.seed,
+        )
+        fp["evaluate"] = fingerprint(
+            "evaluate", fp["online"], p.eval_episodes, p.eval_steps, p.task_list, p.seed
+        )
         return fp
 
     def _phase_outputs(self, name: str) -> list[Path]:
-        return {"record": [self.out / "data"], "filter": [self.filtered], "pretrain": [self.pretrain_dir],
-                "online": [self.online_dir], "evaluate": [self.eval_dir]}[name]
+        return {
+            "record": [self.out / "data"],
+            "filter": [self.filtered],
+            "pretrain": [self.pretrain_dir],
+            "online": [self.online_dir],
+            "evaluate": [self.eval_dir],
+        }[name]
 
     # ------------------------------------------------------------ the run
     def phases(self) -> list[Phase]:
-        steps = {"record": (self._record, self._record_done), "filter": (self._filter, self._filter_done),
-                 "pretrain": (self._pretrain, self._pretrain_done), "online": (self._online, self._online_done),
-                 "evaluate": (self._evaluate, self._evaluate_done)}
-        return [Phase(name, run, done, self.fingerprints[name], self._phase_outputs(name), self._describe(name))
-                for name, (run, done) in steps.items()]
+        steps = {
+            "record": (self._record, self._record_done),
+            "filter": (self._filter, self._filter_done),
+            "pretrain": (self._pretrain, self._pretrain_done),
+            "online": (self._online, self._online_done),
+            "evaluate": (self._evaluate, self._evaluate_done),
+        }
+        return [
+            Phase(name, run, done, self.fingerprints[name], self._phase_outputs(name), self._describe(name))
+            for name, (run, done) in steps.items()
+        ]
 
     def run(self) -> Path:
         self.out.mkdir(parents=True, exist_ok=True)
@@ -221,21 +280,23 @@ class Demo:
         except PhaseError as exc:
             raise DemoError(f"{exc}\nRerun the same `limt demo` command to resume.") from exc
         report = self._report()
-        self._say(f"demo finished in {format_seconds(time.perf_counter() - t_start)} (this run); report: {report}")
+        self._say(
+            f"demo finished in {format_seconds(time.perf_counter() - t_start)} (this run); report: {report}"
+        )
         return report
 
     def _describe(self, name: str) -> str:
         p = self.preset
         return {
             "record": f"record-play, {p.episodes} annotated episodes of the scripted expert "
-                      f"(workers: {p.record_workers})",
+            f"(workers: {p.record_workers})",
             "filter": "the target-task episodes (D_filtered)",
             "pretrain": f"lerobot-train {p.train_config}, {p.train_steps} updates (tokenizer {p.tokenizer_steps}, "
-                        f"world model {p.world_model_steps}, filtered {p.filtered_steps}, then actor-critic)",
+            f"world model {p.world_model_steps}, filtered {p.filtered_steps}, then actor-critic)",
             "online": f"train-online, {p.epochs} epochs x ({p.n_rollout} rollouts of {p.episode_steps} steps, "
-                      f"{p.steps_per_epoch} updates)",
+            f"{p.steps_per_epoch} updates)",
             "evaluate": f"random / pretrained{' / every epoch' if p.online_eval_episodes == 0 and p.epochs > 1 else ''}"
-                        f" / final, {p.eval_episodes} rollouts per task x {p.eval_steps} steps, validation instructions",
+            f" / final, {p.eval_episodes} rollouts per task x {p.eval_steps} steps, validation instructions",
         }[name]
 
     def _say(self, text: str) -> None:
@@ -248,8 +309,14 @@ class Demo:
     def _run(self, phase: str, script: str, module: str, args: list[str]) -> None:
         """Run ``script args``, its output to ``OUT/logs/<phase>.log`` (and the terminal when verbose)."""
         self.runner.record_command(phase, " ".join([script, *args]))
-        run_logged(console_command(script, module) + list(args), self.logs / f"{phase}.log", env=self._env(),
-                   cwd=REPO_ROOT, echo=self.verbose, what=f"phase {phase}: {script}")
+        run_logged(
+            console_command(script, module) + list(args),
+            self.logs / f"{phase}.log",
+            env=self._env(),
+            cwd=REPO_ROOT,
+            echo=self.verbose,
+            what=f"phase {phase}: {script}",
+        )
 
     # ------------------------------------------------------------ 1. record
     def _record_done(self) -> bool:
@@ -258,18 +325,38 @@ class Demo:
 
     def _record(self) -> None:
         p = self.preset
-        self._run("record", "limt-dataset", "dataset_tools.cli", [
-            "record-play", "--out", str(self.data), "--episodes", str(p.episodes), "--workers", str(p.record_workers),
-            "--seed", str(p.seed), "--sequence_length", str(p.sequence_length),
-            "--env", "calvin" if p.env == "calvin" else "playtable"])
+        self._run(
+            "record",
+            "limt-dataset",
+            "dataset_tools.cli",
+            [
+                "record-play",
+                "--out",
+                str(self.data),
+                "--episodes",
+                str(p.episodes),
+                "--workers",
+                str(p.record_workers),
+                "--seed",
+                str(p.seed),
+                "--sequence_length",
+                str(p.sequence_length),
+                "--env",
+                "calvin" if p.env == "calvin" else "playtable",
+            ],
+        )
 
     # ------------------------------------------------------------ 2. filter
     def _filter_done(self) -> bool:
         return (self.filtered / "meta" / "info.json").is_file()
 
     def _filter(self) -> None:
-        self._run("filter", "limt-dataset", "dataset_tools.cli",
-                  ["filter", "--src", str(self.data), "--out", str(self.filtered)])
+        self._run(
+            "filter",
+            "limt-dataset",
+            "dataset_tools.cli",
+            ["filter", "--src", str(self.data), "--out", str(self.filtered)],
+        )
 
     # ------------------------------------------------------------ 3. pretrain
     @property
@@ -277,22 +364,42 @@ class Demo:
         return self.pretrain_dir / "checkpoints" / "last" / "pretrained_model"
 
     def _pretrain_done(self) -> bool:
-        return (lerobot_train_step(self.pretrain_dir) == self.preset.train_steps
-                and (self.pretrained_model / "model.safetensors").is_file())
+        return (
+            lerobot_train_step(self.pretrain_dir) == self.preset.train_steps
+            and (self.pretrained_model / "model.safetensors").is_file()
+        )
 
     def _pretrain(self) -> None:
         p = self.preset
         args = [
-            f"--config_path={p.train_config_path()}", "--dataset.repo_id=local/play", f"--dataset.root={self.data}",
+            f"--config_path={p.train_config_path()}",
+            "--dataset.repo_id=local/play",
+            f"--dataset.root={self.data}",
             "--dataset.video_backend=pyav",  # the demo's datasets hold images; this skips the torchcodec probe
-            f"--steps={p.train_steps}", f"--batch_size={p.train_batch_size}",
-            f"--save_freq={max(1, p.train_steps // 4)}", f"--seed={p.seed}", "--wandb.enable=false",
-            f"--policy.tokenizer_steps={p.tokenizer_steps}", f"--policy.world_model_steps={p.world_model_steps}",
-            f"--policy.filtered_steps={p.filtered_steps}", f"--policy.reward_geometry={p.reward_geometry}",
-            *p.train_overrides]
-        self.runner.record_command("pretrain", " ".join(["lerobot-train", *args, f"--output_dir={self.pretrain_dir}"]))
-        lerobot_train(self.pretrain_dir, args, self.logs / "pretrain.log", env=self._env(), cwd=REPO_ROOT,
-                      echo=self.verbose, say=self._say, what="phase pretrain: lerobot-train")
+            f"--steps={p.train_steps}",
+            f"--batch_size={p.train_batch_size}",
+            f"--save_freq={max(1, p.train_steps // 4)}",
+            f"--seed={p.seed}",
+            "--wandb.enable=false",
+            f"--policy.tokenizer_steps={p.tokenizer_steps}",
+            f"--policy.world_model_steps={p.world_model_steps}",
+            f"--policy.filtered_steps={p.filtered_steps}",
+            f"--policy.reward_geometry={p.reward_geometry}",
+            *p.train_overrides,
+        ]
+        self.runner.record_command(
+            "pretrain", " ".join(["lerobot-train", *args, f"--output_dir={self.pretrain_dir}"])
+        )
+        lerobot_train(
+            self.pretrain_dir,
+            args,
+            self.logs / "pretrain.log",
+            env=self._env(),
+            cwd=REPO_ROOT,
+            echo=self.verbose,
+            say=self._say,
+            what="phase pretrain: lerobot-train",
+        )
 
     @property
     def offline_model(self) -> Path:
@@ -318,15 +425,31 @@ class Demo:
         resume = self._online_epoch() is not None
         if not resume and self.online_dir.exists():  # no complete checkpoint: start over
             shutil.rmtree(self.online_dir)
-        self._run("online", "limt", "limt_lerobot.cli", [
-            "train-online", f"--policy.path={self.offline_model}", f"--env.type={p.env}",
-            f"--dataset.root={self.filtered}", f"--output_dir={self.online_dir}", f"--epochs={p.epochs}",
-            f"--n_rollout={p.n_rollout}", f"--episode_steps={p.episode_steps}",
-            f"--steps_per_epoch={p.steps_per_epoch}",
-            f"--batch_size={p.online_batch_size}", f"--eval_episodes={p.online_eval_episodes}",
-            f"--envs_per_task={p.envs_per_task}", f"--tasks=[{','.join(p.task_list)}]", f"--seed={p.seed}",
-            "--random_baseline=false",  # the evaluate phase measures it, with more rollouts
-            f"--torch_threads={p.torch_threads}", *p.online_overrides, *(["--resume=true"] if resume else [])])
+        self._run(
+            "online",
+            "limt",
+            "limt_lerobot.cli",
+            [
+                "train-online",
+                f"--policy.path={self.offline_model}",
+                f"--env.type={p.env}",
+                f"--dataset.root={self.filtered}",
+                f"--output_dir={self.online_dir}",
+                f"--epochs={p.epochs}",
+                f"--n_rollout={p.n_rollout}",
+                f"--episode_steps={p.episode_steps}",
+                f"--steps_per_epoch={p.steps_per_epoch}",
+                f"--batch_size={p.online_batch_size}",
+                f"--eval_episodes={p.online_eval_episodes}",
+                f"--envs_per_task={p.envs_per_task}",
+                f"--tasks=[{','.join(p.task_list)}]",
+                f"--seed={p.seed}",
+                "--random_baseline=false",  # the evaluate phase measures it, with more rollouts
+                f"--torch_threads={p.torch_threads}",
+                *p.online_overrides,
+                *(["--resume=true"] if resume else []),
+            ],
+        )
 
     # ------------------------------------------------------------ 5. evaluate (in process: one code path, three actors)
     def _eval_file(self, name: str) -> Path:
@@ -354,7 +477,13 @@ class Demo:
         import torch
         from lerobot.envs.configs import EnvConfig
 
-        from limt_lerobot.evaluation import PolicyActor, RandomActor, ensure_plugins, evaluate_policy, load_policy
+        from limt_lerobot.evaluation import (
+            PolicyActor,
+            RandomActor,
+            ensure_plugins,
+            evaluate_policy,
+            load_policy,
+        )
 
         p = self.preset
         ensure_plugins()
@@ -364,19 +493,33 @@ class Demo:
             torch.set_num_threads(p.torch_threads)
         seed = p.seed + EVAL_SEED_OFFSET
         try:
-            for name, path in (("random", None), ("pretrained", self.offline_model), *self._epoch_models(),
-                               ("final", self.final_model)):
+            for name, path in (
+                ("random", None),
+                ("pretrained", self.offline_model),
+                *self._epoch_models(),
+                ("final", self.final_model),
+            ):
                 if self._eval_file(name).is_file():
                     continue
                 if path is None:
                     actor = RandomActor(seed)
                 else:
                     actor = PolicyActor(load_policy(path), env_cfg)
-                res = evaluate_policy(actor, env_cfg, tasks=p.task_list, episodes_per_task=p.eval_episodes,
-                                      steps=p.eval_steps, seed=seed, n_envs=min(4, p.eval_episodes),
-                                      progress=self.verbose, desc=f"eval {name}")
-                atomic_write_json(self._eval_file(name), {"policy": name, "path": str(path) if path else None,
-                                                          "seed": seed, **res.as_dict()})
+                res = evaluate_policy(
+                    actor,
+                    env_cfg,
+                    tasks=p.task_list,
+                    episodes_per_task=p.eval_episodes,
+                    steps=p.eval_steps,
+                    seed=seed,
+                    n_envs=min(4, p.eval_episodes),
+                    progress=self.verbose,
+                    desc=f"eval {name}",
+                )
+                atomic_write_json(
+                    self._eval_file(name),
+                    {"policy": name, "path": str(path) if path else None, "seed": seed, **res.as_dict()},
+                )
                 self._say(f"evaluate {name}: multi-task success {res.multi_task:.3f}")
         finally:
             torch.set_num_threads(threads)
@@ -384,7 +527,8 @@ class Demo:
             "# evaluate: the demo runs this in process, the same way for the final model; equivalent to",
             f"limt eval --policy.path={self.offline_model} --env.type={p.env} --random_baseline=true "
             f"--episodes_per_task={p.eval_episodes} --steps={p.eval_steps} --seed={seed} "
-            f"--tasks=[{','.join(p.task_list)}]"]
+            f"--tasks=[{','.join(p.task_list)}]",
+        ]
 
     # ------------------------------------------------------------ 6. report
     def _report(self) -> Path:
@@ -396,11 +540,19 @@ class Demo:
         history = json.loads(metrics_path.read_text()).get("history", []) if metrics_path.is_file() else []
         if p.online_eval_episodes == 0:  # the curve: this phase's evaluations of every epoch's policy
             measured = {0: evals["pretrained"], p.epochs: evals["final"]}
-            measured.update({int(n.split("_")[1]): json.loads(self._eval_file(n).read_text())
-                             for n, _ in self._epoch_models()})
+            measured.update(
+                {
+                    int(n.split("_")[1]): json.loads(self._eval_file(n).read_text())
+                    for n, _ in self._epoch_models()
+                }
+            )
             history = [{**h, "eval": measured.get(int(h["epoch"]))} for h in history]
-        curves = plot_success_curves(history, self.out / CURVES_FILE, baseline=evals["random"],
-                                     title="LIMT demo: online fine-tuning, success with validation instructions")
+        curves = plot_success_curves(
+            history,
+            self.out / CURVES_FILE,
+            baseline=evals["random"],
+            title="LIMT demo: online fine-tuning, success with validation instructions",
+        )
         phases = self.state["phases"]
         total = sum(float(phases.get(n, {}).get("seconds") or 0.0) for n in PHASES)
         lines = [
@@ -422,36 +574,76 @@ class Demo:
         for t in p.task_list:
             rates = " | ".join(f"{evals[n]['per_task'].get(t, float('nan')):.2f}" for n in POLICIES)
             lines.append(f"| {t} | {rates} |")
-        lines.append("| **multi-task** | " + " | ".join(f"**{evals[n]['multi_task']:.3f}**" for n in POLICIES) + " |")
-        lines += ["", "## Online fine-tuning", "",
-                  f"![success curves]({curves.name})", "",
-                  (f"Per epoch: {p.online_eval_episodes} validation rollouts per task (epoch 0 = the pretrained "
-                   "policy; the dashed line is the random policy above)." if p.online_eval_episodes else
-                   f"Per epoch: the policy after that epoch under the evaluation above ({p.eval_episodes} rollouts per "
-                   "task, the same start states; epoch 0 = the pretrained policy, the last = the final one; the "
-                   "dashed line is the random policy)."), ""]
+        lines.append(
+            "| **multi-task** | " + " | ".join(f"**{evals[n]['multi_task']:.3f}**" for n in POLICIES) + " |"
+        )
+        lines += [
+            "",
+            "## Online fine-tuning",
+            "",
+            f"![success curves]({curves.name})",
+            "",
+            (
+                f"Per epoch: {p.online_eval_episodes} validation rollouts per task (epoch 0 = the pretrained "
+                "policy; the dashed line is the random policy above)."
+                if p.online_eval_episodes
+                else f"Per epoch: the policy after that epoch under the evaluation above ({p.eval_episodes} rollouts per "
+                "task, the same start states; epoch 0 = the pretrained policy, the last = the final one; the "
+                "dashed line is the random policy)."
+            ),
+            "",
+        ]
         if history:
             lines += ["| epoch | updates | online episodes | multi-task success |", "|---|---|---|---|"]
             for h in history:
                 if h.get("eval"):
-                    lines.append(f"| {h['epoch']} | {h.get('step', 0)} | {h.get('buffer_episodes', 0)} | "
-                                 f"{h['eval']['multi_task']:.3f} |")
+                    lines.append(
+                        f"| {h['epoch']} | {h.get('step', 0)} | {h.get('buffer_episodes', 0)} | "
+                        f"{h['eval']['multi_task']:.3f} |"
+                    )
             lines.append("")
-        lines += ["## Data", "", f"Play data: {_counts(self.data)} (annotated windows), "
-                  f"{_counts(self.data.parent / 'play-play')} (the unsegmented play); "
-                  f"D_filtered: {_counts(self.filtered)}.", ""]
+        lines += [
+            "## Data",
+            "",
+            f"Play data: {_counts(self.data)} (annotated windows), "
+            f"{_counts(self.data.parent / 'play-play')} (the unsegmented play); "
+            f"D_filtered: {_counts(self.filtered)}.",
+            "",
+        ]
         lines += ["## Phases", "", "| phase | what | wall time | output |", "|---|---|---|---|"]
-        outputs = {"record": self.data, "filter": self.filtered, "pretrain": self.pretrained_model,
-                   "online": self.final_model, "evaluate": self.eval_dir}
+        outputs = {
+            "record": self.data,
+            "filter": self.filtered,
+            "pretrain": self.pretrained_model,
+            "online": self.final_model,
+            "evaluate": self.eval_dir,
+        }
         for n in PHASES:
             ph = phases.get(n, {})
-            lines.append(f"| {n} | {self._describe(n)} | {format_seconds(ph.get('seconds'))} | "
-                         f"`{_rel(outputs[n], self.out)}` |")
-        lines += ["", f"Total: {format_seconds(total)} (a phase skipped on a rerun keeps the time it took when it ran).",
-                  "", "## Commands", "", "```bash"]
+            lines.append(
+                f"| {n} | {self._describe(n)} | {format_seconds(ph.get('seconds'))} | "
+                f"`{_rel(outputs[n], self.out)}` |"
+            )
+        lines += [
+            "",
+            f"Total: {format_seconds(total)} (a phase skipped on a rerun keeps the time it took when it ran).",
+            "",
+            "## Commands",
+            "",
+            "```bash",
+        ]
         for n in PHASES:
             lines += phases.get(n, {}).get("commands", [])
-        lines += ["```", "", "## Preset", "", "```json", json.dumps(dataclasses.asdict(p), indent=2), "```", ""]
+        lines += [
+            "```",
+            "",
+            "## Preset",
+            "",
+            "```json",
+            json.dumps(dataclasses.asdict(p), indent=2),
+            "```",
+            "",
+        ]
         path = self.out / REPORT_FILE
         path.write_text("\n".join(lines))
         return path
@@ -481,7 +673,9 @@ def _cuda() -> bool:
         return False
 
 
-def run_demo(preset: DemoPreset | str = "default", out: str | Path = "outputs/demo", verbose: bool = True) -> Path:
+def run_demo(
+    preset: DemoPreset | str = "default", out: str | Path = "outputs/demo", verbose: bool = True
+) -> Path:
     """Run (or resume) the demo; returns the report's path."""
     if isinstance(preset, str):
         preset = load_preset(preset)

@@ -39,8 +39,13 @@ def window_dataset(root, horizon: int, repo_id: str | None = None, episodes=None
     dt = [i / ds0.fps for i in range(horizon + 1)]
     keys = [k for k in ds0.meta.features if k.startswith("observation.")]
     delta = {k: dt for k in keys} | {"action": dt, REWARD_KEY: dt}
-    return LeRobotDataset(repo_id or f"local/{root.name}", root=root, episodes=episodes, delta_timestamps=delta,
-                          video_backend="pyav")
+    return LeRobotDataset(
+        repo_id or f"local/{root.name}",
+        root=root,
+        episodes=episodes,
+        delta_timestamps=delta,
+        video_backend="pyav",
+    )
 
 
 def collate(dataset, indices) -> dict:
@@ -104,40 +109,84 @@ def world_model_report(policy, batch: dict, seed: int = 0, png_path: str | Path 
     proprio_n = model.normalize_proprio(batch[STATE_KEY])
     tokens = model.tokenize(batch[IMAGE_KEY], proprio_n)
     is_target = torch.isin(mb.task_ids, model.target_ids)
-    out = _world_model_scores(policy, batch, tokens, proprio_n, model.embed_instructions(texts, task_ids), rewards,
-                              ends, step_valid, seed, png_path)
+    out = _world_model_scores(
+        policy,
+        batch,
+        tokens,
+        proprio_n,
+        model.embed_instructions(texts, task_ids),
+        rewards,
+        ends,
+        step_valid,
+        seed,
+        png_path,
+    )
     out["windows_target_task"] = int(is_target.sum())
     out["by_group"] = {}
     for name, mask in (("target_task", is_target), ("relabeled", ~is_target)):
         if int(mask.sum()) >= 2:
             sub = {k: v[mask] if isinstance(v, torch.Tensor) else v for k, v in batch.items() if k != "task"}
             out["by_group"][name] = _world_model_scores(
-                policy, sub, tokens[mask], proprio_n[mask], model.embed_instructions(
-                    [t for t, m in zip(texts, mask.tolist()) if m], task_ids[mask]),
-                rewards[mask], ends[mask], step_valid[mask], seed, None)
+                policy,
+                sub,
+                tokens[mask],
+                proprio_n[mask],
+                model.embed_instructions([t for t, m in zip(texts, mask.tolist()) if m], task_ids[mask]),
+                rewards[mask],
+                ends[mask],
+                step_valid[mask],
+                seed,
+                None,
+            )
     rec_rewards, rec_ends, rec_valid = model.step_rewards(mb)
     rec_valid = torch.cumprod(rec_valid.long(), 1).bool()
-    rec = _world_model_scores(policy, batch, tokens, proprio_n, model.embed_instructions(list(batch["task"])),
-                              rec_rewards, rec_ends, rec_valid, seed, None)
-    out["as_recorded"] = {k: rec[k] for k in ("reward_mse_over_variance", "imagined_return_expert",
-                                               "true_return_expert", "expert_ranked_above_random") if k in rec}
+    rec = _world_model_scores(
+        policy,
+        batch,
+        tokens,
+        proprio_n,
+        model.embed_instructions(list(batch["task"])),
+        rec_rewards,
+        rec_ends,
+        rec_valid,
+        seed,
+        None,
+    )
+    out["as_recorded"] = {
+        k: rec[k]
+        for k in (
+            "reward_mse_over_variance",
+            "imagined_return_expert",
+            "true_return_expert",
+            "expert_ranked_above_random",
+        )
+        if k in rec
+    }
     return out
 
 
-def _world_model_scores(policy, batch, tokens, proprio_n, lang, rewards, ends, step_valid, seed, png_path) -> dict:
+def _world_model_scores(
+    policy, batch, tokens, proprio_n, lang, rewards, ends, step_valid, seed, png_path
+) -> dict:
     cfg = policy.config
     h = cfg.horizon
     valid = ~batch[f"{STATE_KEY}_is_pad"]
     actions = batch["action"][:, : valid.shape[1]]
     proprio_next = torch.cat([proprio_n[:, 1:], torch.full_like(proprio_n[:, :1], float("nan"))], 1)
-    _, m = policy.world_model.compute_loss(tokens, actions, lang, rewards, ends, step_valid, proprio_next=proprio_next)
+    _, m = policy.world_model.compute_loss(
+        tokens, actions, lang, rewards, ends, step_valid, proprio_next=proprio_next
+    )
     rv = rewards[step_valid]
     out = {
         "windows": int(tokens.shape[0]),
-        "token_acc": m["token_acc"], "copy_acc": m["copy_acc"],
-        "changed_token_acc": m["changed_acc"], "changed_token_copy_acc": 0.0, "changed_frac": m["changed_frac"],
+        "token_acc": m["token_acc"],
+        "copy_acc": m["copy_acc"],
+        "changed_token_acc": m["changed_acc"],
+        "changed_token_copy_acc": 0.0,
+        "changed_frac": m["changed_frac"],
         "static_token_acc": m["static_acc"],
-        "reward_mse": m["reward_mse"], "reward_variance": rv.var().item() if rv.numel() > 1 else float("nan"),
+        "reward_mse": m["reward_mse"],
+        "reward_variance": rv.var().item() if rv.numel() > 1 else float("nan"),
     }
     out["reward_mse_over_variance"] = out["reward_mse"] / max(out["reward_variance"], 1e-9)
 
@@ -149,8 +198,16 @@ def _world_model_scores(policy, batch, tokens, proprio_n, lang, rewards, ends, s
         gen = torch.Generator().manual_seed(seed)
         torch.manual_seed(seed)
         proprio_decoder = None if policy.world_model.config.has_proprio_head else policy.model.decode_proprio
-        im = imagine(policy.world_model, open_loop_policy(acts), start, lang[sel], h, start_proprio=proprio_n[sel, 0],
-                     proprio_decoder=proprio_decoder, greedy=True)
+        im = imagine(
+            policy.world_model,
+            open_loop_policy(acts),
+            start,
+            lang[sel],
+            h,
+            start_proprio=proprio_n[sel, 0],
+            proprio_decoder=proprio_decoder,
+            greedy=True,
+        )
         true_pos = batch[STATE_KEY][sel, h, :3]
         start_pos = batch[STATE_KEY][sel, 0, :3]
         if im.proprio is not None:
@@ -158,16 +215,30 @@ def _world_model_scores(policy, batch, tokens, proprio_n, lang, rewards, ends, s
             out["open_loop_steps"] = h
             out["open_loop_effector_error_m"] = (pred_pos - true_pos).norm(dim=-1).mean().item()
             out["start_state_effector_error_m"] = (start_pos - true_pos).norm(dim=-1).mean().item()
-            out["open_loop_error_ratio"] = out["open_loop_effector_error_m"] / max(out["start_state_effector_error_m"], 1e-9)
+            out["open_loop_error_ratio"] = out["open_loop_effector_error_m"] / max(
+                out["start_state_effector_error_m"], 1e-9
+            )
         # expert vs random actions from the same starts, same instruction
         rnd = torch.rand(acts.shape, generator=gen) * 2 - 1
         rnd = policy.model.act_out(rnd)
-        im_rand = imagine(policy.world_model, open_loop_policy(rnd), start, lang[sel], h, start_proprio=proprio_n[sel, 0],
-                          proprio_decoder=proprio_decoder, greedy=True)
-        ret_exp, ret_rnd = _discounted(im.rewards, cfg.actor_critic.gamma), _discounted(im_rand.rewards, cfg.actor_critic.gamma)
+        im_rand = imagine(
+            policy.world_model,
+            open_loop_policy(rnd),
+            start,
+            lang[sel],
+            h,
+            start_proprio=proprio_n[sel, 0],
+            proprio_decoder=proprio_decoder,
+            greedy=True,
+        )
+        ret_exp, ret_rnd = (
+            _discounted(im.rewards, cfg.actor_critic.gamma),
+            _discounted(im_rand.rewards, cfg.actor_critic.gamma),
+        )
         true_exp = _discounted(rewards[sel, :h], cfg.actor_critic.gamma)
         out.update(
-            imagined_return_expert=ret_exp.mean().item(), imagined_return_random=ret_rnd.mean().item(),
+            imagined_return_expert=ret_exp.mean().item(),
+            imagined_return_random=ret_rnd.mean().item(),
             true_return_expert=true_exp.mean().item(),
             expert_ranked_above_random=(ret_exp > ret_rnd).float().mean().item(),
         )
@@ -215,15 +286,20 @@ def save_imagined_png(policy, real: torch.Tensor, imagined_tokens: torch.Tensor,
 def action_by_instruction(policy, batch: dict) -> dict:
     """Actions for the same observation under each target task's validation instruction."""
     policy.eval()
-    obs = {IMAGE_KEY: batch[IMAGE_KEY][:1, 0].expand(len(TARGET_TASKS), -1, -1, -1),
-           STATE_KEY: batch[STATE_KEY][:1, 0].expand(len(TARGET_TASKS), -1),
-           "task": [get_task(t).val_instruction for t in TARGET_TASKS]}
+    obs = {
+        IMAGE_KEY: batch[IMAGE_KEY][:1, 0].expand(len(TARGET_TASKS), -1, -1, -1),
+        STATE_KEY: batch[STATE_KEY][:1, 0].expand(len(TARGET_TASKS), -1),
+        "task": [get_task(t).val_instruction for t in TARGET_TASKS],
+    }
     policy.reset()
     acts = policy.predict_action_chunk(obs)[:, 0]
     diff = (acts[:, None, :6] - acts[None, :, :6]).abs().amax(-1)
     off = diff[~torch.eye(len(TARGET_TASKS), dtype=torch.bool)]
-    return {"actions": {t: [round(float(x), 4) for x in a] for t, a in zip(TARGET_TASKS, acts)},
-            "min_pairwise_max_abs_diff": off.min().item(), "mean_pairwise_max_abs_diff": off.mean().item()}
+    return {
+        "actions": {t: [round(float(x), 4) for x in a] for t, a in zip(TARGET_TASKS, acts)},
+        "min_pairwise_max_abs_diff": off.min().item(),
+        "mean_pairwise_max_abs_diff": off.mean().item(),
+    }
 
 
 def held_out_batch(root, horizon: int, n: int = 64, seed: int = 0, repo_id: str | None = None) -> dict:
@@ -236,10 +312,20 @@ def held_out_batch(root, horizon: int, n: int = 64, seed: int = 0, repo_id: str 
 
 def full_report(policy, heldout_root, n: int = 64, png_path=None, seed: int = 0) -> dict:
     batch = held_out_batch(heldout_root, policy.config.horizon, n=n, seed=seed)
-    return {"tokenizer": tokenizer_report(policy, batch),
-            "world_model": world_model_report(policy, batch, seed=seed, png_path=png_path),
-            "select_action": action_by_instruction(policy, batch)}
+    return {
+        "tokenizer": tokenizer_report(policy, batch),
+        "world_model": world_model_report(policy, batch, seed=seed, png_path=png_path),
+        "select_action": action_by_instruction(policy, batch),
+    }
 
 
-__all__ = ["window_dataset", "collate", "tokenizer_report", "world_model_report", "action_by_instruction",
-           "held_out_batch", "full_report", "save_imagined_png"]
+__all__ = [
+    "window_dataset",
+    "collate",
+    "tokenizer_report",
+    "world_model_report",
+    "action_by_instruction",
+    "held_out_batch",
+    "full_report",
+    "save_imagined_png",
+]

@@ -76,8 +76,9 @@ class PolicyActor:
         if preprocessor is None or postprocessor is None:
             preprocessor, postprocessor = make_policy_processors(policy)
         self.preprocessor, self.postprocessor = preprocessor, postprocessor
-        self.env_preprocessor, self.env_postprocessor = make_env_pre_post_processors(env_cfg=env_cfg,
-                                                                                     policy_cfg=policy.config)
+        self.env_preprocessor, self.env_postprocessor = make_env_pre_post_processors(
+            env_cfg=env_cfg, policy_cfg=policy.config
+        )
 
     def reset(self) -> None:
         self.policy.reset()
@@ -95,7 +96,11 @@ class PolicyActor:
         self.policy.eval()
         try:
             with torch.inference_mode():
-                action = self.policy.select_action(obs, sample=True) if self.sample else self.policy.select_action(obs)
+                action = (
+                    self.policy.select_action(obs, sample=True)
+                    if self.sample
+                    else self.policy.select_action(obs)
+                )
         finally:
             self.policy.train(was_training)
         action = self.postprocessor(action)
@@ -136,14 +141,18 @@ def load_policy_config(path: str | Path, cli_overrides: Sequence[str] | None = N
     ensure_plugins()
     path = Path(path)
     if not (path / "config.json").is_file():
-        raise FileNotFoundError(f"{path} is not a pretrained policy directory (no config.json); pass a "
-                                "checkpoint's pretrained_model/ folder, e.g. outputs/train/.../checkpoints/last/pretrained_model")
+        raise FileNotFoundError(
+            f"{path} is not a pretrained policy directory (no config.json); pass a "
+            "checkpoint's pretrained_model/ folder, e.g. outputs/train/.../checkpoints/last/pretrained_model"
+        )
     cfg = PreTrainedConfig.from_pretrained(path, cli_overrides=list(cli_overrides or []))
     cfg.pretrained_path = path
     return cfg
 
 
-def load_policy(path: str | Path, cli_overrides: Sequence[str] | None = None, config=None, device: str | None = None):
+def load_policy(
+    path: str | Path, cli_overrides: Sequence[str] | None = None, config=None, device: str | None = None
+):
     """A pretrained policy through LeRobot's registry (third-party plugins imported first), any type."""
     from lerobot.policies.factory import get_policy_class
 
@@ -159,11 +168,15 @@ def load_policy(path: str | Path, cli_overrides: Sequence[str] | None = None, co
 
 # ------------------------------------------------------------------------------------------------ envs
 def no_split_note(env_cfg, split: str) -> str:
-    return (f"env config {type(env_cfg).__name__} has no instruction_split: rollouts use the env's own instructions, "
-            f"not the {split!r} (held-out) ones")
+    return (
+        f"env config {type(env_cfg).__name__} has no instruction_split: rollouts use the env's own instructions, "
+        f"not the {split!r} (held-out) ones"
+    )
 
 
-def derive_env_config(env_cfg, tasks: Sequence[str], split: str, max_steps: int, terminate_on_success: bool = False):
+def derive_env_config(
+    env_cfg, tasks: Sequence[str], split: str, max_steps: int, terminate_on_success: bool = False
+):
     """A copy of ``env_cfg`` for ``tasks`` (one vector env each) with ``split`` instructions and room for
     ``max_steps`` steps, setting only the fields the config has."""
     names = {f.name for f in dataclasses.fields(env_cfg)}
@@ -182,8 +195,16 @@ def derive_env_config(env_cfg, tasks: Sequence[str], split: str, max_steps: int,
 class TaskEnvs:
     """One vector env of ``n_envs`` sub-envs per task, made by ``env_cfg.create_envs`` (close() when done)."""
 
-    def __init__(self, env_cfg, tasks: Sequence[str], n_envs: int, split: str = "val", max_steps: int = 50,
-                 use_async_envs: bool = False, terminate_on_success: bool = False):
+    def __init__(
+        self,
+        env_cfg,
+        tasks: Sequence[str],
+        n_envs: int,
+        split: str = "val",
+        max_steps: int = 50,
+        use_async_envs: bool = False,
+        terminate_on_success: bool = False,
+    ):
         self.tasks = tuple(tasks)
         has_split = "instruction_split" in {f.name for f in dataclasses.fields(env_cfg)}
         # an env without instruction splits evaluates with its own instructions: recorded as split "env"
@@ -198,8 +219,10 @@ class TaskEnvs:
             for s in suites:
                 for v in s.values():
                     v.close()
-            raise ValueError(f"{type(env_cfg).__name__}.create_envs gave {sum(len(s) for s in suites)} vector envs "
-                             f"in {len(suites)} suites for the tasks {self.tasks}; expected one per task in one suite")
+            raise ValueError(
+                f"{type(env_cfg).__name__}.create_envs gave {sum(len(s) for s in suites)} vector envs "
+                f"in {len(suites)} suites for the tasks {self.tasks}; expected one per task in one suite"
+            )
         self.vecs = vecs
         for task, vec in zip(self.tasks, self.vecs):
             with _suppress_missing():
@@ -266,9 +289,17 @@ def split_counts(total: int, n: int, offset: int = 0) -> list[int]:
     return counts
 
 
-def run_rollouts(envs: TaskEnvs, actor: Actor, counts: Sequence[int], steps: int, seed: int,
-                 record: bool = False, stop_when_all_succeeded: bool = False, progress: bool = False,
-                 desc: str = "rollouts") -> list[Rollout]:
+def run_rollouts(
+    envs: TaskEnvs,
+    actor: Actor,
+    counts: Sequence[int],
+    steps: int,
+    seed: int,
+    record: bool = False,
+    stop_when_all_succeeded: bool = False,
+    progress: bool = False,
+    desc: str = "rollouts",
+) -> list[Rollout]:
     """``counts[j]`` rollouts of ``steps`` steps on task ``envs.tasks[j]``, all tasks stepped in lockstep with
     one actor call per step. Rollout k of task j resets with seed ``seed + 100_000 * j + k``."""
     if len(counts) != len(envs.tasks):
@@ -305,9 +336,11 @@ def run_rollouts(envs: TaskEnvs, actor: Actor, counts: Sequence[int], steps: int
                 raw = {k: np.concatenate([obs[j][k] for j in active]) for k in obs[active[0]]}
                 acts = np.asarray(actor.act(raw, [s for j in active for s in texts[j]]), np.float32)
                 if acts.shape != (n_env * len(active), 7):
-                    raise ValueError(f"actor returned actions of shape {acts.shape}, expected ({n_env * len(active)}, 7)")
+                    raise ValueError(
+                        f"actor returned actions of shape {acts.shape}, expected ({n_env * len(active)}, 7)"
+                    )
                 for a, j in enumerate(active):
-                    act_j = acts[a * n_env:(a + 1) * n_env]
+                    act_j = acts[a * n_env : (a + 1) * n_env]
                     if record:
                         for k in RECORD_KEYS:
                             rec[j][k].append(np.asarray(obs[j][k]).copy())
@@ -322,15 +355,20 @@ def run_rollouts(envs: TaskEnvs, actor: Actor, counts: Sequence[int], steps: int
                     ended[j] |= term | trunc
                 if bar is not None:
                     bar.update(1)
-                if stop_when_all_succeeded and all(success[j][:take[j]].all() for j in active):
+                if stop_when_all_succeeded and all(success[j][: take[j]].all() for j in active):
                     if bar is not None:
                         bar.update(steps - t - 1)
                     break
             for j in active:
                 for i in range(take[j]):
-                    r = Rollout(task=envs.tasks[j], instruction=texts[j][i], seed=seeds[j][i],
-                                success=bool(success[j][i]), success_step=int(first[j][i]) if success[j][i] else None,
-                                steps=int(length[j][i]))
+                    r = Rollout(
+                        task=envs.tasks[j],
+                        instruction=texts[j][i],
+                        seed=seeds[j][i],
+                        success=bool(success[j][i]),
+                        success_step=int(first[j][i]) if success[j][i] else None,
+                        steps=int(length[j][i]),
+                    )
                     if record:
                         n = int(length[j][i])
                         r.images = np.stack([f[i] for f in rec[j]["pixels"][:n]])
@@ -349,10 +387,14 @@ def _step_success(info: dict, done: np.ndarray, n: int) -> np.ndarray:
     """Per-env success of one vector step (the final info of envs that just ended, else ``is_success``)."""
     ok = np.zeros(n, bool)
     if "is_success" in info:
-        ok |= np.asarray(info["is_success"], bool).reshape(n) & np.asarray(info.get("_is_success", np.ones(n, bool)), bool)
+        ok |= np.asarray(info["is_success"], bool).reshape(n) & np.asarray(
+            info.get("_is_success", np.ones(n, bool)), bool
+        )
     final = info.get("final_info")
     if isinstance(final, dict) and "is_success" in final:
-        fin = np.asarray(final["is_success"], bool).reshape(n) & np.asarray(final.get("_is_success", done), bool)
+        fin = np.asarray(final["is_success"], bool).reshape(n) & np.asarray(
+            final.get("_is_success", done), bool
+        )
         ok = np.where(done, fin, ok)
     return ok
 
@@ -378,27 +420,59 @@ class EvalResult:
         return dataclasses.asdict(self)
 
 
-def evaluate(actor: Actor, envs: TaskEnvs, episodes_per_task: int = 20, steps: int = 50, seed: int = 10_000,
-             progress: bool = True, desc: str = "eval") -> EvalResult:
+def evaluate(
+    actor: Actor,
+    envs: TaskEnvs,
+    episodes_per_task: int = 20,
+    steps: int = 50,
+    seed: int = 10_000,
+    progress: bool = True,
+    desc: str = "eval",
+) -> EvalResult:
     """``episodes_per_task`` rollouts per task of ``envs`` (fixed seeds: the same start states every call)."""
     t0 = time.perf_counter()
-    rollouts = run_rollouts(envs, actor, [episodes_per_task] * len(envs.tasks), steps, seed,
-                            stop_when_all_succeeded=True, progress=progress, desc=desc)
+    rollouts = run_rollouts(
+        envs,
+        actor,
+        [episodes_per_task] * len(envs.tasks),
+        steps,
+        seed,
+        stop_when_all_succeeded=True,
+        progress=progress,
+        desc=desc,
+    )
     succ = {t: [r.success for r in rollouts if r.task == t] for t in envs.tasks}
     per_task = {t: float(np.mean(v)) if v else 0.0 for t, v in succ.items()}
     to_success = {}
     for t in envs.tasks:
         s = [r.success_step for r in rollouts if r.task == t and r.success]
         to_success[t] = float(np.mean(s)) if s else None
-    return EvalResult(per_task=per_task, multi_task=float(np.mean(list(per_task.values()))),
-                      episodes_per_task=int(episodes_per_task), steps=int(steps), split=envs.split, successes=succ,
-                      steps_to_success=to_success, seconds=time.perf_counter() - t0,
-                      env_steps=int(sum(r.steps for r in rollouts)), note=getattr(envs, "note", None))
+    return EvalResult(
+        per_task=per_task,
+        multi_task=float(np.mean(list(per_task.values()))),
+        episodes_per_task=int(episodes_per_task),
+        steps=int(steps),
+        split=envs.split,
+        successes=succ,
+        steps_to_success=to_success,
+        seconds=time.perf_counter() - t0,
+        env_steps=int(sum(r.steps for r in rollouts)),
+        note=getattr(envs, "note", None),
+    )
 
 
-def evaluate_policy(actor: Actor, env_cfg, tasks: Sequence[str] = TARGET_TASKS, episodes_per_task: int = 20,
-                    steps: int = 50, seed: int = 10_000, n_envs: int | None = None, use_async_envs: bool = False,
-                    progress: bool = True, desc: str = "eval") -> EvalResult:
+def evaluate_policy(
+    actor: Actor,
+    env_cfg,
+    tasks: Sequence[str] = TARGET_TASKS,
+    episodes_per_task: int = 20,
+    steps: int = 50,
+    seed: int = 10_000,
+    n_envs: int | None = None,
+    use_async_envs: bool = False,
+    progress: bool = True,
+    desc: str = "eval",
+) -> EvalResult:
     """``evaluate`` on fresh validation-instruction envs made from ``env_cfg`` (closed afterwards)."""
     n = int(n_envs or min(episodes_per_task, 4))
     with TaskEnvs(env_cfg, tasks, n, split="val", max_steps=steps, use_async_envs=use_async_envs) as envs:
@@ -430,8 +504,16 @@ def _start_ok(scene: np.ndarray, sequence: Sequence[str], geometry: str | None =
     return True
 
 
-def task_switching(actor: Actor, env_cfg, sequence: Sequence[str] = DEFAULT_SWITCH_SEQUENCE, steps_per_task: int = 50,
-                   repeats: int = 1, seed: int = 20_000, out: str | Path | None = None, progress: bool = False) -> dict:
+def task_switching(
+    actor: Actor,
+    env_cfg,
+    sequence: Sequence[str] = DEFAULT_SWITCH_SEQUENCE,
+    steps_per_task: int = 50,
+    repeats: int = 1,
+    seed: int = 20_000,
+    out: str | Path | None = None,
+    progress: bool = False,
+) -> dict:
     """Change the instruction mid-episode (the paper's task-switching figure): each task of ``sequence`` gets
     ``steps_per_task`` steps with its validation instruction, then the env switches task (``set_task``; its
     success is measured from the state at the switch). ``repeats`` episodes; the first is drawn (``out``:
@@ -460,8 +542,9 @@ def task_switching(actor: Actor, env_cfg, sequence: Sequence[str] = DEFAULT_SWIT
                 if k > 0:  # the env's own validation instruction of the task (the play table's, or CALVIN's)
                     vec.call("set_task", task)
                 text = _instructions(vec)[0]
-                seg = SwitchSegment(task, text, bool(get_task(task).feasible(obs["scene_obs"][0], geometry)), False,
-                                    None)
+                seg = SwitchSegment(
+                    task, text, bool(get_task(task).feasible(obs["scene_obs"][0], geometry)), False, None
+                )
                 if rep == 0:
                     seg.frames.append(np.asarray(obs["pixels"][0]).copy())
                 for t in range(steps_per_task):
@@ -476,9 +559,23 @@ def task_switching(actor: Actor, env_cfg, sequence: Sequence[str] = DEFAULT_SWIT
             episodes.append(segments)
     rates = {f"{k}:{t}": float(np.mean([ep[k].success for ep in episodes])) for k, t in enumerate(sequence)}
     result = {
-        "sequence": list(sequence), "steps_per_task": steps_per_task, "repeats": repeats, "segment_success": rates,
-        "episodes": [[{"task": g.task, "instruction": g.instruction, "feasible": g.feasible, "success": g.success,
-                       "success_step": g.success_step} for g in ep] for ep in episodes],
+        "sequence": list(sequence),
+        "steps_per_task": steps_per_task,
+        "repeats": repeats,
+        "segment_success": rates,
+        "episodes": [
+            [
+                {
+                    "task": g.task,
+                    "instruction": g.instruction,
+                    "feasible": g.feasible,
+                    "success": g.success,
+                    "success_step": g.success_step,
+                }
+                for g in ep
+            ]
+            for ep in episodes
+        ],
     }
     if out is not None:
         from limt_lerobot import viz

@@ -70,11 +70,45 @@ CURVES_PNG = "success_by_task.png"
 TSNE_PNG = "tsne_instructions.png"
 IMAGINED_PNG = "imagined_trajectories.png"
 OPEN_LOOP_PNG = "imagined_open_loop.png"
-BUDGET_KEYS = ("epochs", "n_rollout", "episode_steps", "steps_per_epoch", "batch_size", "n_max", "p_max",
-               "eval_episodes", "eval_steps", "envs_per_task", "eval_envs_per_task", "rollout_sampling")
+BUDGET_KEYS = (
+    "epochs",
+    "n_rollout",
+    "episode_steps",
+    "steps_per_epoch",
+    "batch_size",
+    "n_max",
+    "p_max",
+    "eval_episodes",
+    "eval_steps",
+    "envs_per_task",
+    "eval_envs_per_task",
+    "rollout_sampling",
+)
 RUN_KEYS = ("torch_threads", "progress", "keep_checkpoints", "log_freq", "use_async_envs")
-TOP_KEYS = {"name", "note", "output_dir", "seeds", "tasks", "data", "env", "budget", "run", "figures", "methods"}
-METHOD_KEYS = {"name", "type", "base", "policy", "overrides", "pretrain", "pretrained", "tokenizer_from", "note"}
+TOP_KEYS = {
+    "name",
+    "note",
+    "output_dir",
+    "seeds",
+    "tasks",
+    "data",
+    "env",
+    "budget",
+    "run",
+    "figures",
+    "methods",
+}
+METHOD_KEYS = {
+    "name",
+    "type",
+    "base",
+    "policy",
+    "overrides",
+    "pretrain",
+    "pretrained",
+    "tokenizer_from",
+    "note",
+}
 # policy fields that come from the dataset or the run, never from a method's config
 _DROP_FIELDS = ("type", "input_features", "output_features", "pretrained_path", "repo_id", "push_to_hub")
 
@@ -140,7 +174,9 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
     try:
         raw = json.loads(path.read_text())
     except FileNotFoundError:
-        raise FileNotFoundError(f"experiment config {path} does not exist (see configs/experiments/cpu.json)") from None
+        raise FileNotFoundError(
+            f"experiment config {path} does not exist (see configs/experiments/cpu.json)"
+        ) from None
     except json.JSONDecodeError as exc:
         raise ValueError(f"experiment config {path} is not valid JSON: {exc}") from None
     base = path.parent
@@ -178,7 +214,9 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
         name = need(spec, "name", f"{where}, methods[{i}]")
         bad = set(spec) - METHOD_KEYS
         if bad:
-            raise KeyError(f"{where}, method {name!r}: unknown fields {sorted(bad)}; known: {sorted(METHOD_KEYS)}")
+            raise KeyError(
+                f"{where}, method {name!r}: unknown fields {sorted(bad)}; known: {sorted(METHOD_KEYS)}"
+            )
         if name in by_name:
             raise ValueError(f"{where}: two methods are called {name!r}")
         by_name[name] = spec
@@ -187,7 +225,9 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
         if name in seen:
             raise ValueError(f"{where}: methods inherit in a circle: {' -> '.join((*seen, name))}")
         if name not in by_name:
-            raise KeyError(f"{where}: method {seen[-1] if seen else name!r} has base {name!r}, which is not a method")
+            raise KeyError(
+                f"{where}: method {seen[-1] if seen else name!r} has base {name!r}, which is not a method"
+            )
         spec = by_name[name]
         out = resolve(spec["base"], (*seen, name)) if spec.get("base") else {"policy": {}, "overrides": {}}
         out = copy.deepcopy(out)
@@ -209,7 +249,9 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
     for name in by_name:
         r = resolve(name)
         mtype = r.get("type") or r["policy"].get("type") or r["overrides"].get("type") or "limt"
-        migrate = getattr(_config_class(mtype), "migrate_fields", dict)  # older field names, when the class reads them
+        migrate = getattr(
+            _config_class(mtype), "migrate_fields", dict
+        )  # older field names, when the class reads them
         fields = _deep_merge(migrate(r["policy"]), migrate(r["overrides"]))
         fields = {k: v for k, v in fields.items() if k not in _DROP_FIELDS}
         pre = r.get("pretrain")
@@ -217,23 +259,47 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
             pre = dict(pre)
             need(pre, "steps", f"{where}, method {name!r}, pretrain")
             if pre.setdefault("dataset", "offline") not in ("offline", "filtered"):
-                raise ValueError(f"{where}, method {name!r}: pretrain.dataset must be 'offline' or 'filtered'")
-        methods.append(Method(name=name, type=mtype, policy=fields, pretrain=pre,
-                              pretrained=_resolve_path(r.get("pretrained"), base),
-                              tokenizer_from=r.get("tokenizer_from"), note=r.get("note")))
+                raise ValueError(
+                    f"{where}, method {name!r}: pretrain.dataset must be 'offline' or 'filtered'"
+                )
+        methods.append(
+            Method(
+                name=name,
+                type=mtype,
+                policy=fields,
+                pretrain=pre,
+                pretrained=_resolve_path(r.get("pretrained"), base),
+                tokenizer_from=r.get("tokenizer_from"),
+                note=r.get("note"),
+            )
+        )
     names = [m.name for m in methods]
     for m in methods:
         if m.tokenizer_from is not None and m.tokenizer_from not in names:
             raise KeyError(f"{where}, method {m.name!r}: tokenizer_from {m.tokenizer_from!r} is not a method")
         if m.tokenizer_from is not None and m.type != "mtsac":
             raise ValueError(f"{where}, method {m.name!r}: tokenizer_from applies to type 'mtsac' only")
-    out = _resolve_path(output_dir, Path.cwd()) if output_dir else _resolve_path(
-        raw.get("output_dir") or f"outputs/experiments/{raw.get('name') or path.stem}", base)
-    return Experiment(name=str(raw.get("name") or path.stem), output_dir=out, seeds=seeds, tasks=tasks,
-                      offline=_resolve_path(need(data, "offline", f"{where}, data"), base),
-                      filtered=_resolve_path(data.get("filtered") or data["offline"], base),
-                      env=dict(raw.get("env") or {"type": "limt_playtable"}), budget=budget, run=run,
-                      methods=methods, figures=dict(raw.get("figures") or {}), source=path)
+    out = (
+        _resolve_path(output_dir, Path.cwd())
+        if output_dir
+        else _resolve_path(
+            raw.get("output_dir") or f"outputs/experiments/{raw.get('name') or path.stem}", base
+        )
+    )
+    return Experiment(
+        name=str(raw.get("name") or path.stem),
+        output_dir=out,
+        seeds=seeds,
+        tasks=tasks,
+        offline=_resolve_path(need(data, "offline", f"{where}, data"), base),
+        filtered=_resolve_path(data.get("filtered") or data["offline"], base),
+        env=dict(raw.get("env") or {"type": "limt_playtable"}),
+        budget=budget,
+        run=run,
+        methods=methods,
+        figures=dict(raw.get("figures") or {}),
+        source=path,
+    )
 
 
 # ------------------------------------------------------------------------------------------------ files
@@ -250,7 +316,8 @@ def _check_dataset(root: Path, what: str) -> None:
             f"the experiment's {what} dataset {root} is not a LeRobot dataset (no meta/info.json). Make it first: "
             "`limt-dataset record-play --out DIR --episodes 600` (the play data), then "
             "`limt-dataset filter --src DIR --out DIR_filtered` (D_filtered), and name them under data.offline / "
-            "data.filtered")
+            "data.filtered"
+        )
 
 
 # ------------------------------------------------------------------------------------------------ policies
@@ -319,7 +386,9 @@ def _save_start(policy, dest: Path, dataset_stats) -> None:
     os.rename(tmp, dest)
 
 
-def fresh_checkpoint(method: Method, exp: Experiment, seed: int, dest: Path, tokenizer_ckpt: Path | None = None) -> Path:
+def fresh_checkpoint(
+    method: Method, exp: Experiment, seed: int, dest: Path, tokenizer_ckpt: Path | None = None
+) -> Path:
     """A freshly initialised policy of ``method`` (features and statistics from the offline dataset), with the
     frozen tokenizer of ``tokenizer_ckpt`` for MT-SAC:token."""
     import torch
@@ -330,10 +399,13 @@ def fresh_checkpoint(method: Method, exp: Experiment, seed: int, dest: Path, tok
     limt = None
     extra = {}
     if tokenizer_ckpt is not None:
-
         limt = load_policy(tokenizer_ckpt, device="cpu")
-        extra = dict(encoder="token", tokenizer_spec=limt.config.tokenizer.to_spec(),
-                     tokenizer_source=str(tokenizer_ckpt), image_size=int(limt.config.image_size))
+        extra = dict(
+            encoder="token",
+            tokenizer_spec=limt.config.tokenizer.to_spec(),
+            tokenizer_source=str(tokenizer_ckpt),
+            image_size=int(limt.config.image_size),
+        )
     cfg = _policy_config(method, exp, seed, **extra)
     meta = _dataset_meta(exp.offline)
     torch.manual_seed(seed)
@@ -355,21 +427,35 @@ def _lerobot_train(method: Method, exp: Experiment, seed: int, root: Path) -> Pa
     args = []
     if not (last / "train_config.json").is_file():
         cfg = _policy_config(method, exp, seed)
-        policy_block = {k: v for k, v in _encode_policy(cfg).items() if k not in ("input_features", "output_features")}
+        policy_block = {
+            k: v for k, v in _encode_policy(cfg).items() if k not in ("input_features", "output_features")
+        }
         train_cfg = {
             "dataset": {"repo_id": f"local/{data.name}", "root": str(data)},
             "policy": policy_block,
-            "output_dir": str(out), "job_name": f"{method.slug}_seed{seed}", "seed": int(seed),
-            "steps": steps, "batch_size": int(pre.get("batch_size", 8)), "num_workers": int(pre.get("num_workers", 0)),
-            "save_freq": int(pre.get("save_freq") or max(1, steps // 5)), "log_freq": int(pre.get("log_freq", 25)),
-            "env_eval_freq": 0, "wandb": {"enable": False},
+            "output_dir": str(out),
+            "job_name": f"{method.slug}_seed{seed}",
+            "seed": int(seed),
+            "steps": steps,
+            "batch_size": int(pre.get("batch_size", 8)),
+            "num_workers": int(pre.get("num_workers", 0)),
+            "save_freq": int(pre.get("save_freq") or max(1, steps // 5)),
+            "log_freq": int(pre.get("log_freq", 25)),
+            "env_eval_freq": 0,
+            "wandb": {"enable": False},
         }
         atomic_write_json(root / "train_config.json", train_cfg)
         args = [f"--config_path={root / 'train_config.json'}"]
     log.info("%s seed %d: pretraining (%d updates) -> %s", method.name, seed, steps, out)
     try:
-        return lerobot_train(out, args, root / "train.log", env=offline_env(threads, TQDM_DISABLE="1"), cwd=root,
-                             what=f"{method.name} seed {seed}: lerobot-train")
+        return lerobot_train(
+            out,
+            args,
+            root / "train.log",
+            env=offline_env(threads, TQDM_DISABLE="1"),
+            cwd=root,
+            what=f"{method.name} seed {seed}: lerobot-train",
+        )
     except PhaseError as exc:
         raise RuntimeError(str(exc)) from exc
 
@@ -398,8 +484,10 @@ class Runner:
         budgets): rerun it into another output_dir or delete its folder."""
         d = _read_json(self.run_dir(method, seed) / DONE_FILE)
         if d is not None and d.get("budget") not in (None, self.exp.budget):
-            raise ValueError(f"{self.run_dir(method, seed)} finished under the budget {d['budget']}, but the config now "
-                             f"says {self.exp.budget}; use another output_dir, or delete that run folder to redo it")
+            raise ValueError(
+                f"{self.run_dir(method, seed)} finished under the budget {d['budget']}, but the config now "
+                f"says {self.exp.budget}; use another output_dir, or delete that run folder to redo it"
+            )
         return d
 
     # -------------------------------------------------------------------------------------- stages
@@ -408,7 +496,9 @@ class Runner:
         else None when it is not there yet)."""
         if method.pretrained is not None:
             if not (method.pretrained / "config.json").is_file():
-                raise FileNotFoundError(f"method {method.name!r}: pretrained {method.pretrained} has no config.json")
+                raise FileNotFoundError(
+                    f"method {method.name!r}: pretrained {method.pretrained} has no config.json"
+                )
             return method.pretrained
         root = self.run_dir(method, seed) / "pretrain"
         marker = _read_json(root / PRETRAIN_DONE)
@@ -427,9 +517,15 @@ class Runner:
                 tok = self.start_checkpoint(self.exp.method(method.tokenizer_from), seed)
             ckpt = fresh_checkpoint(method, self.exp, seed, root / "init", tokenizer_ckpt=tok)
             kind = "fresh" if tok is None else f"fresh + tokenizer of {method.tokenizer_from}"
-        atomic_write_json(root / PRETRAIN_DONE, {"checkpoint": str(ckpt.relative_to(root)), "kind": kind,
-                                                 "seconds": time.time() - t0,
-                                                 "updates": int(method.pretrain["steps"]) if method.pretrain else 0})
+        atomic_write_json(
+            root / PRETRAIN_DONE,
+            {
+                "checkpoint": str(ckpt.relative_to(root)),
+                "kind": kind,
+                "seconds": time.time() - t0,
+                "updates": int(method.pretrain["steps"]) if method.pretrain else 0,
+            },
+        )
         return ckpt
 
     def online(self, method: Method, seed: int, start: Path, random_baseline: bool) -> dict:
@@ -446,16 +542,30 @@ class Runner:
         policy_cfg = load_policy_config(start)
         b, r = exp.budget, exp.run
         cfg = TrainOnlineConfig(
-            env=env_cfg, dataset=OfflineDatasetConfig(root=str(exp.filtered)), policy=policy_cfg,
-            output_dir=self.run_dir(method, seed) / "online", resume=True, seed=int(seed),
-            epochs=int(b["epochs"]), n_rollout=int(b["n_rollout"]), episode_steps=int(b["episode_steps"]),
-            steps_per_epoch=int(b["steps_per_epoch"]), batch_size=int(b["batch_size"]),
-            n_max=int(b.get("n_max", 5000)), p_max=float(b.get("p_max", 0.5)), tasks=list(exp.tasks),
-            eval_episodes=int(b["eval_episodes"]), eval_steps=b.get("eval_steps"),
-            envs_per_task=int(b.get("envs_per_task", 2)), eval_envs_per_task=b.get("eval_envs_per_task"),
-            rollout_sampling=bool(b.get("rollout_sampling", True)), random_baseline=random_baseline,
-            torch_threads=int(r.get("torch_threads", 0)), progress=bool(r.get("progress", False)),
-            keep_checkpoints=int(r.get("keep_checkpoints", 1)), log_freq=int(r.get("log_freq", 0)),
+            env=env_cfg,
+            dataset=OfflineDatasetConfig(root=str(exp.filtered)),
+            policy=policy_cfg,
+            output_dir=self.run_dir(method, seed) / "online",
+            resume=True,
+            seed=int(seed),
+            epochs=int(b["epochs"]),
+            n_rollout=int(b["n_rollout"]),
+            episode_steps=int(b["episode_steps"]),
+            steps_per_epoch=int(b["steps_per_epoch"]),
+            batch_size=int(b["batch_size"]),
+            n_max=int(b.get("n_max", 5000)),
+            p_max=float(b.get("p_max", 0.5)),
+            tasks=list(exp.tasks),
+            eval_episodes=int(b["eval_episodes"]),
+            eval_steps=b.get("eval_steps"),
+            envs_per_task=int(b.get("envs_per_task", 2)),
+            eval_envs_per_task=b.get("eval_envs_per_task"),
+            rollout_sampling=bool(b.get("rollout_sampling", True)),
+            random_baseline=random_baseline,
+            torch_threads=int(r.get("torch_threads", 0)),
+            progress=bool(r.get("progress", False)),
+            keep_checkpoints=int(r.get("keep_checkpoints", 1)),
+            log_freq=int(r.get("log_freq", 0)),
             use_async_envs=bool(r.get("use_async_envs", False)),
         )
         return train_online(cfg)
@@ -465,13 +575,23 @@ class Runner:
         from limt_lerobot.online.checkpoints import find_last_checkpoint, read_loop_state
 
         run_dir = self.run_dir(method, seed)
-        runner = PhaseRunner(run_dir / RUN_STATE, say=lambda text: log.info("%s seed %d: %s", method.name, seed, text),
-                             adopt_unrecorded=True)
+        runner = PhaseRunner(
+            run_dir / RUN_STATE,
+            say=lambda text: log.info("%s seed %d: %s", method.name, seed, text),
+            adopt_unrecorded=True,
+        )
         spec = {k: str(v) if isinstance(v, Path) else v for k, v in vars(method).items()}
-        fp_pre = fingerprint("pretrain", spec, seed, str(self.exp.offline), str(self.exp.filtered),
-                             vars(self.exp.method(method.tokenizer_from)) if method.tokenizer_from else None)
-        fp_online = fingerprint("online", fp_pre, self.exp.budget, list(self.exp.tasks), self.exp.env,
-                                random_baseline)
+        fp_pre = fingerprint(
+            "pretrain",
+            spec,
+            seed,
+            str(self.exp.offline),
+            str(self.exp.filtered),
+            vars(self.exp.method(method.tokenizer_from)) if method.tokenizer_from else None,
+        )
+        fp_online = fingerprint(
+            "online", fp_pre, self.exp.budget, list(self.exp.tasks), self.exp.env, random_baseline
+        )
         fp_done = fingerprint("done", fp_online)
 
         def pretrain_done() -> bool:
@@ -479,18 +599,31 @@ class Runner:
 
         def online_done() -> bool:
             ckpt = find_last_checkpoint(run_dir / "online")
-            return (ckpt is not None and int(read_loop_state(ckpt)["epoch"]) == int(self.exp.budget["epochs"])
-                    and (run_dir / "online" / "metrics.json").is_file())
+            return (
+                ckpt is not None
+                and int(read_loop_state(ckpt)["epoch"]) == int(self.exp.budget["epochs"])
+                and (run_dir / "online" / "metrics.json").is_file()
+            )
 
         def online() -> None:
             self.online(method, seed, self.start_checkpoint(method, seed), random_baseline)
 
         phases = [
-            Phase("pretrain", lambda: self.start_checkpoint(method, seed), pretrain_done, fp_pre,
-                  [] if method.pretrained is not None else [run_dir / "pretrain"]),
+            Phase(
+                "pretrain",
+                lambda: self.start_checkpoint(method, seed),
+                pretrain_done,
+                fp_pre,
+                [] if method.pretrained is not None else [run_dir / "pretrain"],
+            ),
             Phase("online", online, online_done, fp_online, [run_dir / "online"]),
-            Phase("record", lambda: self.record(method, seed, runner), lambda: (run_dir / DONE_FILE).is_file(),
-                  fp_done, []),
+            Phase(
+                "record",
+                lambda: self.record(method, seed, runner),
+                lambda: (run_dir / DONE_FILE).is_file(),
+                fp_done,
+                [],
+            ),
         ]
         return runner, phases
 
@@ -507,19 +640,30 @@ class Runner:
         hist = doc["history"]
         pre = _read_json(run_dir / "pretrain" / PRETRAIN_DONE) or {}
         train_rows = [h for h in hist if h.get("times")]
-        seconds = {n: float(runner.entry(n).get("seconds") or runner.entry(n).get("seconds_so_far") or 0.0)
-                   for n in ("pretrain", "online")}
+        seconds = {
+            n: float(runner.entry(n).get("seconds") or runner.entry(n).get("seconds_so_far") or 0.0)
+            for n in ("pretrain", "online")
+        }
         done = {
-            "method": method.name, "type": method.type, "seed": seed, "budget": self.exp.budget,
+            "method": method.name,
+            "type": method.type,
+            "seed": seed,
+            "budget": self.exp.budget,
             "final": hist[-1].get("eval"),
-            "epochs": hist[-1]["epoch"], "updates": hist[-1]["step"],
+            "epochs": hist[-1]["epoch"],
+            "updates": hist[-1]["step"],
             "env_steps": int(sum(h["times"].get("rollout_env_steps", 0) for h in train_rows)),
             "history": [{"epoch": h["epoch"], "step": h["step"], "eval": h.get("eval")} for h in hist],
             "random_baseline": doc.get("random_baseline"),
-            "pretrain": {"kind": pre.get("kind", "pretrained checkpoint"), "updates": pre.get("updates", 0),
-                         "checkpoint": str(start), "seconds": pre.get("seconds")},
+            "pretrain": {
+                "kind": pre.get("kind", "pretrained checkpoint"),
+                "updates": pre.get("updates", 0),
+                "checkpoint": str(start),
+                "seconds": pre.get("seconds"),
+            },
             "update_s": float(np.mean([h["times"]["update_s"] for h in train_rows])) if train_rows else None,
-            "online_seconds": seconds["online"], "seconds": seconds["pretrain"] + seconds["online"],
+            "online_seconds": seconds["online"],
+            "seconds": seconds["pretrain"] + seconds["online"],
             "checkpoint": str(run_dir / "online" / "checkpoints" / "last" / "pretrained_model"),
         }
         atomic_write_json(run_dir / DONE_FILE, done)
@@ -563,11 +707,27 @@ class Runner:
                 table[name]["seeds"] = [d["seed"] for d in runs]
         random_row = _summarise(got["random"], exp.tasks) if got["random"] else None
         curves = {name: _curves(runs, exp.tasks) for name, runs in got["methods"].items() if runs}
-        doc = {"name": exp.name, "tasks": list(exp.tasks), "seeds": exp.seeds, "budget": exp.budget,
-               "env_steps_per_run": exp.env_steps_per_run, "updates_per_run": exp.updates_per_run,
-               "table": table, "random_policy": random_row, "curves": curves,
-               "runs": {n: [{k: d.get(k) for k in ("seed", "epochs", "updates", "env_steps", "seconds", "update_s",
-                                                   "pretrain")} for d in runs] for n, runs in got["methods"].items()}}
+        doc = {
+            "name": exp.name,
+            "tasks": list(exp.tasks),
+            "seeds": exp.seeds,
+            "budget": exp.budget,
+            "env_steps_per_run": exp.env_steps_per_run,
+            "updates_per_run": exp.updates_per_run,
+            "table": table,
+            "random_policy": random_row,
+            "curves": curves,
+            "runs": {
+                n: [
+                    {
+                        k: d.get(k)
+                        for k in ("seed", "epochs", "updates", "env_steps", "seconds", "update_s", "pretrain")
+                    }
+                    for d in runs
+                ]
+                for n, runs in got["methods"].items()
+            },
+        }
         figs = {}
         if figures:
             figs = self.figures(got, curves, random_row)
@@ -581,11 +741,23 @@ class Runner:
 
         exp, figs = self.exp, {}
         if curves:
-            base = {"per_task": {t: v["mean"] for t, v in random_row["per_task"].items()},
-                    "multi_task": random_row["multi_task"]["mean"]} if random_row else None
-            figs["curves"] = str(viz.plot_method_curves(curves, exp.tasks, self.out / CURVES_PNG, baseline=base,
-                                                        title=f"{exp.name}: success with the validation instructions "
-                                                              f"(mean +- std over seeds)").name)
+            base = (
+                {
+                    "per_task": {t: v["mean"] for t, v in random_row["per_task"].items()},
+                    "multi_task": random_row["multi_task"]["mean"],
+                }
+                if random_row
+                else None
+            )
+            figs["curves"] = str(
+                viz.plot_method_curves(
+                    curves,
+                    exp.tasks,
+                    self.out / CURVES_PNG,
+                    baseline=base,
+                    title=f"{exp.name}: success with the validation instructions (mean +- std over seeds)",
+                ).name
+            )
         if exp.figures.get("tsne", True):
             try:
                 figs["tsne"] = str(tsne_figure(exp.tasks, self.out / TSNE_PNG).name)
@@ -596,10 +768,23 @@ class Runner:
             runs = got["methods"].get(name) or []
             if runs:
                 try:
-                    ckpt = self.run_dir(exp.method(name), int(runs[0]["seed"])) / "online" / "checkpoints" / "last"
-                    figs.update(imagined_figures(ckpt / "pretrained_model", exp.filtered, exp.tasks,
-                                                 self.out / IMAGINED_PNG, self.out / OPEN_LOOP_PNG,
-                                                 seed=int(runs[0]["seed"]), label=f"{name}, seed {runs[0]['seed']}"))
+                    ckpt = (
+                        self.run_dir(exp.method(name), int(runs[0]["seed"]))
+                        / "online"
+                        / "checkpoints"
+                        / "last"
+                    )
+                    figs.update(
+                        imagined_figures(
+                            ckpt / "pretrained_model",
+                            exp.filtered,
+                            exp.tasks,
+                            self.out / IMAGINED_PNG,
+                            self.out / OPEN_LOOP_PNG,
+                            seed=int(runs[0]["seed"]),
+                            label=f"{name}, seed {runs[0]['seed']}",
+                        )
+                    )
                 except Exception as exc:  # noqa: BLE001
                     log.warning("imagined-trajectory figure failed (%s: %s)", type(exc).__name__, exc)
         return figs
@@ -607,12 +792,15 @@ class Runner:
 
 def _summarise(evals: list[dict], tasks) -> dict:
     """Mean and std (over seeds, ddof 1 when there are two or more) of per-task and multi-task success."""
+
     def stat(values):
         v = np.asarray(values, float)
         return {"mean": float(v.mean()), "std": float(v.std(ddof=1)) if len(v) > 1 else 0.0, "n": int(len(v))}
 
-    return {"per_task": {t: stat([e["per_task"].get(t, np.nan) for e in evals]) for t in tasks},
-            "multi_task": stat([e["multi_task"] for e in evals])}
+    return {
+        "per_task": {t: stat([e["per_task"].get(t, np.nan) for e in evals]) for t in tasks},
+        "multi_task": stat([e["multi_task"] for e in evals]),
+    }
 
 
 def _curves(runs: list[dict], tasks) -> dict:
@@ -621,8 +809,16 @@ def _curves(runs: list[dict], tasks) -> dict:
     epochs = sorted(set.intersection(*(set(p) for p in per_seed))) if per_seed else []
     mean, std = {}, {}
     for key in (*tasks, "multi_task"):
-        vals = np.asarray([[p[e]["multi_task"] if key == "multi_task" else p[e]["per_task"].get(key, np.nan)
-                            for e in epochs] for p in per_seed], float)
+        vals = np.asarray(
+            [
+                [
+                    p[e]["multi_task"] if key == "multi_task" else p[e]["per_task"].get(key, np.nan)
+                    for e in epochs
+                ]
+                for p in per_seed
+            ],
+            float,
+        )
         mean[key] = vals.mean(0).tolist() if len(epochs) else []
         std[key] = (vals.std(0, ddof=1) if len(per_seed) > 1 else np.zeros(len(epochs))).tolist()
     return {"epochs": epochs, "mean": mean, "std": std, "seeds": len(per_seed)}
@@ -640,33 +836,52 @@ def _pct(s: dict | None) -> str:
 
 def _results_markdown(exp: Experiment, doc: dict) -> str:
     b = exp.budget
-    short = {"open_drawer": "open drawer", "close_drawer": "close drawer", "move_slider_left": "slider left",
-             "move_slider_right": "slider right", "turn_on_lightbulb": "lightbulb on", "turn_on_led": "LED on"}
+    short = {
+        "open_drawer": "open drawer",
+        "close_drawer": "close drawer",
+        "move_slider_left": "slider left",
+        "move_slider_right": "slider right",
+        "turn_on_lightbulb": "lightbulb on",
+        "turn_on_led": "LED on",
+    }
     lines = [f"# Experiment `{exp.name}`", ""]
     n_done = sum(len(v) for v in doc["runs"].values())
     n_all = len(exp.methods) * len(exp.seeds)
     lines += [f"{n_done} of {n_all} runs finished ({len(exp.methods)} methods x seeds {exp.seeds}).", ""]
-    offline_only = [n for n, runs in doc["runs"].items() if runs and all(d.get("env_steps") == 0 for d in runs)]
-    lines += ["## Budget (the same for every method and seed)", "",
-              f"- online phase: {_n(b['epochs'], 'epoch')} x ({_n(b['n_rollout'], 'rollout')} of {b['episode_steps']} "
-              f"steps, spread evenly over the {len(exp.tasks)} tasks; {_n(b['steps_per_epoch'], 'update')} of batch "
-              f"{b['batch_size']}) = "
-              f"**{exp.env_steps_per_run:,} env steps and {_n(f'{exp.updates_per_run:,}', 'update')} per run**; online "
-              f"buffer cap "
-              f"{b.get('n_max', 5000)} episodes, p_max {b.get('p_max', 0.5)}",
-              *([f"- {', '.join(offline_only)}: no env steps (learns from the offline data only; the same updates)"]
-                if offline_only else []),
-              f"- evaluation after every epoch: {_n(b['eval_episodes'], 'rollout')} per task of "
-              f"{b.get('eval_steps') or b['episode_steps']} steps with the held-out validation instruction, from start "
-              "states fixed per seed (the same for every method); the table is the final epoch",
-              f"- offline data: `{exp.offline}`; D_filtered (mixed with the online buffer): `{exp.filtered}`", ""]
+    offline_only = [
+        n for n, runs in doc["runs"].items() if runs and all(d.get("env_steps") == 0 for d in runs)
+    ]
+    lines += [
+        "## Budget (the same for every method and seed)",
+        "",
+        f"- online phase: {_n(b['epochs'], 'epoch')} x ({_n(b['n_rollout'], 'rollout')} of {b['episode_steps']} "
+        f"steps, spread evenly over the {len(exp.tasks)} tasks; {_n(b['steps_per_epoch'], 'update')} of batch "
+        f"{b['batch_size']}) = "
+        f"**{exp.env_steps_per_run:,} env steps and {_n(f'{exp.updates_per_run:,}', 'update')} per run**; online "
+        f"buffer cap "
+        f"{b.get('n_max', 5000)} episodes, p_max {b.get('p_max', 0.5)}",
+        *(
+            [
+                f"- {', '.join(offline_only)}: no env steps (learns from the offline data only; the same updates)"
+            ]
+            if offline_only
+            else []
+        ),
+        f"- evaluation after every epoch: {_n(b['eval_episodes'], 'rollout')} per task of "
+        f"{b.get('eval_steps') or b['episode_steps']} steps with the held-out validation instruction, from start "
+        "states fixed per seed (the same for every method); the table is the final epoch",
+        f"- offline data: `{exp.offline}`; D_filtered (mixed with the online buffer): `{exp.filtered}`",
+        "",
+    ]
     lines += ["| method | type | start of the online phase |", "|---|---|---|"]
     for m in exp.methods:
         if m.pretrained is not None:
             start = f"checkpoint `{m.pretrained}`"
         elif m.pretrain is not None:
-            start = (f"lerobot-train, {m.pretrain['steps']} updates of batch {m.pretrain.get('batch_size', 8)} on the "
-                     f"{m.pretrain.get('dataset', 'offline')} data")
+            start = (
+                f"lerobot-train, {m.pretrain['steps']} updates of batch {m.pretrain.get('batch_size', 8)} on the "
+                f"{m.pretrain.get('dataset', 'offline')} data"
+            )
         elif m.tokenizer_from:
             start = f"fresh, with the frozen pretrained tokenizer of {m.tokenizer_from}"
         else:
@@ -678,31 +893,46 @@ def _results_markdown(exp: Experiment, doc: dict) -> str:
     lines += [head, "|" + "---|" * (len(exp.tasks) + 3)]
     if doc.get("random_policy"):
         r = doc["random_policy"]
-        lines.append("| random policy | " + " | ".join(_pct(r["per_task"][t]) for t in exp.tasks)
-                     + f" | {_pct(r['multi_task'])} | {r['multi_task']['n']} |")
+        lines.append(
+            "| random policy | "
+            + " | ".join(_pct(r["per_task"][t]) for t in exp.tasks)
+            + f" | {_pct(r['multi_task'])} | {r['multi_task']['n']} |"
+        )
     for m in exp.methods:
         row = doc["table"].get(m.name)
         if row is None:
             lines.append(f"| {m.name} | " + " | ".join("-" for _ in exp.tasks) + " | - | 0 |")
             continue
-        lines.append(f"| {m.name} | " + " | ".join(_pct(row["per_task"][t]) for t in exp.tasks)
-                     + f" | **{_pct(row['multi_task'])}** | {row['multi_task']['n']} |")
+        lines.append(
+            f"| {m.name} | "
+            + " | ".join(_pct(row["per_task"][t]) for t in exp.tasks)
+            + f" | **{_pct(row['multi_task'])}** | {row['multi_task']['n']} |"
+        )
     lines += ["", "Std is the sample standard deviation over seeds (0 with one seed).", ""]
-    lines += ["## Runs", "", "| method | seed | epochs | updates | env steps | s / update | pretraining | wall (min) |",
-              "|---|---|---|---|---|---|---|---|"]
+    lines += [
+        "## Runs",
+        "",
+        "| method | seed | epochs | updates | env steps | s / update | pretraining | wall (min) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for name, runs in doc["runs"].items():
         for d in runs:
             pre = d.get("pretrain") or {}
             us = d.get("update_s")
-            lines.append(f"| {name} | {d['seed']} | {d['epochs']} | {d['updates']} | {d['env_steps']} | "
-                         f"{'-' if us is None else f'{us:.3f}'} | {pre.get('kind', '-')}, {pre.get('updates', 0)} updates"
-                         f" | {(d.get('seconds') or 0) / 60:.1f} |")
+            lines.append(
+                f"| {name} | {d['seed']} | {d['epochs']} | {d['updates']} | {d['env_steps']} | "
+                f"{'-' if us is None else f'{us:.3f}'} | {pre.get('kind', '-')}, {pre.get('updates', 0)} updates"
+                f" | {(d.get('seconds') or 0) / 60:.1f} |"
+            )
     figs = doc.get("figures") or {}
     if figs:
         lines += ["", "## Figures", ""]
-        for key, title in (("curves", "success over epochs per task"), ("tsne", "t-SNE of the instruction embeddings "
-                           "(circles: training, triangles: validation)"), ("imagined", "imagined trajectories under "
-                           "the actor, decoded to images"), ("open_loop", "open-loop imagination with recorded actions")):
+        for key, title in (
+            ("curves", "success over epochs per task"),
+            ("tsne", "t-SNE of the instruction embeddings (circles: training, triangles: validation)"),
+            ("imagined", "imagined trajectories under the actor, decoded to images"),
+            ("open_loop", "open-loop imagination with recorded actions"),
+        ):
             if key in figs:
                 lines.append(f"- {title}: ![{key}]({figs[key]})")
     return "\n".join(lines) + "\n"
@@ -723,12 +953,21 @@ def tsne_figure(tasks, out: Path, seed: int = 0) -> Path:
         if task.val_instruction:
             texts.append(task.val_instruction), labels.append(t), held.append(True)
     emb = registry_encoder("minilm").encode(texts).numpy()
-    return viz.plot_instruction_tsne(emb, labels, out, markers=held, seed=seed,
-                                     title="all-MiniLM-L6-v2 instruction embeddings (t-SNE)")
+    return viz.plot_instruction_tsne(
+        emb, labels, out, markers=held, seed=seed, title="all-MiniLM-L6-v2 instruction embeddings (t-SNE)"
+    )
 
 
-def imagined_figures(ckpt: Path, dataset_root: Path, tasks, out: Path, open_loop_out: Path | None = None,
-                     seed: int = 0, label: str = "", max_tasks: int = 6) -> dict:
+def imagined_figures(
+    ckpt: Path,
+    dataset_root: Path,
+    tasks,
+    out: Path,
+    open_loop_out: Path | None = None,
+    seed: int = 0,
+    label: str = "",
+    max_tasks: int = 6,
+) -> dict:
     """Imagined trajectories of a LIMT checkpoint: from real start frames of ``dataset_root``, the actor with
     each task's validation instruction drives the world model for H steps; frames decoded by the tokenizer.
     With ``open_loop_out`` also the diagnostics' open-loop figure (recorded actions, recorded frames beside)."""
@@ -737,8 +976,8 @@ def imagined_figures(ckpt: Path, dataset_root: Path, tasks, out: Path, open_loop
     from limt_lerobot import viz
     from limt_lerobot.data.keys import IMAGE_KEY, STATE_KEY
     from limt_lerobot.diagnostics import held_out_batch, world_model_report
-    from limt_lerobot.features import batch_tasks
     from limt_lerobot.evaluation import load_policy
+    from limt_lerobot.features import batch_tasks
     from limt_lerobot.tasks import get_task, task_index
 
     policy = load_policy(ckpt, device="cpu")
@@ -750,22 +989,39 @@ def imagined_figures(ckpt: Path, dataset_root: Path, tasks, out: Path, open_loop
     k = min(len(tasks), batch[IMAGE_KEY].shape[0])
     # each task starts from a window of its own episodes where there is one (a state where it is feasible)
     tid = batch_tasks(batch).ids.tolist()
-    rows_idx = [next((j for j, v in enumerate(tid) if v == task_index(t)), i) for i, t in enumerate(tasks[:k])]
+    rows_idx = [
+        next((j for j, v in enumerate(tid) if v == task_index(t)), i) for i, t in enumerate(tasks[:k])
+    ]
     images, state = batch[IMAGE_KEY][rows_idx, 0].float(), batch[STATE_KEY][rows_idx, 0].float()
     texts = [get_task(t).val_instruction for t in tasks[:k]]
     with torch.no_grad():
         model = policy.model
         pro = model.normalize_proprio(state)
         tokens = model.tokenize(images, pro)
-        im = model.imagine(tokens, pro, model.embed_instructions(texts), model.embed_ac_instructions(texts), h,
-                           deterministic_policy=True)
+        im = model.imagine(
+            tokens,
+            pro,
+            model.embed_instructions(texts),
+            model.embed_ac_instructions(texts),
+            h,
+            deterministic_policy=True,
+        )
         dec = model.tokenizer.decode_tokens(im.tokens.flatten(0, 1)).images.view(k, h + 1, *images.shape[1:])
     rows = []
     for i in range(k):
-        frames = [images[i].permute(1, 2, 0).numpy()] + [dec[i, j].permute(1, 2, 0).numpy() for j in range(1, h + 1)]
+        frames = [images[i].permute(1, 2, 0).numpy()] + [
+            dec[i, j].permute(1, 2, 0).numpy() for j in range(1, h + 1)
+        ]
         rows.append((f"{tasks[i]}", frames, im.rewards[i].tolist()))
-    figs = {"imagined": str(viz.save_imagined_rows(
-        rows, out, title=f"imagined under the actor with the validation instruction ({label}); r: predicted reward").name)}
+    figs = {
+        "imagined": str(
+            viz.save_imagined_rows(
+                rows,
+                out,
+                title=f"imagined under the actor with the validation instruction ({label}); r: predicted reward",
+            ).name
+        )
+    }
     if open_loop_out is not None:
         world_model_report(policy, batch, seed=seed, png_path=open_loop_out)
         if Path(open_loop_out).is_file():
@@ -774,7 +1030,9 @@ def imagined_figures(ckpt: Path, dataset_root: Path, tasks, out: Path, open_loop
 
 
 # ------------------------------------------------------------------------------------------------ entry
-def run_experiment(config: str | Path, output_dir: str | Path | None = None, results_only: bool = False) -> dict:
+def run_experiment(
+    config: str | Path, output_dir: str | Path | None = None, results_only: bool = False
+) -> dict:
     """Run (or resume) the experiment of ``config``; with ``results_only`` just rewrite results and figures."""
     exp = load_experiment(config, output_dir)
     runner = Runner(exp)
@@ -801,8 +1059,10 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = draccus.parse(ExperimentCommandConfig, args=argv, prog="limt experiment")
     if not cfg.config:
-        print("limt experiment: error: pass --config=EXPERIMENT.json (e.g. configs/experiments/cpu.json)",
-              file=sys.stderr)
+        print(
+            "limt experiment: error: pass --config=EXPERIMENT.json (e.g. configs/experiments/cpu.json)",
+            file=sys.stderr,
+        )
         return 2
     with contextlib.suppress(Exception):
         from lerobot.utils.utils import init_logging

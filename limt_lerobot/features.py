@@ -64,7 +64,9 @@ class InputSpec:
         return self.state_dim >= REGISTRY_STATE_DIM
 
 
-def resolve_inputs(config, policy: str, image_key: str | None = None, scene_key: str | None = None) -> InputSpec:
+def resolve_inputs(
+    config, policy: str, image_key: str | None = None, scene_key: str | None = None
+) -> InputSpec:
     """The ``InputSpec`` of a config's features; a ValueError names what is missing and what is there."""
     inputs = dict(config.input_features or {})
     outputs = dict(config.output_features or {})
@@ -80,20 +82,26 @@ def resolve_inputs(config, policy: str, image_key: str | None = None, scene_key:
     if action is None:
         missing.append("action (the robot action, any size)")
     if missing:
-        raise ValueError(f"{policy} needs these features, which the dataset/env does not provide: {'; '.join(missing)}. "
-                         f"Features present: {describe_features(inputs, outputs)}. (A camera under another name is "
-                         "picked with --policy.image_key, or renamed with --rename_map.)")
+        raise ValueError(
+            f"{policy} needs these features, which the dataset/env does not provide: {'; '.join(missing)}. "
+            f"Features present: {describe_features(inputs, outputs)}. (A camera under another name is "
+            "picked with --policy.image_key, or renamed with --rename_map.)"
+        )
     key = image_key or cams[0]
     shape = tuple(inputs[key].shape)
     if len(shape) != 3 or shape[0] != 3:
         raise ValueError(f"{policy}: the camera {key} must be an RGB image (3, H, W), got shape {shape}")
     state_shape, action_shape = tuple(inputs[STATE_KEY].shape), tuple(action.shape)
     if len(state_shape) != 1 or len(action_shape) != 1:
-        raise ValueError(f"{policy}: {STATE_KEY} and action must be vectors, got shapes {state_shape} and {action_shape}")
+        raise ValueError(
+            f"{policy}: {STATE_KEY} and action must be vectors, got shapes {state_shape} and {action_shape}"
+        )
     if scene_key is not None:
         if scene_key not in inputs:
-            raise ValueError(f"{policy}: scene_state_key={scene_key!r} is not an input feature; features present: "
-                             f"{describe_features(inputs)}")
+            raise ValueError(
+                f"{policy}: scene_state_key={scene_key!r} is not an input feature; features present: "
+                f"{describe_features(inputs)}"
+            )
         scene = scene_key if tuple(inputs[scene_key].shape) == (SCENE_DIM,) else None
     else:
         scene = next((k for k in SCENE_KEYS if k in inputs and tuple(inputs[k].shape) == (SCENE_DIM,)), None)
@@ -118,23 +126,31 @@ def batch_tasks(batch: dict, device=None) -> BatchTasks:
         t = batch[TASK_ID_KEY]
         ids = t.reshape(t.shape[0], -1)[:, 0].long()
         if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= len(ALL_TASKS)):
-            raise ValueError(f"{TASK_ID_KEY} holds {ids.tolist()}, outside the task registry's ids [0, {len(ALL_TASKS)}) "
-                             "(the data contract: the registry index of the frame's task)")
+            raise ValueError(
+                f"{TASK_ID_KEY} holds {ids.tolist()}, outside the task registry's ids [0, {len(ALL_TASKS)}) "
+                "(the data contract: the registry index of the frame's task)"
+            )
         return BatchTasks(ids, True, TASK_ID_KEY)
     texts = batch.get("task")
     if isinstance(texts, str):
         texts = [texts]
     names = [task_of_instruction(t) for t in texts] if texts is not None else []
     if texts is not None and names and all(n is not None for n in names):
-        return BatchTasks(torch.tensor([task_index(n) for n in names], device=device), True, "task (registry)")
+        return BatchTasks(
+            torch.tensor([task_index(n) for n in names], device=device), True, "task (registry)"
+        )
     if TASK_INDEX_KEY in batch:
         t = batch[TASK_INDEX_KEY]
         t = torch.as_tensor(t)
-        return BatchTasks(t.reshape(t.shape[0], -1)[:, 0].long().to(device or t.device), False, TASK_INDEX_KEY)
+        return BatchTasks(
+            t.reshape(t.shape[0], -1)[:, 0].long().to(device or t.device), False, TASK_INDEX_KEY
+        )
     unknown = [t for t, n in zip(texts or [], names) if n is None][:3]
-    raise KeyError(f"the batch names no task the policy can identify: no {TASK_ID_KEY}, no {TASK_INDEX_KEY}, and "
-                   f"instructions not in the task registry (e.g. {unknown}); train from a LeRobot dataset (its "
-                   f"task_index) or one written by limt-dataset (its {TASK_ID_KEY})")
+    raise KeyError(
+        f"the batch names no task the policy can identify: no {TASK_ID_KEY}, no {TASK_INDEX_KEY}, and "
+        f"instructions not in the task registry (e.g. {unknown}); train from a LeRobot dataset (its "
+        f"task_index) or one written by limt-dataset (its {TASK_ID_KEY})"
+    )
 
 
 def relabel_unavailable(spec: InputSpec, dataset_features: dict, tasks, policy: str) -> str | None:
@@ -144,13 +160,19 @@ def relabel_unavailable(spec: InputSpec, dataset_features: dict, tasks, policy: 
     unknown = [t for t in tasks if task_of_instruction(t) is None]
     reasons = []
     if TASK_ID_KEY not in dataset_features and (unknown or not tasks):
-        reasons.append(f"its tasks are not in the task registry (no {TASK_ID_KEY}; instructions such as {unknown[:2]})")
+        reasons.append(
+            f"its tasks are not in the task registry (no {TASK_ID_KEY}; instructions such as {unknown[:2]})"
+        )
     if spec.scene_key is None:
         reasons.append(f"it has no 24-d scene state ({' or '.join(SCENE_KEYS)})")
     if not spec.registry_state:
-        reasons.append(f"its {STATE_KEY} has {spec.state_dim} values, not CALVIN's 7 TCP/gripper values first")
+        reasons.append(
+            f"its {STATE_KEY} has {spec.state_dim} values, not CALVIN's 7 TCP/gripper values first"
+        )
     reason = "; ".join(reasons) or None
     if REWARD_KEY not in dataset_features and reason:
-        raise ValueError(f"{policy} needs rewards: the dataset has no {REWARD_KEY} feature, and the task registry cannot "
-                         f"compute them because {reason}. Add a {REWARD_KEY} feature (float32, shape (1,)) to the dataset.")
+        raise ValueError(
+            f"{policy} needs rewards: the dataset has no {REWARD_KEY} feature, and the task registry cannot "
+            f"compute them because {reason}. Add a {REWARD_KEY} feature (float32, shape (1,)) to the dataset."
+        )
     return reason

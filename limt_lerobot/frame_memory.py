@@ -34,16 +34,26 @@ class FrameMemory:
         chunk: rows decoded per pass.
     """
 
-    def __init__(self, dataset, columns: list[str] | None = None, image_size: int | None = None,
-                 chunk: int = 1024, progress: bool = True):
+    def __init__(
+        self,
+        dataset,
+        columns: list[str] | None = None,
+        image_size: int | None = None,
+        chunk: int = 1024,
+        progress: bool = True,
+    ):
         from tqdm.auto import tqdm
 
         meta = dataset.meta
         if meta.video_keys:
-            raise ValueError(f"frames in memory read image frames stored in the dataset; {meta.video_keys} of "
-                             f"{meta.root} are videos")
+            raise ValueError(
+                f"frames in memory read image frames stored in the dataset; {meta.video_keys} of "
+                f"{meta.root} are videos"
+            )
         if getattr(dataset, "episodes", None) is not None:
-            raise ValueError("FrameMemory reads whole datasets; make an episode subset with `limt-dataset filter`")
+            raise ValueError(
+                "FrameMemory reads whole datasets; make an episode subset with `limt-dataset filter`"
+            )
         hf = dataset.hf_dataset
         names = [c for c in hf.column_names if c not in _LANGUAGE_COLUMNS]
         keep = names if columns is None else [c for c in columns if c in names]
@@ -53,8 +63,12 @@ class FrameMemory:
         self.image_keys = [k for k in keep if k in meta.camera_keys]
         cols = hf.select_columns(keep)
         parts: dict[str, list[Tensor]] = {k: [] for k in keep}
-        for a in tqdm(range(0, len(cols), chunk), desc=f"decoding frames of {meta.root.name}", leave=False,
-                      disable=not progress or len(cols) <= chunk):
+        for a in tqdm(
+            range(0, len(cols), chunk),
+            desc=f"decoding frames of {meta.root.name}",
+            leave=False,
+            disable=not progress or len(cols) <= chunk,
+        ):
             part = cols[a : a + chunk]
             for k in keep:
                 if k in self.image_keys:
@@ -85,8 +99,12 @@ class FrameMemory:
             from lerobot.datasets.feature_utils import get_delta_indices
 
             self.delta_indices = get_delta_indices(dataset.delta_timestamps, dataset.fps)
-        log.info("%d frames of %s in memory (%.0f MB of images)", n, meta.root,
-                 sum(self.data[k].numel() for k in self.image_keys) / 2**20)
+        log.info(
+            "%d frames of %s in memory (%.0f MB of images)",
+            n,
+            meta.root,
+            sum(self.data[k].numel() for k in self.image_keys) / 2**20,
+        )
 
     def __len__(self) -> int:
         return len(self.data["index"])
@@ -97,10 +115,16 @@ class FrameMemory:
 
     def rows_of(self, index: Tensor | np.ndarray) -> np.ndarray:
         """Dataset frame indices (the ``index`` column) -> rows; a KeyError names indices not held here."""
-        idx = np.asarray(index.reshape(-1).long().cpu() if torch.is_tensor(index) else index, np.int64).reshape(-1)
-        if len(idx) and (idx.max() >= len(self.row_of_index) or idx.min() < 0 or (self.row_of_index[idx] < 0).any()):
-            raise KeyError(f"frame indices {idx.tolist()[:4]}... are not in the dataset held in memory; the batch must "
-                           "come from that dataset")
+        idx = np.asarray(
+            index.reshape(-1).long().cpu() if torch.is_tensor(index) else index, np.int64
+        ).reshape(-1)
+        if len(idx) and (
+            idx.max() >= len(self.row_of_index) or idx.min() < 0 or (self.row_of_index[idx] < 0).any()
+        ):
+            raise KeyError(
+                f"frame indices {idx.tolist()[:4]}... are not in the dataset held in memory; the batch must "
+                "come from that dataset"
+            )
         return self.row_of_index[idx]
 
     def window_rows(self, rows: np.ndarray, offsets: list[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -113,8 +137,9 @@ class FrameMemory:
         v = self.data[key][torch.as_tensor(rows)]
         return v.float() / 255.0 if key in self.image_keys else v
 
-    def batch(self, rows: np.ndarray, delta_indices: dict[str, list[int]] | None = None,
-              id_offset: int = 0) -> dict:
+    def batch(
+        self, rows: np.ndarray, delta_indices: dict[str, list[int]] | None = None, id_offset: int = 0
+    ) -> dict:
         """The collated items of ``rows`` as ``dataset[row]`` gives them (``delta_indices``: default the dataset's),
         with ``FRAME_ID_KEY`` (B, T) when some key is windowed: the rows of the windowed camera (else of a
         windowed key), plus ``id_offset``."""

@@ -34,7 +34,9 @@ class Fixture:
     direction: tuple[float, float, float]
 
     def at(self, joint_value: float) -> np.ndarray:
-        return np.asarray(self.point, np.float64) + float(joint_value) * np.asarray(self.direction, np.float64)
+        return np.asarray(self.point, np.float64) + float(joint_value) * np.asarray(
+            self.direction, np.float64
+        )
 
 
 @dataclass(frozen=True)

@@ -124,17 +124,23 @@ class _Cached:
         wm, k = self.wm, self.wm.config.tokens_per_frame
         if self.ws != ws:
             self.cache.reset()
-            x = wm.embed_blocks(self.tok[:, ws:c + 1], self.act[:, ws:c + 1], self.lang[:, ws:c + 1])
+            x = wm.embed_blocks(self.tok[:, ws : c + 1], self.act[:, ws : c + 1], self.lang[:, ws : c + 1])
             self.ws = ws
         else:
             # Frame c's last slot was sampled but not yet fed.
-            x = torch.cat([wm.embed_obs(self.tok[:, c, k - 1:k], k - 1), wm.embed_lang(self.lang[:, c]),
-                           wm.embed_action(self.act[:, c], self.tok[:, c])], dim=1)
+            x = torch.cat(
+                [
+                    wm.embed_obs(self.tok[:, c, k - 1 : k], k - 1),
+                    wm.embed_lang(self.lang[:, c]),
+                    wm.embed_action(self.act[:, c], self.tok[:, c]),
+                ],
+                dim=1,
+            )
         return wm.forward_step(self.cache, x)[:, -1]
 
     def token_hidden(self, f: int, j: int, ws: int) -> torch.Tensor:
         prev = self.tok[:, f - 1] if f - 1 >= ws else None  # hints never cross the window start
-        x = self.wm.embed_obs(self.tok[:, f, j:j + 1], j, prev)
+        x = self.wm.embed_obs(self.tok[:, f, j : j + 1], j, prev)
         return self.wm.forward_step(self.cache, x)[:, -1]
 
 
@@ -145,7 +151,9 @@ class _Recompute:
         self.wm, self.tok, self.act, self.lang = wm, tok, act, lang_blocks
 
     def _last(self, ws: int, f_end: int, n_positions: int) -> torch.Tensor:
-        x = self.wm.embed_blocks(self.tok[:, ws:f_end + 1], self.act[:, ws:f_end + 1], self.lang[:, ws:f_end + 1])
+        x = self.wm.embed_blocks(
+            self.tok[:, ws : f_end + 1], self.act[:, ws : f_end + 1], self.lang[:, ws : f_end + 1]
+        )
         return self.wm.transformer(x[:, :n_positions])[:, -1]
 
     def action_hidden(self, c: int, ws: int) -> torch.Tensor:
@@ -155,9 +163,25 @@ class _Recompute:
         return self._last(ws, f, (f - ws) * self.wm.config.block_size + j + 1)
 
 
-def _rollout(wm: WorldModel, policy_fn: PolicyFn, start_tokens: torch.Tensor, lang: torch.Tensor, horizon: int,
-             *, context_tokens, context_actions, start_proprio, start_scene, proprio_decoder, temperature, greedy,
-             deterministic_policy, policy_grad, action_transform, backend_cls) -> ImagineOutput:
+def _rollout(
+    wm: WorldModel,
+    policy_fn: PolicyFn,
+    start_tokens: torch.Tensor,
+    lang: torch.Tensor,
+    horizon: int,
+    *,
+    context_tokens,
+    context_actions,
+    start_proprio,
+    start_scene,
+    proprio_decoder,
+    temperature,
+    greedy,
+    deterministic_policy,
+    policy_grad,
+    action_transform,
+    backend_cls,
+) -> ImagineOutput:
     cfg = wm.config
     k, a_dim = cfg.tokens_per_frame, cfg.action_dim
     if start_tokens.dim() != 2 or start_tokens.shape[1] != k:
@@ -172,11 +196,15 @@ def _rollout(wm: WorldModel, policy_fn: PolicyFn, start_tokens: torch.Tensor, la
     n_ctx = 0
     if context_tokens is not None:
         if context_tokens.dim() != 3 or context_tokens.shape[0] != b or context_tokens.shape[2] != k:
-            raise ValueError(f"context_tokens must be (B, C, K) = ({b}, C, {k}), got {tuple(context_tokens.shape)}")
+            raise ValueError(
+                f"context_tokens must be (B, C, K) = ({b}, C, {k}), got {tuple(context_tokens.shape)}"
+            )
         n_ctx = context_tokens.shape[1]
         if context_actions is None or context_actions.shape != (b, n_ctx, a_dim):
             got = None if context_actions is None else tuple(context_actions.shape)
-            raise ValueError(f"context_actions must be (B, C, A) = {(b, n_ctx, a_dim)} with context_tokens, got {got}")
+            raise ValueError(
+                f"context_actions must be (B, C, A) = {(b, n_ctx, a_dim)} with context_tokens, got {got}"
+            )
     elif context_actions is not None:
         raise ValueError("context_actions given without context_tokens")
 
@@ -197,17 +225,23 @@ def _rollout(wm: WorldModel, policy_fn: PolicyFn, start_tokens: torch.Tensor, la
         proprio = torch.zeros(b, horizon + 1, cfg.proprio_dim, dtype=dt, device=dev)
         if start_proprio is not None:
             if start_proprio.shape != (b, cfg.proprio_dim):
-                raise ValueError(f"start_proprio must be (B, {cfg.proprio_dim}), got {tuple(start_proprio.shape)}")
+                raise ValueError(
+                    f"start_proprio must be (B, {cfg.proprio_dim}), got {tuple(start_proprio.shape)}"
+                )
             proprio[:, 0] = start_proprio.to(dev, dt)
         elif proprio_decoder is not None:
             with torch.no_grad():
                 proprio[:, 0] = proprio_decoder(start_tokens.long().to(dev)).to(dt)
         else:
-            raise ValueError("the world model has a proprio head: pass start_proprio (B, P), the real normalised "
-                             "proprio of the start frame (or a proprio_decoder)")
+            raise ValueError(
+                "the world model has a proprio head: pass start_proprio (B, P), the real normalised "
+                "proprio of the start frame (or a proprio_decoder)"
+            )
     elif start_proprio is not None:
-        raise ValueError("start_proprio given but the world model has no proprio head and no proprio_decoder was "
-                         "passed, so later steps would have no proprio")
+        raise ValueError(
+            "start_proprio given but the world model has no proprio head and no proprio_decoder was "
+            "passed, so later steps would have no proprio"
+        )
     scene = None
     if wm.scene_head is not None:
         scene = torch.full((b, horizon + 1, cfg.scene_head_dim), float("nan"), dtype=dt, device=dev)
@@ -225,9 +259,13 @@ def _rollout(wm: WorldModel, policy_fn: PolicyFn, start_tokens: torch.Tensor, la
         for t in range(horizon):
             c = n_ctx + t
             with torch.set_grad_enabled(policy_grad and torch.is_grad_enabled()):
-                inp = PolicyInput(tokens=wm.to_api_order(tok[:, c]),
-                                  proprio=None if proprio is None else proprio[:, t],
-                                  scene=None if scene is None else scene[:, t], lang=lang, step=t)
+                inp = PolicyInput(
+                    tokens=wm.to_api_order(tok[:, c]),
+                    proprio=None if proprio is None else proprio[:, t],
+                    scene=None if scene is None else scene[:, t],
+                    lang=lang,
+                    step=t,
+                )
                 dist = policy_fn(inp)
                 if isinstance(dist, torch.Tensor):
                     a = dist
@@ -306,11 +344,24 @@ def imagine(
     action_transform: applied to the policy's action before the world model sees it (e.g. binarise the
     gripper as the env boundary does); the output keeps the untransformed actions.
     """
-    return _rollout(world_model, policy_fn, start_tokens, lang, horizon or world_model.config.horizon,
-                    context_tokens=context_tokens, context_actions=context_actions, start_proprio=start_proprio,
-                    start_scene=start_scene, proprio_decoder=proprio_decoder, temperature=temperature,
-                    greedy=greedy, deterministic_policy=deterministic_policy, policy_grad=policy_grad,
-                    action_transform=action_transform, backend_cls=_Cached)
+    return _rollout(
+        world_model,
+        policy_fn,
+        start_tokens,
+        lang,
+        horizon or world_model.config.horizon,
+        context_tokens=context_tokens,
+        context_actions=context_actions,
+        start_proprio=start_proprio,
+        start_scene=start_scene,
+        proprio_decoder=proprio_decoder,
+        temperature=temperature,
+        greedy=greedy,
+        deterministic_policy=deterministic_policy,
+        policy_grad=policy_grad,
+        action_transform=action_transform,
+        backend_cls=_Cached,
+    )
 
 
 def imagine_without_cache(
@@ -325,19 +376,36 @@ def imagine_without_cache(
 
     Under greedy decoding with a deterministic policy it gives the same outputs as ``imagine`` (and the same
     samples for the same RNG state, up to floating-point ties)."""
-    defaults = dict(context_tokens=None, context_actions=None, start_proprio=None, start_scene=None,
-                    proprio_decoder=None, temperature=1.0, greedy=False, deterministic_policy=False,
-                    policy_grad=False, action_transform=None)
+    defaults = dict(
+        context_tokens=None,
+        context_actions=None,
+        start_proprio=None,
+        start_scene=None,
+        proprio_decoder=None,
+        temperature=1.0,
+        greedy=False,
+        deterministic_policy=False,
+        policy_grad=False,
+        action_transform=None,
+    )
     unknown = set(kwargs) - set(defaults)
     if unknown:
         raise TypeError(f"imagine_without_cache got unexpected arguments {sorted(unknown)}")
     defaults.update(kwargs)
-    return _rollout(world_model, policy_fn, start_tokens, lang, horizon or world_model.config.horizon,
-                    backend_cls=_Recompute, **defaults)
+    return _rollout(
+        world_model,
+        policy_fn,
+        start_tokens,
+        lang,
+        horizon or world_model.config.horizon,
+        backend_cls=_Recompute,
+        **defaults,
+    )
 
 
-def lambda_returns(rewards: torch.Tensor, values: torch.Tensor, ends: torch.Tensor | None, gamma: float,
-                   lam: float) -> torch.Tensor:
+def lambda_returns(
+    rewards: torch.Tensor, values: torch.Tensor, ends: torch.Tensor | None, gamma: float, lam: float
+) -> torch.Tensor:
     """The paper's V^lambda (appendix, Policy learning), bootstrapped from v(s_H).
 
     V_t = r_t + gamma_t * ((1 - lam) * v(s_{t+1}) + lam * V_{t+1}) for t < H, V_H = v(s_H), with
@@ -345,8 +413,10 @@ def lambda_returns(rewards: torch.Tensor, values: torch.Tensor, ends: torch.Tens
     rewards (B, H), values (B, H+1) = v(s_0..s_H), ends (B, H) bool or None. Returns (B, H) V_0..V_{H-1}.
     """
     if rewards.dim() != 2 or values.shape != (rewards.shape[0], rewards.shape[1] + 1):
-        raise ValueError(f"rewards must be (B, H) and values (B, H+1); got {tuple(rewards.shape)} and "
-                         f"{tuple(values.shape)}")
+        raise ValueError(
+            f"rewards must be (B, H) and values (B, H+1); got {tuple(rewards.shape)} and "
+            f"{tuple(values.shape)}"
+        )
     if ends is not None and ends.shape != rewards.shape:
         raise ValueError(f"ends must be (B, H) = {tuple(rewards.shape)}, got {tuple(ends.shape)}")
     h = rewards.shape[1]

@@ -86,21 +86,32 @@ class PhaseRunner:
         n = len(phases)
         for i, ph in enumerate(phases, 1):
             entry = self.state["phases"].get(ph.name, {})
-            fresh = entry.get("fingerprint") == ph.fingerprint or (self.adopt_unrecorded and "fingerprint" not in entry)
-            if fresh and ph.done():  # complete with these settings (maybe killed just before it was marked so)
+            fresh = entry.get("fingerprint") == ph.fingerprint or (
+                self.adopt_unrecorded and "fingerprint" not in entry
+            )
+            if (
+                fresh and ph.done()
+            ):  # complete with these settings (maybe killed just before it was marked so)
                 if not entry.get("done"):
                     entry.update(done=True, seconds=entry.get("seconds_so_far"))
                     self.save()
-                self.say(f"[{i}/{n}] {ph.name}: complete, skipped (ran in {format_seconds(entry.get('seconds'))})")
+                self.say(
+                    f"[{i}/{n}] {ph.name}: complete, skipped (ran in {format_seconds(entry.get('seconds'))})"
+                )
                 continue
             if not fresh:
                 for path in ph.outputs:
                     if Path(path).exists():
-                        self.say(f"[{i}/{n}] {ph.name}: settings changed since {path} was written; redoing it")
+                        self.say(
+                            f"[{i}/{n}] {ph.name}: settings changed since {path} was written; redoing it"
+                        )
                         shutil.rmtree(path)
-            self.state["phases"][ph.name] = {"fingerprint": ph.fingerprint, "done": False,
-                                             "seconds_before": entry.get("seconds_so_far", 0.0) if fresh else 0.0,
-                                             "commands": entry.get("commands", []) if fresh else []}
+            self.state["phases"][ph.name] = {
+                "fingerprint": ph.fingerprint,
+                "done": False,
+                "seconds_before": entry.get("seconds_so_far", 0.0) if fresh else 0.0,
+                "commands": entry.get("commands", []) if fresh else [],
+            }
             self.save()
             self.say(f"[{i}/{n}] {ph.name}: {ph.describe}" if ph.describe else f"[{i}/{n}] {ph.name}")
             t0 = time.perf_counter()
@@ -138,8 +149,14 @@ def offline_env(torch_threads: int = 0, **extra: str) -> dict:
     return env
 
 
-def run_logged(argv: Sequence[str], log: Path, env: dict | None = None, cwd: str | Path | None = None,
-               echo: bool = False, what: str = "") -> None:
+def run_logged(
+    argv: Sequence[str],
+    log: Path,
+    env: dict | None = None,
+    cwd: str | Path | None = None,
+    echo: bool = False,
+    what: str = "",
+) -> None:
     """Run ``argv`` with its output appended to ``log`` (and to the terminal with ``echo``); a non-zero exit
     raises :class:`PhaseError` with the log's last lines."""
     log = Path(log)
@@ -147,8 +164,13 @@ def run_logged(argv: Sequence[str], log: Path, env: dict | None = None, cwd: str
     with open(log, "ab") as f:
         f.write(f"\n# {time.strftime('%Y-%m-%d %H:%M:%S')} $ {' '.join(map(str, argv))}\n".encode())
         f.flush()
-        proc = subprocess.Popen(list(map(str, argv)), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
-                                cwd=None if cwd is None else str(cwd))
+        proc = subprocess.Popen(
+            list(map(str, argv)),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            env=env,
+            cwd=None if cwd is None else str(cwd),
+        )
         try:
             for chunk in iter(lambda: proc.stdout.read1(65536), b""):
                 f.write(chunk)
@@ -165,8 +187,9 @@ def run_logged(argv: Sequence[str], log: Path, env: dict | None = None, cwd: str
             raise
     if rc != 0:
         tail = log.read_text(errors="replace").splitlines()[-25:]
-        raise PhaseError(f"{what or Path(argv[0]).name} failed (exit {rc}):\n" + "\n".join(tail)
-                         + f"\nFull log: {log}.")
+        raise PhaseError(
+            f"{what or Path(argv[0]).name} failed (exit {rc}):\n" + "\n".join(tail) + f"\nFull log: {log}."
+        )
 
 
 def lerobot_train_step(out_dir: Path) -> int | None:
@@ -178,9 +201,16 @@ def lerobot_train_step(out_dir: Path) -> int | None:
         return None
 
 
-def lerobot_train(out_dir: Path, args: Sequence[str], log: Path, env: dict | None = None,
-                  cwd: str | Path | None = None, echo: bool = False, say: Callable[[str], None] | None = None,
-                  what: str = "lerobot-train") -> Path:
+def lerobot_train(
+    out_dir: Path,
+    args: Sequence[str],
+    log: Path,
+    env: dict | None = None,
+    cwd: str | Path | None = None,
+    echo: bool = False,
+    say: Callable[[str], None] | None = None,
+    what: str = "lerobot-train",
+) -> Path:
     """``lerobot-train args --output_dir=out_dir``, or, when ``out_dir`` holds a checkpoint, the resume of that run
     (its own ``train_config.json``). Returns the last checkpoint's ``pretrained_model``."""
     out_dir = Path(out_dir)
@@ -190,10 +220,18 @@ def lerobot_train(out_dir: Path, args: Sequence[str], log: Path, env: dict | Non
             say(f"lerobot-train: resuming {out_dir} from step {lerobot_train_step(out_dir)}")
         argv = [f"--config_path={last / 'train_config.json'}", "--resume=true"]
     else:
-        shutil.rmtree(out_dir, ignore_errors=True)  # lerobot-train refuses an existing folder without a checkpoint
+        shutil.rmtree(
+            out_dir, ignore_errors=True
+        )  # lerobot-train refuses an existing folder without a checkpoint
         argv = [*args, f"--output_dir={out_dir}"]
-    run_logged(console_command("lerobot-train", "lerobot.scripts.lerobot_train") + argv, log, env=env, cwd=cwd,
-               echo=echo, what=what)
+    run_logged(
+        console_command("lerobot-train", "lerobot.scripts.lerobot_train") + argv,
+        log,
+        env=env,
+        cwd=cwd,
+        echo=echo,
+        what=what,
+    )
     if not (last / "model.safetensors").is_file():
         raise PhaseError(f"{what} finished without {last}; log: {log}")
     return last

@@ -45,8 +45,9 @@ class ResizeImagesProcessorStep(ObservationProcessorStep):
     def get_config(self) -> dict[str, Any]:
         return {"image_keys": list(self.image_keys), "size": self.size}
 
-    def transform_features(self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
-                           ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
         obs = features.get(PipelineFeatureType.OBSERVATION, {})
         for key in self.image_keys:
             if key in obs:
@@ -54,14 +55,20 @@ class ResizeImagesProcessorStep(ObservationProcessorStep):
         return features
 
 
-def make_pre_post_processors(config, dataset_stats: dict | None = None, image_size: int | None = None,
-                             image_keys: list[str] | None = None):
+def make_pre_post_processors(
+    config,
+    dataset_stats: dict | None = None,
+    image_size: int | None = None,
+    image_keys: list[str] | None = None,
+):
     """LeRobot's default pipelines (rename -> batch -> device -> normalise; unnormalise -> cpu) with the camera
     resize between device and normalisation."""
     from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
     s = make_default_policy_processor_steps(config, dataset_stats)
-    resize = ResizeImagesProcessorStep(image_keys=list(image_keys or []), size=int(image_size or config.image_size))
+    resize = ResizeImagesProcessorStep(
+        image_keys=list(image_keys or []), size=int(image_size or config.image_size)
+    )
     return make_policy_processor_pipelines(
         input_steps=[s.rename_observations, s.add_batch_dim, s.to_device, resize, s.normalize],
         output_steps=[s.unnormalize, s.to_cpu],

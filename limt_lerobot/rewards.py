@@ -77,7 +77,10 @@ def _reward_table(geometry: str) -> RewardTable:
 
 def task_ids(tasks) -> np.ndarray:
     """Task names (or ids) -> int64 ids (B,)."""
-    return np.asarray([t if isinstance(t, (int, np.integer)) else ALL_TASKS.index(get_task(t).name) for t in tasks], np.int64)
+    return np.asarray(
+        [t if isinstance(t, (int, np.integer)) else ALL_TASKS.index(get_task(t).name) for t in tasks],
+        np.int64,
+    )
 
 
 def _check(proprio, scene, prev_scene):
@@ -123,19 +126,32 @@ def reward_torch(task_id, proprio, scene, prev_scene, geometry=None):
         "...dk,...k->...d", torch.as_tensor(tab.goal_matrix, device=dev, dtype=dt)[tid], scene
     )
     diff = proprio - goal
-    diff = torch.cat([diff[..., :3], torch.remainder(diff[..., 3:6] + math.pi, 2 * math.pi) - math.pi, diff[..., 6:]], -1)
+    diff = torch.cat(
+        [diff[..., :3], torch.remainder(diff[..., 3:6] + math.pi, 2 * math.pi) - math.pi, diff[..., 6:]], -1
+    )
     dist = torch.linalg.vector_norm(diff * torch.as_tensor(F_S, device=dev, dtype=dt), dim=-1)
     idx = torch.as_tensor(tab.scene_index, device=dev)[tid].unsqueeze(-1)
     s = torch.gather(scene, -1, idx).squeeze(-1)
     s_prev = torch.gather(prev_scene, -1, idx).squeeze(-1)
     desired = torch.as_tensor(tab.desired, device=dev, dtype=dt)[tid]
     bonus = BETA_B * ((s - desired).abs() < LIGHT_TOLERANCE).to(dt)
-    progress = BETA_C * torch.sign(desired - s_prev) * (s - s_prev) * torch.as_tensor(tab.has_progress, device=dev)[tid].to(dt)
+    progress = (
+        BETA_C
+        * torch.sign(desired - s_prev)
+        * (s - s_prev)
+        * torch.as_tensor(tab.has_progress, device=dev)[tid].to(dt)
+    )
     return 1.0 - dist + torch.where(torch.as_tensor(tab.boolean, device=dev)[tid], bonus, progress)
 
 
-def episode_rewards(task: str, proprio: np.ndarray, scene: np.ndarray, next_proprio_last=None, next_scene_last=None,
-                    geometry=None) -> np.ndarray:
+def episode_rewards(
+    task: str,
+    proprio: np.ndarray,
+    scene: np.ndarray,
+    next_proprio_last=None,
+    next_scene_last=None,
+    geometry=None,
+) -> np.ndarray:
     """Per-frame ``next.reward`` of an episode: r_t from (state t+1, state t).
 
     proprio (T, 7), scene (T, 24) are the episode's states; the state after the last frame is
@@ -143,7 +159,17 @@ def episode_rewards(task: str, proprio: np.ndarray, scene: np.ndarray, next_prop
     """
     proprio = np.asarray(proprio, np.float32)
     scene = np.asarray(scene, np.float32)
-    nxt_p = np.concatenate([proprio[1:], (proprio[-1:] if next_proprio_last is None else np.asarray(next_proprio_last, np.float32)[None])])
-    nxt_s = np.concatenate([scene[1:], (scene[-1:] if next_scene_last is None else np.asarray(next_scene_last, np.float32)[None])])
+    nxt_p = np.concatenate(
+        [
+            proprio[1:],
+            (proprio[-1:] if next_proprio_last is None else np.asarray(next_proprio_last, np.float32)[None]),
+        ]
+    )
+    nxt_s = np.concatenate(
+        [
+            scene[1:],
+            (scene[-1:] if next_scene_last is None else np.asarray(next_scene_last, np.float32)[None]),
+        ]
+    )
     tid = task_ids([task])[0]
     return reward_np(tid, nxt_p, nxt_s, scene, geometry)

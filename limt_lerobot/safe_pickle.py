@@ -20,15 +20,34 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-__all__ = ["UnsafePickleError", "RestrictedUnpickler", "restricted_load", "restricted_load_npy", "SAFE_GLOBALS"]
+__all__ = [
+    "UnsafePickleError",
+    "RestrictedUnpickler",
+    "restricted_load",
+    "restricted_load_npy",
+    "SAFE_GLOBALS",
+]
 
 
 class UnsafePickleError(ValueError):
     """A pickle referenced a global outside the allowed set (or was otherwise unreadable safely)."""
 
 
-_BUILTIN_NAMES = ("dict", "list", "tuple", "set", "frozenset", "str", "int", "float", "bool", "complex",
-                  "bytes", "bytearray", "slice")
+_BUILTIN_NAMES = (
+    "dict",
+    "list",
+    "tuple",
+    "set",
+    "frozenset",
+    "str",
+    "int",
+    "float",
+    "bool",
+    "complex",
+    "bytes",
+    "bytearray",
+    "slice",
+)
 
 
 def _numpy_multiarray():
@@ -43,7 +62,9 @@ def _numpy_multiarray():
 def _latin1_encode(text: str, encoding: str = "utf-8") -> bytes:
     # Protocol-2 pickles spell bytes as _codecs.encode(str, "latin1"); allow only that use.
     if encoding.lower().replace("_", "-") not in ("latin1", "latin-1", "iso-8859-1"):
-        raise UnsafePickleError(f"pickle calls _codecs.encode with encoding {encoding!r}; only latin1 is allowed")
+        raise UnsafePickleError(
+            f"pickle calls _codecs.encode with encoding {encoding!r}; only latin1 is allowed"
+        )
     return text.encode("latin1")
 
 
@@ -88,8 +109,14 @@ class RestrictedUnpickler(pickle.Unpickler):
     is used in error messages.
     """
 
-    def __init__(self, file: BinaryIO, *, allowed: Iterable[tuple[str, str]] | None = None,
-                 source_name: str = "<stream>", encoding: str = "ASCII"):
+    def __init__(
+        self,
+        file: BinaryIO,
+        *,
+        allowed: Iterable[tuple[str, str]] | None = None,
+        source_name: str = "<stream>",
+        encoding: str = "ASCII",
+    ):
         super().__init__(file, encoding=encoding)
         self._allowed = set(allowed or ())
         for item in self._allowed:
@@ -110,11 +137,17 @@ class RestrictedUnpickler(pickle.Unpickler):
         )
 
     def persistent_load(self, pid: Any) -> Any:
-        raise UnsafePickleError(f"refusing to unpickle {self._source_name!r}: it uses persistent ids ({pid!r})")
+        raise UnsafePickleError(
+            f"refusing to unpickle {self._source_name!r}: it uses persistent ids ({pid!r})"
+        )
 
 
-def restricted_load(path_or_file: str | os.PathLike | BinaryIO,
-                    allowed: set[tuple[str, str]] | None = None, *, encoding: str = "ASCII") -> Any:
+def restricted_load(
+    path_or_file: str | os.PathLike | BinaryIO,
+    allowed: set[tuple[str, str]] | None = None,
+    *,
+    encoding: str = "ASCII",
+) -> Any:
     """Unpickle ``path_or_file`` allowing only plain containers, numpy arrays/dtypes/scalars and ``allowed``.
 
     ``encoding`` is passed to the unpickler (use ``"latin1"`` for numpy arrays pickled by Python 2).
@@ -136,8 +169,9 @@ def _load(fh: BinaryIO, allowed, name: str, encoding: str) -> Any:
         raise UnsafePickleError(f"could not unpickle {name!r}: {exc}") from exc
 
 
-def restricted_load_npy(path: str | os.PathLike, allowed: set[tuple[str, str]] | None = None, *,
-                        encoding: str = "ASCII") -> Any:
+def restricted_load_npy(
+    path: str | os.PathLike, allowed: set[tuple[str, str]] | None = None, *, encoding: str = "ASCII"
+) -> Any:
     """Load a ``.npy`` file, unpickling object arrays with the restricted unpickler.
 
     Plain (non-object) arrays are read with ``numpy.load(allow_pickle=False)``. Object arrays (what
@@ -162,7 +196,9 @@ def restricted_load_npy(path: str | os.PathLike, allowed: set[tuple[str, str]] |
         payload = fh.read()
     arr = _load(io.BytesIO(payload), allowed, str(path), encoding)
     if not isinstance(arr, np.ndarray):
-        raise UnsafePickleError(f"{path}: expected a pickled numpy array after the .npy header, got {type(arr)}")
+        raise UnsafePickleError(
+            f"{path}: expected a pickled numpy array after the .npy header, got {type(arr)}"
+        )
     if tuple(arr.shape) != tuple(shape):
         raise ValueError(f"{path}: header says shape {shape} but the payload has shape {arr.shape}")
     return arr.item() if arr.shape == () else arr

@@ -48,8 +48,21 @@ BUTTON_THRESHOLD = 0.5 * (JOINT_RANGES["button"][0] + JOINT_RANGES["button"][1])
 ROBOT_BASE_POS = (-0.34, -0.46, 0.24)
 # CALVIN's neutral evaluation pose (robot_obs layout).
 NEUTRAL_ROBOT_OBS = (
-    0.02587, -0.23131, 0.57128, 3.09045, -0.02909, 1.50014, 0.08,
-    -1.21779, 1.03988, 2.11978, -2.34205, -0.87016, 1.64119, 0.55345, 1.0,
+    0.02587,
+    -0.23131,
+    0.57128,
+    3.09045,
+    -0.02909,
+    1.50014,
+    0.08,
+    -1.21779,
+    1.03988,
+    2.11978,
+    -2.34205,
+    -0.87016,
+    1.64119,
+    0.55345,
+    1.0,
 )
 EULER_DOWN = (math.pi, 0.0, math.pi / 2)  # gripper pointing down, fingers closing along world x
 CONTROL_HZ = 30
@@ -111,6 +124,7 @@ def contact_point(fixture: tuple, joint_value: float) -> tuple[float, float, flo
     """World position of a fixture's contact point when its joint is at ``joint_value``."""
     (px, py, pz), (dx, dy, dz) = fixture
     return (px + dx * joint_value, py + dy * joint_value, pz + dz * joint_value)
+
 
 # ---------------------------------------------------------------- action (7,): relative TCP motion, gripper
 ACTION_GRIPPER = 6

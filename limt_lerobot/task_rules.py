@@ -31,8 +31,10 @@ LIFT_HEIGHT = 0.05
 ON_SURFACE_TOLERANCE = 0.02  # a pushed block must stay on the surface (no lifting)
 _DOOR_INDEX = {"drawer": S.DRAWER, "slider": S.SLIDER}
 _LIGHT_INDEX = {"lightbulb": S.LIGHTBULB, "led": S.LED}
-NO_STATE_RULE = ("no state-based success rule: CALVIN decides it with contact information, so its success "
-                 "comes from the dataset's annotations")
+NO_STATE_RULE = (
+    "no state-based success rule: CALVIN decides it with contact information, so its success "
+    "comes from the dataset's annotations"
+)
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,15 @@ import numpy as np
 from limt_lerobot import scene as S
 from limt_lerobot.geometry import GEOMETRIES, Geometry, get_geometry
 from limt_lerobot.task_rules import (
-    DOOR_THRESHOLDS, NO_STATE_RULE, ContactRule, DoorRule, LiftRule, LightRule, PushRule, RotateRule, Rule,
+    DOOR_THRESHOLDS,
+    NO_STATE_RULE,
+    ContactRule,
+    DoorRule,
+    LiftRule,
+    LightRule,
+    PushRule,
+    RotateRule,
+    Rule,
 )
 
 
@@ -90,8 +98,10 @@ class Task:
         start = np.asarray(start_scene_obs, dtype=np.float64)
         now = np.asarray(scene_obs, dtype=np.float64)
         if start.shape[-1] != S.SCENE_OBS_DIM or now.shape[-1] != S.SCENE_OBS_DIM:
-            raise ValueError(f"{self.name}: scene_obs must have {S.SCENE_OBS_DIM} values, got {start.shape} "
-                             f"and {now.shape}")
+            raise ValueError(
+                f"{self.name}: scene_obs must have {S.SCENE_OBS_DIM} values, got {start.shape} "
+                f"and {now.shape}"
+            )
         if not self.rule.state_based:
             raise ValueError(f"task {self.name!r} has {NO_STATE_RULE}")
         return self.rule.success(start, now)
@@ -137,125 +147,151 @@ def _goals(geo: Geometry) -> dict[str, tuple]:
 
 
 def _spec(kind, goal, scene_index=None, desired=0.0) -> RewardSpec:
-    return RewardSpec(kind=kind, goal_base=goal[0], goal_terms=goal[1], scene_index=scene_index, desired=desired)
+    return RewardSpec(
+        kind=kind, goal_base=goal[0], goal_terms=goal[1], scene_index=scene_index, desired=desired
+    )
 
 
 # ------------------------------------------------------------------------------ instructions
 # This project's own paraphrases (not CALVIN's strings). The validation instruction of each task
 # appears in no training list; evaluation always uses it.
 _INSTRUCTIONS: dict[str, tuple[tuple[str, ...], str]] = {
-    "open_drawer": ((
-        "open the drawer",
-        "pull the drawer out",
-        "slide the drawer open",
-        "grab the drawer handle and pull",
-        "pull open the drawer under the desk",
-        "get the drawer open",
-        "draw the drawer towards you",
-        "pull on the handle of the drawer",
-        "make the drawer open",
-        "extend the drawer",
-        "tug the drawer open",
-        "open up the drawer below the table top",
-    ), "pull the lower drawer out until it is open"),
-    "close_drawer": ((
-        "close the drawer",
-        "push the drawer in",
-        "slide the drawer shut",
-        "shut the drawer",
-        "push the drawer back closed",
-        "get the drawer closed",
-        "press the drawer into the desk",
-        "push on the drawer handle to close it",
-        "make the drawer close",
-        "retract the drawer",
-        "shove the drawer shut",
-        "close up the drawer below the table top",
-    ), "push the open drawer back into the desk"),
-    "move_slider_left": ((
-        "move the slider to the left",
-        "slide the door to the left",
-        "push the sliding door left",
-        "shift the sliding panel to the left",
-        "move the sliding door leftwards",
-        "drag the slider over to the left",
-        "slide the cabinet door to the left side",
-        "push the slider towards the left",
-        "open the sliding door by moving it left",
-        "move the door of the cabinet left",
-        "shove the slider left",
-        "take the sliding door to the left end",
-    ), "nudge the cupboard's sliding panel over to the left"),
-    "move_slider_right": ((
-        "move the slider to the right",
-        "slide the door to the right",
-        "push the sliding door right",
-        "shift the sliding panel to the right",
-        "move the sliding door rightwards",
-        "drag the slider over to the right",
-        "slide the cabinet door to the right side",
-        "push the slider towards the right",
-        "move the sliding door by pushing it right",
-        "move the door of the cabinet right",
-        "shove the slider right",
-        "take the sliding door to the right end",
-    ), "nudge the cupboard's sliding panel over to the right"),
-    "turn_on_lightbulb": ((
-        "turn on the lightbulb",
-        "switch the lightbulb on",
-        "flip the switch up to light the bulb",
-        "make the lightbulb glow",
-        "push the switch up",
-        "light up the yellow bulb",
-        "turn the lamp on with the switch",
-        "raise the switch so the bulb turns on",
-        "switch on the yellow light",
-        "move the lever up to turn on the light",
-        "get the lightbulb to shine",
-        "use the lever to light the lamp",
-    ), "lift the little lever so that the yellow lamp comes on"),
-    "turn_off_lightbulb": ((
-        "turn off the lightbulb",
-        "switch the lightbulb off",
-        "flip the switch down to darken the bulb",
-        "make the lightbulb go dark",
-        "push the switch down",
-        "put out the yellow bulb",
-        "turn the lamp off with the switch",
-        "lower the switch so the bulb turns off",
-        "switch off the yellow light",
-        "move the lever down to turn off the light",
-        "stop the lightbulb from shining",
-        "use the lever to put the lamp out",
-    ), "drop the little lever so that the yellow lamp goes out"),
-    "turn_on_led": ((
-        "turn on the led",
-        "press the button to switch the green light on",
-        "push the button",
-        "light up the green led",
-        "make the green light come on",
-        "press down on the button",
-        "switch on the green lamp",
-        "hit the button to turn on the led",
-        "turn the green light on",
-        "activate the led with the button",
-        "tap the button so the green light glows",
-        "push the button down to light the led",
-    ), "give the round push-button a press so the green diode lights up"),
-    "turn_off_led": ((
-        "turn off the led",
-        "press the button to switch the green light off",
-        "push the button again",
-        "darken the green led",
-        "make the green light go out",
-        "press down on the button to turn the light off",
-        "switch off the green lamp",
-        "hit the button to turn off the led",
-        "turn the green light off",
-        "deactivate the led with the button",
-        "tap the button so the green light stops glowing",
-        "push the button down to put out the led",
-    ), "give the round push-button a press so the green diode goes dark"),
+    "open_drawer": (
+        (
+            "open the drawer",
+            "pull the drawer out",
+            "slide the drawer open",
+            "grab the drawer handle and pull",
+            "pull open the drawer under the desk",
+            "get the drawer open",
+            "draw the drawer towards you",
+            "pull on the handle of the drawer",
+            "make the drawer open",
+            "extend the drawer",
+            "tug the drawer open",
+            "open up the drawer below the table top",
+        ),
+        "pull the lower drawer out until it is open",
+    ),
+    "close_drawer": (
+        (
+            "close the drawer",
+            "push the drawer in",
+            "slide the drawer shut",
+            "shut the drawer",
+            "push the drawer back closed",
+            "get the drawer closed",
+            "press the drawer into the desk",
+            "push on the drawer handle to close it",
+            "make the drawer close",
+            "retract the drawer",
+            "shove the drawer shut",
+            "close up the drawer below the table top",
+        ),
+        "push the open drawer back into the desk",
+    ),
+    "move_slider_left": (
+        (
+            "move the slider to the left",
+            "slide the door to the left",
+            "push the sliding door left",
+            "shift the sliding panel to the left",
+            "move the sliding door leftwards",
+            "drag the slider over to the left",
+            "slide the cabinet door to the left side",
+            "push the slider towards the left",
+            "open the sliding door by moving it left",
+            "move the door of the cabinet left",
+            "shove the slider left",
+            "take the sliding door to the left end",
+        ),
+        "nudge the cupboard's sliding panel over to the left",
+    ),
+    "move_slider_right": (
+        (
+            "move the slider to the right",
+            "slide the door to the right",
+            "push the sliding door right",
+            "shift the sliding panel to the right",
+            "move the sliding door rightwards",
+            "drag the slider over to the right",
+            "slide the cabinet door to the right side",
+            "push the slider towards the right",
+            "move the sliding door by pushing it right",
+            "move the door of the cabinet right",
+            "shove the slider right",
+            "take the sliding door to the right end",
+        ),
+        "nudge the cupboard's sliding panel over to the right",
+    ),
+    "turn_on_lightbulb": (
+        (
+            "turn on the lightbulb",
+            "switch the lightbulb on",
+            "flip the switch up to light the bulb",
+            "make the lightbulb glow",
+            "push the switch up",
+            "light up the yellow bulb",
+            "turn the lamp on with the switch",
+            "raise the switch so the bulb turns on",
+            "switch on the yellow light",
+            "move the lever up to turn on the light",
+            "get the lightbulb to shine",
+            "use the lever to light the lamp",
+        ),
+        "lift the little lever so that the yellow lamp comes on",
+    ),
+    "turn_off_lightbulb": (
+        (
+            "turn off the lightbulb",
+            "switch the lightbulb off",
+            "flip the switch down to darken the bulb",
+            "make the lightbulb go dark",
+            "push the switch down",
+            "put out the yellow bulb",
+            "turn the lamp off with the switch",
+            "lower the switch so the bulb turns off",
+            "switch off the yellow light",
+            "move the lever down to turn off the light",
+            "stop the lightbulb from shining",
+            "use the lever to put the lamp out",
+        ),
+        "drop the little lever so that the yellow lamp goes out",
+    ),
+    "turn_on_led": (
+        (
+            "turn on the led",
+            "press the button to switch the green light on",
+            "push the button",
+            "light up the green led",
+            "make the green light come on",
+            "press down on the button",
+            "switch on the green lamp",
+            "hit the button to turn on the led",
+            "turn the green light on",
+            "activate the led with the button",
+            "tap the button so the green light glows",
+            "push the button down to light the led",
+        ),
+        "give the round push-button a press so the green diode lights up",
+    ),
+    "turn_off_led": (
+        (
+            "turn off the led",
+            "press the button to switch the green light off",
+            "push the button again",
+            "darken the green led",
+            "make the green light go out",
+            "press down on the button to turn the light off",
+            "switch off the green lamp",
+            "hit the button to turn off the led",
+            "turn the green light off",
+            "deactivate the led with the button",
+            "tap the button so the green light stops glowing",
+            "push the button down to put out the led",
+        ),
+        "give the round push-button a press so the green diode goes dark",
+    ),
 }
 
 
@@ -279,7 +315,12 @@ def _push_instructions(color: str, side: str) -> tuple[tuple[str, ...], str]:
 
 # ------------------------------------------------------------------------------ the registry
 TARGET_TASKS: tuple[str, ...] = (
-    "open_drawer", "close_drawer", "move_slider_left", "move_slider_right", "turn_on_lightbulb", "turn_on_led",
+    "open_drawer",
+    "close_drawer",
+    "move_slider_left",
+    "move_slider_right",
+    "turn_on_lightbulb",
+    "turn_on_led",
 )
 TASK_WEIGHTS: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 2.0 / 3.0, 2.0 / 3.0)  # paper's w, same order
 
@@ -300,45 +341,89 @@ def _build() -> dict[str, Task]:
     drawer_hi, slider_hi = S.JOINT_RANGES["drawer"][1], S.JOINT_RANGES["slider"][1]
     switch_hi = S.JOINT_RANGES["switch"][1]
     drawer_th, slider_th = DOOR_THRESHOLDS["drawer"], DOOR_THRESHOLDS["slider"]
-    add("open_drawer", fixture("continuous", "drawer", S.DRAWER, drawer_hi),
-        DoorRule("drawer", drawer_th, (0.0, 0.05)), _INSTRUCTIONS["open_drawer"])
-    add("close_drawer", fixture("continuous", "drawer", S.DRAWER, 0.0),
-        DoorRule("drawer", -drawer_th, (0.17, drawer_hi)), _INSTRUCTIONS["close_drawer"])
-    add("move_slider_left", fixture("continuous", "slider_left", S.SLIDER, slider_hi),
-        DoorRule("slider", slider_th, (0.0, 0.07)), _INSTRUCTIONS["move_slider_left"])
-    add("move_slider_right", fixture("continuous", "slider_right", S.SLIDER, 0.0),
-        DoorRule("slider", -slider_th, (0.21, slider_hi)), _INSTRUCTIONS["move_slider_right"])
-    add("turn_on_lightbulb", fixture("boolean", "switch", S.LIGHTBULB, 1.0),
-        LightRule("lightbulb", 0, 1, (0.0, 0.025)), _INSTRUCTIONS["turn_on_lightbulb"])
-    add("turn_on_led", fixture("boolean", "button", S.LED, 1.0),
-        LightRule("led", 0, 1), _INSTRUCTIONS["turn_on_led"])
-    add("turn_off_lightbulb", fixture("boolean", "switch_down", S.LIGHTBULB, 0.0),
-        LightRule("lightbulb", 1, 0, (0.065, switch_hi)), _INSTRUCTIONS["turn_off_lightbulb"])
-    add("turn_off_led", fixture("boolean", "button", S.LED, 0.0),
-        LightRule("led", 1, 0), _INSTRUCTIONS["turn_off_led"])
+    add(
+        "open_drawer",
+        fixture("continuous", "drawer", S.DRAWER, drawer_hi),
+        DoorRule("drawer", drawer_th, (0.0, 0.05)),
+        _INSTRUCTIONS["open_drawer"],
+    )
+    add(
+        "close_drawer",
+        fixture("continuous", "drawer", S.DRAWER, 0.0),
+        DoorRule("drawer", -drawer_th, (0.17, drawer_hi)),
+        _INSTRUCTIONS["close_drawer"],
+    )
+    add(
+        "move_slider_left",
+        fixture("continuous", "slider_left", S.SLIDER, slider_hi),
+        DoorRule("slider", slider_th, (0.0, 0.07)),
+        _INSTRUCTIONS["move_slider_left"],
+    )
+    add(
+        "move_slider_right",
+        fixture("continuous", "slider_right", S.SLIDER, 0.0),
+        DoorRule("slider", -slider_th, (0.21, slider_hi)),
+        _INSTRUCTIONS["move_slider_right"],
+    )
+    add(
+        "turn_on_lightbulb",
+        fixture("boolean", "switch", S.LIGHTBULB, 1.0),
+        LightRule("lightbulb", 0, 1, (0.0, 0.025)),
+        _INSTRUCTIONS["turn_on_lightbulb"],
+    )
+    add(
+        "turn_on_led",
+        fixture("boolean", "button", S.LED, 1.0),
+        LightRule("led", 0, 1),
+        _INSTRUCTIONS["turn_on_led"],
+    )
+    add(
+        "turn_off_lightbulb",
+        fixture("boolean", "switch_down", S.LIGHTBULB, 0.0),
+        LightRule("lightbulb", 1, 0, (0.065, switch_hi)),
+        _INSTRUCTIONS["turn_off_lightbulb"],
+    )
+    add(
+        "turn_off_led",
+        fixture("boolean", "button", S.LED, 0.0),
+        LightRule("led", 1, 0),
+        _INSTRUCTIONS["turn_off_led"],
+    )
     for color in S.BLOCKS:
         sl = S.BLOCK_SLICES[color]
         for side, direction in (("left", -1.0), ("right", 1.0)):
             # the effector pushes from the far side of the block, so the goal sits opposite the motion
-            add(f"push_{color}_block_{side}",
+            add(
+                f"push_{color}_block_{side}",
                 lambda geo, c=color, d=direction, i=sl.start: _spec(
-                    "continuous", _block_goal(geo, c, -d * 0.04, 0.01), i, d * 10.0),
-                PushRule(color, direction), _push_instructions(color, side))
+                    "continuous", _block_goal(geo, c, -d * 0.04, 0.01), i, d * 10.0
+                ),
+                PushRule(color, direction),
+                _push_instructions(color, side),
+            )
     # CALVIN-only names (no play-table instructions)
     for color in S.BLOCKS:
         sl = S.BLOCK_SLICES[color]
         for side, direction in (("left", 1.0), ("right", -1.0)):  # CALVIN: left = counter-clockwise yaw
-            add(f"rotate_{color}_block_{side}",
+            add(
+                f"rotate_{color}_block_{side}",
                 lambda geo, c=color, d=direction, i=sl.start + 5: _spec(
-                    "continuous", _block_goal(geo, c, 0.0, 0.02), i, d * 10.0),
-                RotateRule(color, direction), in_playtable=False)
+                    "continuous", _block_goal(geo, c, 0.0, 0.02), i, d * 10.0
+                ),
+                RotateRule(color, direction),
+                in_playtable=False,
+            )
         for surface in ("table", "slider", "drawer"):
-            add(f"lift_{color}_block_{surface}",
-                lambda geo, c=color, i=sl.start + 2: _spec("continuous", _block_goal(geo, c, 0.0, 0.0), i, 10.0),
-                LiftRule(color), in_playtable=False)
+            add(
+                f"lift_{color}_block_{surface}",
+                lambda geo, c=color, i=sl.start + 2: _spec(
+                    "continuous", _block_goal(geo, c, 0.0, 0.0), i, 10.0
+                ),
+                LiftRule(color),
+                in_playtable=False,
+            )
     for name in ("place_in_slider", "place_in_drawer", "stack_block", "unstack_block", "push_into_drawer"):
-        add(name, lambda geo: _spec("continuous", _goals(geo)["neutral"]), ContactRule(),
-            in_playtable=False)
+        add(name, lambda geo: _spec("continuous", _goals(geo)["neutral"]), ContactRule(), in_playtable=False)
     return t
 
 

@@ -21,8 +21,12 @@ def _plt():
     return plt
 
 
-def plot_success_curves(history: Sequence[dict], out: str | Path, baseline: dict | None = None,
-                        title: str = "LIMT online: success with validation instructions") -> Path:
+def plot_success_curves(
+    history: Sequence[dict],
+    out: str | Path,
+    baseline: dict | None = None,
+    title: str = "LIMT online: success with validation instructions",
+) -> Path:
     """Success rate per task and the multi-task mean against the epoch.
 
     ``history``: entries ``{"epoch": e, "eval": {"per_task": {task: rate}, "multi_task": rate}}`` (the loop's
@@ -38,10 +42,24 @@ def plot_success_curves(history: Sequence[dict], out: str | Path, baseline: dict
         epochs = [h["epoch"] for h in rows]
         tasks = list(rows[-1]["eval"]["per_task"])
         for t in tasks:
-            ax.plot(epochs, [100 * h["eval"]["per_task"].get(t, np.nan) for h in rows], marker="o", ms=3, lw=1.2,
-                    alpha=0.8, label=t)
-        ax.plot(epochs, [100 * h["eval"]["multi_task"] for h in rows], color="black", lw=2.6, marker="o", ms=4,
-                label="multi-task (mean)")
+            ax.plot(
+                epochs,
+                [100 * h["eval"]["per_task"].get(t, np.nan) for h in rows],
+                marker="o",
+                ms=3,
+                lw=1.2,
+                alpha=0.8,
+                label=t,
+            )
+        ax.plot(
+            epochs,
+            [100 * h["eval"]["multi_task"] for h in rows],
+            color="black",
+            lw=2.6,
+            marker="o",
+            ms=4,
+            label="multi-task (mean)",
+        )
     if baseline is not None:
         ax.axhline(100 * baseline["multi_task"], color="grey", ls="--", lw=1.2, label="random policy (mean)")
     from matplotlib.ticker import MaxNLocator
@@ -108,9 +126,15 @@ def _tsne_numpy(x: np.ndarray, perplexity: float, seed: int = 0, iterations: int
     return y
 
 
-def plot_instruction_tsne(embeddings: np.ndarray, labels: Sequence[str], out: str | Path,
-                          markers: Sequence[bool] | None = None, perplexity: float = 5.0, seed: int = 0,
-                          title: str = "instruction embeddings (t-SNE)") -> Path:
+def plot_instruction_tsne(
+    embeddings: np.ndarray,
+    labels: Sequence[str],
+    out: str | Path,
+    markers: Sequence[bool] | None = None,
+    perplexity: float = 5.0,
+    seed: int = 0,
+    title: str = "instruction embeddings (t-SNE)",
+) -> Path:
     """t-SNE of instruction embeddings (N, D) coloured by task ``labels``; ``markers`` (N,) True marks a held-out
     (validation) instruction: circles are training instructions, triangles validation ones (the paper's figure)."""
     plt = _plt()
@@ -139,8 +163,13 @@ def plot_instruction_tsne(embeddings: np.ndarray, labels: Sequence[str], out: st
     return out
 
 
-def plot_method_curves(curves: dict[str, dict[str, list]], tasks: Sequence[str], out: str | Path,
-                       baseline: dict | None = None, title: str = "success with the validation instructions") -> Path:
+def plot_method_curves(
+    curves: dict[str, dict[str, list]],
+    tasks: Sequence[str],
+    out: str | Path,
+    baseline: dict | None = None,
+    title: str = "success with the validation instructions",
+) -> Path:
     """Success over epochs per task (one panel each, plus the multi-task mean), one line per method.
 
     ``curves[method] = {"epochs": [e...], "mean": {task or "multi_task": [rate...]}, "std": {...}}`` (rates in
@@ -165,7 +194,11 @@ def plot_method_curves(curves: dict[str, dict[str, list]], tasks: Sequence[str],
             ax.plot(x, m, marker="o", ms=2.5, lw=1.4, color=cmap(k % 10), label=method)
             ax.fill_between(x, m - sd, m + sd, color=cmap(k % 10), alpha=0.15, lw=0)
         if baseline is not None:
-            v = baseline.get("multi_task") if panel == "multi_task" else baseline.get("per_task", {}).get(panel)
+            v = (
+                baseline.get("multi_task")
+                if panel == "multi_task"
+                else baseline.get("per_task", {}).get(panel)
+            )
             if v is not None:
                 ax.axhline(100 * v, color="grey", ls="--", lw=1.0, label="random policy")
         ax.set_title("multi-task (mean)" if panel == "multi_task" else panel, fontsize=9)
@@ -180,8 +213,14 @@ def plot_method_curves(curves: dict[str, dict[str, list]], tasks: Sequence[str],
     for j in range(len(panels), rows * cols):
         axes[j // cols, j % cols].axis("off")
     handles, labels = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, labels, fontsize=8, loc="lower center", ncol=min(6, max(1, len(labels))),
-               bbox_to_anchor=(0.5, 0.0))
+    fig.legend(
+        handles,
+        labels,
+        fontsize=8,
+        loc="lower center",
+        ncol=min(6, max(1, len(labels))),
+        bbox_to_anchor=(0.5, 0.0),
+    )
     fig.suptitle(title, fontsize=10)
     fig.tight_layout(rect=(0, 0.07, 1, 0.96))
     fig.savefig(out)
@@ -189,8 +228,11 @@ def plot_method_curves(curves: dict[str, dict[str, list]], tasks: Sequence[str],
     return out
 
 
-def save_imagined_rows(rows: Sequence[tuple[str, Sequence[np.ndarray], Sequence[float] | None]], out: str | Path,
-                       title: str = "imagined trajectories (decoded by the tokenizer)") -> Path:
+def save_imagined_rows(
+    rows: Sequence[tuple[str, Sequence[np.ndarray], Sequence[float] | None]],
+    out: str | Path,
+    title: str = "imagined trajectories (decoded by the tokenizer)",
+) -> Path:
     """One row per trajectory: ``(label, frames (H, W, 3) uint8 or float in [0, 1], rewards or None)``; the first
     frame is the real start, the others the world model's imagination decoded to images."""
     plt = _plt()
@@ -224,7 +266,7 @@ _SCALE = 3  # 64 px frames drawn at 192 px
 _GREEN, _RED = (40, 160, 60), (200, 50, 40)
 
 
-def _caption(width: int, lines: Sequence[str], color) -> "Image":
+def _caption(width: int, lines: Sequence[str], color) -> "Image.Image":  # noqa: F821 (PIL is imported inside)
     from PIL import Image, ImageDraw
 
     img = Image.new("RGB", (width, 14 * len(lines) + 6), (255, 255, 255))
@@ -239,8 +281,9 @@ def _fit(text: str, width: int) -> str:
     return text if len(text) <= n else text[: n - 3] + "..."
 
 
-def save_switching_strip(segments: Sequence[tuple[str, str, bool, list[np.ndarray]]], out: str | Path,
-                         frames_per_segment: int = 5) -> Path:
+def save_switching_strip(
+    segments: Sequence[tuple[str, str, bool, list[np.ndarray]]], out: str | Path, frames_per_segment: int = 5
+) -> Path:
     """One row per segment (task, instruction, success): ``frames_per_segment`` frames across the segment."""
     from PIL import Image
 
@@ -249,15 +292,21 @@ def save_switching_strip(segments: Sequence[tuple[str, str, bool, list[np.ndarra
     rows = []
     for task, text, ok, frames in segments:
         idx = np.linspace(0, len(frames) - 1, min(frames_per_segment, len(frames))).round().astype(int)
-        tiles = [Image.fromarray(np.asarray(frames[i], np.uint8)).resize(
-            (frames[i].shape[1] * _SCALE, frames[i].shape[0] * _SCALE), Image.NEAREST) for i in idx]
+        tiles = [
+            Image.fromarray(np.asarray(frames[i], np.uint8)).resize(
+                (frames[i].shape[1] * _SCALE, frames[i].shape[0] * _SCALE), Image.NEAREST
+            )
+            for i in idx
+        ]
         w = sum(t.width for t in tiles) + 4 * (len(tiles) - 1)
         row_img = Image.new("RGB", (w, tiles[0].height), (255, 255, 255))
         x = 0
         for t in tiles:
             row_img.paste(t, (x, 0))
             x += t.width + 4
-        cap = _caption(w, [f"{task}: {'success' if ok else 'failure'}", _fit(f'"{text}"', w)], _GREEN if ok else _RED)
+        cap = _caption(
+            w, [f"{task}: {'success' if ok else 'failure'}", _fit(f'"{text}"', w)], _GREEN if ok else _RED
+        )
         rows.append((cap, row_img))
     width = max(r.width for _, r in rows)
     height = sum(c.height + r.height + 6 for c, r in rows)
@@ -272,8 +321,9 @@ def save_switching_strip(segments: Sequence[tuple[str, str, bool, list[np.ndarra
     return out
 
 
-def save_switching_gif(segments: Sequence[tuple[str, str, bool, list[np.ndarray]]], out: str | Path,
-                       fps: int = 10) -> Path:
+def save_switching_gif(
+    segments: Sequence[tuple[str, str, bool, list[np.ndarray]]], out: str | Path, fps: int = 10
+) -> Path:
     """Every frame of every segment, captioned with the current task, instruction and its final outcome."""
     from PIL import Image
 
@@ -282,10 +332,14 @@ def save_switching_gif(segments: Sequence[tuple[str, str, bool, list[np.ndarray]
     images = []
     for task, text, ok, frames in segments:
         for f in frames:
-            tile = Image.fromarray(np.asarray(f, np.uint8)).resize((f.shape[1] * _SCALE, f.shape[0] * _SCALE),
-                                                                   Image.NEAREST)
-            cap = _caption(tile.width, [f"{task}: {'success' if ok else 'failure'}", _fit(text, tile.width)],
-                           _GREEN if ok else _RED)
+            tile = Image.fromarray(np.asarray(f, np.uint8)).resize(
+                (f.shape[1] * _SCALE, f.shape[0] * _SCALE), Image.NEAREST
+            )
+            cap = _caption(
+                tile.width,
+                [f"{task}: {'success' if ok else 'failure'}", _fit(text, tile.width)],
+                _GREEN if ok else _RED,
+            )
             img = Image.new("RGB", (tile.width, tile.height + cap.height), (255, 255, 255))
             img.paste(cap, (0, 0))
             img.paste(tile, (0, cap.height))

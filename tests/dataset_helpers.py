@@ -16,8 +16,12 @@ def load_dataset(root: Path, windows: bool = False):
 
     delta = None
     if windows:
-        delta = {"observation.images.static": WINDOW, "observation.state": WINDOW, "action": WINDOW,
-                 "next.reward": WINDOW}
+        delta = {
+            "observation.images.static": WINDOW,
+            "observation.state": WINDOW,
+            "action": WINDOW,
+            "next.reward": WINDOW,
+        }
     return LeRobotDataset(f"local/{Path(root).name}", root=root, delta_timestamps=delta, video_backend="pyav")
 
 

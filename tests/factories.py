@@ -13,10 +13,12 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 
 def play_features(size: int = 64) -> dict[str, PolicyFeature]:
     """The input features of the project's own datasets."""
-    return {"observation.images.static": PolicyFeature(FeatureType.VISUAL, (3, size, size)),
-            "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
-            "observation.scene_state": PolicyFeature(FeatureType.STATE, (24,)),
-            "observation.task_id": PolicyFeature(FeatureType.STATE, (1,))}
+    return {
+        "observation.images.static": PolicyFeature(FeatureType.VISUAL, (3, size, size)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+        "observation.scene_state": PolicyFeature(FeatureType.STATE, (24,)),
+        "observation.task_id": PolicyFeature(FeatureType.STATE, (1,)),
+    }
 
 
 ACTION_FEATURES = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
@@ -48,12 +50,26 @@ def make_config(policy_type: str, **fields):
 
 
 # a LIMT small enough for CPU seconds; integer task ids (no MiniLM), no LPIPS
-TINY_LIMT = {"horizon": 2, "tokenizer.vocab_size": 16, "tokenizer.embed_dim": 8, "tokenizer.channels": 4,
-             "tokenizer.num_res_blocks": 1, "tokenizer.attn_resolutions": (), "tokenizer.batch_size": 8,
-             "tokenizer.perceptual_weight": 0.0, "world_model.embed_dim": 16, "world_model.num_layers": 1,
-             "world_model.num_heads": 2, "actor_critic.hidden_layers": 1, "actor_critic.hidden_dim": 16,
-             "language.encoder": "task_id", "language.actor_critic_encoder": "task_id",
-             "tokenizer_steps": 0, "world_model_steps": 0, "filtered_steps": 0}
+TINY_LIMT = {
+    "horizon": 2,
+    "tokenizer.vocab_size": 16,
+    "tokenizer.embed_dim": 8,
+    "tokenizer.channels": 4,
+    "tokenizer.num_res_blocks": 1,
+    "tokenizer.attn_resolutions": (),
+    "tokenizer.batch_size": 8,
+    "tokenizer.perceptual_weight": 0.0,
+    "world_model.embed_dim": 16,
+    "world_model.num_layers": 1,
+    "world_model.num_heads": 2,
+    "actor_critic.hidden_layers": 1,
+    "actor_critic.hidden_dim": 16,
+    "language.encoder": "task_id",
+    "language.actor_critic_encoder": "task_id",
+    "tokenizer_steps": 0,
+    "world_model_steps": 0,
+    "filtered_steps": 0,
+}
 
 
 # ------------------------------------------------------------------------------------------------ online tests
@@ -70,16 +86,36 @@ def make_tiny_policy(horizon: int = ONLINE_HORIZON, **overrides):
     from limt_lerobot.evaluation import ensure_plugins
 
     ensure_plugins()
-    feats = {"observation.images.static": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
-             "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
-             "observation.scene_state": PolicyFeature(FeatureType.STATE, (24,)),
-             "observation.task_id": PolicyFeature(FeatureType.STATE, (1,))}
-    kw = dict(input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
-              device="cpu", push_to_hub=False, horizon=horizon, vocab_size=16, tokenizer_embed_dim=8,
-              tokenizer_channels=4, tokenizer_res_blocks=1, tokenizer_attn_resolutions=(), tokenizer_batch_size=8,
-              wm_embed_dim=16, wm_layers=1, wm_heads=2, ac_hidden_layers=1, ac_width=16, perceptual_weight=0.0,
-              instruction_encoder="task_id", actor_critic_instruction="task_id", tokenizer_steps=0,
-              world_model_steps=0, filtered_steps=0)
+    feats = {
+        "observation.images.static": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+        "observation.scene_state": PolicyFeature(FeatureType.STATE, (24,)),
+        "observation.task_id": PolicyFeature(FeatureType.STATE, (1,)),
+    }
+    kw = dict(
+        input_features=feats,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+        device="cpu",
+        push_to_hub=False,
+        horizon=horizon,
+        vocab_size=16,
+        tokenizer_embed_dim=8,
+        tokenizer_channels=4,
+        tokenizer_res_blocks=1,
+        tokenizer_attn_resolutions=(),
+        tokenizer_batch_size=8,
+        wm_embed_dim=16,
+        wm_layers=1,
+        wm_heads=2,
+        ac_hidden_layers=1,
+        ac_width=16,
+        perceptual_weight=0.0,
+        instruction_encoder="task_id",
+        actor_critic_instruction="task_id",
+        tokenizer_steps=0,
+        world_model_steps=0,
+        filtered_steps=0,
+    )
     kw.update(overrides)
     cfg = make_config("limt", **kw)
     import torch
@@ -103,17 +139,38 @@ def as_episodes(rollouts, **info):
     """Rollouts as online-buffer episodes."""
     from limt_lerobot.online.buffer import OnlineEpisode
 
-    return [OnlineEpisode(r.images, r.robot_obs, r.scene_obs, r.actions, r.task, r.instruction, r.success,
-                          {"seed": r.seed, **info}) for r in rollouts]
+    return [
+        OnlineEpisode(
+            r.images,
+            r.robot_obs,
+            r.scene_obs,
+            r.actions,
+            r.task,
+            r.instruction,
+            r.success,
+            {"seed": r.seed, **info},
+        )
+        for r in rollouts
+    ]
 
 
 # ------------------------------------------------------------------------------------------------ lerobot-train tests
 # tiny model sizes for lerobot-train runs in the tests
 TINY = [
-    "--policy.tokenizer.vocab_size=32", "--policy.tokenizer.embed_dim=16", "--policy.tokenizer.channels=8",
-    "--policy.tokenizer.num_res_blocks=1", "--policy.tokenizer.batch_size=16", "--policy.tokenizer.perceptual_every=2",
-    "--policy.world_model.embed_dim=32", "--policy.world_model.num_layers=1", "--policy.world_model.num_heads=2", "--policy.actor_critic.hidden_layers=2",
-    "--policy.actor_critic.hidden_dim=32", "--policy.horizon=3", "--policy.actor_critic.bc_weight=1", "--policy.world_model.proprio_head_weight=10",
+    "--policy.tokenizer.vocab_size=32",
+    "--policy.tokenizer.embed_dim=16",
+    "--policy.tokenizer.channels=8",
+    "--policy.tokenizer.num_res_blocks=1",
+    "--policy.tokenizer.batch_size=16",
+    "--policy.tokenizer.perceptual_every=2",
+    "--policy.world_model.embed_dim=32",
+    "--policy.world_model.num_layers=1",
+    "--policy.world_model.num_heads=2",
+    "--policy.actor_critic.hidden_layers=2",
+    "--policy.actor_critic.hidden_dim=32",
+    "--policy.horizon=3",
+    "--policy.actor_critic.bc_weight=1",
+    "--policy.world_model.proprio_head_weight=10",
 ]
 TINY_KW = {a.split("=")[0].removeprefix("--policy."): a.split("=")[1] for a in TINY}
 
@@ -121,12 +178,20 @@ TINY_KW = {a.split("=")[0].removeprefix("--policy."): a.split("=")[1] for a in T
 def tiny_config(**kw):
     """The tiny LIMT config of the lerobot-train tests (``TINY``), on the project's features."""
     conv = {k: (float(v) if "." in v or "weight" in k else int(v)) for k, v in TINY_KW.items()}
-    feats = {"observation.images.static": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
-             "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
-             "observation.scene_state": PolicyFeature(FeatureType.STATE, (24,)),
-             "observation.task_id": PolicyFeature(FeatureType.STATE, (1,))}
-    return make_config("limt", input_features=feats, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
-                       device="cpu", push_to_hub=False, **{**conv, **kw})
+    feats = {
+        "observation.images.static": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (7,)),
+        "observation.scene_state": PolicyFeature(FeatureType.STATE, (24,)),
+        "observation.task_id": PolicyFeature(FeatureType.STATE, (1,)),
+    }
+    return make_config(
+        "limt",
+        input_features=feats,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+        device="cpu",
+        push_to_hub=False,
+        **{**conv, **kw},
+    )
 
 
 def run(cmd: list[str], timeout=900) -> subprocess.CompletedProcess:

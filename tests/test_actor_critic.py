@@ -5,8 +5,14 @@ import math
 import pytest
 import torch
 
-from limt_lerobot.models.actor_critic import (ActorCritic, ActorCriticConfig, BCBatch, ImaginedBatch, TanhNormal,
-                                              alive_mask)
+from limt_lerobot.models.actor_critic import (
+    ActorCritic,
+    ActorCriticConfig,
+    BCBatch,
+    ImaginedBatch,
+    TanhNormal,
+    alive_mask,
+)
 
 torch.set_num_threads(1)
 
@@ -46,7 +52,7 @@ def test_tanh_normal_log_prob_matches_change_of_variables():
     d = TanhNormal(mean, std)
     a = torch.tensor([[0.2, -0.7]])
     u = torch.atanh(a)
-    ref = torch.distributions.Normal(mean, std).log_prob(u).sum() - torch.log(1 - a ** 2).sum()
+    ref = torch.distributions.Normal(mean, std).log_prob(u).sum() - torch.log(1 - a**2).sum()
     torch.testing.assert_close(d.log_prob(a)[0], ref)
     torch.manual_seed(0)
     big = TanhNormal(mean.expand(20000, 2), std.expand(20000, 2))
@@ -93,8 +99,14 @@ def test_bandit_learns_instruction_dependent_actions(norm):
         with torch.no_grad():
             a = ac.dist(obs[:, 0], lang, pro[:, 0]).sample()
         r = -(a - TARGETS[task]).norm(dim=-1)
-        batch = ImaginedBatch(obs_emb=obs, lang=lang, proprio=pro, actions=a[:, None], rewards=r[:, None],
-                              ends=torch.ones(256, 1, dtype=torch.bool))
+        batch = ImaginedBatch(
+            obs_emb=obs,
+            lang=lang,
+            proprio=pro,
+            actions=a[:, None],
+            rewards=r[:, None],
+            ends=torch.ones(256, 1, dtype=torch.bool),
+        )
         loss, m = ac.compute_loss(batch)
         opt.zero_grad()
         loss.backward()
@@ -102,12 +114,21 @@ def test_bandit_learns_instruction_dependent_actions(norm):
         rets.append(m["imagined_return"])
     err, mode, task = evaluate()
     sep = (mode[task == 0].mean(0) - mode[task == 1].mean(0)).norm().item()
-    print(f"{norm}: mode error {err0:.3f} -> {err:.3f}, separation {sep:.2f} (targets 2.41 apart), "
-          f"return {sum(rets[:10]) / 10:.3f} -> {sum(rets[-10:]) / 10:.3f}, std {m['actor_std']:.3f}")
+    print(
+        f"{norm}: mode error {err0:.3f} -> {err:.3f}, separation {sep:.2f} (targets 2.41 apart), "
+        f"return {sum(rets[:10]) / 10:.3f} -> {sum(rets[-10:]) / 10:.3f}, std {m['actor_std']:.3f}"
+    )
     assert err < 0.25 and err < 0.3 * err0
     assert sep > 1.8
     assert sum(rets[-10:]) / 10 > sum(rets[:10]) / 10 + 0.5
-    for key in ["actor_entropy", "actor_std", "value_loss", "advantage_mean", "advantage_std", "imagined_return"]:
+    for key in [
+        "actor_entropy",
+        "actor_std",
+        "value_loss",
+        "advantage_mean",
+        "advantage_std",
+        "imagined_return",
+    ]:
         assert math.isfinite(m[key])
 
 
@@ -135,8 +156,14 @@ def test_multistep_reaching_raises_imagined_return():
                 pro[:, t + 1, :3] = x
                 acts.append(a)
                 rews.append(1 - (x - goals[task]).norm(dim=-1))
-        return ImaginedBatch(obs_emb=obs, lang=lang, proprio=pro, actions=torch.stack(acts, 1),
-                             rewards=torch.stack(rews, 1), ends=torch.zeros(b, h, dtype=torch.bool))
+        return ImaginedBatch(
+            obs_emb=obs,
+            lang=lang,
+            proprio=pro,
+            actions=torch.stack(acts, 1),
+            rewards=torch.stack(rews, 1),
+            ends=torch.zeros(b, h, dtype=torch.bool),
+        )
 
     first, last, vloss = [], [], []
     for step in range(200):
@@ -149,8 +176,10 @@ def test_multistep_reaching_raises_imagined_return():
         (first if step < 10 else last).append(m["imagined_reward"])
         vloss.append(m["value_loss"])
     start, end = sum(first) / len(first), sum(last[-10:]) / 10
-    print(f"reaching: mean imagined reward {start:.3f} -> {end:.3f}; value loss {vloss[0]:.3f} -> "
-          f"{sum(vloss[-10:]) / 10:.3f}")
+    print(
+        f"reaching: mean imagined reward {start:.3f} -> {end:.3f}; value loss {vloss[0]:.3f} -> "
+        f"{sum(vloss[-10:]) / 10:.3f}"
+    )
     assert end > start + 0.25
     assert sum(vloss[-10:]) / 10 < 0.5 * max(vloss[:10])
 
@@ -163,8 +192,12 @@ def test_behaviour_cloning_imitates_expert():
     expert[:, -1] = torch.tensor([1.0, -1.0])  # the gripper is exactly +-1 in the data
     for _ in range(200):
         task = torch.randint(0, 2, (256,))
-        bc = BCBatch(obs_emb=torch.randn(256, 2, 4), lang=INSTR[task], proprio=0.1 * torch.randn(256, 7),
-                     actions=expert[task])
+        bc = BCBatch(
+            obs_emb=torch.randn(256, 2, 4),
+            lang=INSTR[task],
+            proprio=0.1 * torch.randn(256, 7),
+            actions=expert[task],
+        )
         loss, m = ac.compute_loss(None, bc)
         opt.zero_grad()
         loss.backward()

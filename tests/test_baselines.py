@@ -18,9 +18,19 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from limt_lerobot.tasks import get_task, task_index
 
 TASKS = ("open_drawer", "turn_on_led")
-IMG, STATE, SCENE, TID = "observation.images.static", "observation.state", "observation.scene_state", "observation.task_id"
-TINY_SAC = dict(conv_channels=(4, 4, 4, 8), hidden_layers=1, hidden_dim=16, instruction_encoder="task_id",
-                standardize_instructions=True)
+IMG, STATE, SCENE, TID = (
+    "observation.images.static",
+    "observation.state",
+    "observation.scene_state",
+    "observation.task_id",
+)
+TINY_SAC = dict(
+    conv_channels=(4, 4, 4, 8),
+    hidden_layers=1,
+    hidden_dim=16,
+    instruction_encoder="task_id",
+    standardize_instructions=True,
+)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -32,8 +42,12 @@ def one_torch_thread():
 
 
 def features(size: int = 64):
-    return {IMG: PolicyFeature(FeatureType.VISUAL, (3, size, size)), STATE: PolicyFeature(FeatureType.STATE, (7,)),
-            SCENE: PolicyFeature(FeatureType.STATE, (24,)), TID: PolicyFeature(FeatureType.STATE, (1,))}
+    return {
+        IMG: PolicyFeature(FeatureType.VISUAL, (3, size, size)),
+        STATE: PolicyFeature(FeatureType.STATE, (7,)),
+        SCENE: PolicyFeature(FeatureType.STATE, (24,)),
+        TID: PolicyFeature(FeatureType.STATE, (1,)),
+    }
 
 
 def make(policy_type: str, size: int = 64, **kw):
@@ -48,9 +62,15 @@ def make(policy_type: str, size: int = 64, **kw):
         kw.setdefault("task_weights", (1.0,) * len(TASKS))
     from factories import make_config
 
-    cfg = make_config(policy_type, input_features=features(size),
-                      output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
-                      device="cpu", push_to_hub=False, target_tasks=TASKS, **kw)
+    cfg = make_config(
+        policy_type,
+        input_features=features(size),
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+        device="cpu",
+        push_to_hub=False,
+        target_tasks=TASKS,
+        **kw,
+    )
     torch.manual_seed(0)
     return get_policy_class(policy_type)(cfg)
 
@@ -62,11 +82,16 @@ def window_batch(b: int = 4, t: int = 2, size: int = 64, tasks=None, seed: int =
     shape = (b, max(t, 1))
     a = torch.rand(*shape, 7, generator=g) * 2 - 1
     a[..., 6] = torch.where(a[..., 6] >= 0, 1.0, -1.0)
-    batch = {IMG: torch.rand(*shape, 3, size, size, generator=g), STATE: torch.randn(*shape, 7, generator=g),
-             SCENE: torch.rand(*shape, 24, generator=g) * 0.1, "action": a, "next.reward": torch.randn(*shape, generator=g),
-             f"{STATE}_is_pad": torch.zeros(shape, dtype=torch.bool),
-             TID: torch.tensor([task_index(x) for x in tasks])[:, None].expand(shape),
-             "task": [get_task(x).train_instructions[i % 3] for i, x in enumerate(tasks)]}
+    batch = {
+        IMG: torch.rand(*shape, 3, size, size, generator=g),
+        STATE: torch.randn(*shape, 7, generator=g),
+        SCENE: torch.rand(*shape, 24, generator=g) * 0.1,
+        "action": a,
+        "next.reward": torch.randn(*shape, generator=g),
+        f"{STATE}_is_pad": torch.zeros(shape, dtype=torch.bool),
+        TID: torch.tensor([task_index(x) for x in tasks])[:, None].expand(shape),
+        "task": [get_task(x).train_instructions[i % 3] for i, x in enumerate(tasks)],
+    }
     if t == 0:
         batch = {k: (v[:, 0] if torch.is_tensor(v) else v) for k, v in batch.items()}
     return batch
@@ -74,15 +99,34 @@ def window_batch(b: int = 4, t: int = 2, size: int = 64, tasks=None, seed: int =
 
 def acting_obs(n: int = 2, size: int = 64, seed: int = 1) -> dict:
     g = torch.Generator().manual_seed(seed)
-    return {IMG: torch.rand(n, 3, size, size, generator=g), STATE: torch.randn(n, 7, generator=g),
-            "task": [get_task(TASKS[i % 2]).val_instruction for i in range(n)]}
+    return {
+        IMG: torch.rand(n, 3, size, size, generator=g),
+        STATE: torch.randn(n, 7, generator=g),
+        "task": [get_task(TASKS[i % 2]).val_instruction for i in range(n)],
+    }
 
 
 def tiny_limt_fields(**kw):
-    d = dict(horizon=2, vocab_size=16, tokenizer_embed_dim=8, tokenizer_channels=4, tokenizer_res_blocks=1,
-             tokenizer_attn_resolutions=(), tokenizer_batch_size=8, wm_embed_dim=16, wm_layers=1, wm_heads=2,
-             ac_hidden_layers=1, ac_width=16, perceptual_weight=0.0, instruction_encoder="task_id",
-             actor_critic_instruction="task_id", tokenizer_steps=0, world_model_steps=0, filtered_steps=0)
+    d = dict(
+        horizon=2,
+        vocab_size=16,
+        tokenizer_embed_dim=8,
+        tokenizer_channels=4,
+        tokenizer_res_blocks=1,
+        tokenizer_attn_resolutions=(),
+        tokenizer_batch_size=8,
+        wm_embed_dim=16,
+        wm_layers=1,
+        wm_heads=2,
+        ac_hidden_layers=1,
+        ac_width=16,
+        perceptual_weight=0.0,
+        instruction_encoder="task_id",
+        actor_critic_instruction="task_id",
+        tokenizer_steps=0,
+        world_model_steps=0,
+        filtered_steps=0,
+    )
     d.update(kw)
     return d
 
@@ -96,8 +140,14 @@ def mtsac_token():
 
     limt = make_tiny_policy()
     limt.model.proprio_mean.fill_(0.3)
-    cfg = mtsac_token_config(limt.config, hidden_layers=1, hidden_dim=16, instruction_encoder="task_id",
-                             target_tasks=TASKS, task_weights=(1.0, 1.0))
+    cfg = mtsac_token_config(
+        limt.config,
+        hidden_layers=1,
+        hidden_dim=16,
+        instruction_encoder="task_id",
+        target_tasks=TASKS,
+        task_weights=(1.0, 1.0),
+    )
     policy = MTSACPolicy(cfg)
     policy.copy_tokenizer_from(limt)
     return policy, limt
@@ -122,12 +172,18 @@ def test_each_baseline_updates_acts_and_reloads(case, tmp_path):
     before = {k: v.detach().clone() for k, v in policy.state_dict().items()}
     row = learner.update(window_batch(4, t))
     assert all(isinstance(v, float) for v in row.values()) and torch.isfinite(torch.tensor(row["loss"]))
-    changed = [k for k, v in policy.state_dict().items() if v.dtype.is_floating_point and not torch.equal(v, before[k])]
+    changed = [
+        k
+        for k, v in policy.state_dict().items()
+        if v.dtype.is_floating_point and not torch.equal(v, before[k])
+    ]
     assert changed, "one update changed no weight"
 
     obs = acting_obs()
     policy.reset()
-    assert learner.act(obs).shape == (2, 7) and policy.training  # the learner acts in eval mode, then restores
+    assert (
+        learner.act(obs).shape == (2, 7) and policy.training
+    )  # the learner acts in eval mode, then restores
     policy.eval()
     policy.reset()
     a = policy.select_action(obs)
@@ -141,7 +197,9 @@ def test_each_baseline_updates_acts_and_reloads(case, tmp_path):
     policy.save_pretrained(tmp_path)
     for proc in make_policy_processors(policy):
         proc.save_pretrained(tmp_path)
-    assert {"config.json", "model.safetensors", "policy_preprocessor.json"} <= {p.name for p in tmp_path.iterdir()}
+    assert {"config.json", "model.safetensors", "policy_preprocessor.json"} <= {
+        p.name for p in tmp_path.iterdir()
+    }
     again = load_policy(tmp_path)
     assert type(again) is type(policy) and again.config.type == policy.config.type
     again.reset()
@@ -153,7 +211,9 @@ def test_learner_interface_and_sampling_rules():
 
     sac, bc = make("mtsac", **TINY_SAC), make("lcbc", **TINY_SAC)
     assert isinstance(make_learner(sac, sac.config), Learner)
-    assert make_learner(sac, sac.config).online_ratio == 0.5 and make_learner(sac, sac.config).uses_online_data
+    assert (
+        make_learner(sac, sac.config).online_ratio == 0.5 and make_learner(sac, sac.config).uses_online_data
+    )
     assert not make_learner(bc, bc.config).uses_online_data  # LC-BC learns from the offline data only
     assert make_learner(bc, bc.config).online_ratio is None
 
@@ -174,9 +234,20 @@ def _bandit(steps: int, seed: int = 0):
     from limt_lerobot.online.learner import make_learner
 
     size = 32
-    policy = make("mtsac", size=size, image_size=size, conv_channels=(4, 4, 8), hidden_layers=2, hidden_dim=64,
-                  instruction_encoder="task_id", standardize_instructions=True, relabel_probability=0.0,
-                  random_shift=0, critic_lr=1e-3, actor_lr=1e-3)
+    policy = make(
+        "mtsac",
+        size=size,
+        image_size=size,
+        conv_channels=(4, 4, 8),
+        hidden_layers=2,
+        hidden_dim=64,
+        instruction_encoder="task_id",
+        standardize_instructions=True,
+        relabel_probability=0.0,
+        random_shift=0,
+        critic_lr=1e-3,
+        actor_lr=1e-3,
+    )
     learner = make_learner(policy, policy.config)
     g = torch.Generator().manual_seed(seed)
     n = 512
@@ -188,13 +259,21 @@ def _bandit(steps: int, seed: int = 0):
     losses = []
     for _ in range(steps):
         i = torch.randint(0, n, (32,), generator=g)
-        batch = {IMG: img.expand(32, -1, -1, -1, -1), STATE: st.expand(32, -1, -1), "action": acts[i, None],
-                 "next.reward": rew[i, None], TID: torch.tensor([task_index(TASKS[int(w)]) for w in which[i]])[:, None],
-                 "task": [get_task(TASKS[int(w)]).train_instructions[0] for w in which[i]]}
+        batch = {
+            IMG: img.expand(32, -1, -1, -1, -1),
+            STATE: st.expand(32, -1, -1),
+            "action": acts[i, None],
+            "next.reward": rew[i, None],
+            TID: torch.tensor([task_index(TASKS[int(w)]) for w in which[i]])[:, None],
+            "task": [get_task(TASKS[int(w)]).train_instructions[0] for w in which[i]],
+        }
         losses.append(learner.update(batch)["critic_loss"])
     policy.eval()
-    obs = {IMG: img[:, 0].expand(2, -1, -1, -1), STATE: st[:, 0].expand(2, -1),
-           "task": [get_task(t).val_instruction for t in TASKS]}
+    obs = {
+        IMG: img[:, 0].expand(2, -1, -1, -1),
+        STATE: st[:, 0].expand(2, -1),
+        "task": [get_task(t).val_instruction for t in TASKS],
+    }
     return policy, losses, policy.predict_action_chunk(obs)[:, 0, 0]
 
 
@@ -203,7 +282,9 @@ def test_mtsac_learns_task_conditioned_actions():
     _, losses, mode = _bandit(200)
     first, last = sum(losses[:20]) / 20, sum(losses[-20:]) / 20
     assert last < 0.35 * first, f"critic loss did not fall: {first:.3f} -> {last:.3f}"
-    assert mode[0] > 0.5 and mode[1] < -0.5, f"actor modes {mode.tolist()}: expected > 0.5 for open_drawer, < -0.5 for LED"
+    assert mode[0] > 0.5 and mode[1] < -0.5, (
+        f"actor modes {mode.tolist()}: expected > 0.5 for open_drawer, < -0.5 for LED"
+    )
 
 
 def test_mtsac_critic_bootstraps_to_the_discounted_return():
@@ -211,28 +292,49 @@ def test_mtsac_critic_bootstraps_to_the_discounted_return():
     from limt_lerobot.online.learner import make_learner
 
     size = 32
-    policy = make("mtsac", size=size, image_size=size, conv_channels=(4, 4, 8), hidden_layers=1, hidden_dim=32,
-                  instruction_encoder="task_id", standardize_instructions=True, relabel_probability=0.0,
-                  random_shift=0, critic_lr=3e-3, init_temperature=1e-8,
-                  temperature_lr=0.0, target_tau=0.2, gamma=0.65)
+    policy = make(
+        "mtsac",
+        size=size,
+        image_size=size,
+        conv_channels=(4, 4, 8),
+        hidden_layers=1,
+        hidden_dim=32,
+        instruction_encoder="task_id",
+        standardize_instructions=True,
+        relabel_probability=0.0,
+        random_shift=0,
+        critic_lr=3e-3,
+        init_temperature=1e-8,
+        temperature_lr=0.0,
+        target_tau=0.2,
+        gamma=0.65,
+    )
     learner = make_learner(policy, policy.config)
     batch = window_batch(16, 2, size=size)
     batch["next.reward"] = torch.ones(16, 1)
     q = [learner.update(batch)["q_mean"] for _ in range(150)]
     want = 1 / (1 - 0.65)
-    assert q[0] < 0.5 * want and abs(q[-1] - want) < 0.15 * want, f"Q {q[0]:.2f} -> {q[-1]:.2f}, expected {want:.2f}"
+    assert q[0] < 0.5 * want and abs(q[-1] - want) < 0.15 * want, (
+        f"Q {q[0]:.2f} -> {q[-1]:.2f}, expected {want:.2f}"
+    )
 
 
 def test_mtsac_relabels_goals_with_rewards_from_the_state():
     """A swapped goal gets the registry's reward of the new task, computed from the stored states."""
     from limt_lerobot.rewards import reward_torch
 
-    policy = make("mtsac", **TINY_SAC, task_weights=(1.0, 0.0), relabel_probability=1.0)  # always -> open_drawer
+    policy = make(
+        "mtsac", **TINY_SAC, task_weights=(1.0, 0.0), relabel_probability=1.0
+    )  # always -> open_drawer
     batch = window_batch(4, 2, tasks=["turn_on_led"] * 4)
     batch["next.reward"] = torch.full((4, 2), 123.0)
     _, m = policy.forward(batch)
-    want = reward_torch(torch.full((4,), task_index("open_drawer")), batch[STATE][:, 1], batch[SCENE][:, 1],
-                        batch[SCENE][:, 0])
+    want = reward_torch(
+        torch.full((4,), task_index("open_drawer")),
+        batch[STATE][:, 1],
+        batch[SCENE][:, 1],
+        batch[SCENE][:, 0],
+    )
     assert m["relabeled_frac"] == 1.0 and m["reward_mean"] == pytest.approx(float(want.mean()), abs=1e-4)
 
 
@@ -251,8 +353,14 @@ def test_mtsac_token_keeps_the_limt_tokenizer_frozen():
     # the whole TokenizerConfig travels in the checkpoint's config, so a changed field is caught
     assert policy.config.tokenizer_config() == limt.config.tokenizer
     spec = json.loads(policy.config.tokenizer_spec)
-    other_cfg = mtsac_token_config(limt.config, target_tasks=TASKS, task_weights=(1.0, 1.0), hidden_layers=1,
-                                   hidden_dim=16, tokenizer_spec=json.dumps({**spec, "embed_dim": 16}))
+    other_cfg = mtsac_token_config(
+        limt.config,
+        target_tasks=TASKS,
+        task_weights=(1.0, 1.0),
+        hidden_layers=1,
+        hidden_dim=16,
+        tokenizer_spec=json.dumps({**spec, "embed_dim": 16}),
+    )
     with pytest.raises(ValueError, match="tokenizer config differs"):
         MTSACPolicy(other_cfg).copy_tokenizer_from(limt)
     with pytest.raises(ValueError, match="needs tokenizer_spec"):
@@ -264,8 +372,18 @@ def test_lcbc_clones_task_conditioned_actions():
     from limt_lerobot.online.learner import make_learner
 
     size = 32
-    policy = make("lcbc", size=size, image_size=size, conv_channels=(4, 4, 8), hidden_layers=2, hidden_dim=64,
-                  instruction_encoder="task_id", standardize_instructions=True, random_shift=0, lr=1e-3)
+    policy = make(
+        "lcbc",
+        size=size,
+        image_size=size,
+        conv_channels=(4, 4, 8),
+        hidden_layers=2,
+        hidden_dim=64,
+        instruction_encoder="task_id",
+        standardize_instructions=True,
+        random_shift=0,
+        lr=1e-3,
+    )
     learner = make_learner(policy, policy.config)
     goal = torch.tensor([0.6, -0.6])
     for step in range(150):
@@ -284,8 +402,10 @@ def test_mbrl_st_trains_only_the_model_of_each_samples_task():
     assert [m.config.target_tasks for m in policy.members] == [(t,) for t in TASKS]
     members = [{k: v.clone() for k, v in m.state_dict().items()} for m in policy.members]
     make_learner(policy, policy.config).update(window_batch(4, 3, tasks=["turn_on_led"] * 4))
-    moved = [any(not torch.equal(v, before[k]) for k, v in m.state_dict().items() if v.dtype.is_floating_point)
-             for m, before in zip(policy.members, members)]
+    moved = [
+        any(not torch.equal(v, before[k]) for k, v in m.state_dict().items() if v.dtype.is_floating_point)
+        for m, before in zip(policy.members, members)
+    ]
     assert moved == [False, True], "a sample of turn_on_led must train the turn_on_led model only"
 
     # acting routes each observation to its task's model
@@ -293,7 +413,7 @@ def test_mbrl_st_trains_only_the_model_of_each_samples_task():
     obs = acting_obs(2)
     got = policy.predict_action_chunk(obs)
     for i, m in enumerate(policy.members):
-        one = {IMG: obs[IMG][i:i + 1], STATE: obs[STATE][i:i + 1], "task": obs["task"][i:i + 1]}
+        one = {IMG: obs[IMG][i : i + 1], STATE: obs[STATE][i : i + 1], "task": obs["task"][i : i + 1]}
         assert torch.equal(got[i], m.predict_action_chunk(one)[0])
     with pytest.raises(ValueError, match="one model per target task"):
         policy.predict_action_chunk({**obs, "task": [get_task("close_drawer").val_instruction] * 2})

@@ -13,8 +13,14 @@ from limt_lerobot.envs import calvin as calvin_mod
 from limt_lerobot.envs.calvin import CALVIN_TASKS, CalvinEnv, CalvinNotInstalledError
 from limt_lerobot.tasks import TARGET_TASKS, get_task
 
-INSTALL_PHRASES = ("git clone --recursive https://github.com/mees/calvin_env.git", "pip install -e tacto",
-                   "pip install -e .", "data/", "--env.data_path", "--env.type=limt_playtable")
+INSTALL_PHRASES = (
+    "git clone --recursive https://github.com/mees/calvin_env.git",
+    "pip install -e tacto",
+    "pip install -e .",
+    "data/",
+    "--env.data_path",
+    "--env.type=limt_playtable",
+)
 
 
 @pytest.fixture
@@ -72,12 +78,28 @@ def test_limt_eval_routes_calvin_like_the_play_table(no_calvin, tmp_path, capsys
     from limt_lerobot import cli
 
     with pytest.raises(CalvinNotInstalledError) as info:
-        cli._main(["eval", "--env.type=calvin", "--episodes_per_task=1", "--steps=2", "--progress=false",
-                   f"--output_dir={tmp_path}"])
+        cli._main(
+            [
+                "eval",
+                "--env.type=calvin",
+                "--episodes_per_task=1",
+                "--steps=2",
+                "--progress=false",
+                f"--output_dir={tmp_path}",
+            ]
+        )
     _check_install_message(info.value)
     # the command itself prints the instructions and exits 2, without a traceback
-    rc = cli.main(["eval", "--env.type=calvin", "--episodes_per_task=1", "--steps=2", "--progress=false",
-                   f"--output_dir={tmp_path}"])
+    rc = cli.main(
+        [
+            "eval",
+            "--env.type=calvin",
+            "--episodes_per_task=1",
+            "--steps=2",
+            "--progress=false",
+            f"--output_dir={tmp_path}",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "Traceback" not in err
     for phrase in INSTALL_PHRASES:
@@ -118,7 +140,18 @@ def test_calvin_instructions_are_calvins_and_held_out():
 def test_record_play_in_calvin_without_calvin_env_says_how_to_install(no_calvin, tmp_path, capsys):
     from dataset_tools import cli
 
-    rc = cli.main(["record-play", "--env", "calvin", "--out", str(tmp_path / "d"), "--episodes", "1", "--progress=false"])
+    rc = cli.main(
+        [
+            "record-play",
+            "--env",
+            "calvin",
+            "--out",
+            str(tmp_path / "d"),
+            "--episodes",
+            "1",
+            "--progress=false",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "Traceback" not in err and "make calvin" in err
     for phrase in INSTALL_PHRASES:
@@ -131,7 +164,10 @@ def test_make_calvin_names_what_is_missing(tmp_path):
     from pathlib import Path
 
     script = Path(__file__).resolve().parents[1] / "scripts" / "install_calvin.sh"
-    run = lambda src: subprocess.run(["bash", str(script), str(src)], capture_output=True, text=True, timeout=60)  # noqa: E731
+
+    def run(src):
+        return subprocess.run(["bash", str(script), str(src)], capture_output=True, text=True, timeout=60)
+
     r = run(tmp_path / "nowhere")
     assert r.returncode == 1 and "does not exist" in r.stderr
     clone = tmp_path / "calvin_env"

@@ -13,8 +13,9 @@ import pytest
 
 from limt_lerobot.envs import calvin as calvin_mod
 
-pytestmark = pytest.mark.skipif(not calvin_mod.calvin_available(),
-                                reason="calvin_env is not installed (make calvin installs it)")
+pytestmark = pytest.mark.skipif(
+    not calvin_mod.calvin_available(), reason="calvin_env is not installed (make calvin installs it)"
+)
 
 from limt_lerobot import calvin_language  # noqa: E402
 from limt_lerobot import scene as S  # noqa: E402
@@ -25,7 +26,9 @@ from limt_lerobot.tasks import TARGET_TASKS, get_task, task_index  # noqa: E402
 
 @pytest.fixture(scope="module")
 def env():
-    e = calvin_mod.CalvinEnv(task="open_drawer", image_size=64, instruction_split="val", terminate_on_success=False)
+    e = calvin_mod.CalvinEnv(
+        task="open_drawer", image_size=64, instruction_split="val", terminate_on_success=False
+    )
     yield e
     e.close()
 
@@ -45,8 +48,16 @@ def test_observations_resets_instructions_and_block_order(env):
         obs, info = env.reset(seed=3, options={"task": task})
         assert info == {"is_success": False, "task": task} and env.task_name == task
         assert env.task_description == calvin_language.val_instruction(task)  # CALVIN's validation directive
-        assert obs["pixels"].shape == (64, 64, 3) and obs["pixels"].dtype == np.uint8 and obs["pixels"].std() > 10
-        assert obs["agent_pos"].shape == (7,) and obs["robot_obs"].shape == (15,) and obs["scene_obs"].shape == (24,)
+        assert (
+            obs["pixels"].shape == (64, 64, 3)
+            and obs["pixels"].dtype == np.uint8
+            and obs["pixels"].std() > 10
+        )
+        assert (
+            obs["agent_pos"].shape == (7,)
+            and obs["robot_obs"].shape == (15,)
+            and obs["scene_obs"].shape == (24,)
+        )
         np.testing.assert_allclose(obs["robot_obs"][:3], S.NEUTRAL_ROBOT_OBS[:3], atol=0.01)
         s = obs["scene_obs"]
         assert get_task(task).feasible(s, "calvin_d") and not get_task(task).success(s, s)
@@ -63,7 +74,10 @@ def test_observations_resets_instructions_and_block_order(env):
     b, _ = env.reset(seed=11)
     np.testing.assert_allclose(a["scene_obs"], b["scene_obs"], atol=1e-6)
     env.instruction_split = "train"
-    texts = {env.reset(seed=i, options={"task": "turn_on_led"})[0] is not None and env.task_description for i in range(8)}
+    texts = {
+        env.reset(seed=i, options={"task": "turn_on_led"})[0] is not None and env.task_description
+        for i in range(8)
+    }
     env.instruction_split = "val"
     assert texts <= set(calvin_language.train_instructions("turn_on_led")) and len(texts) > 1
 
@@ -125,8 +139,11 @@ def _link(sim, name: str) -> int:
     import pybullet as p
 
     uid = sim.scene.fixed_objects[0].uid
-    return next(j for j in range(p.getNumJoints(uid, physicsClientId=sim.cid))
-                if p.getJointInfo(uid, j, physicsClientId=sim.cid)[12].decode() == name)
+    return next(
+        j
+        for j in range(p.getNumJoints(uid, physicsClientId=sim.cid))
+        if p.getJointInfo(uid, j, physicsClientId=sim.cid)[12].decode() == name
+    )
 
 
 def _drive_tcp(env, target, steps: int = 40) -> np.ndarray:
@@ -149,8 +166,11 @@ def test_calvin_geometry_matches_the_sim_and_zeroes_the_distance_term(env):
     # the fingertips' reach below the TCP, from the robot's own links
     r = sim.robot.robot_uid
     tcp = p.getLinkState(r, sim.robot.tcp_link_id, physicsClientId=sim.cid)[4][2]
-    tips = min(p.getAABB(r, j, physicsClientId=sim.cid)[0][2] for j in range(p.getNumJoints(r, physicsClientId=sim.cid))
-               if b"finger" in p.getJointInfo(r, j, physicsClientId=sim.cid)[12])
+    tips = min(
+        p.getAABB(r, j, physicsClientId=sim.cid)[0][2]
+        for j in range(p.getNumJoints(r, physicsClientId=sim.cid))
+        if b"finger" in p.getJointInfo(r, j, physicsClientId=sim.cid)[12]
+    )
     reach = tcp - tips
     assert 0.012 < reach < 0.025
     # drawer: the contact point lies in the gap between the handle bar (towards -y) and the drawer's face
@@ -173,7 +193,10 @@ def test_calvin_geometry_matches_the_sim_and_zeroes_the_distance_term(env):
     for task, point in (("open_drawer", d), ("turn_on_led", b), ("turn_on_lightbulb", w)):
         proprio = _drive_tcp(env, point)
         scene = env._to_project_order(sim.get_obs()["scene_obs"])
-        dist = {g.name: 1.0 - float(reward_np(task_index(task), proprio, scene, scene, g.name)) for g in (CALVIN_D, PLAYTABLE)}
+        dist = {
+            g.name: 1.0 - float(reward_np(task_index(task), proprio, scene, scene, g.name))
+            for g in (CALVIN_D, PLAYTABLE)
+        }
         assert dist["calvin_d"] < 0.03 and dist["playtable"] > 0.04, (task, dist)
 
 
@@ -190,7 +213,9 @@ def test_record_in_calvin_d_round_trips_through_convert_calvin(tmp_path):
     assert rec.episodes >= 2 and len(split.windows) == rec.episodes
     assert all(w.instruction in calvin_language.CALVIN_TRAIN[w.task] for w in split.windows)
     frame = split.read_frame(split.windows[0].start)
-    assert frame["rgb_static"].shape == (96, 96, 3) and frame["rgb_static"].std() > 10  # rendered by calvin_env
+    assert (
+        frame["rgb_static"].shape == (96, 96, 3) and frame["rgb_static"].std() > 10
+    )  # rendered by calvin_env
     out = tmp_path / "converted"
     conv = convert_calvin(raw, out, image_size=64, progress=False)
     meta = read_limt_meta(out)
@@ -207,7 +232,9 @@ def test_record_play_lerobot_in_calvin_d(tmp_path):
     out = tmp_path / "play_calvin"
     summary = record_play(out, episodes=2, seed=2, sequence_length=100, progress=False, env="calvin")
     meta = read_limt_meta(out)
-    assert summary.episodes == 2 and meta["reward_geometry"] == "calvin_d" and meta["source"]["type"] == "calvin"
+    assert (
+        summary.episodes == 2 and meta["reward_geometry"] == "calvin_d" and meta["source"]["type"] == "calvin"
+    )
     assert read_limt_meta(out.parent / f"{out.name}-play")["reward_geometry"] == "calvin_d"
     rows = episode_table(out)
     assert all(r["task_name"] in calvin_mod.CALVIN_PLAY_TASKS for r in rows)
@@ -225,20 +252,44 @@ def test_limt_eval_lerobot_eval_and_train_online_run_in_calvin_d(tiny_ckpt, tmp_
     from limt_lerobot.evaluation import load_policy_config
 
     out = tmp_path / "eval"
-    assert cli.main(["eval", f"--policy.path={tiny_ckpt}", "--env.type=calvin", "--tasks=[open_drawer,turn_on_led]",
-                     "--episodes_per_task=1", "--steps=4", "--task_switching=[turn_on_led,open_drawer]",
-                     "--switch_steps=2", "--torch_threads=1", "--progress=false", f"--output_dir={out}"]) == 0
+    assert (
+        cli.main(
+            [
+                "eval",
+                f"--policy.path={tiny_ckpt}",
+                "--env.type=calvin",
+                "--tasks=[open_drawer,turn_on_led]",
+                "--episodes_per_task=1",
+                "--steps=4",
+                "--task_switching=[turn_on_led,open_drawer]",
+                "--switch_steps=2",
+                "--torch_threads=1",
+                "--progress=false",
+                f"--output_dir={out}",
+            ]
+        )
+        == 0
+    )
     doc = json.loads((out / "eval.json").read_text())
     assert set(doc["eval"]["per_task"]) == {"open_drawer", "turn_on_led"}
     switching = doc["task_switching"]
-    assert (out / "task_switching.png").is_file() and set(switching["segment_success"]) == {"0:turn_on_led", "1:open_drawer"}
+    assert (out / "task_switching.png").is_file() and set(switching["segment_success"]) == {
+        "0:turn_on_led",
+        "1:open_drawer",
+    }
     # each segment gets CALVIN's validation directive of its task
-    assert [g["instruction"] for g in switching["episodes"][0]] == [calvin_language.val_instruction("turn_on_led"),
-                                                                    calvin_language.val_instruction("open_drawer")]
+    assert [g["instruction"] for g in switching["episodes"][0]] == [
+        calvin_language.val_instruction("turn_on_led"),
+        calvin_language.val_instruction("open_drawer"),
+    ]
 
     env = EnvConfig.get_choice_class("calvin")(task="turn_on_led", episode_length=3)
-    cfg = EvalPipelineConfig(env=env, eval=EvalConfig(n_episodes=1, batch_size=1, use_async_envs=False),
-                             policy=load_policy_config(tiny_ckpt), output_dir=tmp_path / "lerobot_eval")
+    cfg = EvalPipelineConfig(
+        env=env,
+        eval=EvalConfig(n_episodes=1, batch_size=1, use_async_envs=False),
+        policy=load_policy_config(tiny_ckpt),
+        output_dir=tmp_path / "lerobot_eval",
+    )
     eval_main(cfg)
     info = json.loads((tmp_path / "lerobot_eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1
@@ -246,10 +297,29 @@ def test_limt_eval_lerobot_eval_and_train_online_run_in_calvin_d(tiny_ckpt, tmp_
     data = tmp_path / "calvin_play"
     record_play(data, episodes=2, seed=1, sequence_length=80, progress=False, env="calvin")
     online = tmp_path / "online"
-    assert cli.main(["train-online", f"--policy.path={tiny_ckpt}", "--env.type=calvin", f"--dataset.root={data}",
-                     "--tasks=[open_drawer,turn_on_led]", "--n_rollout=2", "--episode_steps=4", "--epochs=1",
-                     "--steps_per_epoch=1", "--batch_size=2", "--eval_episodes=1", "--envs_per_task=1",
-                     "--eval_steps=3", "--torch_threads=1", "--progress=false", f"--output_dir={online}"]) == 0
+    assert (
+        cli.main(
+            [
+                "train-online",
+                f"--policy.path={tiny_ckpt}",
+                "--env.type=calvin",
+                f"--dataset.root={data}",
+                "--tasks=[open_drawer,turn_on_led]",
+                "--n_rollout=2",
+                "--episode_steps=4",
+                "--epochs=1",
+                "--steps_per_epoch=1",
+                "--batch_size=2",
+                "--eval_episodes=1",
+                "--envs_per_task=1",
+                "--eval_steps=3",
+                "--torch_threads=1",
+                "--progress=false",
+                f"--output_dir={online}",
+            ]
+        )
+        == 0
+    )
     chunk = next((online / "online_buffer").rglob("meta/limt.json"))
     assert read_limt_meta(chunk.parent.parent)["reward_geometry"] == "calvin_d"
 
@@ -257,7 +327,17 @@ def test_limt_eval_lerobot_eval_and_train_online_run_in_calvin_d(tiny_ckpt, tmp_
 def test_a_wrong_assets_path_is_one_message(tmp_path, capsys):
     from limt_lerobot import cli
 
-    rc = cli.main(["eval", "--env.type=calvin", f"--env.data_path={tmp_path / 'nope'}", "--tasks=[open_drawer]",
-                   "--episodes_per_task=1", "--steps=1", "--progress=false", f"--output_dir={tmp_path / 'eval'}"])
+    rc = cli.main(
+        [
+            "eval",
+            "--env.type=calvin",
+            f"--env.data_path={tmp_path / 'nope'}",
+            "--tasks=[open_drawer]",
+            "--episodes_per_task=1",
+            "--steps=1",
+            "--progress=false",
+            f"--output_dir={tmp_path / 'eval'}",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "Traceback" not in err and str(tmp_path / "nope") in err and "--env.data_path" in err

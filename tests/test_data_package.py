@@ -27,11 +27,14 @@ def test_keys_are_lerobots_names():
 
 
 def test_dataset_tools_do_not_import_torch():
-    code = ("import sys, dataset_tools.cli, dataset_tools.convert_calvin, dataset_tools.relabel, "
-            "limt_lerobot.data; print(sorted(m for m in ('torch', 'lerobot') if m in sys.modules))")
+    code = (
+        "import sys, dataset_tools.cli, dataset_tools.convert_calvin, dataset_tools.relabel, "
+        "limt_lerobot.data; print(sorted(m for m in ('torch', 'lerobot') if m in sys.modules))"
+    )
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         env=env).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+    ).stdout
     assert out.strip().splitlines()[-1] == "[]"
 
 

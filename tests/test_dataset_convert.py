@@ -18,13 +18,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from dataset_helpers import data_columns, hidden_siblings, load_dataset, source_window, tree_snapshot
+
 from dataset_tools import convert_calvin as cc
 from dataset_tools.calvin_format import ANN_FILE, frame_path, write_frame, write_split_meta
-from limt_lerobot.data import BadInputError, OutputExistsError, resize_image, validate_dataset
 from dataset_tools.synthetic import make_synthetic_split
 from limt_lerobot import scene as S
+from limt_lerobot.data import BadInputError, OutputExistsError, resize_image, validate_dataset
 from limt_lerobot.rewards import episode_rewards
 from limt_lerobot.tasks import ALL_TASKS, get_task, task_index
 
@@ -72,8 +72,20 @@ def test_convert_matches_source(converted):
     ds = load_dataset(out)
     assert ds.meta.total_episodes == len(windows) == summary.episodes
     assert ds.meta.total_frames == sum(e - s + 1 for s, e, _, _ in windows) == len(ds)
-    cols = data_columns(out, ["episode_index", "observation.task_id", "next.reward", "next.done", "next.success",
-                              "observation.state", "observation.robot_obs", "observation.scene_state", "action"])
+    cols = data_columns(
+        out,
+        [
+            "episode_index",
+            "observation.task_id",
+            "next.reward",
+            "next.done",
+            "next.success",
+            "observation.state",
+            "observation.robot_obs",
+            "observation.scene_state",
+            "action",
+        ],
+    )
     for e, (start, end, text, task) in enumerate(windows):
         ep = ds.meta.episodes[e]
         assert list(ep["tasks"]) == [text]
@@ -89,14 +101,27 @@ def test_convert_arrays_images_rewards(converted, playtable_split):
     out, windows, _ = converted
     split, _ = playtable_split
     ds = load_dataset(out)
-    cols = data_columns(out, ["next.reward", "observation.state", "observation.robot_obs", "observation.scene_state",
-                              "action", "next.success"])
+    cols = data_columns(
+        out,
+        [
+            "next.reward",
+            "observation.state",
+            "observation.robot_obs",
+            "observation.scene_state",
+            "action",
+            "next.success",
+        ],
+    )
     for e, (start, end, _, task) in enumerate(windows):
         src = source_window(split, start, end)
         lo, hi = ds.meta.episodes[e]["dataset_from_index"], ds.meta.episodes[e]["dataset_to_index"]
         np.testing.assert_allclose(cols["observation.robot_obs"][lo:hi], src["robot_obs"].astype(np.float32))
-        np.testing.assert_allclose(cols["observation.state"][lo:hi], src["robot_obs"][:, :7].astype(np.float32))
-        np.testing.assert_allclose(cols["observation.scene_state"][lo:hi], src["scene_obs"].astype(np.float32))
+        np.testing.assert_allclose(
+            cols["observation.state"][lo:hi], src["robot_obs"][:, :7].astype(np.float32)
+        )
+        np.testing.assert_allclose(
+            cols["observation.scene_state"][lo:hi], src["scene_obs"].astype(np.float32)
+        )
         act = src["rel_actions"].astype(np.float32)
         np.testing.assert_allclose(cols["action"][lo:hi, :6], act[:, :6])
         assert set(np.unique(cols["action"][lo:hi, 6]).tolist()) <= {-1.0, 1.0}
@@ -104,7 +129,11 @@ def test_convert_arrays_images_rewards(converted, playtable_split):
         # the registry's reward with CALVIN D's positions, r_t from (state t+1, state t); the last frame uses itself
         want = episode_rewards(task, src["robot_obs"][:, :7], src["scene_obs"], geometry="calvin_d")
         np.testing.assert_allclose(cols["next.reward"][lo:hi], want, rtol=1e-5, atol=1e-5)
-        if task in ("open_drawer", "turn_on_led", "move_slider_left"):  # the play table's positions differ there
+        if task in (
+            "open_drawer",
+            "turn_on_led",
+            "move_slider_left",
+        ):  # the play table's positions differ there
             other = episode_rewards(task, src["robot_obs"][:, :7], src["scene_obs"])
             assert np.abs(other - want).max() > 0.01
         # success from the registry's rule, measured from the window start (CALVIN-only tasks: annotation)
@@ -145,12 +174,21 @@ def test_convert_metadata_and_windows(converted):
 def test_validation_split_native_size_and_scene_a(tmp_path):
     """The validation split keeps CALVIN's validation instructions; native size; scene A block order."""
     split = tmp_path / "validation"
-    info = make_synthetic_split(split, 1, 150, seed=3, instruction_set="val", compressed=False,
-                                scene_info={"calvin_scene_A": [0, 149]})
+    info = make_synthetic_split(
+        split,
+        1,
+        150,
+        seed=3,
+        instruction_set="val",
+        compressed=False,
+        scene_info={"calvin_scene_A": [0, 149]},
+    )
     out = tmp_path / "val_native"
     cc.convert_calvin(split, out, image_size="native", progress=False)
     ds = load_dataset(out)
-    assert [ds.meta.episodes[e]["tasks"][0] for e in range(ds.meta.total_episodes)] == [w[2] for w in info["windows"]]
+    assert [ds.meta.episodes[e]["tasks"][0] for e in range(ds.meta.total_episodes)] == [
+        w[2] for w in info["windows"]
+    ]
     for _, _, text, task in info["windows"]:
         if task != "stack_block":
             assert text == get_task(task).val_instruction
@@ -222,9 +260,18 @@ def test_wrong_shapes(tiny_split, tmp_path):
     start, end = tiny_split[1][0][:2]
     with np.load(frame_path(split, end)) as z:
         arrays = {k: z[k] for k in z.files}
-    write_frame(split, end, arrays["rgb_static"], arrays["rel_actions"], arrays["robot_obs"][:14], arrays["scene_obs"])
+    write_frame(
+        split, end, arrays["rgb_static"], arrays["rel_actions"], arrays["robot_obs"][:14], arrays["scene_obs"]
+    )
     _expect_error(split, tmp_path / "out", f"episode_{end:07d}.npz", "robot_obs", "(15,)")
-    write_frame(split, end, arrays["rgb_static"][:100], arrays["rel_actions"], arrays["robot_obs"], arrays["scene_obs"])
+    write_frame(
+        split,
+        end,
+        arrays["rgb_static"][:100],
+        arrays["rel_actions"],
+        arrays["robot_obs"],
+        arrays["scene_obs"],
+    )
     _expect_error(split, tmp_path / "out2", f"episode_{end:07d}.npz", "rgb_static")
 
 
@@ -243,7 +290,11 @@ def test_annotation_pickle_that_imports(tiny_split, tmp_path):
             return (os.system, (f"touch {marker}",))
 
     arr = np.empty((), dtype=object)
-    arr[()] = {"language": {"ann": ["x"], "task": ["open_drawer"]}, "info": {"indx": [(0, 10)]}, "evil": Evil()}
+    arr[()] = {
+        "language": {"ann": ["x"], "task": ["open_drawer"]},
+        "info": {"indx": [(0, 10)]},
+        "evil": Evil(),
+    }
     np.save(split / ANN_FILE, arr, allow_pickle=True)  # a pickle that calls os.system when loaded
     msg = _expect_error(split, tmp_path / "out", "auto_lang_ann.npy", "refused")
     assert "system" in msg
@@ -283,10 +334,26 @@ def test_kill_and_resume(tmp_path, monkeypatch):
     out = tmp_path / "resumed"
     parts = tmp_path / ".resumed.parts"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    cmd = [sys.executable, "-m", "dataset_tools.cli", "convert-calvin", "--src", str(split), "--out", str(out),
-           "--workers", "2", "--shard_size", "1", "--image_size", "native", "--progress=false"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    cmd = [
+        sys.executable,
+        "-m",
+        "dataset_tools.cli",
+        "convert-calvin",
+        "--src",
+        str(split),
+        "--out",
+        str(out),
+        "--workers",
+        "2",
+        "--shard_size",
+        "1",
+        "--image_size",
+        "native",
+        "--progress=false",
+    ]
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, env=env, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     deadline = time.time() + 120
     try:
         while time.time() < deadline and proc.poll() is None:
@@ -327,30 +394,52 @@ def test_fast_merge_matches_lerobot_aggregate(tiny_split, tmp_path):
     from lerobot.datasets.aggregate import aggregate_datasets
 
     from dataset_tools.calvin_format import CalvinSplit
-    from limt_lerobot.data import scratch_hf_cache
     from dataset_tools.sharding import concat_image_shards
+    from limt_lerobot.data import scratch_hf_cache
 
     split = CalvinSplit(tiny_split[0])
     shards = []
     for i, ws in enumerate([split.windows[:1], split.windows[1:]]):
-        spec = {"src": str(split.root), "windows": [dataclasses.astuple(w) for w in ws], "size": 64,
-                "native_hw": (200, 200), "image_hw": (64, 64), "video": False, "scene_ranges": split.scene_ranges,
-                "repo_id": "local/s"}
+        spec = {
+            "src": str(split.root),
+            "windows": [dataclasses.astuple(w) for w in ws],
+            "size": 64,
+            "native_hw": (200, 200),
+            "image_hw": (64, 64),
+            "video": False,
+            "scene_ranges": split.scene_ranges,
+            "repo_id": "local/s",
+        }
         shards.append(tmp_path / f"shard{i}")
         cc.convert_shard(spec, {"": shards[-1]}, lambda n: None)
     ours, theirs = tmp_path / "ours", tmp_path / "theirs"
     concat_image_shards(shards, ours)
     with scratch_hf_cache(tmp_path / "cache"):
         aggregate_datasets(["local/s0", "local/s1"], "local/agg", roots=shards, aggr_root=theirs)
-    cols = ["index", "episode_index", "frame_index", "task_index", "timestamp", "observation.task_id", "next.reward",
-            "next.success", "next.done", "observation.state", "observation.scene_state", "action"]
+    cols = [
+        "index",
+        "episode_index",
+        "frame_index",
+        "task_index",
+        "timestamp",
+        "observation.task_id",
+        "next.reward",
+        "next.success",
+        "next.done",
+        "observation.state",
+        "observation.scene_state",
+        "action",
+    ]
     a, b = data_columns(ours, cols), data_columns(theirs, cols)
     for c in cols:
         np.testing.assert_array_equal(a[c], b[c], err_msg=c)
 
     def images(root):
-        return [x["bytes"] for f in sorted((root / "data").glob("*/*.parquet"))
-                for x in pq.read_table(f, columns=["observation.images.static"]).column(0).to_pylist()]
+        return [
+            x["bytes"]
+            for f in sorted((root / "data").glob("*/*.parquet"))
+            for x in pq.read_table(f, columns=["observation.images.static"]).column(0).to_pylist()
+        ]
 
     assert images(ours) == images(theirs)
 
@@ -362,13 +451,16 @@ def test_fast_merge_matches_lerobot_aggregate(tiny_split, tmp_path):
 
     assert episodes(ours) == episodes(theirs)
     ia, ib = (json.loads((r / "meta" / "info.json").read_text()) for r in (ours, theirs))
-    assert {k: ia[k] for k in ("total_episodes", "total_frames", "total_tasks", "splits", "features")} == \
-           {k: ib[k] for k in ("total_episodes", "total_frames", "total_tasks", "splits", "features")}
+    assert {k: ia[k] for k in ("total_episodes", "total_frames", "total_tasks", "splits", "features")} == {
+        k: ib[k] for k in ("total_episodes", "total_frames", "total_tasks", "splits", "features")
+    }
     sa, sb = (json.loads((r / "meta" / "stats.json").read_text()) for r in (ours, theirs))
     assert sa.keys() == sb.keys()
     for k in sa:
         for stat in sa[k]:
-            np.testing.assert_allclose(np.asarray(sa[k][stat], float), np.asarray(sb[k][stat], float), rtol=1e-6)
+            np.testing.assert_allclose(
+                np.asarray(sa[k][stat], float), np.asarray(sb[k][stat], float), rtol=1e-6
+            )
     assert len(load_dataset(ours)) == len(load_dataset(theirs))
 
 
@@ -387,4 +479,6 @@ def test_window_one_past_recording_end_is_shortened(tiny_split, tmp_path):
     assert json.loads((out / "meta" / "limt.json").read_text())["windows_shortened_at_recording_end"] == 1
     windows[-1] = (s, e + 5, text, task)
     write_split_meta(split, [(0, 149)], windows)
-    _expect_error(split, tmp_path / "out2", "ep_start_end_ids.npy", f"window {len(windows) - 1}", "recording boundary")
+    _expect_error(
+        split, tmp_path / "out2", "ep_start_end_ids.npy", f"window {len(windows) - 1}", "recording boundary"
+    )

@@ -6,17 +6,28 @@ import json
 
 import numpy as np
 import pytest
-
 from dataset_helpers import data_columns, hidden_siblings, load_dataset
+
 from dataset_tools import cli
 from dataset_tools.annotate import annotate
-from limt_lerobot.data import episode_table, validate_dataset
 from dataset_tools.synthetic import scripted_states
+from limt_lerobot.data import episode_table, validate_dataset
 from limt_lerobot.rewards import reward_np
 from limt_lerobot.tasks import ALL_TASKS, PLAY_TASKS, get_task
 
-COLS = ["episode_index", "index", "task_index", "observation.task_id", "next.reward", "next.success", "next.done",
-        "observation.robot_obs", "observation.state", "observation.scene_state", "action"]
+COLS = [
+    "episode_index",
+    "index",
+    "task_index",
+    "observation.task_id",
+    "next.reward",
+    "next.success",
+    "next.done",
+    "observation.robot_obs",
+    "observation.state",
+    "observation.scene_state",
+    "action",
+]
 SEQ = 150
 
 
@@ -27,8 +38,24 @@ def recorded(tmp_path_factory):
     for k in ("TQDM_DISABLE", "HF_DATASETS_DISABLE_PROGRESS_BARS"):  # main() sets them as defaults
         mp.setenv(k, "1")
     try:
-        rc = cli.main(["record-play", "--out", str(out), "--episodes", "3", "--seed", "3", "--sequence_length",
-                       str(SEQ), "--shard_episodes", "2", "--workers", "1", "--progress=false"])
+        rc = cli.main(
+            [
+                "record-play",
+                "--out",
+                str(out),
+                "--episodes",
+                "3",
+                "--seed",
+                "3",
+                "--sequence_length",
+                str(SEQ),
+                "--shard_episodes",
+                "2",
+                "--workers",
+                "1",
+                "--progress=false",
+            ]
+        )
     finally:
         mp.undo()
     assert rc == 0
@@ -47,14 +74,20 @@ def test_annotated_episodes(recorded):
         assert task in PLAY_TASKS and r["tasks"][0] in get_task(task).train_instructions
         st, sc = cols["observation.state"][lo:hi], cols["observation.scene_state"][lo:hi]
         nst, nsc = np.concatenate([st[1:], st[-1:]]), np.concatenate([sc[1:], sc[-1:]])
-        np.testing.assert_allclose(cols["next.reward"][lo:hi], reward_np(ALL_TASKS.index(task), nst, nsc, sc), rtol=1e-6)
+        np.testing.assert_allclose(
+            cols["next.reward"][lo:hi], reward_np(ALL_TASKS.index(task), nst, nsc, sc), rtol=1e-6
+        )
         assert bool(cols["next.success"][hi - 1]) and cols["next.done"][lo:hi].sum() == 1
         # exactly this task completed in the window (the annotation rule)
         holding = [t for t in PLAY_TASKS if get_task(t).success(sc[0], sc[-1])]
         assert holding == [task]
         assert set(np.unique(cols["action"][lo:hi, 6]).tolist()) <= {-1.0, 1.0}
     meta = json.loads((out / "meta" / "limt.json").read_text())
-    assert meta["kind"] == "annotated" and meta["source"]["type"] == "playtable" and meta["play_dataset"] == str(play)
+    assert (
+        meta["kind"] == "annotated"
+        and meta["source"]["type"] == "playtable"
+        and meta["play_dataset"] == str(play)
+    )
     ds = load_dataset(out, windows=True)
     assert tuple(ds[0]["observation.images.static"].shape) == (8, 3, 64, 64)
     assert hidden_siblings(out) == [] and hidden_siblings(play) == []
@@ -77,9 +110,10 @@ def test_play_dataset(recorded):
         hits = np.flatnonzero(np.all(p["observation.robot_obs"] == first, axis=1))
         assert len(hits) >= 1
         k = hits[0]
-        np.testing.assert_array_equal(p["observation.robot_obs"][k:k + r["length"]],
-                                      a["observation.robot_obs"][r["from"]:r["to"]])
-        np.testing.assert_array_equal(p["action"][k:k + r["length"]], a["action"][r["from"]:r["to"]])
+        np.testing.assert_array_equal(
+            p["observation.robot_obs"][k : k + r["length"]], a["observation.robot_obs"][r["from"] : r["to"]]
+        )
+        np.testing.assert_array_equal(p["action"][k : k + r["length"]], a["action"][r["from"] : r["to"]])
     ds = load_dataset(play, windows=True)
     item = ds[len(ds) // 2]
     assert tuple(item["action"].shape) == (8, 7)

@@ -8,21 +8,31 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from dataset_helpers import data_columns, hidden_siblings, load_dataset, tree_snapshot
+
 from dataset_tools import cli
-from limt_lerobot.data import BadInputError, episode_table, read_limt_meta, validate_dataset
 from dataset_tools.convert_calvin import convert_calvin
 from dataset_tools.filter import filter_dataset
 from dataset_tools.info import dataset_info
 from dataset_tools.push import PushError, push_dataset
 from dataset_tools.relabel import relabel_dataset
 from dataset_tools.synthetic import make_synthetic_split
+from limt_lerobot.data import BadInputError, episode_table, read_limt_meta, validate_dataset
 from limt_lerobot.rewards import reward_np
 from limt_lerobot.tasks import TARGET_TASKS, get_task, task_index
 
-COLS = ["episode_index", "index", "task_index", "observation.task_id", "next.reward", "next.success", "next.done",
-        "observation.state", "observation.scene_state", "action"]
+COLS = [
+    "episode_index",
+    "index",
+    "task_index",
+    "observation.task_id",
+    "next.reward",
+    "next.success",
+    "next.done",
+    "observation.state",
+    "observation.scene_state",
+    "action",
+]
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +61,7 @@ def test_filter_keeps_target_episodes(annotated, tmp_path):
     a, b = data_columns(src, COLS), data_columns(out, COLS)
     for new, old in zip(got, keep):  # frames copied unchanged
         for c in ("next.reward", "observation.state", "action", "next.success"):
-            np.testing.assert_array_equal(b[c][new["from"]:new["to"]], a[c][old["from"]:old["to"]])
+            np.testing.assert_array_equal(b[c][new["from"] : new["to"]], a[c][old["from"] : old["to"]])
     meta = json.loads((out / "meta" / "limt.json").read_text())
     assert meta["kind"] == "filtered" and meta["tasks"] == list(TARGET_TASKS)
     ds = load_dataset(out, windows=True)
@@ -66,8 +76,11 @@ def test_filter_tasks_option_and_errors(annotated, tmp_path):
     assert s.episodes == sum(r["task_name"] == name for r in rows)
     with pytest.raises(BadInputError, match="unknown task"):
         filter_dataset(src, tmp_path / "bad", tasks=["juggle"])
-    absent = next(t for t in TARGET_TASKS + ("turn_off_led", "push_pink_block_left")
-                  if t not in {r["task_name"] for r in rows})
+    absent = next(
+        t
+        for t in TARGET_TASKS + ("turn_off_led", "push_pink_block_left")
+        if t not in {r["task_name"] for r in rows}
+    )
     with pytest.raises(BadInputError, match="no episode"):
         filter_dataset(src, tmp_path / "none", tasks=[absent])
     assert not (tmp_path / "bad").exists() and not (tmp_path / "none").exists()
@@ -99,8 +112,9 @@ def test_relabel(annotated, tmp_path):
         st, sc = a["observation.state"][lo:hi], a["observation.scene_state"][lo:hi]
         nst, nsc = np.concatenate([st[1:], st[-1:]]), np.concatenate([sc[1:], sc[-1:]])
         # recomputed with the geometry the source's rewards used (a converted CALVIN split: scene D's)
-        np.testing.assert_allclose(b["next.reward"][lo:hi], reward_np(task_index(task), nst, nsc, sc, "calvin_d"),
-                                   rtol=1e-6)
+        np.testing.assert_allclose(
+            b["next.reward"][lo:hi], reward_np(task_index(task), nst, nsc, sc, "calvin_d"), rtol=1e-6
+        )
         rule = get_task(task).success_batch(np.repeat(sc[:1], hi - lo, 0), nsc)
         np.testing.assert_array_equal(b["next.success"][lo:hi], rule)
     # same seed, same dataset; another seed, another labelling
@@ -108,10 +122,12 @@ def test_relabel(annotated, tmp_path):
     for k in COLS:
         np.testing.assert_array_equal(b[k], c[k])
     assert episode_table(again) == new_rows
-    assert [r["task_name"] for r in episode_table(other)] != [r["task_name"] for r in new_rows] or len(non_target) < 2
+    assert [r["task_name"] for r in episode_table(other)] != [r["task_name"] for r in new_rows] or len(
+        non_target
+    ) < 2
     # LeRobot's metadata follows: task strings, per-dataset stats of the recomputed reward
     ds = load_dataset(out, windows=True)
-    for e, r in enumerate(new_rows):
+    for _e, r in enumerate(new_rows):
         assert ds[r["from"]]["task"] == r["tasks"][0]
     stats = json.loads((out / "meta" / "stats.json").read_text())
     assert stats["next.reward"]["mean"][0] == pytest.approx(float(b["next.reward"].mean()), rel=1e-4)
@@ -145,14 +161,30 @@ def test_push_uploads_the_files(annotated, monkeypatch):
     src, _ = annotated
     calls = {}
 
-    def upload_folder(self, *, repo_id, folder_path, repo_type=None, revision=None, allow_patterns=None,
-                      ignore_patterns=None, **kw):
+    def upload_folder(
+        self,
+        *,
+        repo_id,
+        folder_path,
+        repo_type=None,
+        revision=None,
+        allow_patterns=None,
+        ignore_patterns=None,
+        **kw,
+    ):
         files = sorted(str(p.relative_to(folder_path)) for p in Path(folder_path).rglob("*") if p.is_file())
-        calls["upload"] = {"repo_id": repo_id, "repo_type": repo_type, "files": files, "ignore": ignore_patterns}
+        calls["upload"] = {
+            "repo_id": repo_id,
+            "repo_type": repo_type,
+            "files": files,
+            "ignore": ignore_patterns,
+        }
 
     monkeypatch.setattr(huggingface_hub.HfApi, "create_repo", lambda self, **kw: calls.setdefault("repo", kw))
     monkeypatch.setattr(huggingface_hub.HfApi, "upload_folder", upload_folder)
-    monkeypatch.setattr(huggingface_hub.HfApi, "create_tag", lambda self, *a, **kw: calls.setdefault("tag", kw))
+    monkeypatch.setattr(
+        huggingface_hub.HfApi, "create_tag", lambda self, *a, **kw: calls.setdefault("tag", kw)
+    )
     monkeypatch.setattr(huggingface_hub.HfApi, "delete_tag", lambda self, *a, **kw: None)
     monkeypatch.setattr(repocard, "upload_file", lambda **kw: calls.setdefault("card", kw))
     monkeypatch.setattr(repocard.RepoCard, "validate", lambda self, *a, **kw: None)  # it asks the Hub
@@ -172,7 +204,9 @@ def test_push_without_network_is_one_clear_line(annotated, monkeypatch, capsys):
     import huggingface_hub
 
     def offline(self, **kw):
-        raise ConnectionError("Failed to resolve 'huggingface.co' ([Errno -3] Temporary failure in name resolution)")
+        raise ConnectionError(
+            "Failed to resolve 'huggingface.co' ([Errno -3] Temporary failure in name resolution)"
+        )
 
     monkeypatch.setattr(huggingface_hub.HfApi, "create_repo", offline)
     src, _ = annotated

@@ -17,8 +17,8 @@ import zipfile
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-
 from dataset_helpers import data_columns, load_dataset
+
 from dataset_tools.calvin_format import CalvinSplit, frame_path, read_frame, read_npz_fast
 from dataset_tools.convert_calvin import convert_calvin, read_window
 from dataset_tools.synthetic import make_synthetic_split
@@ -36,11 +36,19 @@ def episodes(tmp_path_factory):
     eps = [read_window(root, w, 64, (200, 200), split.scene_ranges) for w in split.windows]
     a, b = eps[0], eps[1]
     cat = lambda x, y: np.concatenate([x, y])  # noqa: E731
-    eps.append(dataclasses.replace(
-        a, images=cat(a.images, b.images), robot_obs=cat(a.robot_obs, b.robot_obs),
-        scene_obs=cat(a.scene_obs, b.scene_obs), actions=cat(a.actions, b.actions), task_names=a.task_names + b.task_names,
-        instructions=a.instructions + b.instructions,
-        segment_start=cat(np.zeros(len(a), np.int64), np.full(len(b), len(a))), annotated=False))
+    eps.append(
+        dataclasses.replace(
+            a,
+            images=cat(a.images, b.images),
+            robot_obs=cat(a.robot_obs, b.robot_obs),
+            scene_obs=cat(a.scene_obs, b.scene_obs),
+            actions=cat(a.actions, b.actions),
+            task_names=a.task_names + b.task_names,
+            instructions=a.instructions + b.instructions,
+            segment_start=cat(np.zeros(len(a), np.int64), np.full(len(b), len(a))),
+            annotated=False,
+        )
+    )
     return eps
 
 
@@ -71,7 +79,9 @@ def _episode_rows(root):
 def test_same_layout_info_and_columns(both):
     ours, ref = both
     assert _files(ours) == _files(ref)
-    assert json.loads((ours / "meta/info.json").read_text()) == json.loads((ref / "meta/info.json").read_text())
+    assert json.loads((ours / "meta/info.json").read_text()) == json.loads(
+        (ref / "meta/info.json").read_text()
+    )
     fa, fb = (r / "data/chunk-000/file-000.parquet" for r in (ours, ref))
     pa_, pb = pq.ParquetFile(fa), pq.ParquetFile(fb)
     assert pa_.schema_arrow.remove_metadata() == pb.schema_arrow.remove_metadata()
@@ -83,8 +93,10 @@ def test_same_layout_info_and_columns(both):
         if c == dc.IMAGE_KEY:
             for x, y in zip(ta.column(c).to_pylist(), tb.column(c).to_pylist()):
                 assert x["path"] == y["path"]
-                np.testing.assert_array_equal(np.asarray(Image.open(io.BytesIO(x["bytes"]))),
-                                              np.asarray(Image.open(io.BytesIO(y["bytes"]))))
+                np.testing.assert_array_equal(
+                    np.asarray(Image.open(io.BytesIO(x["bytes"]))),
+                    np.asarray(Image.open(io.BytesIO(y["bytes"]))),
+                )
         else:
             assert ta.column(c).to_pylist() == tb.column(c).to_pylist(), c
     validate_dataset(ours, require_limt=False, full=True, lerobot=True)
@@ -103,14 +115,21 @@ def test_same_episode_metadata_and_stats(both, episodes):
                 assert a[k] == b[k], k
             elif k.startswith(f"stats/{dc.IMAGE_KEY}/") and k.endswith(("/mean", "/std")):
                 # LeRobot sums 64x64 pixels per channel in float32 (off by ~1e-3); ours are exact
-                np.testing.assert_allclose(np.asarray(a[k], float), np.asarray(b[k], float), atol=3e-3, err_msg=k)
+                np.testing.assert_allclose(
+                    np.asarray(a[k], float), np.asarray(b[k], float), atol=3e-3, err_msg=k
+                )
             elif k == f"stats/{dc.IMAGE_KEY}/count":
-                assert a[k] == [a["length"]] and b[k] == [min(a["length"], 100)]  # LeRobot samples ~100 frames
+                assert a[k] == [a["length"]] and b[k] == [
+                    min(a["length"], 100)
+                ]  # LeRobot samples ~100 frames
             elif k.endswith(("/min", "/max", "/mean", "/count")):
-                np.testing.assert_allclose(np.asarray(a[k], float), np.asarray(b[k], float), rtol=1e-5, atol=1e-6,
-                                           err_msg=k)
+                np.testing.assert_allclose(
+                    np.asarray(a[k], float), np.asarray(b[k], float), rtol=1e-5, atol=1e-6, err_msg=k
+                )
             elif k.endswith("/std"):
-                np.testing.assert_allclose(np.asarray(a[k], float), np.asarray(b[k], float), atol=5e-3, err_msg=k)
+                np.testing.assert_allclose(
+                    np.asarray(a[k], float), np.asarray(b[k], float), atol=5e-3, err_msg=k
+                )
             else:
                 assert k.endswith(quantile)
     # quantiles are numpy's (linear interpolation) of the stored values
@@ -123,8 +142,13 @@ def test_same_episode_metadata_and_stats(both, episodes):
     assert sa.keys() == sb.keys()
     for k in sa:
         for s in ("min", "max", "mean") if k == dc.IMAGE_KEY else ("min", "max", "mean", "count"):
-            np.testing.assert_allclose(np.asarray(sa[k][s], float), np.asarray(sb[k][s], float), rtol=1e-4,
-                                       atol=3e-3 if k == dc.IMAGE_KEY else 1e-5, err_msg=f"{k}/{s}")
+            np.testing.assert_allclose(
+                np.asarray(sa[k][s], float),
+                np.asarray(sb[k][s], float),
+                rtol=1e-4,
+                atol=3e-3 if k == dc.IMAGE_KEY else 1e-5,
+                err_msg=f"{k}/{s}",
+            )
 
 
 def test_lerobot_loads_the_same_items(both):
@@ -184,7 +208,9 @@ def test_aggregate_stats_is_lerobots():
     rng = np.random.default_rng(1)
     parts = [rng.normal(size=(n, 4)) for n in (3, 10, 7)]
     imgs = [rng.integers(0, 256, size=(n, 5, 5, 3), dtype=np.uint8) for n in (2, 4, 3)]
-    stats = [{"v": dc.numeric_stats(p), "observation.images.x": dc.image_stats(i)} for p, i in zip(parts, imgs)]
+    stats = [
+        {"v": dc.numeric_stats(p), "observation.images.x": dc.image_stats(i)} for p, i in zip(parts, imgs)
+    ]
     ours, theirs = dc.aggregate_stats(stats), lerobot_aggregate(stats)
     for key in ours:
         for s in ours[key]:
@@ -226,9 +252,13 @@ def test_small_file_limit_rotates_and_merges(tmp_path, monkeypatch):
 @pytest.mark.parametrize("compressed", [True, False])
 def test_fast_npz_reader_matches_numpy(tmp_path, compressed):
     rng = np.random.default_rng(2)
-    arrays = {"rgb_static": rng.integers(0, 256, (20, 30, 3), dtype=np.uint8), "robot_obs": rng.normal(size=15),
-              "fortran": np.asfortranarray(rng.normal(size=(4, 3))), "scalar": np.float32(3.5),
-              "flags": np.array([True, False])}
+    arrays = {
+        "rgb_static": rng.integers(0, 256, (20, 30, 3), dtype=np.uint8),
+        "robot_obs": rng.normal(size=15),
+        "fortran": np.asfortranarray(rng.normal(size=(4, 3))),
+        "scalar": np.float32(3.5),
+        "flags": np.array([True, False]),
+    }
     p = tmp_path / "a.npz"
     (np.savez_compressed if compressed else np.savez)(p, **arrays)
     got = read_npz_fast(p, tuple(arrays))

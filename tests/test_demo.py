@@ -44,9 +44,16 @@ def test_demo_runs_the_pipeline_and_writes_the_report(tiny_run):
     # a wall time per phase, the plot, the commands
     for name in PHASES:
         assert re.search(rf"^\| {name} \| .* \| \d+(m\d\d)?s \| `", text, re.M), name
-    assert (out / "success_curves.png").stat().st_size > 1000 and "![success curves](success_curves.png)" in text
-    for cmd in ("limt-dataset record-play", "limt-dataset filter", "lerobot-train --config_path=",
-                "limt train-online", "limt eval"):
+    assert (
+        out / "success_curves.png"
+    ).stat().st_size > 1000 and "![success curves](success_curves.png)" in text
+    for cmd in (
+        "limt-dataset record-play",
+        "limt-dataset filter",
+        "lerobot-train --config_path=",
+        "limt train-online",
+        "limt eval",
+    ):
         assert cmd in text, cmd
     # the same evaluation for the three policies and every epoch between (the curve's points): validation
     # instructions, same seed and rollouts
@@ -61,15 +68,20 @@ def test_demo_runs_the_pipeline_and_writes_the_report(tiny_run):
     assert "/online/checkpoints/" in evals["epoch_1"]["path"] and "last" not in evals["epoch_1"]["path"]
     assert "the policy after that epoch under the evaluation above" in text
     # the phases' own outputs
-    step = json.loads((out / "pretrain/checkpoints/last/training_state/training_step.json").read_text())["step"]
+    step = json.loads((out / "pretrain/checkpoints/last/training_state/training_step.json").read_text())[
+        "step"
+    ]
     assert step == preset.train_steps
     metrics = json.loads((out / "online" / "metrics.json").read_text())
     assert [h["epoch"] for h in metrics["history"]] == list(range(preset.epochs + 1))
     assert (out / "logs" / "pretrain.log").stat().st_size > 0
     # cpu.json's in-memory dataset: the pretraining loader read one frame per sample
-    assert json.loads((out / "pretrain/checkpoints/last/pretrained_model/config.json").read_text())["cache_dataset"]
-    assert json.loads((out / "online" / "train_online_config.json").read_text())["policy"]["online_frozen"] == [
-        "tokenizer", "world_model"]
+    assert json.loads((out / "pretrain/checkpoints/last/pretrained_model/config.json").read_text())[
+        "cache_dataset"
+    ]
+    assert json.loads((out / "online" / "train_online_config.json").read_text())["policy"][
+        "online_frozen"
+    ] == ["tokenizer", "world_model"]
     print(f"tiny demo: {seconds:.0f}s")
 
 

@@ -88,9 +88,18 @@ def test_joint_ranges_and_directions_match_scene_d(env):
     env.reset(seed=0)
     sc = env.scene
     p = sc.p
-    ranges = {"base__slide": "slider", "base__drawer": "drawer", "base__button": "button", "base__switch": "switch"}
-    directions = {"slider": S.SLIDER_HANDLE[1], "drawer": S.DRAWER_HANDLE[1], "button": S.BUTTON_TOP[1],
-                  "switch": S.SWITCH_HANDLE[1]}
+    ranges = {
+        "base__slide": "slider",
+        "base__drawer": "drawer",
+        "base__button": "button",
+        "base__switch": "switch",
+    }
+    directions = {
+        "slider": S.SLIDER_HANDLE[1],
+        "drawer": S.DRAWER_HANDLE[1],
+        "button": S.BUTTON_TOP[1],
+        "switch": S.SWITCH_HANDLE[1],
+    }
     for j in sc.fixture_joints:
         info = p.getJointInfo(sc.desk, j)
         name = ranges[info[1].decode()]
@@ -103,8 +112,12 @@ def test_joint_ranges_and_directions_match_scene_d(env):
         np.testing.assert_allclose((b - a) / 0.01, directions[name], atol=1e-6)
     # scene D's URDF limits x 0.8 (reference/calvin.md §2.2); slider 0 = right, larger = left (-x from
     # the robot, which faces +y)
-    assert S.JOINT_RANGES == {"slider": (0.0, 0.28), "drawer": (0.0, 0.22), "button": (0.0, 0.02),
-                              "switch": (0.0, 0.088)}
+    assert S.JOINT_RANGES == {
+        "slider": (0.0, 0.28),
+        "drawer": (0.0, 0.22),
+        "button": (0.0, 0.02),
+        "switch": (0.0, 0.088),
+    }
     assert S.SLIDER_HANDLE[1][0] < 0
 
 
@@ -170,8 +183,9 @@ def test_unknown_task_raises_value_error_naming_it(env):
         env.set_task("bake_a_cake")
 
 
-@pytest.mark.parametrize("bad", [np.zeros(6), np.zeros((7, 1)), [0, 0, 0, np.nan, 0, 0, 1],
-                                 [0, 0, np.inf, 0, 0, 0, 1], "forward"])
+@pytest.mark.parametrize(
+    "bad", [np.zeros(6), np.zeros((7, 1)), [0, 0, 0, np.nan, 0, 0, 1], [0, 0, np.inf, 0, 0, 0, 1], "forward"]
+)
 def test_malformed_action_raises_value_error_naming_it(env, bad):
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action") as err:

@@ -12,9 +12,9 @@ import json
 import numpy as np
 import pytest
 import torch
+from factories import make_tiny_policy
 
 from limt_lerobot.tasks import get_task, task_of_instruction
-from factories import make_tiny_policy
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -102,8 +102,14 @@ def test_policy_and_random_baseline_per_task(env_cfg):
 def test_task_switching_writes_strip_and_gif(env_cfg, tmp_path):
     from limt_lerobot.evaluation import task_switching
 
-    res = task_switching(ScriptedActor(), env_cfg, ("turn_on_led", "turn_off_led"), steps_per_task=15, seed=5,
-                         out=tmp_path / "switch.png")
+    res = task_switching(
+        ScriptedActor(),
+        env_cfg,
+        ("turn_on_led", "turn_off_led"),
+        steps_per_task=15,
+        seed=5,
+        out=tmp_path / "switch.png",
+    )
     assert res["segment_success"] == {"0:turn_on_led": 1.0, "1:turn_off_led": 1.0}
     seg = res["episodes"][0]
     assert [s["task"] for s in seg] == ["turn_on_led", "turn_off_led"] and all(s["feasible"] for s in seg)
@@ -122,15 +128,29 @@ def test_limt_eval_command(tiny_ckpt, tmp_path):
     from limt_lerobot import cli
 
     out = tmp_path / "eval"
-    rc = cli.main(["eval", f"--policy.path={tiny_ckpt}", "--env.type=limt_playtable", "--tasks=[turn_on_led]",
-                   "--episodes_per_task=1", "--steps=2", "--random_baseline=true",
-                   "--task_switching=[turn_on_led,turn_off_led]", "--switch_steps=2", "--torch_threads=1",
-                   "--progress=false", f"--output_dir={out}"])
+    rc = cli.main(
+        [
+            "eval",
+            f"--policy.path={tiny_ckpt}",
+            "--env.type=limt_playtable",
+            "--tasks=[turn_on_led]",
+            "--episodes_per_task=1",
+            "--steps=2",
+            "--random_baseline=true",
+            "--task_switching=[turn_on_led,turn_off_led]",
+            "--switch_steps=2",
+            "--torch_threads=1",
+            "--progress=false",
+            f"--output_dir={out}",
+        ]
+    )
     assert rc == 0
     doc = json.loads((out / "eval.json").read_text())
     assert doc["policy_type"] == "limt" and set(doc["eval"]["per_task"]) == {"turn_on_led"}
     assert set(doc["random_baseline"]["per_task"]) == {"turn_on_led"}
-    assert (out / "task_switching.png").is_file() and doc["task_switching"]["figure"].endswith("task_switching.png")
+    assert (out / "task_switching.png").is_file() and doc["task_switching"]["figure"].endswith(
+        "task_switching.png"
+    )
 
 
 def test_lerobot_eval_runs_a_limt_checkpoint(tiny_ckpt, tmp_path):
@@ -143,8 +163,12 @@ def test_lerobot_eval_runs_a_limt_checkpoint(tiny_ckpt, tmp_path):
     from limt_lerobot.evaluation import load_policy_config
 
     env = EnvConfig.get_choice_class("limt_playtable")(task="turn_on_led", episode_length=3)
-    cfg = EvalPipelineConfig(env=env, eval=EvalConfig(n_episodes=1, batch_size=1, use_async_envs=False),
-                             policy=load_policy_config(tiny_ckpt), output_dir=tmp_path / "lerobot_eval")
+    cfg = EvalPipelineConfig(
+        env=env,
+        eval=EvalConfig(n_episodes=1, batch_size=1, use_async_envs=False),
+        policy=load_policy_config(tiny_ckpt),
+        output_dir=tmp_path / "lerobot_eval",
+    )
     eval_main(cfg)
     info = json.loads((tmp_path / "lerobot_eval" / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1 and "pc_success" in info["overall"]
@@ -153,14 +177,21 @@ def test_lerobot_eval_runs_a_limt_checkpoint(tiny_ckpt, tmp_path):
 def test_success_curves_and_tsne(tmp_path):
     from limt_lerobot.viz import plot_instruction_tsne, plot_success_curves
 
-    hist = [{"epoch": e, "eval": {"per_task": {"open_drawer": e / 4, "turn_on_led": e / 8}, "multi_task": 3 * e / 16}}
-            for e in range(4)]
+    hist = [
+        {
+            "epoch": e,
+            "eval": {"per_task": {"open_drawer": e / 4, "turn_on_led": e / 8}, "multi_task": 3 * e / 16},
+        }
+        for e in range(4)
+    ]
     png = plot_success_curves(hist, tmp_path / "curves.png", baseline={"per_task": {}, "multi_task": 0.05})
     assert png.stat().st_size > 1000
     rng = np.random.default_rng(0)
     emb = np.concatenate([rng.normal(0, 1, (6, 8)) + 5, rng.normal(0, 1, (6, 8)) - 5])
     labels = ["open_drawer"] * 6 + ["turn_on_led"] * 6
-    assert plot_instruction_tsne(emb, labels, tmp_path / "tsne.png", markers=[i % 6 == 0 for i in range(12)]).is_file()
+    assert plot_instruction_tsne(
+        emb, labels, tmp_path / "tsne.png", markers=[i % 6 == 0 for i in range(12)]
+    ).is_file()
 
 
 def test_limt_command_dispatch(capsys):
@@ -169,8 +200,11 @@ def test_limt_command_dispatch(capsys):
     assert cli.main(["--help"]) == 0 and "train-online" in capsys.readouterr().out
     assert cli.main(["no-such-command"]) == 2
     capsys.readouterr()
-    for command, fields in (("demo", ("--epochs", "--out", "--train_overrides")), ("scripted-demo", ("--trials",)),
-                            ("experiment", ("--config", "--results_only"))):
+    for command, fields in (
+        ("demo", ("--epochs", "--out", "--train_overrides")),
+        ("scripted-demo", ("--trials",)),
+        ("experiment", ("--config", "--results_only")),
+    ):
         with pytest.raises(SystemExit) as exc:  # draccus: --help lists every field
             cli.main([command, "--help"])
         said = capsys.readouterr().out

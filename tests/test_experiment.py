@@ -18,10 +18,26 @@ import numpy as np
 import pytest
 
 TASKS = ["open_drawer", "turn_on_led"]
-TINY_LIMT = dict(horizon=2, vocab_size=16, tokenizer_embed_dim=8, tokenizer_channels=4, tokenizer_res_blocks=1,
-                 tokenizer_attn_resolutions=[], tokenizer_batch_size=8, wm_embed_dim=16, wm_layers=1, wm_heads=2,
-                 ac_hidden_layers=1, ac_width=16, perceptual_weight=0.0, instruction_encoder="task_id",
-                 actor_critic_instruction="task_id", tokenizer_steps=1, world_model_steps=1, filtered_steps=0)
+TINY_LIMT = dict(
+    horizon=2,
+    vocab_size=16,
+    tokenizer_embed_dim=8,
+    tokenizer_channels=4,
+    tokenizer_res_blocks=1,
+    tokenizer_attn_resolutions=[],
+    tokenizer_batch_size=8,
+    wm_embed_dim=16,
+    wm_layers=1,
+    wm_heads=2,
+    ac_hidden_layers=1,
+    ac_width=16,
+    perceptual_weight=0.0,
+    instruction_encoder="task_id",
+    actor_critic_instruction="task_id",
+    tokenizer_steps=1,
+    world_model_steps=1,
+    filtered_steps=0,
+)
 TINY_SAC = dict(conv_channels=[4, 4, 4, 8], hidden_layers=1, hidden_dim=16, instruction_encoder="task_id")
 
 
@@ -38,14 +54,26 @@ def data_root(tmp_path_factory):
 
 def write_config(path: Path, data: Path, methods=None, **top) -> Path:
     cfg = {
-        "name": "tiny", "output_dir": "out", "seeds": [0, 1], "tasks": TASKS,
+        "name": "tiny",
+        "output_dir": "out",
+        "seeds": [0, 1],
+        "tasks": TASKS,
         "data": {"offline": str(data), "filtered": str(data)},
         "env": {"type": "limt_playtable"},
-        "budget": {"epochs": 1, "n_rollout": 2, "episode_steps": 4, "steps_per_epoch": 1, "batch_size": 4,
-                   "eval_episodes": 1, "eval_steps": 3, "envs_per_task": 1},
+        "budget": {
+            "epochs": 1,
+            "n_rollout": 2,
+            "episode_steps": 4,
+            "steps_per_epoch": 1,
+            "batch_size": 4,
+            "eval_episodes": 1,
+            "eval_steps": 3,
+            "envs_per_task": 1,
+        },
         "run": {"torch_threads": 1, "progress": False},
         "figures": {"tsne": True, "imagined": "LIMT"},
-        "methods": methods or [
+        "methods": methods
+        or [
             {"name": "LIMT", "type": "limt", "policy": TINY_LIMT, "pretrain": {"steps": 2, "batch_size": 2}},
             {"name": "MT-SAC:raw", "type": "mtsac", "policy": TINY_SAC},
         ],
@@ -70,13 +98,20 @@ def finished(tmp_path_factory, data_root):
     first = out / "runs" / "LIMT" / "seed0" / "DONE.json"
     t0 = time.perf_counter()
     env = {**os.environ, "TQDM_DISABLE": "1", "HF_HUB_OFFLINE": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "limt_lerobot.cli", "experiment", f"--config={cfg}"], cwd=root, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "limt_lerobot.cli", "experiment", f"--config={cfg}"],
+        cwd=root,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+    )
     try:
         while not first.is_file():
             if proc.poll() is not None:
-                raise AssertionError("limt experiment exited before its first run finished:\n"
-                                     + proc.stdout.read().decode(errors="replace")[-4000:])
+                raise AssertionError(
+                    "limt experiment exited before its first run finished:\n"
+                    + proc.stdout.read().decode(errors="replace")[-4000:]
+                )
             if time.perf_counter() - t0 > 240:
                 raise AssertionError("the first run did not finish within 240 s")
             time.sleep(0.05)
@@ -93,8 +128,12 @@ def test_experiment_end_to_end_with_kill_and_resume(finished):
     cfg, out, killed_first, others_at_kill, seconds = finished
     assert others_at_kill == ["runs/LIMT/seed0/DONE.json"]  # killed right after the first run
     done = sorted(p.relative_to(out).as_posix() for p in out.glob("runs/*/*/DONE.json"))
-    assert done == ["runs/LIMT/seed0/DONE.json", "runs/LIMT/seed1/DONE.json", "runs/MT-SAC_raw/seed0/DONE.json",
-                    "runs/MT-SAC_raw/seed1/DONE.json"]
+    assert done == [
+        "runs/LIMT/seed0/DONE.json",
+        "runs/LIMT/seed1/DONE.json",
+        "runs/MT-SAC_raw/seed0/DONE.json",
+        "runs/MT-SAC_raw/seed1/DONE.json",
+    ]
     assert _stamp(out / "runs" / "LIMT" / "seed0" / "DONE.json") == killed_first  # not redone after the kill
 
     for name in ("LIMT", "MT-SAC_raw"):
@@ -122,11 +161,18 @@ def test_experiment_end_to_end_with_kill_and_resume(finished):
     assert "**8 env steps and 1 update per run**" in md
     doc = json.loads((out / "results.json").read_text())
     row = doc["table"]["LIMT"]
-    finals = [json.loads((out / "runs" / "LIMT" / f"seed{s}" / "DONE.json").read_text())["final"] for s in (0, 1)]
+    finals = [
+        json.loads((out / "runs" / "LIMT" / f"seed{s}" / "DONE.json").read_text())["final"] for s in (0, 1)
+    ]
     assert row["multi_task"]["mean"] == pytest.approx(np.mean([f["multi_task"] for f in finals]))
     assert row["multi_task"]["std"] == pytest.approx(np.std([f["multi_task"] for f in finals], ddof=1))
     assert doc["curves"]["MT-SAC:raw"]["epochs"] == [0, 1]
-    for fig in ("success_by_task.png", "tsne_instructions.png", "imagined_trajectories.png", "imagined_open_loop.png"):
+    for fig in (
+        "success_by_task.png",
+        "tsne_instructions.png",
+        "imagined_trajectories.png",
+        "imagined_open_loop.png",
+    ):
         assert (out / fig).stat().st_size > 5000, fig
         assert f"]({fig})" in md
     print(f"2 methods x 2 seeds, killed and resumed: {seconds:.0f}s")
@@ -166,20 +212,39 @@ def test_config_errors_say_what_is_wrong(tmp_path, data_root):
     with pytest.raises(KeyError, match="base 'nope'"):
         load_experiment(write_config(tmp_path / "b.json", data_root, methods=[{"name": "X", "base": "nope"}]))
     with pytest.raises(KeyError, match="tokenizer_from"):
-        load_experiment(write_config(tmp_path / "c.json", data_root,
-                                     methods=[{"name": "S", "type": "mtsac", "tokenizer_from": "LIMT"}]))
+        load_experiment(
+            write_config(
+                tmp_path / "c.json",
+                data_root,
+                methods=[{"name": "S", "type": "mtsac", "tokenizer_from": "LIMT"}],
+            )
+        )
     missing = write_config(tmp_path / "d.json", tmp_path / "no_such_dataset")
     with pytest.raises(FileNotFoundError, match="limt-dataset record-play"):
         run_experiment(missing)
     # inheritance: LIMT:nlac is LIMT with the actor-critic on task ids
-    exp = load_experiment(write_config(tmp_path / "e.json", data_root, methods=[
-        {"name": "LIMT", "type": "limt", "policy": {**TINY_LIMT, "instruction_encoder": "minilm"},
-         "pretrain": {"steps": 2}},
-        {"name": "LIMT:nlac", "base": "LIMT", "overrides": {"actor_critic_instruction": "task_id"}},
-        {"name": "MBRL-ST", "base": "LIMT", "type": "mbrl_st"}]))
+    exp = load_experiment(
+        write_config(
+            tmp_path / "e.json",
+            data_root,
+            methods=[
+                {
+                    "name": "LIMT",
+                    "type": "limt",
+                    "policy": {**TINY_LIMT, "instruction_encoder": "minilm"},
+                    "pretrain": {"steps": 2},
+                },
+                {"name": "LIMT:nlac", "base": "LIMT", "overrides": {"actor_critic_instruction": "task_id"}},
+                {"name": "MBRL-ST", "base": "LIMT", "type": "mbrl_st"},
+            ],
+        )
+    )
     nlac, st = exp.method("LIMT:nlac"), exp.method("MBRL-ST")
     assert nlac.type == "limt" and nlac.policy["language"]["actor_critic_encoder"] == "task_id"
-    assert nlac.policy["language"]["encoder"] == "minilm" and nlac.pretrain == {"steps": 2, "dataset": "offline"}
+    assert nlac.policy["language"]["encoder"] == "minilm" and nlac.pretrain == {
+        "steps": 2,
+        "dataset": "offline",
+    }
     assert st.type == "mbrl_st" and st.policy["actor_critic"]["hidden_dim"] == TINY_LIMT["ac_width"]
 
 
@@ -189,8 +254,15 @@ def test_shipped_experiment_configs_load():
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     for name in ("cpu.json", "paper.json"):
         exp = load_experiment(root / name)
-        assert {m.name for m in exp.methods} >= {"LIMT", "LIMT:nl", "LIMT:nlac", "MBRL-ST", "MT-SAC:raw",
-                                                 "MT-SAC:token", "LC-BC"}, name
+        assert {m.name for m in exp.methods} >= {
+            "LIMT",
+            "LIMT:nl",
+            "LIMT:nlac",
+            "MBRL-ST",
+            "MT-SAC:raw",
+            "MT-SAC:token",
+            "LC-BC",
+        }, name
         assert len(exp.seeds) >= 3
         for m in exp.methods:
             cfg = _policy_config(m, exp, exp.seeds[0])

@@ -18,16 +18,25 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from factories import TINY, run
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 import lerobot_policy_limt  # noqa: F401
 from lerobot_policy_limt import LIMTConfig, LIMTPolicy
-from factories import TINY, run
 
 BIN = Path(sys.executable).parent
-LIMT_TRAIN = [str(BIN / "lerobot-train"), "--policy.type=limt", "--policy.push_to_hub=false", "--batch_size=4",
-              "--num_workers=0", "--log_freq=1", "--env_eval_freq=0", "--wandb.enable=false", "--save_freq=100",
-              *TINY]
+LIMT_TRAIN = [
+    str(BIN / "lerobot-train"),
+    "--policy.type=limt",
+    "--policy.push_to_hub=false",
+    "--batch_size=4",
+    "--num_workers=0",
+    "--log_freq=1",
+    "--env_eval_freq=0",
+    "--wandb.enable=false",
+    "--save_freq=100",
+    *TINY,
+]
 FREE_TEXT = ["stack the cups on the tray", "wipe the table clean", "open the blue box", "hand me the marker"]
 
 
@@ -50,16 +59,21 @@ def generic_episodes(n_eps: int = 4, length: int = 10, size: int = 96, seed: int
     eps = []
     for e in range(n_eps):
         pos, frames = rng.uniform(0.2, 0.8, 2), []
-        for t in range(length):
+        for _t in range(length):
             act = rng.uniform(-1, 1, 3).astype(np.float32)
             img = np.full((size, size, 3), 40, np.uint8)
             x, y = (pos * (size - 12)).astype(int)
-            img[y:y + 12, x:x + 12] = (200, 60 + 40 * e, 30)
+            img[y : y + 12, x : x + 12] = (200, 60 + 40 * e, 30)
             vel = act[:2] * 0.03
-            frames.append({"observation.image": img,
-                           "observation.state": np.concatenate([pos, vel]).astype(np.float32),
-                           "action": act, "next.reward": np.array([-float(np.abs(pos - 0.5).sum())], np.float32),
-                           "task": FREE_TEXT[e % 4]})
+            frames.append(
+                {
+                    "observation.image": img,
+                    "observation.state": np.concatenate([pos, vel]).astype(np.float32),
+                    "action": act,
+                    "next.reward": np.array([-float(np.abs(pos - 0.5).sum())], np.float32),
+                    "task": FREE_TEXT[e % 4],
+                }
+            )
             pos = np.clip(pos + vel, 0, 1)
         eps.append(frames)
     return eps
@@ -86,9 +100,18 @@ def act_from_checkpoint(ckpt: Path, obs: dict) -> torch.Tensor:
 def test_lerobot_train_on_a_generic_lerobot_dataset(tmp_path):
     root = write_dataset(tmp_path / "generic", GENERIC_FEATURES, generic_episodes())
     out = tmp_path / "run"
-    p = run([*LIMT_TRAIN, "--dataset.repo_id=local/generic", f"--dataset.root={root}", "--steps=8",
-             "--policy.tokenizer_steps=2", "--policy.world_model_steps=2", "--policy.filtered_steps=2",
-             f"--output_dir={out}"])
+    p = run(
+        [
+            *LIMT_TRAIN,
+            "--dataset.repo_id=local/generic",
+            f"--dataset.root={root}",
+            "--steps=8",
+            "--policy.tokenizer_steps=2",
+            "--policy.world_model_steps=2",
+            "--policy.filtered_steps=2",
+            f"--output_dir={out}",
+        ]
+    )
     log = p.stdout + p.stderr
     for stage in range(4):
         assert f"stage:{stage}.000" in log, f"stage {stage} never ran:\n{log[-3000:]}"
@@ -97,8 +120,11 @@ def test_lerobot_train_on_a_generic_lerobot_dataset(tmp_path):
     cfg = json.loads((ckpt / "config.json").read_text())
     assert cfg["input_features"]["observation.image"]["shape"] == [3, 96, 96]
     assert cfg["output_features"]["action"]["shape"] == [3]
-    obs = {"observation.image": torch.rand(1, 3, 96, 96), "observation.state": torch.zeros(1, 4),
-           "task": [FREE_TEXT[1]]}
+    obs = {
+        "observation.image": torch.rand(1, 3, 96, 96),
+        "observation.state": torch.zeros(1, 4),
+        "task": [FREE_TEXT[1]],
+    }
     a = act_from_checkpoint(ckpt, obs)
     assert a.shape == (1, 3) and torch.isfinite(a).all() and a.abs().max() <= 1
     # no gripper in a 3-d action space: the last value is not binarised
@@ -115,11 +141,17 @@ def _play_frames(play_dataset: Path, episodes: int):
         it = ds[i]
         img = it["observation.images.static"]
         img = (img * 255).round().to(torch.uint8) if img.is_floating_point() else img
-        eps.setdefault(int(it["episode_index"]), []).append({
-            "image": img.permute(1, 2, 0).numpy(), "robot_obs": it["observation.robot_obs"].numpy(),
-            "scene": it["observation.scene_state"].numpy(), "action": it["action"].numpy(),
-            "task_id": it["observation.task_id"].reshape(1).numpy(), "reward": it["next.reward"].reshape(1).numpy(),
-            "task": it["task"]})
+        eps.setdefault(int(it["episode_index"]), []).append(
+            {
+                "image": img.permute(1, 2, 0).numpy(),
+                "robot_obs": it["observation.robot_obs"].numpy(),
+                "scene": it["observation.scene_state"].numpy(),
+                "action": it["action"].numpy(),
+                "task_id": it["observation.task_id"].reshape(1).numpy(),
+                "reward": it["next.reward"].reshape(1).numpy(),
+                "task": it["task"],
+            }
+        )
     return [eps[k] for k in sorted(eps)]
 
 
@@ -129,36 +161,68 @@ def test_lerobot_train_on_the_hub_calvin_layout(play_dataset, tmp_path):
     from PIL import Image
 
     feats = {
-        "observation.images.top": {"dtype": "image", "shape": (96, 96, 3), "names": ["height", "width", "channels"]},
+        "observation.images.top": {
+            "dtype": "image",
+            "shape": (96, 96, 3),
+            "names": ["height", "width", "channels"],
+        },
         "observation.state": {"dtype": "float32", "shape": (15,), "names": None},
         "observation.environment_state": {"dtype": "float32", "shape": (24,), "names": None},
         "action": {"dtype": "float32", "shape": (7,), "names": None},
     }
-    eps = [[{"observation.images.top": np.asarray(Image.fromarray(f["image"]).resize((96, 96))),
-             "observation.state": f["robot_obs"], "observation.environment_state": f["scene"],
-             "action": f["action"], "task": f["task"]} for f in ep] for ep in _play_frames(play_dataset, 3)]
+    eps = [
+        [
+            {
+                "observation.images.top": np.asarray(Image.fromarray(f["image"]).resize((96, 96))),
+                "observation.state": f["robot_obs"],
+                "observation.environment_state": f["scene"],
+                "action": f["action"],
+                "task": f["task"],
+            }
+            for f in ep
+        ]
+        for ep in _play_frames(play_dataset, 3)
+    ]
     root = write_dataset(tmp_path / "calvin_hub", feats, eps)
     out = tmp_path / "run"
-    p = run([*LIMT_TRAIN, "--dataset.repo_id=local/calvin_hub", f"--dataset.root={root}", "--steps=8",
-             "--policy.tokenizer_steps=2", "--policy.world_model_steps=2", "--policy.filtered_steps=2",
-             f"--output_dir={out}"])
+    p = run(
+        [
+            *LIMT_TRAIN,
+            "--dataset.repo_id=local/calvin_hub",
+            f"--dataset.root={root}",
+            "--steps=8",
+            "--policy.tokenizer_steps=2",
+            "--policy.world_model_steps=2",
+            "--policy.filtered_steps=2",
+            f"--output_dir={out}",
+        ]
+    )
     log = p.stdout + p.stderr
     for stage in range(4):
         assert f"stage:{stage}.000" in log, f"stage {stage} never ran:\n{log[-3000:]}"
-    assert "relabeling and D_filtered are off" not in log and "relabeled_frac" in log and "filtered_frac" in log
+    assert (
+        "relabeling and D_filtered are off" not in log and "relabeled_frac" in log and "filtered_frac" in log
+    )
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
-    obs = {"observation.images.top": torch.rand(1, 3, 96, 96), "observation.state": torch.zeros(1, 15),
-           "task": ["open the drawer"]}
+    obs = {
+        "observation.images.top": torch.rand(1, 3, 96, 96),
+        "observation.state": torch.zeros(1, 15),
+        "task": ["open the drawer"],
+    }
     a = act_from_checkpoint(ckpt, obs)
     assert a.shape == (1, 7) and set(a[:, -1].tolist()) <= {-1.0, 1.0}
 
 
 # CALVIN-style annotations: none of them is a registry instruction (nor one of CALVIN's own directives, which the
 # registry knows for the CALVIN backend's tasks)
-CALVIN_TEXT = {"open_drawer": "grasp the handle of the drawer and open it up", "close_drawer": "push the drawer shut now",
-               "move_slider_left": "slide the door over to the left side",
-               "move_slider_right": "slide the door over to the right side",
-               "turn_on_lightbulb": "turn on the yellow lamp now", "turn_on_led": "press the button to turn on the green light"}
+CALVIN_TEXT = {
+    "open_drawer": "grasp the handle of the drawer and open it up",
+    "close_drawer": "push the drawer shut now",
+    "move_slider_left": "slide the door over to the left side",
+    "move_slider_right": "slide the door over to the right side",
+    "turn_on_lightbulb": "turn on the yellow lamp now",
+    "turn_on_led": "press the button to turn on the green light",
+}
 
 
 def test_task_id_encoders_on_instructions_the_registry_does_not_know(play_dataset, tmp_path):
@@ -170,40 +234,77 @@ def test_task_id_encoders_on_instructions_the_registry_does_not_know(play_datase
 
     assert all(task_of_instruction(t) is None for t in CALVIN_TEXT.values())
     feats = {
-        "observation.images.top": {"dtype": "image", "shape": (64, 64, 3), "names": ["height", "width", "channels"]},
+        "observation.images.top": {
+            "dtype": "image",
+            "shape": (64, 64, 3),
+            "names": ["height", "width", "channels"],
+        },
         "observation.state": {"dtype": "float32", "shape": (7,), "names": None},
         "observation.scene_state": {"dtype": "float32", "shape": (24,), "names": None},
         "observation.task_id": {"dtype": "int64", "shape": (1,), "names": None},
         "action": {"dtype": "float32", "shape": (7,), "names": None},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
     }
-    eps = [[{"observation.images.top": f["image"], "observation.state": f["robot_obs"][:7],
-             "observation.scene_state": f["scene"], "observation.task_id": f["task_id"].astype(np.int64),
-             "action": f["action"], "next.reward": f["reward"],
-             "task": CALVIN_TEXT.get(ALL_TASKS[int(f["task_id"][0])], "do the other thing")} for f in ep]
-           for ep in _play_frames(play_dataset, 3)]
+    eps = [
+        [
+            {
+                "observation.images.top": f["image"],
+                "observation.state": f["robot_obs"][:7],
+                "observation.scene_state": f["scene"],
+                "observation.task_id": f["task_id"].astype(np.int64),
+                "action": f["action"],
+                "next.reward": f["reward"],
+                "task": CALVIN_TEXT.get(ALL_TASKS[int(f["task_id"][0])], "do the other thing"),
+            }
+            for f in ep
+        ]
+        for ep in _play_frames(play_dataset, 3)
+    ]
     root = write_dataset(tmp_path / "calvin_text", feats, eps)
-    p = run([*LIMT_TRAIN, "--dataset.repo_id=local/calvin_text", f"--dataset.root={root}", "--steps=2",
-             "--policy.tokenizer_steps=0", "--policy.world_model_steps=1", "--policy.filtered_steps=0",
-             "--policy.language.encoder=task_id", "--policy.language.actor_critic_encoder=task_id",
-             f"--output_dir={tmp_path / 'run'}"])
+    p = run(
+        [
+            *LIMT_TRAIN,
+            "--dataset.repo_id=local/calvin_text",
+            f"--dataset.root={root}",
+            "--steps=2",
+            "--policy.tokenizer_steps=0",
+            "--policy.world_model_steps=1",
+            "--policy.filtered_steps=0",
+            "--policy.language.encoder=task_id",
+            "--policy.language.actor_critic_encoder=task_id",
+            f"--output_dir={tmp_path / 'run'}",
+        ]
+    )
     log = p.stdout + p.stderr
     # the registry tasks come from observation.task_id, so relabeling stays on
     assert "stage:1.000" in log and "stage:3.000" in log and "are off" not in log, log[-3000:]
 
     ckpt = tmp_path / "run" / "checkpoints" / "last" / "pretrained_model"
     out = tmp_path / "eval"
-    run([str(BIN / "lerobot-eval"), f"--policy.path={ckpt}", "--policy.device=cpu", "--env.type=limt_playtable",
-         "--env.task=open_drawer", "--env.episode_length=4", "--eval.n_episodes=1", "--eval.batch_size=1",
-         "--eval.use_async_envs=false", '--rename_map={"observation.images.static": "observation.images.top"}',
-         f"--output_dir={out}"])
+    run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={ckpt}",
+            "--policy.device=cpu",
+            "--env.type=limt_playtable",
+            "--env.task=open_drawer",
+            "--env.episode_length=4",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
+            '--rename_map={"observation.images.static": "observation.images.top"}',
+            f"--output_dir={out}",
+        ]
+    )
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == 1, info["overall"]
 
 
 def _features(**drop):
-    feats = {"observation.image": PolicyFeature(FeatureType.VISUAL, (3, 96, 96)),
-             "observation.state": PolicyFeature(FeatureType.STATE, (4,))}
+    feats = {
+        "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 96, 96)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (4,)),
+    }
     out = {"action": PolicyFeature(FeatureType.ACTION, (3,))}
     for k in drop:
         feats.pop(k.replace("__", "."), None)
@@ -211,13 +312,19 @@ def _features(**drop):
     return feats, out
 
 
-@pytest.mark.parametrize("drop, named", [("observation__image", "an image"), ("action", "action (the robot action")])
+@pytest.mark.parametrize(
+    "drop, named", [("observation__image", "an image"), ("action", "action (the robot action")]
+)
 def test_a_dataset_without_an_image_or_actions_is_named(drop, named):
     inputs, outputs = _features(**{drop: True})
     with pytest.raises(ValueError) as err:
-        LIMTPolicy(LIMTConfig(input_features=inputs, output_features=outputs, device="cpu", push_to_hub=False))
+        LIMTPolicy(
+            LIMTConfig(input_features=inputs, output_features=outputs, device="cpu", push_to_hub=False)
+        )
     msg = str(err.value)
-    assert msg.startswith("LIMT needs these features, which the dataset/env does not provide: ") and named in msg
+    assert (
+        msg.startswith("LIMT needs these features, which the dataset/env does not provide: ") and named in msg
+    )
     assert "Features present: " in msg
     print(msg)
 
@@ -232,7 +339,9 @@ def _calvin_directive(task: str) -> str:
     if task.startswith("push_"):
         _, color, _, side = task.split("_")
         return f"go push the {color} block to the {side}"
-    return {"stack_block": "stack the blocks", "unstack_block": "unstack the blocks"}.get(task, task.replace("_", " "))
+    return {"stack_block": "stack the blocks", "unstack_block": "unstack the blocks"}.get(
+        task, task.replace("_", " ")
+    )
 
 
 def test_limt_nl_on_a_converted_calvin_split_with_calvins_strings(tmp_path):
@@ -256,10 +365,20 @@ def test_limt_nl_on_a_converted_calvin_split_with_calvins_strings(tmp_path):
     assert any(task_of_instruction(w[2]) is None for w in windows)  # strings the registry does not hold
     out = tmp_path / "converted"
     convert_calvin(split, out, progress=False)
-    p = run([*LIMT_TRAIN, "--dataset.repo_id=local/converted", f"--dataset.root={out}", "--steps=2",
-             "--policy.tokenizer_steps=0", "--policy.world_model_steps=1", "--policy.filtered_steps=0",
-             "--policy.language.encoder=task_id", "--policy.language.actor_critic_encoder=task_id",
-             f"--output_dir={tmp_path / 'run'}"])
+    p = run(
+        [
+            *LIMT_TRAIN,
+            "--dataset.repo_id=local/converted",
+            f"--dataset.root={out}",
+            "--steps=2",
+            "--policy.tokenizer_steps=0",
+            "--policy.world_model_steps=1",
+            "--policy.filtered_steps=0",
+            "--policy.language.encoder=task_id",
+            "--policy.language.actor_critic_encoder=task_id",
+            f"--output_dir={tmp_path / 'run'}",
+        ]
+    )
     log = p.stdout + p.stderr
     assert "stage:1.000" in log and "stage:3.000" in log, log[-3000:]
     assert (tmp_path / "run" / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").is_file()

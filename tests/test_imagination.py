@@ -23,22 +23,37 @@ def test_lambda_returns_hand_computed():
     # Row 1 ends at t=1: V1 = 2; V0 = 1 + .5*(.2*1 + .8*2) = 1.9.
     torch.testing.assert_close(out, torch.tensor([[2.78, 4.2, 5.0], [1.9, 2.0, 5.0]]))
     # lam = 1: discounted sum bootstrapped from v(s_H); lam = 0: one-step TD targets.
-    torch.testing.assert_close(lambda_returns(rewards[:1], values[:1], None, 0.5, 1.0),
-                               torch.tensor([[1 + .5 * 2 + .25 * 3 + .125 * 4, 2 + .5 * 3 + .25 * 4, 3 + .5 * 4]]))
-    torch.testing.assert_close(lambda_returns(rewards[:1], values[:1], None, 0.5, 0.0),
-                               rewards[:1] + 0.5 * values[:1, 1:])
+    torch.testing.assert_close(
+        lambda_returns(rewards[:1], values[:1], None, 0.5, 1.0),
+        torch.tensor([[1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 4, 2 + 0.5 * 3 + 0.25 * 4, 3 + 0.5 * 4]]),
+    )
+    torch.testing.assert_close(
+        lambda_returns(rewards[:1], values[:1], None, 0.5, 0.0), rewards[:1] + 0.5 * values[:1, 1:]
+    )
     with pytest.raises(ValueError):
         lambda_returns(rewards, values[:, :3], ends, 0.5, 0.8)
 
 
 def _models(horizon=4, k_img=6, n=24, dtype=torch.float64, seed=0, options=True):
     torch.manual_seed(seed)
-    cfg = WorldModelConfig(vocab_size=n, image_tokens=k_img, horizon=horizon, embed_dim=32, num_layers=2,
-                           num_heads=2, head_layers=2, proprio_head_weight=1.0, scene_head_dim=24,
-                           scene_head_weight=1.0, slot_embedding=options, copy_hint=options)
+    cfg = WorldModelConfig(
+        vocab_size=n,
+        image_tokens=k_img,
+        horizon=horizon,
+        embed_dim=32,
+        num_layers=2,
+        num_heads=2,
+        head_layers=2,
+        proprio_head_weight=1.0,
+        scene_head_dim=24,
+        scene_head_weight=1.0,
+        slot_embedding=options,
+        copy_hint=options,
+    )
     wm = WorldModel(cfg).to(dtype)
-    ac = ActorCritic(ActorCriticConfig(obs_tokens=k_img + 1, token_dim=8, lang_proj_dim=16, hidden_layers=3,
-                                       hidden_dim=32)).to(dtype)
+    ac = ActorCritic(
+        ActorCriticConfig(obs_tokens=k_img + 1, token_dim=8, lang_proj_dim=16, hidden_layers=3, hidden_dim=32)
+    ).to(dtype)
     # Non-zero actor outputs so actions depend on the state.
     torch.nn.init.normal_(ac.actor.mlp.out.weight, std=0.5)
     table = torch.randn(n, 8, dtype=dtype)
@@ -53,12 +68,20 @@ def test_cached_greedy_equals_recompute(with_context, options):
     g = torch.Generator().manual_seed(0)
     start = torch.randint(0, 24, (b, k), generator=g)
     lang = torch.randn(b, 384, generator=g, dtype=torch.float64)
-    kw = dict(start_proprio=torch.randn(b, 7, generator=g, dtype=torch.float64),
-              start_scene=torch.randn(b, 24, generator=g, dtype=torch.float64), greedy=True, deterministic_policy=True)
+    kw = dict(
+        start_proprio=torch.randn(b, 7, generator=g, dtype=torch.float64),
+        start_scene=torch.randn(b, 24, generator=g, dtype=torch.float64),
+        greedy=True,
+        deterministic_policy=True,
+    )
     horizon = 4
-    if with_context:  # 2 real frames + 7 steps > context_steps = 5: the window slides and the cache is rebuilt
-        kw.update(context_tokens=torch.randint(0, 24, (b, 2, k), generator=g),
-                  context_actions=torch.rand(b, 2, 7, generator=g, dtype=torch.float64) * 2 - 1)
+    if (
+        with_context
+    ):  # 2 real frames + 7 steps > context_steps = 5: the window slides and the cache is rebuilt
+        kw.update(
+            context_tokens=torch.randint(0, 24, (b, 2, k), generator=g),
+            context_actions=torch.rand(b, 2, 7, generator=g, dtype=torch.float64) * 2 - 1,
+        )
         horizon = 7
     wm.train()  # imagine must switch to eval (no dropout) and restore the mode
     pol = ac.policy_fn(embed)
@@ -105,7 +128,9 @@ def test_kv_cache_is_faster():
     t0 = time.perf_counter()
     r = imagine_without_cache(wm, pol, start, lang, 8, greedy=True)
     t_full = time.perf_counter() - t0
-    print(f"imagine B={b} H=8: cache {t_cache:.3f}s, recompute {t_full:.3f}s, speed-up {t_full / t_cache:.1f}x")
+    print(
+        f"imagine B={b} H=8: cache {t_cache:.3f}s, recompute {t_full:.3f}s, speed-up {t_full / t_cache:.1f}x"
+    )
     assert torch.equal(a.tokens, r.tokens)
     assert t_full > 1.5 * t_cache
 
@@ -153,8 +178,14 @@ def _world(b, g, table, steps=T):
         c = (c + (a0 > 1 / 3).long() - (a0 < -1 / 3).long()).clamp(0, W - 1)
         rew.append(1 - (c - goal).abs().float() / (W - 1) + (c == goal).float())
         ends.append(c == goal)
-    return (torch.stack(toks, 1), acts, table[goal], torch.stack(rew, 1), torch.stack(ends, 1),
-            torch.stack(props, 1))
+    return (
+        torch.stack(toks, 1),
+        acts,
+        table[goal],
+        torch.stack(rew, 1),
+        torch.stack(ends, 1),
+        torch.stack(props, 1),
+    )
 
 
 def test_open_loop_imagination_tracks_trained_world():
@@ -163,10 +194,23 @@ def test_open_loop_imagination_tracks_trained_world():
     common = torch.nn.functional.normalize(torch.randn(384, generator=g0), dim=0)
     spec = torch.nn.functional.normalize(torch.randn(W, 384, generator=g0), dim=1)
     table = torch.nn.functional.normalize(math.sqrt(0.9) * common + math.sqrt(0.1) * spec, dim=1)
-    cfg = WorldModelConfig(vocab_size=N, proprio_vocab_size=W, image_tokens=2 * W, horizon=T - 1, embed_dim=64,
-                           num_layers=2, num_heads=4, embed_dropout=0.0, resid_dropout=0.0, attn_dropout=0.0,
-                           head_layers=2, reward_loss_weight=1.0, proprio_head_weight=1.0,
-                           slot_embedding=True, copy_hint=True)
+    cfg = WorldModelConfig(
+        vocab_size=N,
+        proprio_vocab_size=W,
+        image_tokens=2 * W,
+        horizon=T - 1,
+        embed_dim=64,
+        num_layers=2,
+        num_heads=4,
+        embed_dropout=0.0,
+        resid_dropout=0.0,
+        attn_dropout=0.0,
+        head_layers=2,
+        reward_loss_weight=1.0,
+        proprio_head_weight=1.0,
+        slot_embedding=True,
+        copy_hint=True,
+    )
     wm = WorldModel(cfg)
     opt = make_optimizer(wm, lr=3e-3, weight_decay=0.0)
     g = torch.Generator().manual_seed(1)
@@ -185,9 +229,11 @@ def test_open_loop_imagination_tracks_trained_world():
     copy_cursor = (tok[:, :1, -1] == tok[:, 1:, -1]).float().mean().item()
     reward_mse = ((out.rewards - rew) ** 2).mean().item()
     proprio_err = (out.proprio[:, 1:, 0] - props[:, 1:, 0]).abs().mean().item()
-    print(f"open loop {h} steps: whole frames right {frame_ok:.3f}, cursor right {cursor_ok:.3f} "
-          f"(static guess {copy_cursor:.3f}), reward mse {reward_mse:.3f} (var {rew.var().item():.3f}), "
-          f"proprio |err| {proprio_err:.3f}")
+    print(
+        f"open loop {h} steps: whole frames right {frame_ok:.3f}, cursor right {cursor_ok:.3f} "
+        f"(static guess {copy_cursor:.3f}), reward mse {reward_mse:.3f} (var {rew.var().item():.3f}), "
+        f"proprio |err| {proprio_err:.3f}"
+    )
     # Errors compound open loop (actions near the +-1/3 thresholds are ambiguous): 3 seeds gave frames
     # 0.82-0.88, cursor 0.83-0.88, reward mse 0.10-0.20, proprio error 0.17-0.20.
     assert frame_ok > 0.7

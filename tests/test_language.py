@@ -41,7 +41,8 @@ def test_minilm_encodes_offline_to_unit_norm(minilm):
 
 def test_minilm_similarity_structure(minilm):
     open_, pull, light, close = minilm.encode(
-        ["open the drawer", "pull the drawer open", "turn on the green light", "close the drawer"])
+        ["open the drawer", "pull the drawer open", "turn on the green light", "close the drawer"]
+    )
     # measured: 0.920 vs 0.297
     assert _cos(open_, pull) > _cos(open_, light) + 0.3
     # the known weakness (reference/offline-assets.md §1): antonyms stay very close under frozen MiniLM
@@ -64,9 +65,13 @@ def test_minilm_cache_hits_and_disk_roundtrip(minilm):
 
 def test_task_id_encoder_maps_paraphrases_to_one_vector():
     tasks = ["open_drawer", "close_drawer", "move_slider_left"]
-    paraphrases = {"open the drawer": "open_drawer", "pull the drawer open": "open_drawer",
-                   "grasp the handle and open the drawer": "open_drawer", "close the drawer": "close_drawer",
-                   "slide the door to the left": "move_slider_left"}
+    paraphrases = {
+        "open the drawer": "open_drawer",
+        "pull the drawer open": "open_drawer",
+        "grasp the handle and open the drawer": "open_drawer",
+        "close the drawer": "close_drawer",
+        "slide the door to the left": "move_slider_left",
+    }
     enc = make_instruction_encoder("task_id", task_names=tasks, instruction_to_task=paraphrases.__getitem__)
     assert isinstance(enc, TaskIdEncoder) and isinstance(enc, TextEncoder) and enc.dim == MINILM_DIM
     out = enc.encode(list(paraphrases) + ["close_drawer"])

@@ -37,10 +37,24 @@ DATASET_FEATURES = {
     "observation.state": {"dtype": "float32", "shape": (6,), "names": MOTORS},
 }
 TINY = {
-    "limt": dict(vocab_size=16, tokenizer_embed_dim=8, tokenizer_channels=4, tokenizer_res_blocks=1,
-                 tokenizer_attn_resolutions=(), tokenizer_batch_size=4, perceptual_weight=0.0, wm_embed_dim=16,
-                 wm_layers=1, wm_heads=2, ac_hidden_layers=1, ac_width=16, horizon=2, tokenizer_steps=1,
-                 world_model_steps=1, filtered_steps=1),
+    "limt": dict(
+        vocab_size=16,
+        tokenizer_embed_dim=8,
+        tokenizer_channels=4,
+        tokenizer_res_blocks=1,
+        tokenizer_attn_resolutions=(),
+        tokenizer_batch_size=4,
+        perceptual_weight=0.0,
+        wm_embed_dim=16,
+        wm_layers=1,
+        wm_heads=2,
+        ac_hidden_layers=1,
+        ac_width=16,
+        horizon=2,
+        tokenizer_steps=1,
+        world_model_steps=1,
+        filtered_steps=1,
+    ),
     "mtsac": dict(conv_channels=(4, 4, 4, 8), hidden_layers=1, hidden_dim=16),
     "lcbc": dict(conv_channels=(4, 4, 4, 8), hidden_layers=1, hidden_dim=16),
 }
@@ -80,8 +94,14 @@ def test_policy_defaults_and_save_load(name, tmp_path):
     """The defaults build on LeRobot's features, and a saved policy loads back with the same parameters."""
     policy_cls = get_policy_class(name)
     # MBRL-ST's default is six paper-sized LIMTs (~1e9 parameters): two target tasks keep it in CPU seconds
-    cfg = configured(name, **({"target_tasks": ("open_drawer", "turn_on_led"), "task_weights": (1.0, 1.0)}
-                              if name == "mbrl_st" else {}))
+    cfg = configured(
+        name,
+        **(
+            {"target_tasks": ("open_drawer", "turn_on_led"), "task_weights": (1.0, 1.0)}
+            if name == "mbrl_st"
+            else {}
+        ),
+    )
     torch.manual_seed(0)
     policy = policy_cls(cfg)
     policy.save_pretrained(tmp_path / name)
@@ -98,8 +118,11 @@ def lerobot_batch(cfg, b: int = 2, seed: int = 0) -> dict:
     def steps(indices):
         return None if indices is None else len(indices)
 
-    t_obs, t_act, t_rew = steps(cfg.observation_delta_indices), steps(cfg.action_delta_indices), \
-        steps(cfg.reward_delta_indices)
+    t_obs, t_act, t_rew = (
+        steps(cfg.observation_delta_indices),
+        steps(cfg.action_delta_indices),
+        steps(cfg.reward_delta_indices),
+    )
 
     def shaped(t, *shape):
         return (b,) if t is None else (b, t)
@@ -137,17 +160,25 @@ def test_forward_and_select_action_on_lerobot_features(name):
     loss.backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in policy.parameters())
     assert set(batch) == set(before)
-    assert all(torch.equal(batch[k], before[k]) if torch.is_tensor(batch[k]) else batch[k] == before[k] for k in batch)
+    assert all(
+        torch.equal(batch[k], before[k]) if torch.is_tensor(batch[k]) else batch[k] == before[k]
+        for k in batch
+    )
 
     policy.eval()
     policy.reset()
     # an env observation: one frame, the instruction (a registry one: MBRL-ST routes by its task)
-    obs = {CAMERA: torch.rand(1, 3, 84, 84), "observation.state": torch.randn(1, 6),
-           "task": [get_task("open_drawer").train_instructions[0]]}
+    obs = {
+        CAMERA: torch.rand(1, 3, 84, 84),
+        "observation.state": torch.randn(1, 6),
+        "task": [get_task("open_drawer").train_instructions[0]],
+    }
     obs_in = pre(obs)
     seen = copy.deepcopy(obs_in)
     with torch.inference_mode():
         action = post(policy.select_action(obs_in))
     assert action.shape == (1, 6) and torch.isfinite(action).all()
     assert set(obs_in) == set(seen) and all(
-        torch.equal(obs_in[k], seen[k]) if torch.is_tensor(obs_in[k]) else obs_in[k] == seen[k] for k in obs_in)
+        torch.equal(obs_in[k], seen[k]) if torch.is_tensor(obs_in[k]) else obs_in[k] == seen[k]
+        for k in obs_in
+    )

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import pytest
 import torch
+from factories import TINY_LIMT, make_config
 
 import lerobot_policy_limt  # noqa: F401  (registers the plugin)
 from lerobot_policy_limt import LIMTConfig, LIMTPolicy
-from factories import TINY_LIMT, make_config
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACT = ROOT / "tests" / "artifacts" / "limt_v1_flat"
@@ -29,13 +29,27 @@ def _policy(meta, cache: bool) -> LIMTPolicy:
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
     feats = dataset_to_policy_features(meta.features)
-    fields = {**TINY_LIMT, "tokenizer_steps": 1, "world_model_steps": 1, "filtered_steps": 1,
-              "actor_critic.bc_weight": 1.0, "actor_critic.batch_size": 6, "ac_scene_input": True,
-              "world_model.proprio_head_weight": 10.0, "train_tokenizer_with_world_model": False,
-              "tokenizer.foreground_weight": 5.0}
-    cfg = make_config("limt", device="cpu", push_to_hub=False, cache_dataset=cache,
-                      output_features={k: f for k, f in feats.items() if f.type is FeatureType.ACTION},
-                      input_features={k: f for k, f in feats.items() if f.type is not FeatureType.ACTION}, **fields)
+    fields = {
+        **TINY_LIMT,
+        "tokenizer_steps": 1,
+        "world_model_steps": 1,
+        "filtered_steps": 1,
+        "actor_critic.bc_weight": 1.0,
+        "actor_critic.batch_size": 6,
+        "ac_scene_input": True,
+        "world_model.proprio_head_weight": 10.0,
+        "train_tokenizer_with_world_model": False,
+        "tokenizer.foreground_weight": 5.0,
+    }
+    cfg = make_config(
+        "limt",
+        device="cpu",
+        push_to_hub=False,
+        cache_dataset=cache,
+        output_features={k: f for k, f in feats.items() if f.type is FeatureType.ACTION},
+        input_features={k: f for k, f in feats.items() if f.type is not FeatureType.ACTION},
+        **fields,
+    )
     torch.manual_seed(0)
     return LIMTPolicy(cfg, dataset_stats=meta.stats, dataset_meta=meta)
 
@@ -54,11 +68,22 @@ def test_cached_dataset_gives_lerobots_loss_in_every_stage(play_dataset):
     meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
     plain, cached = _policy(meta, cache=False), _policy(meta, cache=True)
     cached.load_state_dict(plain.state_dict())
-    assert plain.config.observation_delta_indices == [0, 1, 2] and cached.config.observation_delta_indices is None
-    windows = LeRobotDataset("local/play", root=play_dataset, video_backend="pyav",
-                             delta_timestamps=resolve_delta_timestamps(plain.config, meta))
-    frames = LeRobotDataset("local/play", root=play_dataset, video_backend="pyav",
-                            delta_timestamps=resolve_delta_timestamps(cached.config, meta))
+    assert (
+        plain.config.observation_delta_indices == [0, 1, 2]
+        and cached.config.observation_delta_indices is None
+    )
+    windows = LeRobotDataset(
+        "local/play",
+        root=play_dataset,
+        video_backend="pyav",
+        delta_timestamps=resolve_delta_timestamps(plain.config, meta),
+    )
+    frames = LeRobotDataset(
+        "local/play",
+        root=play_dataset,
+        video_backend="pyav",
+        delta_timestamps=resolve_delta_timestamps(cached.config, meta),
+    )
     pre, _ = make_pre_post_processors(plain.config, dataset_stats=meta.stats)
     # windows that run past their episode's end (padding) are among them
     ends = torch.as_tensor(windows.hf_dataset["episode_index"]).diff().nonzero().flatten().tolist()
@@ -79,7 +104,9 @@ def test_cached_dataset_gives_lerobots_loss_in_every_stage(play_dataset):
             losses.append(loss.item())
         assert losses[0] == pytest.approx(losses[1], rel=1e-5, abs=1e-6), (stage, losses)
         assert losses[1] == pytest.approx(losses[2], rel=1e-5, abs=1e-6), (stage, losses)
-    assert cached.dataset_cache is not None and cached.token_cache.tokens is not None  # frozen-tokenizer stages cached tokens
+    assert (
+        cached.dataset_cache is not None and cached.token_cache.tokens is not None
+    )  # frozen-tokenizer stages cached tokens
     # relabeling and D_filtered ran on these batches
     cached.config.online = False
     torch.manual_seed(1)
@@ -101,30 +128,73 @@ def test_a_training_batch_of_the_wrong_dataset_is_refused(play_dataset):
 # ------------------------------------------------------------------------------------------------ config
 # The paper's appendix tables (tokenizer, world model, actor-critic, general).
 PAPER = {
-    "tokenizer.vocab_size": 512, "image_tokens": 16, "tokenizer.embed_dim": 512, "image_size": 64,
-    "tokenizer.num_res_blocks": 2, "tokenizer.channels": 64, "tokenizer.attn_resolutions": (8, 16),
-    "tokenizer.learning_rate": 1e-4, "tokenizer.batch_size": 64,
-    "horizon": 8, "world_model.embed_dim": 512, "world_model.num_layers": 10, "world_model.num_heads": 4,
-    "world_model.embed_dropout": 0.1, "world_model.resid_dropout": 0.1, "world_model.attn_dropout": 0.1,
-    "world_model.weight_decay": 1e-4, "world_model.learning_rate": 2e-5, "world_model.head_layers": 3,
-    "world_model.reward_loss_weight": 10.0, "world_model.batch_size": 128,
-    "actor_critic.hidden_layers": 9, "actor_critic.hidden_dim": 2048, "actor_critic.lam": 0.9,
-    "actor_critic.gamma": 0.65, "actor_critic.learning_rate": 4e-5, "actor_critic.target_update_interval": 200,
-    "actor_critic.proprio_repeats": 10, "actor_critic.entropy_weight": 1e-4, "actor_critic.batch_size": 120,
-    "steps_per_epoch": 200, "adam_betas": (0.9, 0.999), "max_grad_norm": 10.0, "p_max": 0.5,
-    "task_weights": (1.0, 1.0, 1.0, 1.0, 2 / 3, 2 / 3), "tokenizer_steps": 200 * 200, "world_model_steps": 100 * 200,
-    "filtered_steps": 50 * 200, "relabel_probability": 0.15, "n_rollout": 120, "episode_steps": 50, "n_max": 5000,
+    "tokenizer.vocab_size": 512,
+    "image_tokens": 16,
+    "tokenizer.embed_dim": 512,
+    "image_size": 64,
+    "tokenizer.num_res_blocks": 2,
+    "tokenizer.channels": 64,
+    "tokenizer.attn_resolutions": (8, 16),
+    "tokenizer.learning_rate": 1e-4,
+    "tokenizer.batch_size": 64,
+    "horizon": 8,
+    "world_model.embed_dim": 512,
+    "world_model.num_layers": 10,
+    "world_model.num_heads": 4,
+    "world_model.embed_dropout": 0.1,
+    "world_model.resid_dropout": 0.1,
+    "world_model.attn_dropout": 0.1,
+    "world_model.weight_decay": 1e-4,
+    "world_model.learning_rate": 2e-5,
+    "world_model.head_layers": 3,
+    "world_model.reward_loss_weight": 10.0,
+    "world_model.batch_size": 128,
+    "actor_critic.hidden_layers": 9,
+    "actor_critic.hidden_dim": 2048,
+    "actor_critic.lam": 0.9,
+    "actor_critic.gamma": 0.65,
+    "actor_critic.learning_rate": 4e-5,
+    "actor_critic.target_update_interval": 200,
+    "actor_critic.proprio_repeats": 10,
+    "actor_critic.entropy_weight": 1e-4,
+    "actor_critic.batch_size": 120,
+    "steps_per_epoch": 200,
+    "adam_betas": (0.9, 0.999),
+    "max_grad_norm": 10.0,
+    "p_max": 0.5,
+    "task_weights": (1.0, 1.0, 1.0, 1.0, 2 / 3, 2 / 3),
+    "tokenizer_steps": 200 * 200,
+    "world_model_steps": 100 * 200,
+    "filtered_steps": 50 * 200,
+    "relabel_probability": 0.15,
+    "n_rollout": 120,
+    "episode_steps": 50,
+    "n_max": 5000,
 }
 # and what the paper does not change: every departure off
-PAPER_OFF = {"tokenizer.dead_code_reinit": False, "tokenizer.foreground_weight": 1.0,
-             "tokenizer.background_residual": False, "tokenizer.perceptual_every": 1,
-             "world_model.proprio_head_weight": 0.0, "world_model.scene_head_weight": 0.0,
-             "world_model.slot_embedding": False, "world_model.copy_hint": False,
-             "actor_critic.bc_weight": 0.0, "actor_critic.return_normalization": "none",
-             "language.encoder": "minilm", "language.actor_critic_encoder": "minilm", "language.standardize": False,
-             "language.snap": False, "language.prototype": False, "planning.samples": 0, "ac_scene_input": False,
-             "reward_from_state": False, "online_frozen": (), "train_tokenizer_with_world_model": True,
-             "cache_dataset": False}
+PAPER_OFF = {
+    "tokenizer.dead_code_reinit": False,
+    "tokenizer.foreground_weight": 1.0,
+    "tokenizer.background_residual": False,
+    "tokenizer.perceptual_every": 1,
+    "world_model.proprio_head_weight": 0.0,
+    "world_model.scene_head_weight": 0.0,
+    "world_model.slot_embedding": False,
+    "world_model.copy_hint": False,
+    "actor_critic.bc_weight": 0.0,
+    "actor_critic.return_normalization": "none",
+    "language.encoder": "minilm",
+    "language.actor_critic_encoder": "minilm",
+    "language.standardize": False,
+    "language.snap": False,
+    "language.prototype": False,
+    "planning.samples": 0,
+    "ac_scene_input": False,
+    "reward_from_state": False,
+    "online_frozen": (),
+    "train_tokenizer_with_world_model": True,
+    "cache_dataset": False,
+}
 
 
 def _get(cfg, key):
@@ -135,8 +205,11 @@ def _get(cfg, key):
 
 def test_defaults_are_the_papers_tables():
     cfg = LIMTConfig()
-    wrong = {k: (_get(cfg, k), v) for k, v in {**PAPER, **PAPER_OFF}.items()
-             if (tuple(_get(cfg, k)) if isinstance(v, tuple) else _get(cfg, k)) != pytest.approx(v)}
+    wrong = {
+        k: (_get(cfg, k), v)
+        for k, v in {**PAPER, **PAPER_OFF}.items()
+        if (tuple(_get(cfg, k)) if isinstance(v, tuple) else _get(cfg, k)) != pytest.approx(v)
+    }
     assert not wrong, f"default != paper: {wrong}"
     assert len(cfg.tokenizer.ch_mult) == 5  # encoder / decoder layers
 
@@ -176,6 +249,7 @@ def test_a_checkpoint_of_the_flat_config_loads_and_acts_as_before():
     images, state = torch.rand(2, 3, 64, 64, generator=g), torch.rand(2, 7, generator=g)
     tokens = policy.model.tokenize(images, policy.model.normalize_proprio(state))
     assert tokens.tolist() == expected["tokens"]
-    action = policy.predict_action_chunk({"observation.images.static": images, "observation.state": state,
-                                          "task": expected["tasks"]})[:, 0]
+    action = policy.predict_action_chunk(
+        {"observation.images.static": images, "observation.state": state, "task": expected["tasks"]}
+    )[:, 0]
     assert torch.allclose(action, torch.tensor(expected["action"]), atol=1e-5)

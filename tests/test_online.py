@@ -20,6 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from factories import ONLINE_HORIZON as HORIZON
+from factories import ONLINE_T as T
+from factories import ONLINE_TASKS as TASKS
+from factories import as_episodes, make_tiny_policy, random_rollouts
 
 from limt_lerobot.online.buffer import OnlineBuffer
 from limt_lerobot.online.sampling import (
@@ -32,11 +36,6 @@ from limt_lerobot.online.sampling import (
 )
 from limt_lerobot.rewards import reward_np
 from limt_lerobot.tasks import ALL_TASKS, get_task, task_index
-
-from factories import ONLINE_HORIZON as HORIZON
-from factories import ONLINE_T as T
-from factories import ONLINE_TASKS as TASKS
-from factories import as_episodes, make_tiny_policy, random_rollouts
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -77,11 +76,11 @@ def test_quarter_priorities():
     p = quarter_probabilities(n)
     half, q3, q4 = quarter_groups(n)
     assert p.sum() == pytest.approx(1.0)
-    assert p[half.start:half.stop].sum() == pytest.approx(0.25)
-    assert p[q3.start:q3.stop].sum() == pytest.approx(0.25)
-    assert p[q4.start:q4.stop].sum() == pytest.approx(0.5)
+    assert p[half.start : half.stop].sum() == pytest.approx(0.25)
+    assert p[q3.start : q3.stop].sum() == pytest.approx(0.25)
+    assert p[q4.start : q4.stop].sum() == pytest.approx(0.5)
     for g in (half, q3, q4):  # uniform within each group
-        assert np.ptp(p[g.start:g.stop]) == pytest.approx(0.0)
+        assert np.ptp(p[g.start : g.stop]) == pytest.approx(0.0)
     draws = np.random.default_rng(0).choice(n, size=40_000, p=p)
     assert np.mean(draws >= 75) == pytest.approx(0.5, abs=0.01)
     assert np.mean((draws >= 50) & (draws < 75)) == pytest.approx(0.25, abs=0.01)
@@ -103,7 +102,14 @@ def test_buffer_cap_keeps_newest_and_survives_kills(tmp_path, rollouts):
     assert buf.num_episodes == 6
     assert [(c.seq, first) for c, first in buf.live_chunks()] == [(2, 2), (3, 0)]
     assert sorted(p.name for p in (root / "chunks").iterdir()) == ["000002", "000003"]
-    assert [(e.chunk, e.episode) for e in buf.live_episodes()] == [(2, 2), (2, 3), (3, 0), (3, 1), (3, 2), (3, 3)]
+    assert [(e.chunk, e.episode) for e in buf.live_episodes()] == [
+        (2, 2),
+        (2, 3),
+        (3, 0),
+        (3, 1),
+        (3, 2),
+        (3, 3),
+    ]
     assert buf.latest_tag() == {"epoch": 3}
     summary = json.loads((root / "buffer.json").read_text())
     assert summary["episodes"] == 6 and [c["seq"] for c in summary["chunks"]] == [2, 3]
@@ -113,7 +119,9 @@ def test_buffer_cap_keeps_newest_and_survives_kills(tmp_path, rollouts):
     (root / ".tmp-000009-999999999" / "junk").write_text("x")
     shutil.copytree(root / "chunks" / "000002", root / "chunks" / "000001")
     again = OnlineBuffer(root, n_max=6)
-    assert [(e.chunk, e.episode) for e in again.live_episodes()] == [(e.chunk, e.episode) for e in buf.live_episodes()]
+    assert [(e.chunk, e.episode) for e in again.live_episodes()] == [
+        (e.chunk, e.episode) for e in buf.live_episodes()
+    ]
     assert not (root / ".tmp-000009-999999999").exists() and not (root / "chunks" / "000001").exists()
 
     # a chunk renamed into place is complete, so a broken one was changed by something else: say so
@@ -129,7 +137,9 @@ def test_buffer_cap_keeps_newest_and_survives_kills(tmp_path, rollouts):
     assert validate_dataset(exported, expect_episodes=6)["kind"] == "online"
     live_tasks = [e.task for e in buf.live_episodes()]
     assert [r["task_name"] for r in episode_table(exported)] == live_tasks
-    assert [e["task"] for e in json.loads((exported / "meta" / "limt.json").read_text())["episodes"]] == live_tasks
+    assert [
+        e["task"] for e in json.loads((exported / "meta" / "limt.json").read_text())["episodes"]
+    ] == live_tasks
 
     # a smaller cap applies at once
     small = OnlineBuffer(root, n_max=3)
@@ -148,16 +158,31 @@ def test_buffer_episodes_follow_the_data_contract(offline_root, rollouts):
 
     summary = validate_dataset(offline_root)
     assert summary["episodes"] == len(rollouts) and summary["kind"] == "online"
-    cols = read_columns(offline_root, ["episode_index", "observation.state", "observation.scene_state",
-                                       "observation.task_id", "action", "next.reward", "next.done", "task_index"])
+    cols = read_columns(
+        offline_root,
+        [
+            "episode_index",
+            "observation.state",
+            "observation.scene_state",
+            "observation.task_id",
+            "action",
+            "next.reward",
+            "next.done",
+            "task_index",
+        ],
+    )
     meta = json.loads((offline_root / "meta" / "limt.json").read_text())
     for e, r in enumerate(rollouts):
         sel = cols["episode_index"] == e
         st, sc = cols["observation.state"][sel], cols["observation.scene_state"][sel]
         np.testing.assert_allclose(st, r.robot_obs[:, :7], rtol=1e-6)
         nst, nsc = np.concatenate([st[1:], st[-1:]]), np.concatenate([sc[1:], sc[-1:]])
-        np.testing.assert_allclose(cols["next.reward"][sel].reshape(-1), reward_np(task_index(r.task), nst, nsc, sc),
-                                   rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(
+            cols["next.reward"][sel].reshape(-1),
+            reward_np(task_index(r.task), nst, nsc, sc),
+            rtol=1e-5,
+            atol=1e-6,
+        )
         assert set(cols["observation.task_id"][sel].reshape(-1).tolist()) == {ALL_TASKS.index(r.task)}
         assert cols["next.done"][sel].reshape(-1).tolist() == [False] * (T - 1) + [True]
         assert set(np.unique(cols["action"][sel][:, 6]).tolist()) <= {-1.0, 1.0}
@@ -186,16 +211,28 @@ def test_mixture_batches_train_limt_online(tmp_path, offline_root, rollouts):
 
     # B * p_online online samples per batch, stochastically rounded (unbiased)
     rng = np.random.default_rng(0)
-    assert np.mean([stochastic_round(6 * 0.0125, rng) for _ in range(40_000)]) == pytest.approx(0.075, abs=0.006)
+    assert np.mean([stochastic_round(6 * 0.0125, rng) for _ in range(40_000)]) == pytest.approx(
+        0.075, abs=0.006
+    )
     B, H1 = 4, HORIZON + 1
     batch = sampler.sample(B)
     assert sampler.last_online == 2
     assert batch["observation.images.static"].shape == (B, H1, 3, 64, 64)
     assert batch["observation.images.static"].dtype == torch.float32
-    assert 0.0 <= float(batch["observation.images.static"].min()) and float(batch["observation.images.static"].max()) <= 1.0
-    assert batch["observation.state"].shape == (B, H1, 7) and batch["observation.scene_state"].shape == (B, H1, 24)
+    assert (
+        0.0 <= float(batch["observation.images.static"].min())
+        and float(batch["observation.images.static"].max()) <= 1.0
+    )
+    assert batch["observation.state"].shape == (B, H1, 7) and batch["observation.scene_state"].shape == (
+        B,
+        H1,
+        24,
+    )
     assert batch["action"].shape == (B, H1, 7) and batch["next.reward"].shape == (B, H1)
-    assert batch["observation.task_id"].shape[:2] == (B, H1) and batch["observation.task_id"].dtype == torch.int64
+    assert (
+        batch["observation.task_id"].shape[:2] == (B, H1)
+        and batch["observation.task_id"].dtype == torch.int64
+    )
     assert len(batch["task"]) == B and all(isinstance(t, str) for t in batch["task"])
     # padding only at the end of a window, and only where the window runs past its episode
     for _ in range(10):
@@ -258,7 +295,11 @@ def test_in_memory_mixture_gives_the_disk_batches_and_the_same_online_loss(tmp_p
             torch.manual_seed(i)
             random.seed(i)
             losses.append(policy.forward(with_sampler_keys(pre(dict(batch)), raw))[0].item())
-        assert losses[0] == pytest.approx(losses[1], rel=1e-5, abs=1e-6) == pytest.approx(losses[2], rel=1e-5, abs=1e-6)
+        assert (
+            losses[0]
+            == pytest.approx(losses[1], rel=1e-5, abs=1e-6)
+            == pytest.approx(losses[2], rel=1e-5, abs=1e-6)
+        )
     assert mem.last_online > 0 or disk.p_online > 0
     assert policy.token_cache.tokens is not None
 
@@ -267,8 +308,11 @@ def test_collection_samples_actions_evaluation_takes_the_mode():
     """The policy hook the loop collects with: ``select_action(batch, sample=True)``; the default is unchanged."""
     policy = make_tiny_policy()
     policy.eval()
-    obs = {"observation.images.static": torch.rand(2, 3, 64, 64), "observation.state": torch.randn(2, 7),
-           "task": [get_task(t).val_instruction for t in TASKS]}
+    obs = {
+        "observation.images.static": torch.rand(2, 3, 64, 64),
+        "observation.state": torch.randn(2, 7),
+        "task": [get_task(t).val_instruction for t in TASKS],
+    }
 
     def act(**kw):
         policy.reset()
@@ -282,10 +326,25 @@ def test_collection_samples_actions_evaluation_takes_the_mode():
 
 # ------------------------------------------------------------------------------------------------ the command
 def _cli_args(ckpt: Path, data: Path, out: Path, epochs: int, steps: int = 1, extra=()) -> list[str]:
-    return ["train-online", f"--policy.path={ckpt}", "--env.type=limt_playtable", f"--dataset.root={data}",
-            f"--tasks=[{','.join(TASKS)}]", "--n_rollout=2", "--episode_steps=4", f"--epochs={epochs}",
-            f"--steps_per_epoch={steps}", "--batch_size=2", "--eval_episodes=1", "--envs_per_task=1",
-            "--eval_steps=3", "--torch_threads=1", "--progress=false", f"--output_dir={out}", *extra]
+    return [
+        "train-online",
+        f"--policy.path={ckpt}",
+        "--env.type=limt_playtable",
+        f"--dataset.root={data}",
+        f"--tasks=[{','.join(TASKS)}]",
+        "--n_rollout=2",
+        "--episode_steps=4",
+        f"--epochs={epochs}",
+        f"--steps_per_epoch={steps}",
+        "--batch_size=2",
+        "--eval_episodes=1",
+        "--envs_per_task=1",
+        "--eval_steps=3",
+        "--torch_threads=1",
+        "--progress=false",
+        f"--output_dir={out}",
+        *extra,
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -316,10 +375,16 @@ def test_train_online_one_epoch_end_to_end(one_epoch_run):
     ck = out / "checkpoints"
     assert sorted(p.name for p in ck.iterdir() if not p.name.startswith(".")) == ["000000", "000001", "last"]
     assert (ck / "last").is_symlink() and (ck / "last").resolve().name == "000001"
-    for f in ("pretrained_model/config.json", "pretrained_model/model.safetensors",
-              "pretrained_model/policy_preprocessor.json", "training_state/optimizer_state.safetensors",
-              "training_state/optimizer_param_groups.json", "training_state/rng_state.safetensors",
-              "training_state/training_step.json", "training_state/loop_state.json"):
+    for f in (
+        "pretrained_model/config.json",
+        "pretrained_model/model.safetensors",
+        "pretrained_model/policy_preprocessor.json",
+        "training_state/optimizer_state.safetensors",
+        "training_state/optimizer_param_groups.json",
+        "training_state/rng_state.safetensors",
+        "training_state/training_step.json",
+        "training_state/loop_state.json",
+    ):
         assert (ck / "last" / f).is_file(), f
     assert json.loads((ck / "last" / "training_state" / "training_step.json").read_text())["step"] == 1
     policy = load_policy(ck / "last" / "pretrained_model")
@@ -334,8 +399,10 @@ def _wait_for(proc, path: Path, cond, timeout: float) -> dict:
     t0 = time.time()
     while time.time() - t0 < timeout:
         if proc.poll() is not None:
-            raise AssertionError(f"train-online exited (rc {proc.returncode}) before the kill point:\n"
-                                 + proc.stdout.read().decode(errors="replace")[-3000:])
+            raise AssertionError(
+                f"train-online exited (rc {proc.returncode}) before the kill point:\n"
+                + proc.stdout.read().decode(errors="replace")[-3000:]
+            )
         with_state = None
         try:
             with_state = json.loads(path.read_text())
@@ -367,11 +434,19 @@ def test_kill_and_resume(tmp_path, one_epoch_run, tiny_ckpt, offline_root):
     # enough updates that the kill lands inside the train phase (2 tiny updates could end within the delay)
     steps = 25
     args = _cli_args(tiny_ckpt, offline_root, out, epochs=2, steps=steps, extra=["--resume=true"])
-    proc = subprocess.Popen([sys.executable, "-m", "limt_lerobot.cli", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "limt_lerobot.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        env=env,
+    )
     try:
-        _wait_for(proc, out / "progress.json",
-                  lambda s: s.get("epoch") == 2 and s.get("phase") == phase and s.get("pid") == proc.pid, 300)
+        _wait_for(
+            proc,
+            out / "progress.json",
+            lambda s: s.get("epoch") == 2 and s.get("phase") == phase and s.get("pid") == proc.pid,
+            300,
+        )
         time.sleep(delay)
     finally:
         proc.send_signal(signal.SIGKILL)
@@ -383,7 +458,9 @@ def test_kill_and_resume(tmp_path, one_epoch_run, tiny_ckpt, offline_root):
     assert (out / "checkpoints" / "last").resolve().name == "000001"  # epoch 2 never reached its checkpoint
 
     # resume: the same command
-    assert cli.main(_cli_args(tiny_ckpt, offline_root, out, epochs=2, steps=steps, extra=["--resume=true"])) == 0
+    assert (
+        cli.main(_cli_args(tiny_ckpt, offline_root, out, epochs=2, steps=steps, extra=["--resume=true"])) == 0
+    )
     doc = json.loads((out / "metrics.json").read_text())
     assert [h["epoch"] for h in doc["history"]] == [0, 1, 2]
     assert doc["history"][:2] == before  # epochs 0 and 1 were not redone
@@ -398,7 +475,9 @@ def test_kill_and_resume(tmp_path, one_epoch_run, tiny_ckpt, offline_root):
     assert sorted(p.relative_to(chunk1.root).as_posix() for p in chunk1.root.rglob("*")) == chunk1_files
     if collected:  # killed after the rollouts were committed: they were kept, not collected again
         assert [c.seq for c in buf.chunks() if c.tag["epoch"] == 2] == collected
-    leftovers = [p for p in (out / "online_buffer").glob(".tmp-*")] + [p for p in (out / "checkpoints").glob(".tmp-*")]
+    leftovers = [p for p in (out / "online_buffer").glob(".tmp-*")] + [
+        p for p in (out / "checkpoints").glob(".tmp-*")
+    ]
     assert leftovers == []
     assert doc["history"][2]["buffer_episodes"] == 4 and np.isfinite(doc["history"][2]["train"]["loss"])
 
@@ -430,6 +509,7 @@ def test_online_imitation_mask_and_frozen_modules(tmp_path, offline_root, rollou
     # a batch of failed rollouts only: nothing to imitate, and only the actor-critic gets gradients
     pre, _ = make_policy_processors(policy)
     from limt_lerobot.online.sampling import collate, with_sampler_keys
+
     batch = collate([sampler._window(src, 1) for _ in range(3)])
     policy.train()
     loss, metrics = policy.forward(with_sampler_keys(pre(batch), batch))
@@ -458,5 +538,8 @@ def test_lr_scheduler_decays_and_resumes(tmp_path, tiny_ckpt, offline_root):
     assert scales == pytest.approx([(1 + 0.8536) / 2, (0.5 + 0.1464) / 2], abs=1e-3)
     state = out / "checkpoints" / "last" / "training_state" / "scheduler_state.json"
     assert json.loads(state.read_text())["last_epoch"] == 4
-    assert cli.main(_cli_args(tiny_ckpt, offline_root, out, epochs=3, steps=2, extra=[*sched, "--resume=true"])) == 0
+    assert (
+        cli.main(_cli_args(tiny_ckpt, offline_root, out, epochs=3, steps=2, extra=[*sched, "--resume=true"]))
+        == 0
+    )
     assert json.loads(state.read_text())["last_epoch"] == 6  # continued from 4, not restarted

@@ -41,9 +41,14 @@ def test_restricted_load_rejects_other_callables():
 
 @pytest.mark.parametrize("protocol", [2, 3, 4, 5])
 def test_restricted_load_accepts_numpy_and_containers(tmp_path, protocol):
-    obj = {"w": np.arange(12, dtype=np.float32).reshape(3, 4), "i": np.int64(7), "f": np.float32(0.5),
-           "nested": [(1, 2.5, "s", b"bytes", None, True), {3, 4}, frozenset({5}), complex(1, 2)],
-           "obj": np.array(["a", 1], dtype=object), "fortran": np.asfortranarray(np.ones((2, 3)))}
+    obj = {
+        "w": np.arange(12, dtype=np.float32).reshape(3, 4),
+        "i": np.int64(7),
+        "f": np.float32(0.5),
+        "nested": [(1, 2.5, "s", b"bytes", None, True), {3, 4}, frozenset({5}), complex(1, 2)],
+        "obj": np.array(["a", 1], dtype=object),
+        "fortran": np.asfortranarray(np.ones((2, 3))),
+    }
     path = tmp_path / f"ok{protocol}.pkl"
     path.write_bytes(pickle.dumps(obj, protocol=protocol))
     got = restricted_load(path)
@@ -70,9 +75,14 @@ def test_restricted_load_extra_allowed():
 
 
 def test_restricted_load_npy_object_dict_like_calvin(tmp_path):
-    ann = {"language": {"ann": ["open the drawer", "push the button"], "task": ["open_drawer", "turn_on_led"],
-                        "emb": np.random.default_rng(0).standard_normal((2, 1, 384)).astype(np.float32)},
-           "info": {"episodes": [], "indx": [(0, 64), (100, 164)]}}
+    ann = {
+        "language": {
+            "ann": ["open the drawer", "push the button"],
+            "task": ["open_drawer", "turn_on_led"],
+            "emb": np.random.default_rng(0).standard_normal((2, 1, 384)).astype(np.float32),
+        },
+        "info": {"episodes": [], "indx": [(0, 64), (100, 164)]},
+    }
     path = tmp_path / "auto_lang_ann.npy"
     np.save(path, ann, allow_pickle=True)
     got = restricted_load_npy(path)
@@ -103,8 +113,12 @@ def _synthetic_scene(size: int = 64) -> torch.Tensor:
     img = np.stack([0.55 + 0.25 * yy, 0.5 + 0.2 * xx, 0.45 + 0.1 * np.sin(6 * xx)], axis=0)
     checker = ((np.floor(xx * 8) + np.floor(yy * 8)) % 2)[None]
     img = np.where(yy[None] > 0.6, 0.35 + 0.3 * checker, img)
-    for (r0, r1, c0, c1), col in [((10, 22, 8, 20), (0.9, 0.1, 0.1)), ((30, 38, 40, 58), (0.1, 0.2, 0.8)),
-                                  ((44, 60, 18, 26), (0.95, 0.85, 0.1)), ((4, 12, 44, 50), (0.2, 0.7, 0.3))]:
+    for (r0, r1, c0, c1), col in [
+        ((10, 22, 8, 20), (0.9, 0.1, 0.1)),
+        ((30, 38, 40, 58), (0.1, 0.2, 0.8)),
+        ((44, 60, 18, 26), (0.95, 0.85, 0.1)),
+        ((4, 12, 44, 50), (0.2, 0.7, 0.3)),
+    ]:
         img[:, r0:r1, c0:c1] = np.array(col)[:, None, None]
     return torch.tensor(img, dtype=torch.float32)[None]
 
@@ -119,9 +133,14 @@ def _pybullet_render(size: int = 64) -> torch.Tensor:
         pb.loadURDF("plane.urdf", physicsClientId=cid)
         pb.loadURDF("table/table.urdf", [0.5, 0, 0], physicsClientId=cid)
         pb.loadURDF("franka_panda/panda.urdf", [0.9, 0, 0.626], useFixedBase=True, physicsClientId=cid)
-        for pos, col in [([0.5, 0.1, 0.65], [1, 0, 0, 1]), ([0.6, -0.15, 0.65], [0, 0, 1, 1]),
-                         ([0.4, -0.05, 0.65], [1, 0.8, 0, 1])]:
-            vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=[0.02] * 3, rgbaColor=col, physicsClientId=cid)
+        for pos, col in [
+            ([0.5, 0.1, 0.65], [1, 0, 0, 1]),
+            ([0.6, -0.15, 0.65], [0, 0, 1, 1]),
+            ([0.4, -0.05, 0.65], [1, 0.8, 0, 1]),
+        ]:
+            vis = pb.createVisualShape(
+                pb.GEOM_BOX, halfExtents=[0.02] * 3, rgbaColor=col, physicsClientId=cid
+            )
             pb.createMultiBody(0, -1, vis, basePosition=pos, physicsClientId=cid)
         view = pb.computeViewMatrix([1.5, 0, 1.33], [0.5, 0, 0.626], [0, 0, 1])
         proj = pb.computeProjectionMatrixFOV(60, 1, 0.01, 10)
@@ -141,7 +160,9 @@ def test_lpips_matches_official_values(lpips_model):
     # [-1, 1]) fed the same VGG16 and v0.1 linear weights; this implementation matched it to 1e-6.
     x = _synthetic_scene()
     n = _noise(x.shape, 0)
-    d = lpips_model(torch.cat([x, x, x]), torch.cat([x, (x + 0.02 * n).clamp(0, 1), (x + 0.1 * n).clamp(0, 1)]))
+    d = lpips_model(
+        torch.cat([x, x, x]), torch.cat([x, (x + 0.02 * n).clamp(0, 1), (x + 0.1 * n).clamp(0, 1)])
+    )
     assert d.shape == (3,)
     assert d[0].item() == pytest.approx(0.0, abs=1e-6)
     assert d[1].item() == pytest.approx(0.13681, abs=2e-4)
@@ -152,8 +173,9 @@ def test_lpips_matches_official_values(lpips_model):
 def test_lpips_magnitudes_on_a_render(lpips_model):
     x = _pybullet_render()
     n = _noise(x.shape, 1)
-    same, small, large = lpips_model(torch.cat([x] * 3), torch.cat([x, (x + 0.02 * n).clamp(0, 1),
-                                                                     (x + 0.1 * n).clamp(0, 1)])).tolist()
+    same, small, large = lpips_model(
+        torch.cat([x] * 3), torch.cat([x, (x + 0.02 * n).clamp(0, 1), (x + 0.1 * n).clamp(0, 1)])
+    ).tolist()
     # Reference (offline-assets.md §2, a fuller scene): 0, 0.045, 0.283. Values depend on the content.
     assert same == pytest.approx(0.0, abs=1e-6)
     assert 0.02 < small < 0.12, small

@@ -13,25 +13,40 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from factories import TINY, TINY_KW, run, tiny_config  # noqa: F401
 from safetensors.torch import load_file
 
 import lerobot_policy_limt  # noqa: F401  (registers the plugin)
 from lerobot_policy_limt import LIMTPolicy
-from limt_lerobot.diagnostics import action_by_instruction, collate, tokenizer_report, window_dataset
 from lerobot_policy_limt.hub import HubUnreachableError, push_checkpoint
-
-from factories import TINY, TINY_KW, run, tiny_config  # noqa: F401
+from limt_lerobot.diagnostics import action_by_instruction, collate, tokenizer_report, window_dataset
 
 BIN = Path(sys.executable).parent
+
+
 @pytest.fixture(scope="module")
 def trained(play_dataset, tmp_path_factory):
     """lerobot-train through all four stages (2 updates each), saving every 4 updates."""
     out = tmp_path_factory.mktemp("train") / "run"
-    cmd = [str(BIN / "lerobot-train"), "--policy.type=limt", "--dataset.repo_id=local/play",
-           f"--dataset.root={play_dataset}", "--policy.push_to_hub=false", "--steps=8", "--batch_size=4",
-           "--num_workers=0", "--save_freq=4", "--log_freq=1", "--env_eval_freq=0", "--wandb.enable=false",
-           "--policy.tokenizer_steps=2", "--policy.world_model_steps=2", "--policy.filtered_steps=2",
-           f"--output_dir={out}", *TINY]
+    cmd = [
+        str(BIN / "lerobot-train"),
+        "--policy.type=limt",
+        "--dataset.repo_id=local/play",
+        f"--dataset.root={play_dataset}",
+        "--policy.push_to_hub=false",
+        "--steps=8",
+        "--batch_size=4",
+        "--num_workers=0",
+        "--save_freq=4",
+        "--log_freq=1",
+        "--env_eval_freq=0",
+        "--wandb.enable=false",
+        "--policy.tokenizer_steps=2",
+        "--policy.world_model_steps=2",
+        "--policy.filtered_steps=2",
+        f"--output_dir={out}",
+        *TINY,
+    ]
     p = run(cmd)
     return out, p.stdout + p.stderr
 
@@ -43,8 +58,13 @@ def test_lerobot_train_runs_every_stage(trained):
     assert "wm_token_ce" in log and "relabeled_frac" in log and "ac_bc_nll" in log
     ckpt = out / "checkpoints" / "last" / "pretrained_model"
     names = {p.name for p in ckpt.iterdir()}
-    assert {"config.json", "model.safetensors", "train_config.json", "policy_preprocessor.json",
-            "policy_postprocessor.json"} <= names
+    assert {
+        "config.json",
+        "model.safetensors",
+        "train_config.json",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+    } <= names
     assert json.loads((ckpt / "config.json").read_text())["type"] == "limt"
     assert int(load_file(ckpt / "model.safetensors")["train_step"]) == 8
     # the perceptual network is a fixed metric, not part of the checkpoint
@@ -81,8 +101,11 @@ def test_from_pretrained_and_policy_path(trained, play_dataset):
     assert policy.config.tokenizer.vocab_size == 32 and int(policy.train_step) == 8
     ds = window_dataset(play_dataset, policy.config.horizon)
     batch = collate(ds, [0, 5])
-    obs = {"observation.images.static": batch["observation.images.static"][:, 0],
-           "observation.state": batch["observation.state"][:, 0], "task": list(batch["task"])}
+    obs = {
+        "observation.images.static": batch["observation.images.static"][:, 0],
+        "observation.state": batch["observation.state"][:, 0],
+        "task": list(batch["task"]),
+    }
     a = policy.select_action(obs)
     assert a.shape == (2, 7) and torch.isfinite(a).all() and set(a[:, -1].tolist()) <= {-1.0, 1.0}
 
@@ -106,7 +129,9 @@ def train_steps(policy: LIMTPolicy, ds, steps: int, batch: int = 8) -> list[dict
 def test_select_action_depends_on_the_instruction(play_dataset):
     """Behaviour cloning (the actor's BC term) on recorded play makes actions task dependent."""
     torch.manual_seed(0)
-    cfg = tiny_config(tokenizer_steps=0, world_model_steps=0, filtered_steps=0, ac_lr=1e-3, ac_standardize_instructions=True)
+    cfg = tiny_config(
+        tokenizer_steps=0, world_model_steps=0, filtered_steps=0, ac_lr=1e-3, ac_standardize_instructions=True
+    )
     policy = LIMTPolicy(cfg)
     ds = window_dataset(play_dataset, cfg.horizon)
     before = action_by_instruction(policy, collate(ds, [0]))["mean_pairwise_max_abs_diff"]
@@ -118,8 +143,14 @@ def test_select_action_depends_on_the_instruction(play_dataset):
 
 def test_tokenizer_learns_on_play_data(play_dataset):
     torch.manual_seed(0)
-    cfg = tiny_config(tokenizer_steps=10_000, tokenizer_lr=2e-3, perceptual_weight=0.0, foreground_weight=3.0,
-                      tokenizer_channels=16, tokenizer_ch_mult=(1, 1, 2, 2, 4))
+    cfg = tiny_config(
+        tokenizer_steps=10_000,
+        tokenizer_lr=2e-3,
+        perceptual_weight=0.0,
+        foreground_weight=3.0,
+        tokenizer_channels=16,
+        tokenizer_ch_mult=(1, 1, 2, 2, 4),
+    )
     policy = LIMTPolicy(cfg)
     ds = window_dataset(play_dataset, 1)
     n_eps = ds.meta.total_episodes
@@ -156,8 +187,14 @@ def test_missing_features_are_named():
         LIMTPolicy(cfg)
     policy = LIMTPolicy(tiny_config())
     with pytest.raises(KeyError, match="task"):
-        policy.forward({"observation.images.static": torch.rand(1, 4, 3, 64, 64), "observation.state": torch.zeros(1, 4, 7),
-                        "action": torch.zeros(1, 4, 7), "next.reward": torch.zeros(1, 4)})
+        policy.forward(
+            {
+                "observation.images.static": torch.rand(1, 4, 3, 64, 64),
+                "observation.state": torch.zeros(1, 4, 7),
+                "action": torch.zeros(1, 4, 7),
+                "next.reward": torch.zeros(1, 4),
+            }
+        )
 
 
 def test_nan_loss_stops_training_with_a_message(play_dataset):
@@ -185,7 +222,11 @@ def test_push_sends_checkpoint_processors_and_card(trained, monkeypatch):
     def upload_folder(self, repo_id, folder_path, allow_patterns=None, **kw):
         import fnmatch
 
-        files = [p.name for p in Path(folder_path).iterdir() if any(fnmatch.fnmatch(p.name, pat) for pat in allow_patterns)]
+        files = [
+            p.name
+            for p in Path(folder_path).iterdir()
+            if any(fnmatch.fnmatch(p.name, pat) for pat in allow_patterns)
+        ]
         seen["files"] = sorted(files)
         seen["card"] = (Path(folder_path) / "README.md").read_text()
         return None
@@ -194,8 +235,14 @@ def test_push_sends_checkpoint_processors_and_card(trained, monkeypatch):
     monkeypatch.setattr(huggingface_hub.HfApi, "upload_folder", upload_folder)
     push_checkpoint(ckpt, "someone/limt-test")
     assert seen["repo"] == "someone/limt-test"
-    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json",
-            "README.md", "train_config.json"} <= set(seen["files"])
+    assert {
+        "config.json",
+        "model.safetensors",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+        "README.md",
+        "train_config.json",
+    } <= set(seen["files"])
     assert "LIMT" in seen["card"] and "local/play" in seen["card"] and "library_name: lerobot" in seen["card"]
 
 
@@ -208,7 +255,6 @@ def test_push_without_network_is_a_clear_message(trained, monkeypatch):
     monkeypatch.setattr(c, "ENDPOINT", "http://127.0.0.1:9")
     with pytest.raises(HubUnreachableError, match="cannot reach the Hub"):
         push_checkpoint(out / "checkpoints" / "last" / "pretrained_model", "someone/limt-test")
-
 
 
 def test_planning_improves_on_the_actor_under_the_world_model(play_dataset):
@@ -228,7 +274,9 @@ def test_planning_improves_on_the_actor_under_the_world_model(play_dataset):
     best, best_score, actor_score = policy.model.plan_sequence(tokens, proprio_n, texts, lang_ac)
     assert best.shape == (3, cfg.horizon, 7) and best.abs().max() <= 1
     assert (best_score >= actor_score).all() and (best_score > actor_score).any(), (best_score, actor_score)
-    again = policy.model.plan_scores(tokens, proprio_n, policy.model.embed_instructions(texts), lang_ac, best[:, None])[:, 0]
+    again = policy.model.plan_scores(
+        tokens, proprio_n, policy.model.embed_instructions(texts), lang_ac, best[:, None]
+    )[:, 0]
     torch.testing.assert_close(again, best_score, rtol=1e-4, atol=1e-4)
     with pytest.raises(ValueError, match="elites"):
         tiny_config(plan_samples=4, plan_elites=8)
@@ -248,15 +296,20 @@ def test_scene_input_probe_learns_and_round_trips(play_dataset, tmp_path):
     """ac_scene_input: the probe decoding the articulated scene from tokens learns from the recorded scene
     state, the actor reads its estimate, and the checkpoint keeps it."""
     torch.manual_seed(0)
-    cfg = tiny_config(tokenizer_steps=0, world_model_steps=0, filtered_steps=0, ac_scene_input=True, ac_lr=1e-3)
+    cfg = tiny_config(
+        tokenizer_steps=0, world_model_steps=0, filtered_steps=0, ac_scene_input=True, ac_lr=1e-3
+    )
     ds = window_dataset(play_dataset, cfg.horizon)
     policy = LIMTPolicy(cfg, dataset_stats=ds.meta.stats)
     assert policy.actor_critic.config.proprio_dim == 13
     mses = [m["scene_probe_mse"] for m in train_steps(policy, ds, 120)]
     assert np.mean(mses[-10:]) < 0.75 * np.mean(mses[:5]), mses  # (an untrained tokenizer's codes)
     batch = collate(ds, [0])
-    obs = {"observation.images.static": batch["observation.images.static"][:, 0],
-           "observation.state": batch["observation.state"][:, 0], "task": ["open the drawer"]}
+    obs = {
+        "observation.images.static": batch["observation.images.static"][:, 0],
+        "observation.state": batch["observation.state"][:, 0],
+        "task": ["open the drawer"],
+    }
     policy.eval().reset()
     a = policy.select_action(obs)
     policy.save_pretrained(tmp_path / "ckpt")
@@ -311,8 +364,12 @@ def test_ac_instruction_prototype_one_vector_per_task():
             ac = policy.model.embed_ac_instructions(texts)
         raw = plain.model.embed_instructions(list(task.train_instructions))
         torch.testing.assert_close(ac, raw.mean(0, keepdim=True).expand_as(ac), atol=1e-5, rtol=1e-5)
-        torch.testing.assert_close(policy.model.embed_instructions(texts), plain.model.embed_instructions(texts))
+        torch.testing.assert_close(
+            policy.model.embed_instructions(texts), plain.model.embed_instructions(texts)
+        )
         protos.append(ac[0])
     assert torch.cdist(torch.stack(protos), torch.stack(protos)).add(torch.eye(len(protos))).min() > 1e-3
     texts = list(get_task("open_drawer").train_instructions[:3])
-    torch.testing.assert_close(plain.model.embed_ac_instructions(texts), plain.model.embed_instructions(texts))
+    torch.testing.assert_close(
+        plain.model.embed_ac_instructions(texts), plain.model.embed_instructions(texts)
+    )

@@ -43,8 +43,9 @@ def test_scripted_controller_completes_each_target_task(env, task):
         assert steps <= 80, f"{task} took {steps} steps"
 
 
-@pytest.mark.parametrize("task", ["turn_off_lightbulb", "turn_off_led", "push_red_block_left",
-                                  "push_pink_block_right"])
+@pytest.mark.parametrize(
+    "task", ["turn_off_lightbulb", "turn_off_led", "push_red_block_left", "push_pink_block_right"]
+)
 def test_scripted_controller_completes_other_play_tasks(env, task):
     obs, _ = env.reset(seed=7, options={"task": task})
     steps, _ = _run(env, ScriptedController(seed=0), task, obs)

@@ -10,11 +10,24 @@ from limt_lerobot import scene as S
 from limt_lerobot.geometry import GEOMETRIES
 from limt_lerobot.rewards import BETA_B, BETA_C, F_S, reward_np, reward_torch, task_ids
 from limt_lerobot.task_rules import (
-    LIFT_HEIGHT, PUSH_DISTANCE, ROTATE_DEGREES, ContactRule, DoorRule, LiftRule, LightRule, PushRule,
+    LIFT_HEIGHT,
+    PUSH_DISTANCE,
+    ROTATE_DEGREES,
+    ContactRule,
+    DoorRule,
+    LiftRule,
+    LightRule,
+    PushRule,
     RotateRule,
 )
 from limt_lerobot.tasks import (
-    ALL_TASKS, CALVIN_ONLY_TASKS, PLAY_TASKS, TARGET_TASKS, get_task, task_index, task_of_instruction,
+    ALL_TASKS,
+    CALVIN_ONLY_TASKS,
+    PLAY_TASKS,
+    TARGET_TASKS,
+    get_task,
+    task_index,
+    task_of_instruction,
 )
 
 
@@ -26,8 +39,14 @@ def _scene(**kw):
 
 
 def test_registry_shape():
-    assert TARGET_TASKS == ("open_drawer", "close_drawer", "move_slider_left", "move_slider_right",
-                            "turn_on_lightbulb", "turn_on_led")
+    assert TARGET_TASKS == (
+        "open_drawer",
+        "close_drawer",
+        "move_slider_left",
+        "move_slider_right",
+        "turn_on_lightbulb",
+        "turn_on_led",
+    )
     assert len(PLAY_TASKS) - len(TARGET_TASKS) >= 8
     assert len(ALL_TASKS) == 34  # CALVIN's task set, so converted data keeps its names
     for name in PLAY_TASKS:
@@ -55,8 +74,12 @@ def test_calvin_thresholds():
     assert cd.success(_scene(drawer=0.2), _scene(drawer=0.07))
     assert not cd.success(_scene(drawer=0.2), _scene(drawer=0.09))
     ml, mr = get_task("move_slider_left"), get_task("move_slider_right")
-    assert ml.success(_scene(slider=0.0), _scene(slider=0.151)) and not ml.success(_scene(slider=0.0), _scene(slider=0.149))
-    assert mr.success(_scene(slider=0.28), _scene(slider=0.12)) and not mr.success(_scene(slider=0.28), _scene(slider=0.14))
+    assert ml.success(_scene(slider=0.0), _scene(slider=0.151)) and not ml.success(
+        _scene(slider=0.0), _scene(slider=0.149)
+    )
+    assert mr.success(_scene(slider=0.28), _scene(slider=0.12)) and not mr.success(
+        _scene(slider=0.28), _scene(slider=0.14)
+    )
     lb = get_task("turn_on_lightbulb")
     assert lb.success(_scene(lightbulb=0), _scene(lightbulb=1))
     assert not lb.success(_scene(lightbulb=1), _scene(lightbulb=1))  # must toggle since the start
@@ -65,16 +88,21 @@ def test_calvin_thresholds():
 
 def test_push_rule_and_feasibility():
     sl = S.BLOCK_SLICES["red"]
-    start = _scene(); start[sl] = [0.2, -0.1, 0.46, 0, 0, 0]
-    left = start.copy(); left[sl.start] -= 0.11
-    lifted = left.copy(); lifted[sl.start + 2] += 0.05
+    start = _scene()
+    start[sl] = [0.2, -0.1, 0.46, 0, 0, 0]
+    left = start.copy()
+    left[sl.start] -= 0.11
+    lifted = left.copy()
+    lifted[sl.start + 2] += 0.05
     assert get_task("push_red_block_left").success(start, left)
     assert not get_task("push_red_block_right").success(start, left)
     assert not get_task("push_red_block_left").success(start, lifted)
     assert get_task("open_drawer").feasible(_scene(drawer=0.02))
     assert not get_task("open_drawer").feasible(_scene(drawer=0.12))
     assert not get_task("move_slider_left").feasible(_scene(slider=0.2))
-    assert get_task("turn_on_led").feasible(_scene(led=0)) and not get_task("turn_on_led").feasible(_scene(led=1))
+    assert get_task("turn_on_led").feasible(_scene(led=0)) and not get_task("turn_on_led").feasible(
+        _scene(led=1)
+    )
 
 
 def _done_by(rule, geo, fraction: float):
@@ -92,7 +120,7 @@ def _done_by(rule, geo, fraction: float):
         after[rule.index] = rule.to if fraction >= 1 else rule.frm
     else:
         areas = geo.push_start_areas[rule.side] if isinstance(rule, PushRule) else geo.block_areas["table"]
-        start[rule.sl.start: rule.sl.start + 2] = [sum(r) / 2 for r in areas]
+        start[rule.sl.start : rule.sl.start + 2] = [sum(r) / 2 for r in areas]
         start[rule.sl.start + 2] = 0.46
         after = start.copy()
         if isinstance(rule, PushRule):
@@ -118,7 +146,11 @@ def test_each_rule_succeeds_on_a_state_built_to_satisfy_it(name, geometry):
     _, backwards = _done_by(task.rule, geo, -1.1)
     assert not task.success(start, short) and not task.success(start, backwards)
     assert task.success_batch(np.stack([start] * 4), np.stack([done, short, backwards, start])).tolist() == [
-        True, False, False, False]
+        True,
+        False,
+        False,
+        False,
+    ]
     if isinstance(task.rule, PushRule):  # a lifted block was not pushed
         done[task.rule.sl.start + 2] += 0.05
         assert not task.success(start, done)
@@ -147,17 +179,25 @@ def test_reward_formulas_by_hand():
     r = reward_np(task_index("open_drawer"), g, now, prev)
     assert r == pytest.approx(1.0 + BETA_C * 0.01, abs=1e-4)
     # moving the drawer the wrong way is penalised; orientation off by 0.2 rad in yaw costs 0.5 * 0.2
-    off = t.reward.goal_pose(prev); off[5] += 0.2
-    assert reward_np(task_index("open_drawer"), off, prev, now) == pytest.approx(1.0 - 0.1 - BETA_C * 0.01, abs=1e-4)
+    off = t.reward.goal_pose(prev)
+    off[5] += 0.2
+    assert reward_np(task_index("open_drawer"), off, prev, now) == pytest.approx(
+        1.0 - 0.1 - BETA_C * 0.01, abs=1e-4
+    )
     # R_b for turn_on_led: 1 m away in x, LED on -> 1 - 1 + 10
     t = get_task("turn_on_led")
     s = _scene(led=1)
-    p = t.reward.goal_pose(s); p[0] += 1.0
+    p = t.reward.goal_pose(s)
+    p[0] += 1.0
     assert reward_np(task_index("turn_on_led"), p, s, _scene(led=0)) == pytest.approx(BETA_B, abs=1e-4)
     # the gripper width has weight 0 and roll wraps around +-pi
-    q = t.reward.goal_pose(s); q[6] += 0.08; q[3] = -math.pi + 0.01 if q[3] > 0 else math.pi - 0.01
+    q = t.reward.goal_pose(s)
+    q[6] += 0.08
+    q[3] = -math.pi + 0.01 if q[3] > 0 else math.pi - 0.01
     wrap = abs(((q[3] - t.reward.goal_pose(s)[3]) + math.pi) % (2 * math.pi) - math.pi)
-    assert reward_np(task_index("turn_on_led"), q, s, s) == pytest.approx(1.0 - F_S[3] * wrap + BETA_B, abs=1e-4)
+    assert reward_np(task_index("turn_on_led"), q, s, s) == pytest.approx(
+        1.0 - F_S[3] * wrap + BETA_B, abs=1e-4
+    )
 
 
 def test_numpy_and_torch_agree_on_mixed_batches():
@@ -169,11 +209,18 @@ def test_numpy_and_torch_agree_on_mixed_batches():
     prev = scene + rng.normal(scale=0.01, size=(n, 24)).astype(np.float32)
     scene[:, [S.LED, S.LIGHTBULB]] = rng.integers(0, 2, size=(n, 2))
     a = reward_np(tid, proprio, scene, prev)
-    b = reward_torch(torch.as_tensor(tid), torch.as_tensor(proprio), torch.as_tensor(scene), torch.as_tensor(prev)).numpy()
+    b = reward_torch(
+        torch.as_tensor(tid), torch.as_tensor(proprio), torch.as_tensor(scene), torch.as_tensor(prev)
+    ).numpy()
     assert a.shape == (n,) and np.isfinite(a).all()
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
     # batched over a time axis too
-    a2 = reward_np(tid[:, None].repeat(3, 1), proprio[:, None].repeat(3, 1), scene[:, None].repeat(3, 1), prev[:, None].repeat(3, 1))
+    a2 = reward_np(
+        tid[:, None].repeat(3, 1),
+        proprio[:, None].repeat(3, 1),
+        scene[:, None].repeat(3, 1),
+        prev[:, None].repeat(3, 1),
+    )
     np.testing.assert_allclose(a2[:, 0], a, rtol=1e-6)
     assert task_ids(["turn_on_led", 3]).tolist() == [task_index("turn_on_led"), 3]
 

@@ -26,12 +26,22 @@ def _tiny(**kw) -> Tokenizer:
 
 def test_paper_config_shapes():
     cfg = TokenizerConfig()
-    assert (cfg.vocab_size, cfg.embed_dim, cfg.channels, cfg.ch_mult, cfg.num_res_blocks, cfg.attn_resolutions,
-            cfg.image_size, cfg.proprio_dim) == (512, 512, 64, (1, 1, 1, 1, 1), 2, (8, 16), 64, 7)
+    assert (
+        cfg.vocab_size,
+        cfg.embed_dim,
+        cfg.channels,
+        cfg.ch_mult,
+        cfg.num_res_blocks,
+        cfg.attn_resolutions,
+        cfg.image_size,
+        cfg.proprio_dim,
+    ) == (512, 512, 64, (1, 1, 1, 1, 1), 2, (8, 16), 64, 7)
     assert (cfg.num_image_tokens, cfg.num_tokens) == (16, 17)
     torch.manual_seed(0)
     tok = Tokenizer(cfg).eval()
-    attn_sizes = sorted({m.qkv.in_channels for m in tok.encoder.modules() if type(m).__name__ == "SelfAttention2d"})
+    attn_sizes = sorted(
+        {m.qkv.in_channels for m in tok.encoder.modules() if type(m).__name__ == "SelfAttention2d"}
+    )
     assert attn_sizes == [64]
     with torch.no_grad():
         enc = tok.encode(torch.rand(2, 3, 64, 64), torch.randn(2, 7))
@@ -56,7 +66,9 @@ def test_encode_decode_embed_consistency():
         images, proprio = tok.decode_tokens(enc.tokens)
         cont = tok.decode(enc.z_q)
     # z_q = z + (q - z).detach() equals q up to float rounding
-    assert torch.allclose(images, cont.images.clamp(0, 1), atol=1e-3) and torch.allclose(proprio, cont.proprio, atol=1e-4)
+    assert torch.allclose(images, cont.images.clamp(0, 1), atol=1e-3) and torch.allclose(
+        proprio, cont.proprio, atol=1e-4
+    )
     assert float(images.min()) >= 0.0 and float(images.max()) <= 1.0
     with pytest.raises(ValueError, match=r"images must be \(B, 3, 64, 64\)"):
         tok.encode(torch.rand(3, 3, 32, 32), p)
@@ -70,12 +82,25 @@ def test_straight_through_gradients_reach_encoder_and_codebooks():
     tok = _tiny().train()
     loss, metrics = tok.compute_loss(torch.rand(4, 3, 64, 64), torch.randn(4, 7))
     loss.backward()
-    for name, param in [("encoder.conv_in", tok.encoder.conv_in.weight), ("proprio_in", tok.proprio_in.weight),
-                        ("decoder", tok.decoder.conv_in.weight), ("proprio_out", tok.proprio_out.weight),
-                        ("image codebook", tok.image_vq.codebook.weight), ("proprio codebook", tok.proprio_vq.codebook.weight)]:
+    for name, param in [
+        ("encoder.conv_in", tok.encoder.conv_in.weight),
+        ("proprio_in", tok.proprio_in.weight),
+        ("decoder", tok.decoder.conv_in.weight),
+        ("proprio_out", tok.proprio_out.weight),
+        ("image codebook", tok.image_vq.codebook.weight),
+        ("proprio codebook", tok.proprio_vq.codebook.weight),
+    ]:
         assert param.grad is not None and param.grad.abs().sum() > 0, name
-    for key in ("image_l1", "proprio_mse", "commitment", "perceptual", "image_code_usage", "proprio_code_usage",
-                "perplexity", "loss"):
+    for key in (
+        "image_l1",
+        "proprio_mse",
+        "commitment",
+        "perceptual",
+        "image_code_usage",
+        "proprio_code_usage",
+        "perplexity",
+        "loss",
+    ):
         assert isinstance(metrics[key], float), key
     assert metrics["perceptual"] == 0.0
     # reconstruction alone (no commitment) still trains the encoder: the gradient passes the quantiser
@@ -137,8 +162,16 @@ def test_perceptual_term_with_real_lpips():
 
 
 # -- learning checks ------------------------------------------------------------------------------------------
-_COLOURS = np.array([(0.9, 0.15, 0.1), (0.1, 0.3, 0.9), (0.95, 0.85, 0.1), (0.15, 0.75, 0.3), (0.9, 0.9, 0.9),
-                     (0.1, 0.1, 0.1)])
+_COLOURS = np.array(
+    [
+        (0.9, 0.15, 0.1),
+        (0.1, 0.3, 0.9),
+        (0.95, 0.85, 0.1),
+        (0.15, 0.75, 0.3),
+        (0.9, 0.9, 0.9),
+        (0.1, 0.1, 0.1),
+    ]
+)
 
 
 def _scenes(n: int, seed: int) -> torch.Tensor:
@@ -150,15 +183,22 @@ def _scenes(n: int, seed: int) -> torch.Tensor:
     for i in range(n):
         for q in rng.choice(4, size=2, replace=False):
             r, c = (q // 2) * 32, (q % 2) * 32
-            imgs[i, :, r:r + 32, c:c + 32] = _COLOURS[rng.integers(len(_COLOURS))][:, None, None]
+            imgs[i, :, r : r + 32, c : c + 32] = _COLOURS[rng.integers(len(_COLOURS))][:, None, None]
     return torch.tensor(imgs, dtype=torch.float32)
 
 
 def _train(steps: int, *, reinit: bool, num_res_blocks: int, attn: tuple[int, ...], seed: int = 0) -> dict:
     """Train a tiny tokenizer (Adam 2e-3, batch 16) and measure it on held-out scenes."""
     torch.manual_seed(seed)
-    cfg = TokenizerConfig(channels=8, vocab_size=64, embed_dim=32, num_res_blocks=num_res_blocks,
-                          attn_resolutions=attn, dead_code_reinit=reinit, reinit_every=25)
+    cfg = TokenizerConfig(
+        channels=8,
+        vocab_size=64,
+        embed_dim=32,
+        num_res_blocks=num_res_blocks,
+        attn_resolutions=attn,
+        dead_code_reinit=reinit,
+        reinit_every=25,
+    )
     tok = Tokenizer(cfg)
     opt = torch.optim.Adam(tok.parameters(), lr=2e-3)
     x_train, x_test = _scenes(256, 1), _scenes(64, 3)
@@ -178,10 +218,18 @@ def _train(steps: int, *, reinit: bool, num_res_blocks: int, attn: tuple[int, ..
         images, proprio = tok.decode_tokens(enc.tokens)
     mean_image_l1 = float((x_train.mean(0, keepdim=True) - x_test).abs().mean())
     img_use, pro_use = tok.codebook_usage(enc.tokens)
-    out = dict(ratio=float((images - x_test).abs().mean()) / mean_image_l1, image_usage=img_use, proprio_usage=pro_use,
-               proprio_mse=float(((proprio - p_test) ** 2).mean()), first_loss=first["loss"], last_loss=m["loss"])
-    print(f"\n[tokenizer {steps} steps, res_blocks={num_res_blocks}, reinit={reinit}] " +
-          ", ".join(f"{k}={v:.3f}" for k, v in out.items()))
+    out = dict(
+        ratio=float((images - x_test).abs().mean()) / mean_image_l1,
+        image_usage=img_use,
+        proprio_usage=pro_use,
+        proprio_mse=float(((proprio - p_test) ** 2).mean()),
+        first_loss=first["loss"],
+        last_loss=m["loss"],
+    )
+    print(
+        f"\n[tokenizer {steps} steps, res_blocks={num_res_blocks}, reinit={reinit}] "
+        + ", ".join(f"{k}={v:.3f}" for k, v in out.items())
+    )
     return out
 
 

@@ -41,8 +41,14 @@ def synthetic_batch(b: int, g: torch.Generator, table: torch.Tensor):
         p = torch.zeros(b, 7)
         p[:, 0] = c.float() / (W - 1) * 2 - 1
         pnext.append(p)
-    return (torch.stack(toks, 1), acts, table[goal], torch.stack(rew, 1), torch.stack(ends, 1),
-            torch.stack(pnext, 1))
+    return (
+        torch.stack(toks, 1),
+        acts,
+        table[goal],
+        torch.stack(rew, 1),
+        torch.stack(ends, 1),
+        torch.stack(pnext, 1),
+    )
 
 
 def wm_loss(wm, batch):
@@ -51,9 +57,23 @@ def wm_loss(wm, batch):
 
 
 def tiny_config(**kw) -> WorldModelConfig:
-    base = dict(vocab_size=N, proprio_vocab_size=W, image_tokens=2 * W, horizon=T - 1, embed_dim=64, num_layers=2,
-                num_heads=4, embed_dropout=0.0, resid_dropout=0.0, attn_dropout=0.0, head_layers=2,
-                reward_loss_weight=1.0, proprio_head_weight=1.0, slot_embedding=True, copy_hint=True)
+    base = dict(
+        vocab_size=N,
+        proprio_vocab_size=W,
+        image_tokens=2 * W,
+        horizon=T - 1,
+        embed_dim=64,
+        num_layers=2,
+        num_heads=4,
+        embed_dropout=0.0,
+        resid_dropout=0.0,
+        attn_dropout=0.0,
+        head_layers=2,
+        reward_loss_weight=1.0,
+        proprio_head_weight=1.0,
+        slot_embedding=True,
+        copy_hint=True,
+    )
     base.update(kw)
     return WorldModelConfig(**base)
 
@@ -71,8 +91,13 @@ def test_paper_defaults():
 @pytest.mark.parametrize("proprio_first,options", [(True, True), (False, True), (True, False)])
 def test_cached_steps_match_teacher_forced_forward(proprio_first, options):
     torch.manual_seed(0)
-    cfg = tiny_config(proprio_first=proprio_first, scene_head_dim=24, scene_head_weight=1.0,
-                      slot_embedding=options, copy_hint=options)
+    cfg = tiny_config(
+        proprio_first=proprio_first,
+        scene_head_dim=24,
+        scene_head_weight=1.0,
+        slot_embedding=options,
+        copy_hint=options,
+    )
     wm = WorldModel(cfg).double().eval()
     tok, acts, lang, *_ = synthetic_batch(3, torch.Generator().manual_seed(0), instruction_table())
     tb = wm.to_block_order(tok)
@@ -87,7 +112,7 @@ def test_cached_steps_match_teacher_forced_forward(proprio_first, options):
             n = min(n, x.shape[1] - i)
             if n <= 0:
                 break
-            hs.append(wm.forward_step(cache, x[:, i:i + n]))
+            hs.append(wm.forward_step(cache, x[:, i : i + n]))
             i += n
         stepped = torch.cat(hs, 1).view_as(full.hidden)
     assert cache.length == T * cfg.block_size
@@ -96,7 +121,7 @@ def test_cached_steps_match_teacher_forced_forward(proprio_first, options):
         parts = []
         for t in range(T):
             for j in range(cfg.tokens_per_frame):
-                parts.append(wm.embed_obs(tb[:, t, j:j + 1], j, tb[:, t - 1] if t else None))
+                parts.append(wm.embed_obs(tb[:, t, j : j + 1], j, tb[:, t - 1] if t else None))
             parts += [wm.embed_lang(lang_t[:, t]), wm.embed_action(acts[:, t].double(), tb[:, t])]
     torch.testing.assert_close(torch.cat(parts, 1), x, rtol=0, atol=1e-12)
     torch.testing.assert_close(stepped, full.hidden, rtol=0, atol=1e-10)
@@ -106,7 +131,9 @@ def test_cached_steps_match_teacher_forced_forward(proprio_first, options):
         slot0 = wm.token_logits(stepped[:, 0, k + 1], 0)
         ref = full.token_logits_proprio[:, 0, 0] if proprio_first else full.token_logits_image[:, 0, 0]
         torch.testing.assert_close(slot0, ref, rtol=0, atol=1e-10)
-        torch.testing.assert_close(wm.step_heads(stepped[:, :, k + 1]).reward, full.rewards, rtol=0, atol=1e-10)
+        torch.testing.assert_close(
+            wm.step_heads(stepped[:, :, k + 1]).reward, full.rewards, rtol=0, atol=1e-10
+        )
     with pytest.raises(ValueError, match="overflow"):
         wm.forward_step(cache, x[:, :1])
 
@@ -144,7 +171,9 @@ def test_learns_synthetic_token_world():
 def test_mask_and_nan_targets():
     torch.manual_seed(0)
     wm = WorldModel(tiny_config()).eval()
-    tok, acts, lang, rew, ends, pnext = synthetic_batch(4, torch.Generator().manual_seed(0), instruction_table())
+    tok, acts, lang, rew, ends, pnext = synthetic_batch(
+        4, torch.Generator().manual_seed(0), instruction_table()
+    )
     mask = torch.ones(4, T, dtype=torch.bool)
     mask[0, 3:] = False
     # Garbage in padded steps must not change the loss.

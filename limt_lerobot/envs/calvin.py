@@ -102,8 +102,9 @@ def require_calvin_env():
             import calvin_env.envs.play_table_env  # noqa: F401
         import hydra  # noqa: F401  (calvin_env builds its env through hydra)
     except ImportError as exc:
-        raise CalvinNotInstalledError(f"calvin_env is installed but does not import ({exc}).\n\n"
-                                      f"{INSTALL_HELP}") from None
+        raise CalvinNotInstalledError(
+            f"calvin_env is installed but does not import ({exc}).\n\n{INSTALL_HELP}"
+        ) from None
     return calvin_env
 
 
@@ -112,22 +113,32 @@ def calvin_conf_dir() -> Path:
     calvin_env = require_calvin_env()
     conf_dir = Path(calvin_env.__file__).resolve().parents[1] / "conf"
     if not (conf_dir / "config_data_collection.yaml").is_file():
-        raise CalvinNotInstalledError(f"calvin_env's configs are not at {conf_dir}: install calvin_env editable from "
-                                      f"its git checkout.\n\n{INSTALL_HELP}")
+        raise CalvinNotInstalledError(
+            f"calvin_env's configs are not at {conf_dir}: install calvin_env editable from "
+            f"its git checkout.\n\n{INSTALL_HELP}"
+        )
     return conf_dir
 
 
 def check_data_path(data_path: str | Path, scene: str = "calvin_scene_D") -> Path:
     """``data_path`` as an absolute folder holding scene D's assets; a ValueError names what is missing where."""
     root = Path(data_path).expanduser().absolute()
-    table = {"calvin_scene_A": "calvin_table_A", "calvin_scene_B": "calvin_table_B", "calvin_scene_C": "calvin_table_C",
-             "calvin_scene_D": "calvin_table_D"}.get(scene, "calvin_table_D")
+    table = {
+        "calvin_scene_A": "calvin_table_A",
+        "calvin_scene_B": "calvin_table_B",
+        "calvin_scene_C": "calvin_table_C",
+        "calvin_scene_D": "calvin_table_D",
+    }.get(scene, "calvin_table_D")
     if not root.is_dir():
-        raise CalvinAssetsError(f"CALVIN assets path {root} (--env.data_path / ${DATA_PATH_ENV}) does not exist")
+        raise CalvinAssetsError(
+            f"CALVIN assets path {root} (--env.data_path / ${DATA_PATH_ENV}) does not exist"
+        )
     missing = [n for n in (table, "franka_panda", "blocks") if not (root / n).is_dir()]
     if missing:
-        raise CalvinAssetsError(f"CALVIN assets path {root} (--env.data_path / ${DATA_PATH_ENV}) lacks {', '.join(missing)}/: "
-                         "it must be calvin_env's data/ folder")
+        raise CalvinAssetsError(
+            f"CALVIN assets path {root} (--env.data_path / ${DATA_PATH_ENV}) lacks {', '.join(missing)}/: "
+            "it must be calvin_env's data/ folder"
+        )
     return root
 
 
@@ -138,8 +149,13 @@ def resolve_data_path(data_path: str | None = None, scene: str = "calvin_scene_D
     return check_data_path(data_path if data_path else calvin_conf_dir().parent / "data", scene)
 
 
-def build_calvin_sim(data_path: str | None = None, seed: int = 0, use_egl: bool = False, scene: str = "calvin_scene_D",
-                     image_size: int = 200):
+def build_calvin_sim(
+    data_path: str | None = None,
+    seed: int = 0,
+    use_egl: bool = False,
+    scene: str = "calvin_scene_D",
+    image_size: int = 200,
+):
     """calvin_env's ``PlayTableSimEnv`` for ``scene`` with only the static camera (rendered at ``image_size``),
     no GUI, no VR and scene info on (the task checks need it), composed from calvin_env's own hydra configs."""
     require_calvin_env()
@@ -149,10 +165,19 @@ def build_calvin_sim(data_path: str | None = None, seed: int = 0, use_egl: bool 
 
     data_root = resolve_data_path(data_path, scene)
     conf_dir = calvin_conf_dir()
-    kw = {"version_base": None} if "version_base" in inspect.signature(initialize_config_dir).parameters else {}
+    kw = (
+        {"version_base": None}
+        if "version_base" in inspect.signature(initialize_config_dir).parameters
+        else {}
+    )
     # colorlog logging needs the hydra-colorlog plugin; the default logging keeps hydra quiet without it
-    overrides = [f"scene={scene}", "cameras=static_and_gripper", "use_vr=false", "hydra/job_logging=default",
-                 "hydra/hydra_logging=default"]
+    overrides = [
+        f"scene={scene}",
+        "cameras=static_and_gripper",
+        "use_vr=false",
+        "hydra/job_logging=default",
+        "hydra/hydra_logging=default",
+    ]
     with initialize_config_dir(config_dir=str(conf_dir), **kw), warnings.catch_warnings():
         warnings.simplefilter("ignore")  # calvin_env's defaults list predates hydra 1.1's `_self_`
         cfg = compose(config_name="config_data_collection", overrides=overrides)
@@ -162,7 +187,9 @@ def build_calvin_sim(data_path: str | None = None, seed: int = 0, use_egl: bool 
         cfg.cameras.static.width = int(image_size)
         cfg.cameras.static.height = int(image_size)
         cfg.data_path = str(data_root)
-        cfg.env.update(show_gui=False, use_vr=False, use_scene_info=True, use_egl=bool(use_egl), seed=int(seed))
+        cfg.env.update(
+            show_gui=False, use_vr=False, use_scene_info=True, use_egl=bool(use_egl), seed=int(seed)
+        )
     return hydra.utils.instantiate(cfg.env)
 
 
@@ -173,8 +200,10 @@ def check_calvin_install(data_path: str | None = None) -> str:
     obs, *_ = sim.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
     shape = tuple(obs["rgb_obs"]["rgb_static"].shape)
     del sim  # its __del__ disconnects
-    return (f"calvin_env {Path(require_calvin_env().__file__).resolve().parents[1]} builds scene D: static camera "
-            f"{shape}, robot_obs {tuple(obs['robot_obs'].shape)}, scene_obs {tuple(obs['scene_obs'].shape)}")
+    return (
+        f"calvin_env {Path(require_calvin_env().__file__).resolve().parents[1]} builds scene D: static camera "
+        f"{shape}, robot_obs {tuple(obs['robot_obs'].shape)}, scene_obs {tuple(obs['scene_obs'].shape)}"
+    )
 
 
 def calvin_task(name) -> task_registry.Task:
@@ -182,9 +211,11 @@ def calvin_task(name) -> task_registry.Task:
     if name in CALVIN_TASKS:
         return task_registry.get_task(name)
     task_registry.get_task(name)  # unknown names: the registry's error
-    raise ValueError(f"task {name!r} is not available in the CALVIN env: CALVIN decides its success with contact "
-                     f"information (calvin_env's Tasks), which the scene state does not carry; the CALVIN env's "
-                     f"tasks: {', '.join(CALVIN_TASKS)}")
+    raise ValueError(
+        f"task {name!r} is not available in the CALVIN env: CALVIN decides its success with contact "
+        f"information (calvin_env's Tasks), which the scene state does not carry; the CALVIN env's "
+        f"tasks: {', '.join(CALVIN_TASKS)}"
+    )
 
 
 def calvin_oracle():
@@ -218,9 +249,18 @@ class CalvinEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": S.CONTROL_HZ}
     geometry = GEOMETRY  # whose positions rewards of this env's transitions use
 
-    def __init__(self, task: str = "open_drawer", image_size: int = 64, render_mode: str | None = "rgb_array",
-                 instruction_split: str = "train", terminate_on_success: bool = True, data_path: str | None = None,
-                 use_egl: bool = False, render_size: int | None = None, sim=None):
+    def __init__(
+        self,
+        task: str = "open_drawer",
+        image_size: int = 64,
+        render_mode: str | None = "rgb_array",
+        instruction_split: str = "train",
+        terminate_on_success: bool = True,
+        data_path: str | None = None,
+        use_egl: bool = False,
+        render_size: int | None = None,
+        sim=None,
+    ):
         super().__init__()
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r} is not supported; use 'rgb_array' (or None)")
@@ -233,24 +273,37 @@ class CalvinEnv(gym.Env):
         self.terminate_on_success = bool(terminate_on_success)
         self.action_space = spaces.Box(-1.0, 1.0, (7,), np.float32)
         lim = STATE_BOUND
-        self.observation_space = spaces.Dict({
-            "pixels": spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8),
-            "agent_pos": spaces.Box(-lim, lim, (S.PROPRIO_DIM,), np.float32),
-            "robot_obs": spaces.Box(-lim, lim, (S.ROBOT_OBS_DIM,), np.float32),
-            "scene_obs": spaces.Box(-lim, lim, (S.SCENE_OBS_DIM,), np.float32),
-        })
+        self.observation_space = spaces.Dict(
+            {
+                "pixels": spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8),
+                "agent_pos": spaces.Box(-lim, lim, (S.PROPRIO_DIM,), np.float32),
+                "robot_obs": spaces.Box(-lim, lim, (S.ROBOT_OBS_DIM,), np.float32),
+                "scene_obs": spaces.Box(-lim, lim, (S.SCENE_OBS_DIM,), np.float32),
+            }
+        )
         self.render_size = int(render_size or image_size)
-        self.sim = sim if sim is not None else build_calvin_sim(data_path, use_egl=use_egl, image_size=self.render_size)
+        self.sim = (
+            sim
+            if sim is not None
+            else build_calvin_sim(data_path, use_egl=use_egl, image_size=self.render_size)
+        )
         names = [obj.name for obj in self.sim.scene.movable_objects]
         try:  # CALVIN's scene_obs lists blocks in the scene yaml's order; ours is red, blue, pink
             self._calvin_block = [names.index(f"block_{c}") for c in S.BLOCKS]
         except ValueError:
-            raise ValueError(f"the CALVIN scene's movable objects are {names}; expected block_red, block_blue and "
-                             "block_pink (scene D)") from None
+            raise ValueError(
+                f"the CALVIN scene's movable objects are {names}; expected block_red, block_blue and "
+                "block_pink (scene D)"
+            ) from None
         surfaces = getattr(self.sim.scene, "surfaces", None) or DEFAULT_SURFACES
-        self._surfaces = {k: np.asarray([list(map(float, v[0])), list(map(float, v[1]))]) for k, v in surfaces.items()}
-        self.task_description = (calvin_language.val_instruction(self._task.name) if instruction_split == "val"
-                                 else calvin_language.train_instructions(self._task.name)[0])
+        self._surfaces = {
+            k: np.asarray([list(map(float, v[0])), list(map(float, v[1]))]) for k, v in surfaces.items()
+        }
+        self.task_description = (
+            calvin_language.val_instruction(self._task.name)
+            if instruction_split == "val"
+            else calvin_language.train_instructions(self._task.name)[0]
+        )
         self._start_scene = np.zeros(S.SCENE_OBS_DIM, np.float32)
         self._robot = np.zeros(S.ROBOT_OBS_DIM, np.float32)
         self._scene_obs = np.zeros(S.SCENE_OBS_DIM, np.float32)
@@ -317,14 +370,18 @@ class CalvinEnv(gym.Env):
             self._task = self._calvin_task(options["task"])
         for _ in range(100):
             wanted = sample_start_scene(self._task, self.np_random, self._surfaces)
-            obs = self.sim.reset(robot_obs=np.asarray(S.NEUTRAL_ROBOT_OBS, np.float64),
-                                 scene_obs=self._to_calvin_order(wanted))
+            obs = self.sim.reset(
+                robot_obs=np.asarray(S.NEUTRAL_ROBOT_OBS, np.float64), scene_obs=self._to_calvin_order(wanted)
+            )
             self._read(obs)
-            if (self._task.feasible(self._scene_obs, GEOMETRY)
-                    and not self._task.success(self._scene_obs, self._scene_obs)):
+            if self._task.feasible(self._scene_obs, GEOMETRY) and not self._task.success(
+                self._scene_obs, self._scene_obs
+            ):
                 break
         else:
-            raise RuntimeError(f"could not reach a feasible start state for task {self._task.name!r} in 100 tries")
+            raise RuntimeError(
+                f"could not reach a feasible start state for task {self._task.name!r} in 100 tries"
+            )
         self.task_description = self._pick_instruction(options.get("instruction"))
         self._start_scene = self._scene_obs.copy()
         self.sim_info = self.start_sim_info = self.sim.get_info()
@@ -335,7 +392,9 @@ class CalvinEnv(gym.Env):
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (7,) or not np.all(np.isfinite(a)):
             raise ValueError(f"action {action!r} must be 7 finite numbers: dpos (3), deuler (3), gripper")
-        obs, _, _, self.sim_info = self.sim.step(binarize_gripper(np.clip(a, -1.0, 1.0)))  # physics, scene.step()
+        obs, _, _, self.sim_info = self.sim.step(
+            binarize_gripper(np.clip(a, -1.0, 1.0))
+        )  # physics, scene.step()
         self._read(obs)
         self._success = self._task.success(self._start_scene, self._scene_obs)
         terminated = self._success and self.terminate_on_success
@@ -358,8 +417,12 @@ class CalvinEnv(gym.Env):
         self._pixels = rgb if rgb.shape[0] == self.image_size else resize_image(rgb, self.image_size)
 
     def _obs(self) -> dict:
-        return {"pixels": self._pixels, "agent_pos": self._robot[: S.PROPRIO_DIM].copy(),
-                "robot_obs": self._robot.copy(), "scene_obs": self._scene_obs.copy()}
+        return {
+            "pixels": self._pixels,
+            "agent_pos": self._robot[: S.PROPRIO_DIM].copy(),
+            "robot_obs": self._robot.copy(),
+            "scene_obs": self._scene_obs.copy(),
+        }
 
     def _info(self) -> dict:
         return {"is_success": bool(self._success), "task": self._task.name}
@@ -392,8 +455,8 @@ def sample_start_scene(task: task_registry.Task, rng: np.random.Generator, surfa
             if all(np.linalg.norm(pos[:2] - p[:2]) >= MIN_BLOCK_GAP for p in placed):
                 break
         placed.append(pos)
-        s[6 + 6 * i: 9 + 6 * i] = pos
-        s[9 + 6 * i: 12 + 6 * i] = (0.0, 0.0, rng.uniform(-math.pi, math.pi))
+        s[6 + 6 * i : 9 + 6 * i] = pos
+        s[9 + 6 * i : 12 + 6 * i] = (0.0, 0.0, rng.uniform(-math.pi, math.pi))
     return s
 
 
@@ -408,8 +471,11 @@ def make_calvin_env(disable_env_checker: bool = True, **gym_kwargs) -> gym.Env:
 
 def register() -> None:
     if GYM_ID not in gym.registry:
-        gym.register(id=GYM_ID, entry_point="limt_lerobot.envs.calvin:CalvinEnv",
-                     max_episode_steps=DEFAULT_MAX_EPISODE_STEPS)
+        gym.register(
+            id=GYM_ID,
+            entry_point="limt_lerobot.envs.calvin:CalvinEnv",
+            max_episode_steps=DEFAULT_MAX_EPISODE_STEPS,
+        )
 
 
 register()

@@ -138,7 +138,9 @@ def lowpoly_panda_urdf() -> str:
     src = Path(pybullet_data.getDataPath()) / "franka_panda" / "panda.urdf"
     collision_dir = (src.parent / "meshes" / "collision").as_posix() + "/"
     text = src.read_text()
-    text = text.replace("package://meshes/visual/", collision_dir).replace("package://meshes/collision/", collision_dir)
+    text = text.replace("package://meshes/visual/", collision_dir).replace(
+        "package://meshes/collision/", collision_dir
+    )
     return _write_cached("panda_lowpoly", text)
 
 
@@ -158,14 +160,18 @@ def _box(lo, hi, color: str, collide: bool = True) -> str:
 def _sphere(center, radius: float, color: str) -> str:
     c = center
     rgba = " ".join(f"{v:.3f}" for v in COLORS[color])
-    return (f'<visual><origin xyz="{c[0]:.4f} {c[1]:.4f} {c[2]:.4f}"/><geometry><sphere radius="{radius}"/>'
-            f'</geometry><material name="{color}"><color rgba="{rgba}"/></material></visual>')
+    return (
+        f'<visual><origin xyz="{c[0]:.4f} {c[1]:.4f} {c[2]:.4f}"/><geometry><sphere radius="{radius}"/>'
+        f'</geometry><material name="{color}"><color rgba="{rgba}"/></material></visual>'
+    )
 
 
 def _inertial(mass: float, center) -> str:
     c = center
-    return (f'<inertial><origin xyz="{c[0]:.4f} {c[1]:.4f} {c[2]:.4f}"/><mass value="{mass}"/>'
-            '<inertia ixx="0.002" ixy="0" ixz="0" iyy="0.002" iyz="0" izz="0.002"/></inertial>')
+    return (
+        f'<inertial><origin xyz="{c[0]:.4f} {c[1]:.4f} {c[2]:.4f}"/><mass value="{mass}"/>'
+        '<inertia ixx="0.002" ixy="0" ixz="0" iyy="0.002" iyz="0" izz="0.002"/></inertial>'
+    )
 
 
 def desk_urdf_text() -> str:
@@ -191,42 +197,74 @@ def desk_urdf_text() -> str:
     lx, ly, lz = S.LED_POS
     ux, uy, uz = S.LIGHTBULB_POS
 
-    base = "".join([
-        _box((-0.45, front, top - 0.03), (0.45, 0.22, top), "desk"),  # desk top
-        _box((-0.45, front + 0.01, 0.0), (-0.41, front + 0.05, top - 0.03), "desk_dark"),  # legs
-        _box((-0.45, 0.18, 0.0), (-0.41, 0.22, top - 0.03), "desk_dark"),
-        _box((0.41, front + 0.01, 0.0), (0.45, front + 0.05, top - 0.03), "desk_dark"),
-        _box((0.41, 0.18, 0.0), (0.45, 0.22, top - 0.03), "desk_dark"),
-        _box((hx - 0.16, front, top - 0.20), (hx + 0.16, 0.20, top - 0.03), "desk_dark"),  # drawer carcass
-        _box((-0.42, cab_y, top), (-0.40, 0.19, cab_z), "cabinet"),  # cabinet left wall
-        _box((-0.42, 0.17, top), (tower_x[1], 0.19, cab_z), "cabinet"),  # back wall
-        _box((door_x[1], cab_y, top), (tower_x[1], 0.19, cab_z), "cabinet"),  # switch tower
-        _box((-0.42, cab_y, cab_z), (tower_x[1], 0.19, shelf), "cabinet"),  # shelf
-        _box((-0.42, cab_y - 0.02, top), (door_x[1], cab_y - 0.015, top + 0.008), "handle", collide=False),  # rail
-        _box((bx - 0.035, by - 0.035, top), (bx + 0.035, by + 0.035, btn_top - 0.02), "button_base"),
-        _box((wx - 0.015, cab_y - 0.006, wz - 0.03), (wx + 0.015, cab_y, wz + 0.115), "handle", collide=False),
-        _box((ux - 0.02, uy - 0.02, shelf), (ux + 0.02, uy + 0.02, uz - 0.025), "stand", collide=False),
-        _box((-0.42, -0.54, 0.0), (-0.26, -0.38, S.ROBOT_BASE_POS[2]), "stand", collide=False),  # robot stand
-    ])
-    drawer = "".join([
-        _box((hx - 0.14, face_y - 0.015, 0.25), (hx + 0.14, face_y, hz + 0.03), "drawer"),  # front
-        _box((hx - 0.06, bar_back - 0.015, hz - 0.005), (hx + 0.06, bar_back, hz + 0.02), "handle"),  # bar
-        _box((hx - 0.06, bar_back, hz - 0.005), (hx - 0.045, face_y - 0.015, hz + 0.02), "handle"),  # standoffs
-        _box((hx + 0.045, bar_back, hz - 0.005), (hx + 0.06, face_y - 0.015, hz + 0.02), "handle"),
-        _box((hx - 0.13, face_y, 0.25), (hx + 0.13, face_y + 0.23, 0.26), "drawer", collide=False),  # body
-        _box((hx - 0.14, face_y, 0.25), (hx - 0.13, face_y + 0.23, hz + 0.025), "drawer", collide=False),
-        _box((hx + 0.13, face_y, 0.25), (hx + 0.14, face_y + 0.23, hz + 0.025), "drawer", collide=False),
-        _box((hx - 0.13, face_y + 0.22, 0.25), (hx + 0.13, face_y + 0.23, hz + 0.025), "drawer", collide=False),
-    ])
-    door = "".join([
-        _box((door_x[0], door_y[0], top + 0.01), (door_x[1], door_y[1], cab_z - 0.01), "door"),
-        _box((sx - 0.01, sy - 0.025, sz - 0.03), (sx + 0.01, door_y[0], sz + 0.025), "handle"),
-    ])
+    base = "".join(
+        [
+            _box((-0.45, front, top - 0.03), (0.45, 0.22, top), "desk"),  # desk top
+            _box((-0.45, front + 0.01, 0.0), (-0.41, front + 0.05, top - 0.03), "desk_dark"),  # legs
+            _box((-0.45, 0.18, 0.0), (-0.41, 0.22, top - 0.03), "desk_dark"),
+            _box((0.41, front + 0.01, 0.0), (0.45, front + 0.05, top - 0.03), "desk_dark"),
+            _box((0.41, 0.18, 0.0), (0.45, 0.22, top - 0.03), "desk_dark"),
+            _box(
+                (hx - 0.16, front, top - 0.20), (hx + 0.16, 0.20, top - 0.03), "desk_dark"
+            ),  # drawer carcass
+            _box((-0.42, cab_y, top), (-0.40, 0.19, cab_z), "cabinet"),  # cabinet left wall
+            _box((-0.42, 0.17, top), (tower_x[1], 0.19, cab_z), "cabinet"),  # back wall
+            _box((door_x[1], cab_y, top), (tower_x[1], 0.19, cab_z), "cabinet"),  # switch tower
+            _box((-0.42, cab_y, cab_z), (tower_x[1], 0.19, shelf), "cabinet"),  # shelf
+            _box(
+                (-0.42, cab_y - 0.02, top), (door_x[1], cab_y - 0.015, top + 0.008), "handle", collide=False
+            ),  # rail
+            _box((bx - 0.035, by - 0.035, top), (bx + 0.035, by + 0.035, btn_top - 0.02), "button_base"),
+            _box(
+                (wx - 0.015, cab_y - 0.006, wz - 0.03),
+                (wx + 0.015, cab_y, wz + 0.115),
+                "handle",
+                collide=False,
+            ),
+            _box((ux - 0.02, uy - 0.02, shelf), (ux + 0.02, uy + 0.02, uz - 0.025), "stand", collide=False),
+            _box(
+                (-0.42, -0.54, 0.0), (-0.26, -0.38, S.ROBOT_BASE_POS[2]), "stand", collide=False
+            ),  # robot stand
+        ]
+    )
+    drawer = "".join(
+        [
+            _box((hx - 0.14, face_y - 0.015, 0.25), (hx + 0.14, face_y, hz + 0.03), "drawer"),  # front
+            _box(
+                (hx - 0.06, bar_back - 0.015, hz - 0.005), (hx + 0.06, bar_back, hz + 0.02), "handle"
+            ),  # bar
+            _box(
+                (hx - 0.06, bar_back, hz - 0.005), (hx - 0.045, face_y - 0.015, hz + 0.02), "handle"
+            ),  # standoffs
+            _box((hx + 0.045, bar_back, hz - 0.005), (hx + 0.06, face_y - 0.015, hz + 0.02), "handle"),
+            _box(
+                (hx - 0.13, face_y, 0.25), (hx + 0.13, face_y + 0.23, 0.26), "drawer", collide=False
+            ),  # body
+            _box((hx - 0.14, face_y, 0.25), (hx - 0.13, face_y + 0.23, hz + 0.025), "drawer", collide=False),
+            _box((hx + 0.13, face_y, 0.25), (hx + 0.14, face_y + 0.23, hz + 0.025), "drawer", collide=False),
+            _box(
+                (hx - 0.13, face_y + 0.22, 0.25),
+                (hx + 0.13, face_y + 0.23, hz + 0.025),
+                "drawer",
+                collide=False,
+            ),
+        ]
+    )
+    door = "".join(
+        [
+            _box((door_x[0], door_y[0], top + 0.01), (door_x[1], door_y[1], cab_z - 0.01), "door"),
+            _box((sx - 0.01, sy - 0.025, sz - 0.03), (sx + 0.01, door_y[0], sz + 0.025), "handle"),
+        ]
+    )
     button = _box((bx - 0.025, by - 0.025, btn_top - 0.02), (bx + 0.025, by + 0.025, btn_top), "button")
-    switch = "".join([
-        _box((wx - 0.0125, wy - 0.02, wz - 0.01), (wx + 0.0125, cab_y, wz + 0.01), "handle"),
-    ])
-    led = _box((lx - 0.03, ly - 0.03, lz - 0.015), (lx + 0.03, ly + 0.03, lz + 0.015), "led_off", collide=False)
+    switch = "".join(
+        [
+            _box((wx - 0.0125, wy - 0.02, wz - 0.01), (wx + 0.0125, cab_y, wz + 0.01), "handle"),
+        ]
+    )
+    led = _box(
+        (lx - 0.03, ly - 0.03, lz - 0.015), (lx + 0.03, ly + 0.03, lz + 0.015), "led_off", collide=False
+    )
     bulb = _sphere((ux, uy, uz), 0.03, "bulb_off")
 
     def link(name, body, mass, center):
@@ -234,27 +272,31 @@ def desk_urdf_text() -> str:
 
     def joint(name, child, kind, axis, limit):
         lim = f'<limit lower="{limit[0]}" upper="{limit[1]}" effort="1000" velocity="2"/>' if limit else ""
-        return (f'<joint name="{name}" type="{kind}"><parent link="base"/><child link="{child}"/>'
-                f'<origin xyz="0 0 0"/><axis xyz="{axis}"/>{lim}<dynamics damping="1.0"/></joint>')
+        return (
+            f'<joint name="{name}" type="{kind}"><parent link="base"/><child link="{child}"/>'
+            f'<origin xyz="0 0 0"/><axis xyz="{axis}"/>{lim}<dynamics damping="1.0"/></joint>'
+        )
 
     R = S.JOINT_RANGES
-    return "".join([
-        '<?xml version="1.0"?><robot name="playtable">',
-        link("base", base, 0.0, (0, 0, 0)),
-        link("drawer", drawer, 1.0, (hx, face_y + 0.1, 0.3)),
-        link("slide", door, 0.5, (sx, cab_y, sz)),
-        link("button", button, 0.05, (bx, by, btn_top - 0.01)),
-        link("switch", switch, 0.05, (wx, wy, wz)),
-        link("led", led, 0.0, (lx, ly, lz)),
-        link("lightbulb", bulb, 0.0, (ux, uy, uz)),
-        joint("base__drawer", "drawer", "prismatic", "0 -1 0", R["drawer"]),
-        joint("base__slide", "slide", "prismatic", "-1 0 0", R["slider"]),
-        joint("base__button", "button", "prismatic", "0 0 -1", R["button"]),
-        joint("base__switch", "switch", "prismatic", "0 0 1", R["switch"]),
-        joint("base__led", "led", "fixed", "0 0 1", None),
-        joint("base__lightbulb", "lightbulb", "fixed", "0 0 1", None),
-        "</robot>",
-    ])
+    return "".join(
+        [
+            '<?xml version="1.0"?><robot name="playtable">',
+            link("base", base, 0.0, (0, 0, 0)),
+            link("drawer", drawer, 1.0, (hx, face_y + 0.1, 0.3)),
+            link("slide", door, 0.5, (sx, cab_y, sz)),
+            link("button", button, 0.05, (bx, by, btn_top - 0.01)),
+            link("switch", switch, 0.05, (wx, wy, wz)),
+            link("led", led, 0.0, (lx, ly, lz)),
+            link("lightbulb", bulb, 0.0, (ux, uy, uz)),
+            joint("base__drawer", "drawer", "prismatic", "0 -1 0", R["drawer"]),
+            joint("base__slide", "slide", "prismatic", "-1 0 0", R["slider"]),
+            joint("base__button", "button", "prismatic", "0 0 -1", R["button"]),
+            joint("base__switch", "switch", "prismatic", "0 0 1", R["switch"]),
+            joint("base__led", "led", "fixed", "0 0 1", None),
+            joint("base__lightbulb", "lightbulb", "fixed", "0 0 1", None),
+            "</robot>",
+        ]
+    )
 
 
 def _wrap(a):
@@ -274,8 +316,12 @@ class PlayScene:
         p.setGravity(0, 0, -9.81)
         p.setTimeStep(1.0 / S.PHYSICS_HZ)
         floor_col = p.createCollisionShape(p.GEOM_PLANE)
-        floor_vis = p.createVisualShape(p.GEOM_BOX, halfExtents=(3, 3, 0.005), visualFramePosition=(0, 0, -0.005),
-                                        rgbaColor=COLORS["floor"])
+        floor_vis = p.createVisualShape(
+            p.GEOM_BOX,
+            halfExtents=(3, 3, 0.005),
+            visualFramePosition=(0, 0, -0.005),
+            rgbaColor=COLORS["floor"],
+        )
         self.floor = p.createMultiBody(0, floor_col, floor_vis)
         self.desk = p.loadURDF(_write_cached("playtable_desk", desk_urdf_text()), useFixedBase=True)
         names = {p.getJointInfo(self.desk, j)[1].decode(): j for j in range(p.getNumJoints(self.desk))}
@@ -283,8 +329,13 @@ class PlayScene:
         self.led_link, self.bulb_link = names["base__led"], names["base__lightbulb"]
         for n, f in JOINT_FRICTION.items():
             p.setJointMotorControl2(self.desk, names[n], p.VELOCITY_CONTROL, targetVelocity=0.0, force=f)
-        p.setJointMotorControl2(self.desk, names["base__button"], p.POSITION_CONTROL, targetPosition=0.0,
-                                force=BUTTON_SPRING_FORCE)
+        p.setJointMotorControl2(
+            self.desk,
+            names["base__button"],
+            p.POSITION_CONTROL,
+            targetPosition=0.0,
+            force=BUTTON_SPRING_FORCE,
+        )
         self.robot = p.loadURDF(lowpoly_panda_urdf(), S.ROBOT_BASE_POS, useFixedBase=True)
         for link in range(-1, p.getNumJoints(self.robot)):
             p.changeVisualShape(self.robot, link, rgbaColor=COLORS["hand" if link >= 8 else "arm"])
@@ -331,7 +382,9 @@ class PlayScene:
         self.lights = [int(lightbulb), int(led)]
         p = self.p
         if self._shown[0] != self.lights[0]:
-            p.changeVisualShape(self.desk, self.bulb_link, rgbaColor=COLORS["bulb_on" if lightbulb else "bulb_off"])
+            p.changeVisualShape(
+                self.desk, self.bulb_link, rgbaColor=COLORS["bulb_on" if lightbulb else "bulb_off"]
+            )
         if self._shown[1] != self.lights[1]:
             p.changeVisualShape(self.desk, self.led_link, rgbaColor=COLORS["led_on" if led else "led_off"])
         self._shown = list(self.lights)
@@ -341,15 +394,22 @@ class PlayScene:
         p = self.p
         if gripper_action is not None:
             self.gripper_action = float(S.gripper_command(gripper_action))
-        p.setJointMotorControlArray(self.robot, ARM_JOINTS, p.POSITION_CONTROL, targetPositions=list(joints[:7]),
-                                    forces=ARM_FORCES)
+        p.setJointMotorControlArray(
+            self.robot, ARM_JOINTS, p.POSITION_CONTROL, targetPositions=list(joints[:7]), forces=ARM_FORCES
+        )
         width = FINGER_OPEN if self.gripper_action > 0 else 0.0
-        p.setJointMotorControlArray(self.robot, FINGER_JOINTS, p.POSITION_CONTROL, targetPositions=(width, width),
-                                    forces=(FINGER_FORCE, FINGER_FORCE))
+        p.setJointMotorControlArray(
+            self.robot,
+            FINGER_JOINTS,
+            p.POSITION_CONTROL,
+            targetPositions=(width, width),
+            forces=(FINGER_FORCE, FINGER_FORCE),
+        )
 
     def ik(self, pos, quat) -> tuple:
-        return self.p.calculateInverseKinematics(self.robot, TCP_LINK, pos, quat, _IK_LOWER, _IK_UPPER,
-                                                 _IK_RANGES, _IK_REST, maxNumIterations=20)
+        return self.p.calculateInverseKinematics(
+            self.robot, TCP_LINK, pos, quat, _IK_LOWER, _IK_UPPER, _IK_RANGES, _IK_REST, maxNumIterations=20
+        )
 
     def simulate(self):
         """Run the physics substeps of one control step, then update the lights (CALVIN's scene.step)."""
@@ -380,14 +440,22 @@ class PlayScene:
         scene[4], scene[5] = self.lights
         for i, body in enumerate(self.blocks):
             pos, quat = p.getBasePositionAndOrientation(body)
-            scene[6 + 6 * i: 9 + 6 * i] = pos
-            scene[9 + 6 * i: 12 + 6 * i] = p.getEulerFromQuaternion(quat)
+            scene[6 + 6 * i : 9 + 6 * i] = pos
+            scene[9 + 6 * i : 12 + 6 * i] = p.getEulerFromQuaternion(quat)
         return robot.astype(np.float32), scene.astype(np.float32)
 
     def render(self, size: int | None = None) -> np.ndarray:
         size = size or self.image_size
-        img = self.p.getCameraImage(size, size, self.view, self.proj, shadow=0, lightDirection=LIGHT_DIRECTION,
-                                    renderer=pybullet.ER_TINY_RENDERER, flags=pybullet.ER_NO_SEGMENTATION_MASK)[2]
+        img = self.p.getCameraImage(
+            size,
+            size,
+            self.view,
+            self.proj,
+            shadow=0,
+            lightDirection=LIGHT_DIRECTION,
+            renderer=pybullet.ER_TINY_RENDERER,
+            flags=pybullet.ER_NO_SEGMENTATION_MASK,
+        )[2]
         return np.asarray(img, dtype=np.uint8).reshape(size, size, 4)[:, :, :3]
 
     def close(self):
@@ -422,10 +490,16 @@ class PlayTableEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": S.CONTROL_HZ}
 
-    def __init__(self, task: str = "open_drawer", image_size: int = 64, render_mode: str | None = "rgb_array",
-                 instruction_split: str = "train", terminate_on_success: bool = True,
-                 max_target_lead: float = DEFAULT_MAX_TARGET_LEAD,
-                 robot_noise: float = 0.04):
+    def __init__(
+        self,
+        task: str = "open_drawer",
+        image_size: int = 64,
+        render_mode: str | None = "rgb_array",
+        instruction_split: str = "train",
+        terminate_on_success: bool = True,
+        max_target_lead: float = DEFAULT_MAX_TARGET_LEAD,
+        robot_noise: float = 0.04,
+    ):
         super().__init__()
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r} is not supported; use 'rgb_array' (or None)")
@@ -442,16 +516,19 @@ class PlayTableEnv(gym.Env):
         self.robot_noise = float(robot_noise)
         self.action_space = spaces.Box(-1.0, 1.0, (7,), np.float32)
         lim = STATE_BOUND  # loose finite bounds: metres, radians, 0/1 light states all lie well inside
-        self.observation_space = spaces.Dict({
-            "pixels": spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8),
-            "agent_pos": spaces.Box(-lim, lim, (S.PROPRIO_DIM,), np.float32),
-            "robot_obs": spaces.Box(-lim, lim, (S.ROBOT_OBS_DIM,), np.float32),
-            "scene_obs": spaces.Box(-lim, lim, (S.SCENE_OBS_DIM,), np.float32),
-        })
+        self.observation_space = spaces.Dict(
+            {
+                "pixels": spaces.Box(0, 255, (self.image_size, self.image_size, 3), np.uint8),
+                "agent_pos": spaces.Box(-lim, lim, (S.PROPRIO_DIM,), np.float32),
+                "robot_obs": spaces.Box(-lim, lim, (S.ROBOT_OBS_DIM,), np.float32),
+                "scene_obs": spaces.Box(-lim, lim, (S.SCENE_OBS_DIM,), np.float32),
+            }
+        )
         self.scene = PlayScene(self.image_size)
         # until the first reset: the validation instruction, or the first training paraphrase
-        self.task_description = (self._task.val_instruction if instruction_split == "val"
-                                 else self._task.train_instructions[0])
+        self.task_description = (
+            self._task.val_instruction if instruction_split == "val" else self._task.train_instructions[0]
+        )
         self._start_scene = np.zeros(S.SCENE_OBS_DIM, np.float32)
         self._robot = np.zeros(S.ROBOT_OBS_DIM, np.float32)
         self._scene_obs = np.zeros(S.SCENE_OBS_DIM, np.float32)
@@ -464,7 +541,9 @@ class PlayTableEnv(gym.Env):
     @staticmethod
     def _play_task(name) -> task_registry.Task:
         if name not in task_registry.PLAY_TASKS:
-            raise ValueError(f"unknown play-table task {name!r}; known tasks: {', '.join(task_registry.PLAY_TASKS)}")
+            raise ValueError(
+                f"unknown play-table task {name!r}; known tasks: {', '.join(task_registry.PLAY_TASKS)}"
+            )
         return task_registry.get_task(name)
 
     @property
@@ -511,7 +590,9 @@ class PlayTableEnv(gym.Env):
             joints = np.asarray(NEUTRAL_JOINTS) + rng.uniform(-self.robot_noise, self.robot_noise, 7)
             self.scene.set_state(joints, fixtures, led, blocks)
             self._robot, self._scene_obs = self.scene.read()
-            if self._task.feasible(self._scene_obs) and not self._task.success(self._scene_obs, self._scene_obs):
+            if self._task.feasible(self._scene_obs) and not self._task.success(
+                self._scene_obs, self._scene_obs
+            ):
                 break
         else:  # pragma: no cover - the samplers below are built to be feasible
             raise RuntimeError(f"could not sample a feasible start state for task {self._task.name!r}")
@@ -530,8 +611,9 @@ class PlayTableEnv(gym.Env):
         self._target_pos = np.clip(self._target_pos + a[:3] * S.MAX_REL_POS, WORKSPACE_LOW, WORKSPACE_HIGH)
         self._target_pos = np.clip(self._target_pos, robot[0:3] - lead, robot[0:3] + lead)
         euler = robot[3:6]
-        self._target_euler = euler + np.clip(_wrap(self._target_euler + a[3:6] * S.MAX_REL_ORN - euler),
-                                             -5 * lead, 5 * lead)
+        self._target_euler = euler + np.clip(
+            _wrap(self._target_euler + a[3:6] * S.MAX_REL_ORN - euler), -5 * lead, 5 * lead
+        )
         sc = self.scene
         quat = sc.p.getQuaternionFromEuler(self._target_euler)
         sc.command_joints(sc.ik(self._target_pos, quat), float(S.gripper_command(a[S.ACTION_GRIPPER])))
@@ -552,8 +634,12 @@ class PlayTableEnv(gym.Env):
 
     # ------------------------------------------------------------ helpers
     def _obs(self) -> dict:
-        return {"pixels": self._pixels, "agent_pos": self._robot[: S.PROPRIO_DIM].copy(),
-                "robot_obs": self._robot.copy(), "scene_obs": self._scene_obs.copy()}
+        return {
+            "pixels": self._pixels,
+            "agent_pos": self._robot[: S.PROPRIO_DIM].copy(),
+            "robot_obs": self._robot.copy(),
+            "scene_obs": self._scene_obs.copy(),
+        }
 
     def _info(self) -> dict:
         return {"is_success": bool(self._success), "task": self._task.name}
@@ -565,7 +651,9 @@ class PlayTableEnv(gym.Env):
         except (TypeError, ValueError):
             raise ValueError(f"action {action!r} is not a numeric array of shape (7,)") from None
         if a.shape != (7,):
-            raise ValueError(f"action {action!r} has shape {a.shape}; expected (7,): dpos (3), deuler (3), gripper")
+            raise ValueError(
+                f"action {action!r} has shape {a.shape}; expected (7,): dpos (3), deuler (3), gripper"
+            )
         if not np.all(np.isfinite(a)):
             raise ValueError(f"action {action!r} contains NaN or inf")
         return np.clip(a, -1.0, 1.0)
@@ -575,8 +663,12 @@ class PlayTableEnv(gym.Env):
         """Fixture joints (slider, drawer, button, switch), LED state and block poses: uniform, then
         changed by the task's ``rule`` (``Rule.start_draw``) where the task needs it to be feasible."""
         R = S.JOINT_RANGES
-        draw = StartDraw(slider=rng.uniform(*R["slider"]), drawer=rng.uniform(*R["drawer"]),
-                         switch=rng.uniform(*R["switch"]), led=int(rng.integers(2)))
+        draw = StartDraw(
+            slider=rng.uniform(*R["slider"]),
+            drawer=rng.uniform(*R["drawer"]),
+            switch=rng.uniform(*R["switch"]),
+            led=int(rng.integers(2)),
+        )
         draw = rule.start_draw(draw, rng)
         switch = draw.switch
         if abs(switch - S.SWITCH_THRESHOLD) < 0.01:  # no switch resting right at the threshold
@@ -604,7 +696,7 @@ class PlayTableEnv(gym.Env):
                 yaw = rng.uniform(-math.pi, math.pi)
                 if not _block_footprint_ok(name, x, y, yaw, _BLOCK_CONTAINERS[area]):
                     continue
-                if any((x - px) ** 2 + (y - py) ** 2 < 0.09 ** 2 for px, py in placed):
+                if any((x - px) ** 2 + (y - py) ** 2 < 0.09**2 for px, py in placed):
                     continue
                 break
             placed.append((x, y))

@@ -93,9 +93,16 @@ class ScriptedController:
             pass ``None`` for both).
     """
 
-    def __init__(self, noise_std: float = 0.0, seed: int | None = None, gain: float = 1.0, max_attempts: int = 3,
-                 max_target_lead: float | None = DEFAULT_MAX_TARGET_LEAD, geometry: str | Geometry | None = None,
-                 workspace: tuple[np.ndarray, np.ndarray] | None = (WORKSPACE_LOW, WORKSPACE_HIGH)):
+    def __init__(
+        self,
+        noise_std: float = 0.0,
+        seed: int | None = None,
+        gain: float = 1.0,
+        max_attempts: int = 3,
+        max_target_lead: float | None = DEFAULT_MAX_TARGET_LEAD,
+        geometry: str | Geometry | None = None,
+        workspace: tuple[np.ndarray, np.ndarray] | None = (WORKSPACE_LOW, WORKSPACE_HIGH),
+    ):
         if noise_std < 0:
             raise ValueError(f"noise_std must be >= 0, got {noise_std!r}")
         self.noise_std = float(noise_std)
@@ -113,7 +120,9 @@ class ScriptedController:
     def reset(self, task: str, seed: int | None = None) -> None:
         """Start task ``task``; the next ``act`` plans from whatever state the env is in."""
         if task not in task_registry.PLAY_TASKS:
-            raise ValueError(f"unknown play-table task {task!r}; known tasks: {', '.join(task_registry.PLAY_TASKS)}")
+            raise ValueError(
+                f"unknown play-table task {task!r}; known tasks: {', '.join(task_registry.PLAY_TASKS)}"
+            )
         if seed is not None:
             self.rng = np.random.default_rng(seed)
         self.task = task
@@ -146,8 +155,11 @@ class ScriptedController:
             ph = self._phases[0]
             self._steps += 1
             target = ph.target(robot, scene)
-            finished = (ph.until(robot, scene) if ph.until is not None
-                        else np.linalg.norm(target - robot[:3]) < ph.tol)
+            finished = (
+                ph.until(robot, scene)
+                if ph.until is not None
+                else np.linalg.norm(target - robot[:3]) < ph.tol
+            )
             if (finished and self._steps > ph.min_steps) or self._steps > ph.max_steps:
                 self._phases.pop(0)
                 self._steps = 0
@@ -194,14 +206,24 @@ class ScriptedController:
         hold = robot[:3].copy()
         self._phases = []
         if gripper_now == CLOSE and grip == OPEN:  # let go in place first (e.g. of the switch knob)
-            self._phases.append(Phase("release", lambda r, s, h=hold: h, OPEN,
-                                      until=lambda r, s: r[S.GRIPPER_WIDTH] > 0.07, max_steps=8))
+            self._phases.append(
+                Phase(
+                    "release",
+                    lambda r, s, h=hold: h,
+                    OPEN,
+                    until=lambda r, s: r[S.GRIPPER_WIDTH] > 0.07,
+                    max_steps=8,
+                )
+            )
         first_xy = body[0].target(robot, scene)[:2]
         near = np.linalg.norm(first_xy - robot[:2]) < 0.02
         safe_z = self.geo.travel_z
         if robot[2] < safe_z - 0.03 and not near:  # clear upwards before travelling
-            self._phases.append(Phase("clear", lambda r, s, h=hold: np.array([h[0], h[1], safe_z]), grip,
-                                      tol=0.03, max_steps=30))
+            self._phases.append(
+                Phase(
+                    "clear", lambda r, s, h=hold: np.array([h[0], h[1], safe_z]), grip, tol=0.03, max_steps=30
+                )
+            )
         self._phases.extend(body)
 
     def _body(self, scene: np.ndarray) -> tuple[list[Phase], float]:
@@ -231,15 +253,22 @@ class ScriptedController:
             return handle.at(q) + (0.0, 0.0, dz)
 
         goal = S.JOINT_RANGES["drawer"][1] - 0.01 if opening else 0.0
-        reached = ((lambda r, s: s[S.DRAWER] >= min(start + 0.15, goal)) if opening
-                   else (lambda r, s: s[S.DRAWER] <= max(start - 0.15, 0.005)))
+        reached = (
+            (lambda r, s: s[S.DRAWER] >= min(start + 0.15, goal))
+            if opening
+            else (lambda r, s: s[S.DRAWER] <= max(start - 0.15, 0.005))
+        )
         return [
             Phase("above", lambda r, s: at(s[S.DRAWER], up), CLOSE, tol=0.015),
             Phase("down", lambda r, s: at(s[S.DRAWER]), CLOSE, tol=0.008, max_steps=30),
-            Phase("pull" if opening else "push", lambda r, s: at(goal + (-0.02 if not opening else 0.02)), CLOSE,
-                  until=reached, max_steps=40),
-            Phase("retreat", lambda r, s: at(s[S.DRAWER], up) + (0, -0.02, 0), CLOSE, tol=0.02,
-                  max_steps=20),
+            Phase(
+                "pull" if opening else "push",
+                lambda r, s: at(goal + (-0.02 if not opening else 0.02)),
+                CLOSE,
+                until=reached,
+                max_steps=40,
+            ),
+            Phase("retreat", lambda r, s: at(s[S.DRAWER], up) + (0, -0.02, 0), CLOSE, tol=0.02, max_steps=20),
         ]
 
     def _slider(self, scene: np.ndarray, left: bool) -> list[Phase]:
@@ -257,8 +286,11 @@ class ScriptedController:
             p = at(s[S.SLIDER])
             return np.array([p[0], p[1], z_above])
 
-        reached = ((lambda r, s: s[S.SLIDER] >= min(start + 0.17, goal)) if left
-                   else (lambda r, s: s[S.SLIDER] <= max(start - 0.17, goal)))
+        reached = (
+            (lambda r, s: s[S.SLIDER] >= min(start + 0.17, goal))
+            if left
+            else (lambda r, s: s[S.SLIDER] <= max(start - 0.17, goal))
+        )
         return [
             Phase("above", above, CLOSE, tol=0.012),
             Phase("down", lambda r, s: at(s[S.SLIDER]), CLOSE, tol=0.01, max_steps=30),
@@ -278,26 +310,57 @@ class ScriptedController:
             into = np.array([0.0, 0.03, 0.004])
             return [
                 Phase("above", lambda r, s: at(s[S.SWITCH], 0.07) - (0.0, 0.02, 0.0), CLOSE, tol=0.012),
-                Phase("down", lambda r, s: at(s[S.SWITCH]) - (0.0, 0.005, 0.0), CLOSE, tol=0.008, max_steps=30),
-                Phase("push", lambda r, s: at(s[S.SWITCH]) + into, CLOSE,
-                      until=lambda r, s: s[S.SWITCH] >= lift_to - 0.005, max_steps=50),
-                Phase("retreat", lambda r, s: at(s[S.SWITCH], 0.04) - (0.0, 0.05, 0.0), CLOSE, tol=0.02,
-                      max_steps=20),
+                Phase(
+                    "down", lambda r, s: at(s[S.SWITCH]) - (0.0, 0.005, 0.0), CLOSE, tol=0.008, max_steps=30
+                ),
+                Phase(
+                    "push",
+                    lambda r, s: at(s[S.SWITCH]) + into,
+                    CLOSE,
+                    until=lambda r, s: s[S.SWITCH] >= lift_to - 0.005,
+                    max_steps=50,
+                ),
+                Phase(
+                    "retreat",
+                    lambda r, s: at(s[S.SWITCH], 0.04) - (0.0, 0.05, 0.0),
+                    CLOSE,
+                    tol=0.02,
+                    max_steps=20,
+                ),
             ]
         return [
             Phase("above", lambda r, s: at(s[S.SWITCH], 0.07), OPEN, tol=0.012),
             Phase("down", lambda r, s: at(s[S.SWITCH]), OPEN, tol=0.01, max_steps=30),
-            Phase("grasp", lambda r, s: at(s[S.SWITCH]), CLOSE, until=lambda r, s: r[S.GRIPPER_WIDTH] < 0.03,
-                  min_steps=3, max_steps=10),
-            Phase("lift", lambda r, s: at(lift_to + 0.01), CLOSE, until=lambda r, s: s[S.SWITCH] >= lift_to - 0.005,
-                  max_steps=30),
-            Phase("release", lambda r, s: at(s[S.SWITCH]), OPEN, until=lambda r, s: r[S.GRIPPER_WIDTH] > 0.07,
-                  min_steps=2, max_steps=10),
+            Phase(
+                "grasp",
+                lambda r, s: at(s[S.SWITCH]),
+                CLOSE,
+                until=lambda r, s: r[S.GRIPPER_WIDTH] < 0.03,
+                min_steps=3,
+                max_steps=10,
+            ),
+            Phase(
+                "lift",
+                lambda r, s: at(lift_to + 0.01),
+                CLOSE,
+                until=lambda r, s: s[S.SWITCH] >= lift_to - 0.005,
+                max_steps=30,
+            ),
+            Phase(
+                "release",
+                lambda r, s: at(s[S.SWITCH]),
+                OPEN,
+                until=lambda r, s: r[S.GRIPPER_WIDTH] > 0.07,
+                min_steps=2,
+                max_steps=10,
+            ),
             Phase("retreat", lambda r, s: at(s[S.SWITCH], 0.07), OPEN, tol=0.02, max_steps=20),
         ]
 
     def _switch_down(self) -> list[Phase]:
-        top = np.asarray(self.geo.switch_press_offset)  # the knob's top plus the fingertips' reach below the TCP
+        top = np.asarray(
+            self.geo.switch_press_offset
+        )  # the knob's top plus the fingertips' reach below the TCP
         knob = self.geo.switch_handle
 
         def at(q, dz=0.0):
@@ -305,7 +368,9 @@ class ScriptedController:
 
         return [
             Phase("above", lambda r, s: at(s[S.SWITCH], 0.04), CLOSE, tol=0.012),
-            Phase("press", lambda r, s: at(-0.01), CLOSE, until=lambda r, s: s[S.SWITCH] <= 0.012, max_steps=30),
+            Phase(
+                "press", lambda r, s: at(-0.01), CLOSE, until=lambda r, s: s[S.SWITCH] <= 0.012, max_steps=30
+            ),
             Phase("retreat", lambda r, s: at(s[S.SWITCH], 0.06), CLOSE, tol=0.02, max_steps=20),
         ]
 
@@ -335,8 +400,9 @@ class ScriptedController:
 
         def behind(s):
             pos, yaw = _block(s, color)
-            return np.array([pos[0] - d * (_block_half_x(color, yaw) + FINGER_HALF_X + 0.012), pos[1],
-                             pos[2] - 0.006])
+            return np.array(
+                [pos[0] - d * (_block_half_x(color, yaw) + FINGER_HALF_X + 0.012), pos[1], pos[2] - 0.006]
+            )
 
         def moved(r, s):
             return d * (_block(s, color)[0][0] - pos0[0]) > 0.125
@@ -351,6 +417,11 @@ class ScriptedController:
             Phase("above", lambda r, s: np.r_[behind(s)[:2], self.geo.travel_z - 0.04], CLOSE, tol=0.012),
             Phase("down", lambda r, s: behind(s), CLOSE, tol=0.008, max_steps=30),
             Phase("push", push_target, CLOSE, until=moved, max_steps=40, speed=0.6),
-            Phase("retreat", lambda r, s: np.array([r[0], r[1], self.geo.travel_z - 0.04]), CLOSE, tol=0.02,
-                  max_steps=20),
+            Phase(
+                "retreat",
+                lambda r, s: np.array([r[0], r[1], self.geo.travel_z - 0.04]),
+                CLOSE,
+                tol=0.02,
+                max_steps=20,
+            ),
         ]

@@ -35,8 +35,14 @@ def _strip(frames: list[np.ndarray]) -> np.ndarray:
     return np.concatenate([frames[i] for i in idx], axis=1)
 
 
-def run_scripted_demo(out_dir: Path, trials: int = 20, seed: int = 0, noise_std: float = 0.0,
-                      max_steps: int = DEFAULT_MAX_EPISODE_STEPS, tasks=TARGET_TASKS) -> dict:
+def run_scripted_demo(
+    out_dir: Path,
+    trials: int = 20,
+    seed: int = 0,
+    noise_std: float = 0.0,
+    max_steps: int = DEFAULT_MAX_EPISODE_STEPS,
+    tasks=TARGET_TASKS,
+) -> dict:
     """Run the scripted controller ``trials`` times on each task; write JSON, Markdown and PNG strips.
 
     Returns the dict written to ``success.json``.
@@ -92,8 +98,14 @@ def run_scripted_demo(out_dir: Path, trials: int = 20, seed: int = 0, noise_std:
     summary = {
         "tasks": results,
         "mean_success_rate": float(np.mean([r["success_rate"] for r in results.values()])),
-        "settings": {"trials": trials, "seed": seed, "noise_std": noise_std, "max_steps": max_steps,
-                     "image_size": 64, "strip_size": STRIP_SIZE},
+        "settings": {
+            "trials": trials,
+            "seed": seed,
+            "noise_std": noise_std,
+            "max_steps": max_steps,
+            "image_size": 64,
+            "strip_size": STRIP_SIZE,
+        },
         "wall_seconds": round(time.perf_counter() - t0, 1),
     }
     (out_dir / "success.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -132,7 +144,9 @@ def main(argv=None) -> None:
     cfg = draccus.parse(ScriptedDemoConfig, args=argv, prog="limt scripted-demo")
     summary = run_scripted_demo(cfg.out, trials=cfg.trials, seed=cfg.seed, noise_std=cfg.noise)
     print((cfg.out / "success.md").read_text())
-    print(f"wrote {cfg.out}/success.json, success.md and one PNG strip per task ({summary['wall_seconds']} s)")
+    print(
+        f"wrote {cfg.out}/success.json, success.md and one PNG strip per task ({summary['wall_seconds']} s)"
+    )
 
 
 if __name__ == "__main__":

@@ -99,14 +99,20 @@ class ActorCriticConfig:
 
     def __post_init__(self) -> None:
         if self.actor_grad != "reinforce":
-            raise ValueError(f"actor_grad={self.actor_grad!r} is not supported: only 'reinforce' (the world model "
-                             "samples discrete tokens, so there is no pathwise gradient through it)")
+            raise ValueError(
+                f"actor_grad={self.actor_grad!r} is not supported: only 'reinforce' (the world model "
+                "samples discrete tokens, so there is no pathwise gradient through it)"
+            )
         if self.return_normalization not in ("none", "percentile", "advantage_std"):
-            raise ValueError(f"return_normalization must be 'none', 'percentile' or 'advantage_std', "
-                             f"got {self.return_normalization!r}")
+            raise ValueError(
+                f"return_normalization must be 'none', 'percentile' or 'advantage_std', "
+                f"got {self.return_normalization!r}"
+            )
         if not 0 < self.min_std <= self.init_std <= self.max_std:
-            raise ValueError(f"need 0 < min_std <= init_std <= max_std, got {self.min_std}, {self.init_std}, "
-                             f"{self.max_std}")
+            raise ValueError(
+                f"need 0 < min_std <= init_std <= max_std, got {self.min_std}, {self.init_std}, "
+                f"{self.max_std}"
+            )
         if self.hidden_layers < 1:
             raise ValueError(f"hidden_layers must be >= 1, got {self.hidden_layers}")
         if not 0 < self.bc_action_clip < 1:
@@ -157,14 +163,19 @@ class ResidualMLP(nn.Module):
     """ELU MLP with ``hidden_layers`` hidden layers of width ``hidden_dim``: an input layer, then residual pairs
     (stride-2 skips, pre-LayerNorm), an extra plain layer if the count is even, then a linear output."""
 
-    def __init__(self, in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int, layer_norm: bool = True):
+    def __init__(
+        self, in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int, layer_norm: bool = True
+    ):
         super().__init__()
         self.inp = nn.Linear(in_dim, hidden_dim)
         rest = hidden_layers - 1
         norm = (lambda: nn.LayerNorm(hidden_dim)) if layer_norm else nn.Identity
         self.pairs = nn.ModuleList(
-            nn.Sequential(norm(), nn.Linear(hidden_dim, hidden_dim), nn.ELU(), nn.Linear(hidden_dim, hidden_dim))
-            for _ in range(rest // 2))
+            nn.Sequential(
+                norm(), nn.Linear(hidden_dim, hidden_dim), nn.ELU(), nn.Linear(hidden_dim, hidden_dim)
+            )
+            for _ in range(rest // 2)
+        )
         self.extra = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.ELU()) if rest % 2 else None
         self.out_norm = norm()
         self.out = nn.Linear(hidden_dim, out_dim)
@@ -188,7 +199,9 @@ class _Net(nn.Module):
         self.lang_proj = nn.Linear(cfg.lang_dim, cfg.lang_proj_dim)
         self.mlp = ResidualMLP(cfg.input_dim, cfg.hidden_dim, cfg.hidden_layers, out_dim, cfg.layer_norm)
 
-    def forward(self, obs_emb: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor | None) -> torch.Tensor:
+    def forward(
+        self, obs_emb: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor | None
+    ) -> torch.Tensor:
         parts = [self.token_norm(obs_emb).flatten(-2), self.lang_proj(lang)]
         if self.cfg.proprio_dim and self.cfg.proprio_repeats:
             parts.append(proprio.repeat(*([1] * (proprio.dim() - 1)), self.cfg.proprio_repeats))
@@ -213,13 +226,21 @@ class ImaginedBatch:
     """(B, H) bool"""
 
     @classmethod
-    def from_imagine(cls, out: ImagineOutput, embed_tokens: Callable[[torch.Tensor], torch.Tensor]) -> "ImaginedBatch":
+    def from_imagine(
+        cls, out: ImagineOutput, embed_tokens: Callable[[torch.Tensor], torch.Tensor]
+    ) -> "ImaginedBatch":
         """``embed_tokens``: (N, K) ids -> (N, K, d_enc), e.g. ``tokenizer.embed``."""
         b, h1, k = out.tokens.shape
         with torch.no_grad():
             emb = embed_tokens(out.tokens.reshape(b * h1, k)).reshape(b, h1, k, -1)
-        return cls(obs_emb=emb, lang=out.lang, proprio=out.proprio, actions=out.actions.detach(),
-                   rewards=out.rewards, ends=out.ends)
+        return cls(
+            obs_emb=emb,
+            lang=out.lang,
+            proprio=out.proprio,
+            actions=out.actions.detach(),
+            rewards=out.rewards,
+            ends=out.ends,
+        )
 
 
 @dataclass
@@ -273,7 +294,9 @@ class ActorCritic(nn.Module):
         """Standardise instruction embeddings per dimension with the mean / std of ``embeddings`` (M, L),
         e.g. all training paraphrases of the target tasks (held-out instructions must not be included)."""
         if embeddings.dim() != 2 or embeddings.shape[1] != self.config.lang_dim or embeddings.shape[0] < 2:
-            raise ValueError(f"embeddings must be (M >= 2, {self.config.lang_dim}), got {tuple(embeddings.shape)}")
+            raise ValueError(
+                f"embeddings must be (M >= 2, {self.config.lang_dim}), got {tuple(embeddings.shape)}"
+            )
         e = embeddings.to(self.lang_mean)
         self.lang_mean.copy_(e.mean(0))
         self.lang_scale.copy_(e.std(0).clamp(min=eps))
@@ -284,8 +307,10 @@ class ActorCritic(nn.Module):
     def _check(self, obs_emb: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor | None) -> None:
         cfg = self.config
         if obs_emb.shape[-2:] != (cfg.obs_tokens, cfg.token_dim):
-            raise ValueError(f"obs_emb must be (..., K={cfg.obs_tokens}, d_enc={cfg.token_dim}), "
-                             f"got {tuple(obs_emb.shape)}")
+            raise ValueError(
+                f"obs_emb must be (..., K={cfg.obs_tokens}, d_enc={cfg.token_dim}), "
+                f"got {tuple(obs_emb.shape)}"
+            )
         if lang.shape[-1] != cfg.lang_dim:
             raise ValueError(f"lang must be (..., {cfg.lang_dim}), got {tuple(lang.shape)}")
         if cfg.proprio_dim and cfg.proprio_repeats:
@@ -304,16 +329,22 @@ class ActorCritic(nn.Module):
         std = cfg.min_std + (cfg.max_std - cfg.min_std) * torch.sigmoid(std_raw + self._std_offset)
         return TanhNormal(mean, std)
 
-    def value(self, obs_emb: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor | None,
-              target: bool = False) -> torch.Tensor:
+    def value(
+        self, obs_emb: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor | None, target: bool = False
+    ) -> torch.Tensor:
         """(..., K, d_enc), (..., L), (..., P) -> (...) values (target critic if ``target``)."""
         self._check(obs_emb, lang, proprio)
         net = self.target_critic if target else self.critic
         return net(obs_emb, self._lang(lang), proprio).squeeze(-1)
 
     @torch.no_grad()
-    def act(self, obs_emb: torch.Tensor, lang: torch.Tensor, proprio: torch.Tensor | None,
-            deterministic: bool = True) -> torch.Tensor:
+    def act(
+        self,
+        obs_emb: torch.Tensor,
+        lang: torch.Tensor,
+        proprio: torch.Tensor | None,
+        deterministic: bool = True,
+    ) -> torch.Tensor:
         """Actions (B, A) in (-1, 1) for real observations; the env boundary binarises the gripper."""
         d = self.dist(obs_emb, lang, proprio)
         return d.mode() if deterministic else d.sample()
@@ -367,8 +398,9 @@ class ActorCritic(nn.Module):
                 self.ret_high.mul_(1 - r).add_(r * hi)
         return (self.ret_high - self.ret_low).clamp(min=cfg.return_norm_limit).to(returns.dtype)
 
-    def compute_loss(self, imagined: ImaginedBatch | None, bc_batch: BCBatch | None = None
-                     ) -> tuple[torch.Tensor, dict[str, float]]:
+    def compute_loss(
+        self, imagined: ImaginedBatch | None, bc_batch: BCBatch | None = None
+    ) -> tuple[torch.Tensor, dict[str, float]]:
         """Actor-critic loss on an imagined batch, plus ``bc_weight`` x behaviour cloning on ``bc_batch``.
 
         actor:  -mean_t[ log pi(a_t|s_t) * sg(A_t) / scale ] - eta * mean_t H[pi(.|s_t)],  A_t = V^lam_t - v(s_t)
@@ -383,8 +415,10 @@ class ActorCritic(nn.Module):
             b, h = imagined.rewards.shape
             obs, lang, pro = imagined.obs_emb.detach(), imagined.lang, imagined.proprio
             if obs.shape[:2] != (b, h + 1) or imagined.actions.shape[:2] != (b, h):
-                raise ValueError(f"imagined batch shapes disagree: obs_emb {tuple(obs.shape)}, actions "
-                                 f"{tuple(imagined.actions.shape)}, rewards {(b, h)}")
+                raise ValueError(
+                    f"imagined batch shapes disagree: obs_emb {tuple(obs.shape)}, actions "
+                    f"{tuple(imagined.actions.shape)}, rewards {(b, h)}"
+                )
             lang_s = lang[:, None].expand(b, h + 1, lang.shape[-1]) if lang.dim() == 2 else lang
             pro = None if pro is None else pro.detach()
             rewards = imagined.rewards.detach()

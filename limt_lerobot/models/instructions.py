@@ -72,8 +72,9 @@ def training_instructions(task_ids: Tensor) -> list[str]:
     return [random.choice(get_task(ALL_TASKS[int(i)]).train_instructions) for i in task_ids]
 
 
-def relabel_goals(task_ids: Tensor, texts: list[str], targets: Tensor, weights: Tensor, probability: float
-                  ) -> tuple[Tensor, list[str], Tensor]:
+def relabel_goals(
+    task_ids: Tensor, texts: list[str], targets: Tensor, weights: Tensor, probability: float
+) -> tuple[Tensor, list[str], Tensor]:
     """The paper's directive relabeling: non-target samples always, the others with ``probability``, get a target
     task drawn with ``weights`` and one of its training instructions. Returns (task ids, texts, swapped (B,))."""
     tid, texts = task_ids.clone(), list(texts)
@@ -98,8 +99,13 @@ class InstructionFrontEnd:
     def encoder(self, kind: str):
         return registry_encoder(kind)
 
-    def embed(self, texts: list[str], kind: str | None = None, task_ids: Tensor | None = None,
-              device: torch.device | str = "cpu") -> Tensor:
+    def embed(
+        self,
+        texts: list[str],
+        kind: str | None = None,
+        task_ids: Tensor | None = None,
+        device: torch.device | str = "cpu",
+    ) -> Tensor:
         """(B, dim) embeddings with encoder ``kind`` (default: the world model's). Task-id encoders use
         ``task_ids`` when given, so instructions the registry does not know work."""
         kind = kind or self.config.encoder
@@ -126,7 +132,9 @@ class InstructionFrontEnd:
         """The play tasks' training paraphrases under MiniLM: raw embeddings (P, D), unit vectors, owning task
         (P,), per-task averaging weights (P, N) and task prototypes (N, D)."""
         if self._bank is None:
-            pairs = [(i, text) for i, name in enumerate(PLAY_TASKS) for text in get_task(name).train_instructions]
+            pairs = [
+                (i, text) for i, name in enumerate(PLAY_TASKS) for text in get_task(name).train_instructions
+            ]
             raw = self.encoder("minilm").encode([t for _, t in pairs]).float().cpu()
             owner = torch.tensor([i for i, _ in pairs])
             onehot = torch.nn.functional.one_hot(owner, len(PLAY_TASKS)).float()
@@ -171,7 +179,7 @@ def fit_instruction_classifier(x: Tensor, y: Tensor, n_classes: int, weight_deca
 
         def closure():
             opt.zero_grad()
-            loss = torch.nn.functional.cross_entropy(z @ w + b, y) + weight_decay * (w ** 2).sum()
+            loss = torch.nn.functional.cross_entropy(z @ w + b, y) + weight_decay * (w**2).sum()
             loss.backward()
             return loss
 
@@ -191,14 +199,18 @@ def registry_encoder(kind: str):
         raise ValueError(f"instruction encoder must be 'minilm' or 'task_id', got {kind!r}")
     with _ENCODERS_LOCK:
         if kind not in _ENCODERS:
-            _ENCODERS[kind] = InstructionEncoder() if kind == "minilm" else TaskIdEncoder(ALL_TASKS, _registry_task)
+            _ENCODERS[kind] = (
+                InstructionEncoder() if kind == "minilm" else TaskIdEncoder(ALL_TASKS, _registry_task)
+            )
         return _ENCODERS[kind]
 
 
 def _registry_task(text: str) -> str:
     name = task_of_instruction(text)
     if name is None:
-        raise ValueError(f"instruction {text!r} is not in the task registry; integer task ids (LIMT:nl/nlac, the "
-                         "baselines' task-id encoder) need a registry instruction or the sample's task id "
-                         "(observation.task_id or LeRobot's task_index)")
+        raise ValueError(
+            f"instruction {text!r} is not in the task registry; integer task ids (LIMT:nl/nlac, the "
+            "baselines' task-id encoder) need a registry instruction or the sample's task id "
+            "(observation.task_id or LeRobot's task_index)"
+        )
     return name

@@ -27,8 +27,12 @@ from torch import Tensor, nn
 from limt_lerobot import scene as S
 from limt_lerobot.imagination import ImagineOutput, imagine, open_loop_policy
 from limt_lerobot.models.actor_critic import ActorCritic, BCBatch, ImaginedBatch
-from limt_lerobot.models.instructions import (InstructionFrontEnd, relabel_goals, training_instructions,
-                                               training_paraphrases)
+from limt_lerobot.models.instructions import (
+    InstructionFrontEnd,
+    relabel_goals,
+    training_instructions,
+    training_paraphrases,
+)
 from limt_lerobot.models.tokenizer import Tokenizer
 from limt_lerobot.models.world_model import WorldModel
 from limt_lerobot.rewards import reward_torch
@@ -57,10 +61,16 @@ class PlanningConfig:
     execute_steps: int = 4
 
     def check(self, horizon: int) -> None:
-        if self.samples and not (0 < self.elites <= self.samples and self.iterations >= 1
-                                 and 1 <= self.execute_steps <= horizon and self.std > 0):
-            raise ValueError(f"planning needs 0 < elites ({self.elites}) <= samples ({self.samples}), iterations >= 1, "
-                             f"1 <= execute_steps ({self.execute_steps}) <= horizon ({horizon}) and std > 0")
+        if self.samples and not (
+            0 < self.elites <= self.samples
+            and self.iterations >= 1
+            and 1 <= self.execute_steps <= horizon
+            and self.std > 0
+        ):
+            raise ValueError(
+                f"planning needs 0 < elites ({self.elites}) <= samples ({self.samples}), iterations >= 1, "
+                f"1 <= execute_steps ({self.execute_steps}) <= horizon ({horizon}) and std > 0"
+            )
 
 
 @dataclass
@@ -93,10 +103,20 @@ class LIMTBatch:
         if n >= self.size:
             return self
         cut = lambda x: None if x is None else x[:n]  # noqa: E731
-        return LIMTBatch(state=self.state[:n], actions=self.actions[:n], valid=self.valid[:n],
-                         action_valid=self.action_valid[:n], texts=self.texts[:n], task_ids=self.task_ids[:n],
-                         relabel_off=self.relabel_off, images=cut(self.images), tokens=cut(self.tokens),
-                         rewards=cut(self.rewards), scene=cut(self.scene), imitate=cut(self.imitate))
+        return LIMTBatch(
+            state=self.state[:n],
+            actions=self.actions[:n],
+            valid=self.valid[:n],
+            action_valid=self.action_valid[:n],
+            texts=self.texts[:n],
+            task_ids=self.task_ids[:n],
+            relabel_off=self.relabel_off,
+            images=cut(self.images),
+            tokens=cut(self.tokens),
+            rewards=cut(self.rewards),
+            scene=cut(self.scene),
+            imitate=cut(self.imitate),
+        )
 
 
 class LIMTModel(nn.Module):
@@ -115,24 +135,40 @@ class LIMTModel(nn.Module):
         self.register_buffer("instruction_stats_set", torch.zeros((), dtype=torch.bool))
         if proprio_stats is not None:
             self.proprio_mean.copy_(torch.as_tensor(proprio_stats["mean"], dtype=torch.float32).reshape(d))
-            self.proprio_std.copy_(torch.as_tensor(proprio_stats["std"], dtype=torch.float32).reshape(d).clamp(min=1e-3))
+            self.proprio_std.copy_(
+                torch.as_tensor(proprio_stats["std"], dtype=torch.float32).reshape(d).clamp(min=1e-3)
+            )
         if c.ac_scene_input:
             self._build_scene_probe(scene_stats)
         self.language = InstructionFrontEnd(c.language)
-        self.__dict__["_lpips"] = None  # a fixed metric network, kept out of the module tree and the checkpoint
-        self.register_buffer("target_ids", torch.tensor([task_index(t) for t in c.target_tasks]), persistent=False)
-        self.register_buffer("task_weights", torch.tensor(c.task_weights, dtype=torch.float32), persistent=False)
+        self.__dict__["_lpips"] = (
+            None  # a fixed metric network, kept out of the module tree and the checkpoint
+        )
+        self.register_buffer(
+            "target_ids", torch.tensor([task_index(t) for t in c.target_tasks]), persistent=False
+        )
+        self.register_buffer(
+            "task_weights", torch.tensor(c.task_weights, dtype=torch.float32), persistent=False
+        )
 
     # ------------------------------------------------------------------ parts
     def _build_scene_probe(self, scene_stats: dict | None) -> None:
         c = self.config
         k = c.tokenizer.num_tokens
-        self.scene_probe = nn.Sequential(nn.Flatten(-2), nn.Linear(k * c.tokenizer.embed_dim, 256), nn.ELU(),
-                                         nn.Linear(256, SCENE_PROBE_DIMS)).to(self.proprio_mean.device)
+        self.scene_probe = nn.Sequential(
+            nn.Flatten(-2),
+            nn.Linear(k * c.tokenizer.embed_dim, 256),
+            nn.ELU(),
+            nn.Linear(256, SCENE_PROBE_DIMS),
+        ).to(self.proprio_mean.device)
         mean, std = torch.zeros(SCENE_PROBE_DIMS), torch.ones(SCENE_PROBE_DIMS)
         if scene_stats is not None:
             mean = torch.as_tensor(scene_stats["mean"], dtype=torch.float32).flatten()[:SCENE_PROBE_DIMS]
-            std = torch.as_tensor(scene_stats["std"], dtype=torch.float32).flatten()[:SCENE_PROBE_DIMS].clamp(min=1e-2)
+            std = (
+                torch.as_tensor(scene_stats["std"], dtype=torch.float32)
+                .flatten()[:SCENE_PROBE_DIMS]
+                .clamp(min=1e-2)
+            )
         self.register_buffer("scene_mean", mean.clone().to(self.proprio_mean.device))
         self.register_buffer("scene_std", std.clone().to(self.proprio_mean.device))
 
@@ -195,7 +231,9 @@ class LIMTModel(nn.Module):
     def tokenize(self, images: Tensor, proprio_n: Tensor) -> Tensor:
         """(..., 3, S, S) images and (..., P) normalised proprio -> (..., K) tokens, no gradient."""
         lead = images.shape[:-3]
-        enc = self.tokenizer.encode(images.reshape(-1, *images.shape[-3:]), proprio_n.reshape(-1, proprio_n.shape[-1]))
+        enc = self.tokenizer.encode(
+            images.reshape(-1, *images.shape[-3:]), proprio_n.reshape(-1, proprio_n.shape[-1])
+        )
         return enc.tokens.view(*lead, -1)
 
     def embed_tokens(self, tokens: Tensor) -> Tensor:
@@ -214,7 +252,9 @@ class LIMTModel(nn.Module):
         """The actor-critic's instruction embeddings (B, dim)."""
         return self.language.embed_actor_critic(list(texts), task_ids, self.proprio_mean.device)
 
-    def ac_proprio(self, tokens: Tensor, proprio_n: Tensor | None, emb: Tensor | None = None) -> Tensor | None:
+    def ac_proprio(
+        self, tokens: Tensor, proprio_n: Tensor | None, emb: Tensor | None = None
+    ) -> Tensor | None:
         """The actor-critic's proprio input: normalised proprio, with ``ac_scene_input`` followed by the scene
         probe's estimate from the tokens (detached: the actor-critic does not train the probe)."""
         if not self.config.ac_scene_input or proprio_n is None:
@@ -260,7 +300,8 @@ class LIMTModel(nn.Module):
             raise FloatingPointError(
                 f"LIMT: the {stage} loss became {loss.item()} (components: "
                 f"{ {k: round(v, 4) for k, v in metrics.items()} }); lower the learning rates or check the dataset "
-                "for NaN/inf values")
+                "for NaN/inf values"
+            )
         metrics["loss"] = loss.item()
         return loss, metrics
 
@@ -295,8 +336,10 @@ class LIMTModel(nn.Module):
             rewards = batch.rewards.reshape(batch.size, -1)[:, :t].float()
         else:
             if batch.relabel_off:
-                raise KeyError(f"LIMT: the batch has no rewards, and the task registry cannot compute them: "
-                               f"{batch.relabel_off}")
+                raise KeyError(
+                    f"LIMT: the batch has no rewards, and the task registry cannot compute them: "
+                    f"{batch.relabel_off}"
+                )
             rewards = self.registry_rewards(batch, batch.task_ids)
             step_valid = step_valid.clone()
             step_valid[:, -1] = False
@@ -309,8 +352,13 @@ class LIMTModel(nn.Module):
         """(B, T) rewards of ``task_ids`` recomputed from the stored states (the last step: 0)."""
         state, scene, t = batch.state, batch.scene, batch.valid.shape[1]
         rewards = state.new_zeros(state.shape[:2])
-        rewards[:, :-1] = reward_torch(task_ids[:, None].expand(-1, t - 1), state[:, 1:, :7].float(),
-                                       scene[:, 1:].float(), scene[:, :-1].float(), self.config.reward_geometry)
+        rewards[:, :-1] = reward_torch(
+            task_ids[:, None].expand(-1, t - 1),
+            state[:, 1:, :7].float(),
+            scene[:, 1:].float(),
+            scene[:, :-1].float(),
+            self.config.reward_geometry,
+        )
         return rewards
 
     def world_model_targets(self, batch: LIMTBatch, stage: str, metrics: dict | None = None):
@@ -324,7 +372,9 @@ class LIMTModel(nn.Module):
         is_target = torch.isin(task_ids, self.target_ids)
         if stage == "world_model" and not batch.relabel_off and not bool(is_target.all()):
             relabel = ~is_target
-            new = self.target_ids[torch.randint(len(self.target_ids), (int(relabel.sum()),), device=task_ids.device)]
+            new = self.target_ids[
+                torch.randint(len(self.target_ids), (int(relabel.sum()),), device=task_ids.device)
+            ]
             task_ids = task_ids.clone()
             task_ids[relabel] = new
             for i, text in zip(relabel.nonzero().flatten().tolist(), training_instructions(new)):
@@ -346,15 +396,25 @@ class LIMTModel(nn.Module):
         rewards, ends, step_valid, task_ids, texts = self.world_model_targets(batch, stage, metrics)
         if not bool(step_valid.any()):
             return batch.state.new_zeros(())
-        step_valid = torch.cumprod(step_valid.long(), 1).bool()  # a step is valid only if all earlier ones are
+        step_valid = torch.cumprod(
+            step_valid.long(), 1
+        ).bool()  # a step is valid only if all earlier ones are
         lang = self.embed_instructions(texts, task_ids)
         proprio_n = self.normalize_proprio(batch.state)
         proprio_next = torch.cat([proprio_n[:, 1:], torch.full_like(proprio_n[:, :1], float("nan"))], 1)
         scene_next = None
         if batch.scene is not None and self.world_model.config.has_scene_head:
             scene_next = torch.cat([batch.scene[:, 1:], torch.full_like(batch.scene[:, :1], float("nan"))], 1)
-        loss, m = self.world_model.compute_loss(tokens, batch.actions[:, : tokens.shape[1]], lang, rewards, ends,
-                                                step_valid, proprio_next=proprio_next, scene_next=scene_next)
+        loss, m = self.world_model.compute_loss(
+            tokens,
+            batch.actions[:, : tokens.shape[1]],
+            lang,
+            rewards,
+            ends,
+            step_valid,
+            proprio_next=proprio_next,
+            scene_next=scene_next,
+        )
         metrics.update({f"wm_{k}": v for k, v in m.items()})
         return loss
 
@@ -363,8 +423,9 @@ class LIMTModel(nn.Module):
         know keep their own goals."""
         if batch.relabel_off:
             return batch.task_ids.clone(), list(batch.texts)
-        tid, texts, _ = relabel_goals(batch.task_ids, batch.texts, self.target_ids, self.task_weights,
-                                      self.config.relabel_probability)
+        tid, texts, _ = relabel_goals(
+            batch.task_ids, batch.texts, self.target_ids, self.task_weights, self.config.relabel_probability
+        )
         return tid, texts
 
     def actor_critic_loss(self, batch: LIMTBatch, metrics: dict) -> Tensor:
@@ -382,15 +443,25 @@ class LIMTModel(nn.Module):
         task_ids, texts = task_ids[w], [texts[i] for i in w.tolist()]
         lang_wm = self.embed_instructions(texts, task_ids)
         lang_ac = self.embed_ac_instructions(texts, task_ids)
-        out = self.imagine(tokens[w, t0], proprio_n[w, t0], lang_wm, lang_ac,
-                           start_scene=None if batch.scene is None else batch.scene[w, t0])
+        out = self.imagine(
+            tokens[w, t0],
+            proprio_n[w, t0],
+            lang_wm,
+            lang_ac,
+            start_scene=None if batch.scene is None else batch.scene[w, t0],
+        )
         imagined = ImaginedBatch.from_imagine(out, self.tokenizer.embed)
         imagined.lang = lang_ac
         imagined.proprio = self.ac_proprio(out.tokens, imagined.proprio)
         if c.reward_from_state and out.scene is not None and out.proprio is not None:
             raw = self.unnormalize_proprio(out.proprio)
-            imagined.rewards = reward_torch(task_ids[:, None].expand(-1, c.horizon), raw[:, 1:], out.scene[:, 1:],
-                                            out.scene[:, :-1], c.reward_geometry)
+            imagined.rewards = reward_torch(
+                task_ids[:, None].expand(-1, c.horizon),
+                raw[:, 1:],
+                out.scene[:, 1:],
+                out.scene[:, :-1],
+                c.reward_geometry,
+            )
         loss, m = self.actor_critic.compute_loss(imagined, self._bc_batch(batch, tokens, proprio_n, metrics))
         metrics.update({f"ac_{k}": v for k, v in m.items()})
         if c.ac_scene_input:
@@ -412,13 +483,19 @@ class LIMTModel(nn.Module):
         lang_real = self.embed_ac_instructions(list(batch.texts), batch.task_ids)
         with torch.no_grad():
             emb = self.tokenizer.embed(tokens[sel])
-        return BCBatch(obs_emb=emb, lang=lang_real[:, None].expand(-1, k, -1)[sel],
-                       proprio=self.ac_proprio(tokens[sel], proprio_n[sel], emb), actions=batch.actions[:, :k][sel])
+        return BCBatch(
+            obs_emb=emb,
+            lang=lang_real[:, None].expand(-1, k, -1)[sel],
+            proprio=self.ac_proprio(tokens[sel], proprio_n[sel], emb),
+            actions=batch.actions[:, :k][sel],
+        )
 
     def scene_probe_loss(self, batch: LIMTBatch, tokens: Tensor, metrics: dict) -> Tensor:
         """MSE of the scene probe on the recorded articulated scene state (normalised)."""
         if batch.scene is None:
-            raise KeyError("ac_scene_input needs the recorded scene state (observation.scene_state) in the batch")
+            raise KeyError(
+                "ac_scene_input needs the recorded scene state (observation.scene_state) in the batch"
+            )
         valid, k = batch.valid, batch.valid.shape[1]
         target = (batch.scene[:, :k, :SCENE_PROBE_DIMS].float() - self.scene_mean) / self.scene_std
         with torch.no_grad():
@@ -440,17 +517,38 @@ class LIMTModel(nn.Module):
 
         return policy
 
-    def imagine(self, start_tokens: Tensor, start_proprio: Tensor, lang_wm: Tensor, lang_ac: Tensor,
-                horizon: int | None = None, **kwargs) -> ImagineOutput:
+    def imagine(
+        self,
+        start_tokens: Tensor,
+        start_proprio: Tensor,
+        lang_wm: Tensor,
+        lang_ac: Tensor,
+        horizon: int | None = None,
+        **kwargs,
+    ) -> ImagineOutput:
         """H imagined steps of the actor in the world model from (B, K) start tokens and normalised proprio."""
         decoder = None if self.world_model.config.has_proprio_head else self.decode_proprio
-        return imagine(self.world_model, self.imagination_policy(lang_ac), start_tokens, lang_wm,
-                       horizon or self.config.horizon, start_proprio=start_proprio, proprio_decoder=decoder,
-                       action_transform=self.act_out, **kwargs)
+        return imagine(
+            self.world_model,
+            self.imagination_policy(lang_ac),
+            start_tokens,
+            lang_wm,
+            horizon or self.config.horizon,
+            start_proprio=start_proprio,
+            proprio_decoder=decoder,
+            action_transform=self.act_out,
+            **kwargs,
+        )
 
     @torch.no_grad()
-    def act(self, images: Tensor, state: Tensor, texts: list[str], task_ids: Tensor | None = None,
-            sample: bool = False) -> Tensor:
+    def act(
+        self,
+        images: Tensor,
+        state: Tensor,
+        texts: list[str],
+        task_ids: Tensor | None = None,
+        sample: bool = False,
+    ) -> Tensor:
         """(B, 3, S, S) images, (B, S) raw state and instructions -> (B, n, A) actions at the env boundary: the
         actor's mode (``sample``: a draw from its distribution), or a CEM plan's first steps with planning on."""
         proprio_n = self.normalize_proprio(state.float())
@@ -459,17 +557,22 @@ class LIMTModel(nn.Module):
         if self.config.planning.samples > 0 and not sample:
             return self.act_out(self.plan(tokens, proprio_n, texts, lang))
         emb = self.tokenizer.embed(tokens)
-        action = self.actor_critic.act(emb, lang, self.ac_proprio(tokens, proprio_n, emb), deterministic=not sample)
+        action = self.actor_critic.act(
+            emb, lang, self.ac_proprio(tokens, proprio_n, emb), deterministic=not sample
+        )
         return self.act_out(action)[:, None]
 
     @torch.no_grad()
     def plan(self, tokens: Tensor, proprio_n: Tensor, texts: list[str], lang_ac: Tensor) -> Tensor:
         """CEM with the world model: (B, K) start tokens -> (B, execute_steps, A) actions to execute."""
-        return self.plan_sequence(tokens, proprio_n, texts, lang_ac)[0][:, : self.config.planning.execute_steps]
+        return self.plan_sequence(tokens, proprio_n, texts, lang_ac)[0][
+            :, : self.config.planning.execute_steps
+        ]
 
     @torch.no_grad()
-    def plan_sequence(self, tokens: Tensor, proprio_n: Tensor, texts: list[str], lang_ac: Tensor
-                      ) -> tuple[Tensor, Tensor, Tensor]:
+    def plan_sequence(
+        self, tokens: Tensor, proprio_n: Tensor, texts: list[str], lang_ac: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """The best (B, H, A) sequence, its score (B,) and the actor's score (B,). Candidates are sequences around
         the actor's own imagined one (kept as a candidate, so the plan can only improve on the actor as the world
         model judges it), scored by imagined discounted reward + gamma^H critic value of the last state."""
@@ -482,7 +585,9 @@ class LIMTModel(nn.Module):
         best, best_score, actor_score = mean, None, None
         ar = torch.arange(b)
         for _ in range(p.iterations):
-            cand = (mean[:, None] + std[:, None] * torch.randn(b, n, *mean.shape[1:], device=mean.device)).clamp(-1, 1)
+            cand = (
+                mean[:, None] + std[:, None] * torch.randn(b, n, *mean.shape[1:], device=mean.device)
+            ).clamp(-1, 1)
             cand[:, 0] = best
             score = self.plan_scores(tokens, proprio_n, lang_wm, lang_ac, cand)
             top = score.argmax(1)
@@ -493,19 +598,31 @@ class LIMTModel(nn.Module):
             best_score = torch.maximum(best_score, score[ar, top])
             if actor_score is None:
                 actor_score = score[:, 0]
-            elite = cand.gather(1, score.topk(e, dim=1).indices[..., None, None].expand(-1, -1, *mean.shape[1:]))
+            elite = cand.gather(
+                1, score.topk(e, dim=1).indices[..., None, None].expand(-1, -1, *mean.shape[1:])
+            )
             mean, std = elite.mean(1), elite.std(1).clamp(min=0.05)
         return best, best_score, actor_score
 
     @torch.no_grad()
-    def plan_scores(self, tokens: Tensor, proprio_n: Tensor, lang_wm: Tensor, lang_ac: Tensor, cand: Tensor) -> Tensor:
+    def plan_scores(
+        self, tokens: Tensor, proprio_n: Tensor, lang_wm: Tensor, lang_ac: Tensor, cand: Tensor
+    ) -> Tensor:
         """(B, N) imagined discounted reward + gamma^H critic value of candidate sequences (B, N, H, A)."""
         gamma = self.config.actor_critic.gamma
         b, n, h = cand.shape[:3]
         rep = lambda x: x.repeat_interleave(n, 0)  # noqa: E731  (B, ...) -> (B * n, ...)
         decoder = None if self.world_model.config.has_proprio_head else self.decode_proprio
-        out = imagine(self.world_model, open_loop_policy(self.act_out(cand.reshape(b * n, h, -1))), rep(tokens),
-                      rep(lang_wm), h, start_proprio=rep(proprio_n), proprio_decoder=decoder, greedy=True)
+        out = imagine(
+            self.world_model,
+            open_loop_policy(self.act_out(cand.reshape(b * n, h, -1))),
+            rep(tokens),
+            rep(lang_wm),
+            h,
+            start_proprio=rep(proprio_n),
+            proprio_decoder=decoder,
+            greedy=True,
+        )
         last_pro = None if out.proprio is None else self.ac_proprio(out.tokens[:, -1], out.proprio[:, -1])
         value = self.actor_critic.value(self.tokenizer.embed(out.tokens[:, -1]), rep(lang_ac), last_pro)
         disc = gamma ** torch.arange(h, dtype=cand.dtype, device=cand.device)

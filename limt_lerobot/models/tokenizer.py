@@ -28,8 +28,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["TokenizerConfig", "Tokenizer", "TokenizerEncoderOutput", "TokenizerDecoderOutput", "codebook_usage",
-           "codebook_perplexity"]
+__all__ = [
+    "TokenizerConfig",
+    "Tokenizer",
+    "TokenizerEncoderOutput",
+    "TokenizerDecoderOutput",
+    "codebook_usage",
+    "codebook_perplexity",
+]
 
 
 @dataclass
@@ -102,8 +108,10 @@ class TokenizerConfig:
         if self.image_size % down:
             raise ValueError(f"image_size {self.image_size} is not divisible by 2**(len(ch_mult)-1) = {down}")
         if self.vocab_size < 2 or self.embed_dim < 1 or self.channels < 1 or self.proprio_dim < 1:
-            raise ValueError(f"invalid tokenizer sizes: vocab_size={self.vocab_size}, embed_dim={self.embed_dim}, "
-                             f"channels={self.channels}, proprio_dim={self.proprio_dim}")
+            raise ValueError(
+                f"invalid tokenizer sizes: vocab_size={self.vocab_size}, embed_dim={self.embed_dim}, "
+                f"channels={self.channels}, proprio_dim={self.proprio_dim}"
+            )
         if self.foreground_weight <= 0:
             raise ValueError(f"foreground_weight must be > 0, got {self.foreground_weight}")
         if self.reinit_every < 1:
@@ -191,8 +199,15 @@ class ResBlock(nn.Module):
 
     def __init__(self, c_in: int, c_out: int, dropout: float = 0.0):
         super().__init__()
-        self.body = nn.Sequential(_norm(c_in), nn.SiLU(), nn.Conv2d(c_in, c_out, 3, padding=1),
-                                  _norm(c_out), nn.SiLU(), nn.Dropout(dropout), nn.Conv2d(c_out, c_out, 3, padding=1))
+        self.body = nn.Sequential(
+            _norm(c_in),
+            nn.SiLU(),
+            nn.Conv2d(c_in, c_out, 3, padding=1),
+            _norm(c_out),
+            nn.SiLU(),
+            nn.Dropout(dropout),
+            nn.Conv2d(c_out, c_out, 3, padding=1),
+        )
         self.skip = nn.Identity() if c_in == c_out else nn.Conv2d(c_in, c_out, 1)
         nn.init.zeros_(self.body[-1].weight)  # start as the identity: deep narrow stacks train much faster
         nn.init.zeros_(self.body[-1].bias)
@@ -214,7 +229,9 @@ class SelfAttention2d(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, c, h, w = x.shape
-        q, k, v = self.qkv(self.norm(x)).reshape(b, 3, c, h * w).transpose(-1, -2).unbind(1)  # (B, hw, C) each
+        q, k, v = (
+            self.qkv(self.norm(x)).reshape(b, 3, c, h * w).transpose(-1, -2).unbind(1)
+        )  # (B, hw, C) each
         out = F.scaled_dot_product_attention(q, k, v)
         return x + self.proj(out.transpose(-1, -2).reshape(b, c, h, w))
 
@@ -278,7 +295,9 @@ class Decoder(nn.Module):
         self.ups = nn.ModuleList()
         res = cfg.latent_size
         for i in reversed(range(len(widths))):
-            self.levels.append(_Level(c, widths[i], cfg.num_res_blocks, res in cfg.attn_resolutions, cfg.dropout))
+            self.levels.append(
+                _Level(c, widths[i], cfg.num_res_blocks, res in cfg.attn_resolutions, cfg.dropout)
+            )
             c = widths[i]
             if i > 0:
                 self.ups.append(nn.Conv2d(c, c, 3, padding=1))
@@ -402,8 +421,10 @@ class Tokenizer(nn.Module):
             images = images.median(dim=0).values
         expected = tuple(self.background.shape)
         if tuple(images.shape) != expected:
-            raise ValueError(f"set_background expects (3, S, S) or (N, 3, S, S) with (3, S, S) = {expected}, "
-                             f"got {tuple(images.shape)}")
+            raise ValueError(
+                f"set_background expects (3, S, S) or (N, 3, S, S) with (3, S, S) = {expected}, "
+                f"got {tuple(images.shape)}"
+            )
         self.background.copy_(images)
         self.has_background.fill_(True)
         return self.background.clone()
@@ -418,9 +439,15 @@ class Tokenizer(nn.Module):
         c, s = self.config.image_channels, self.config.image_size
         if images.dim() != 4 or tuple(images.shape[1:]) != (c, s, s):
             raise ValueError(f"images must be (B, {c}, {s}, {s}) floats in [0, 1], got {tuple(images.shape)}")
-        if proprio.dim() != 2 or proprio.shape[1] != self.config.proprio_dim or proprio.shape[0] != images.shape[0]:
-            raise ValueError(f"proprio must be (B, {self.config.proprio_dim}) with B = {images.shape[0]}, "
-                             f"got {tuple(proprio.shape)}")
+        if (
+            proprio.dim() != 2
+            or proprio.shape[1] != self.config.proprio_dim
+            or proprio.shape[0] != images.shape[0]
+        ):
+            raise ValueError(
+                f"proprio must be (B, {self.config.proprio_dim}) with B = {images.shape[0]}, "
+                f"got {tuple(proprio.shape)}"
+            )
         if images.dtype == torch.uint8:
             raise TypeError("images are uint8; pass floats in [0, 1] (divide by 255)")
 
@@ -443,13 +470,17 @@ class Tokenizer(nn.Module):
         """(B, K) ids -> (B, K, d_enc) codebook vectors (image codebook for the first K_x, proprio for the last)."""
         if tokens.dim() != 2 or tokens.shape[1] != self.num_tokens:
             raise ValueError(f"tokens must be (B, {self.num_tokens}), got {tuple(tokens.shape)}")
-        return torch.cat([self.image_vq.codebook(tokens[:, :-1]), self.proprio_vq.codebook(tokens[:, -1:])], dim=1)
+        return torch.cat(
+            [self.image_vq.codebook(tokens[:, :-1]), self.proprio_vq.codebook(tokens[:, -1:])], dim=1
+        )
 
     def decode(self, z_q: torch.Tensor) -> TokenizerDecoderOutput:
         """(B, K, d_enc) latents -> images (B, 3, S, S) (unclamped, ~[0, 1]) and proprio (B, P)."""
         b, k, d = z_q.shape
         if k != self.num_tokens or d != self.config.embed_dim:
-            raise ValueError(f"z_q must be (B, {self.num_tokens}, {self.config.embed_dim}), got {tuple(z_q.shape)}")
+            raise ValueError(
+                f"z_q must be (B, {self.num_tokens}, {self.config.embed_dim}), got {tuple(z_q.shape)}"
+            )
         h = w = self.config.latent_size
         grid = z_q[:, :-1].transpose(1, 2).reshape(b, d, h, w)
         out = self.decoder(grid)
@@ -470,8 +501,9 @@ class Tokenizer(nn.Module):
         out = self.decode(self.embed(tokens))
         return TokenizerDecoderOutput(out.images.clamp(0.0, 1.0) if clamp else out.images, out.proprio)
 
-    def forward(self, images: torch.Tensor, proprio: torch.Tensor) -> tuple[TokenizerEncoderOutput,
-                                                                             TokenizerDecoderOutput]:
+    def forward(
+        self, images: torch.Tensor, proprio: torch.Tensor
+    ) -> tuple[TokenizerEncoderOutput, TokenizerDecoderOutput]:
         enc = self.encode(images, proprio)
         return enc, self.decode(enc.z_q)
 
@@ -490,11 +522,14 @@ class Tokenizer(nn.Module):
         gen = torch.Generator().manual_seed(step)  # seeded by the step, so a resumed run draws the same codes
         # A fresh code unused until the next check has decayed below the threshold by then and is redrawn.
         restart = cfg.dead_code_threshold / cfg.usage_decay ** (cfg.reinit_every - 1)
-        return {"reinit_image_codes": float(self.image_vq.reinit_dead(cfg.dead_code_threshold, restart, gen)),
-                "reinit_proprio_codes": float(self.proprio_vq.reinit_dead(cfg.dead_code_threshold, restart, gen))}
+        return {
+            "reinit_image_codes": float(self.image_vq.reinit_dead(cfg.dead_code_threshold, restart, gen)),
+            "reinit_proprio_codes": float(self.proprio_vq.reinit_dead(cfg.dead_code_threshold, restart, gen)),
+        }
 
-    def compute_loss(self, images: torch.Tensor, proprio: torch.Tensor, lpips: nn.Module | None = None
-                     ) -> tuple[torch.Tensor, dict[str, float]]:
+    def compute_loss(
+        self, images: torch.Tensor, proprio: torch.Tensor, lpips: nn.Module | None = None
+    ) -> tuple[torch.Tensor, dict[str, float]]:
         """Paper loss L_A on images (B, 3, S, S) in [0, 1] and proprio (B, P).
 
         loss = L1 (foreground-weighted if configured) + proprio_weight * MSE
@@ -509,8 +544,10 @@ class Tokenizer(nn.Module):
         if is_update:
             metrics.update(self._maybe_reinit())
         if cfg.foreground_weight != 1.0 and not bool(self.has_background):
-            raise RuntimeError(f"foreground_weight={cfg.foreground_weight} needs a background image: call "
-                               "tokenizer.set_background(frames) (e.g. a few hundred dataset frames) before training")
+            raise RuntimeError(
+                f"foreground_weight={cfg.foreground_weight} needs a background image: call "
+                "tokenizer.set_background(frames) (e.g. a few hundred dataset frames) before training"
+            )
 
         enc = self.encode(images, proprio)
         dec = self.decode(enc.z_q)
@@ -524,19 +561,27 @@ class Tokenizer(nn.Module):
             rec = (abs_err * (1.0 + (cfg.foreground_weight - 1.0) * fg)).mean()
             with torch.no_grad():
                 metrics["foreground_fraction"] = float(fg.mean())
-                metrics["foreground_l1"] = float((abs_err * fg).sum() / (fg.sum() * abs_err.shape[1]).clamp_min(1))
+                metrics["foreground_l1"] = float(
+                    (abs_err * fg).sum() / (fg.sum() * abs_err.shape[1]).clamp_min(1)
+                )
         else:
             rec = image_l1
         proprio_mse = F.mse_loss(dec.proprio, proprio)
 
         def vq_terms(z_part: torch.Tensor, q_part: torch.Tensor) -> torch.Tensor:
-            return F.mse_loss(q_part, z_part.detach()) + cfg.commitment_beta * F.mse_loss(z_part, q_part.detach())
+            return F.mse_loss(q_part, z_part.detach()) + cfg.commitment_beta * F.mse_loss(
+                z_part, q_part.detach()
+            )
 
         commitment = vq_terms(z[:, :-1], q[:, :-1]) + vq_terms(z[:, -1:], q[:, -1:])
 
         perceptual = images.new_zeros(())
         if lpips is not None and cfg.perceptual_weight > 0:
-            n = images.shape[0] if cfg.perceptual_subbatch is None else min(cfg.perceptual_subbatch, images.shape[0])
+            n = (
+                images.shape[0]
+                if cfg.perceptual_subbatch is None
+                else min(cfg.perceptual_subbatch, images.shape[0])
+            )
             perceptual = lpips(dec.images[:n], images[:n]).mean()
 
         loss = rec + cfg.proprio_weight * proprio_mse + commitment + cfg.perceptual_weight * perceptual
@@ -544,19 +589,33 @@ class Tokenizer(nn.Module):
         with torch.no_grad():
             if is_update:
                 d = cfg.embed_dim
-                self.image_vq.track(z[:, :-1].reshape(-1, d), enc.tokens[:, :-1].reshape(-1), cfg.usage_decay,
-                                    keep_pool=cfg.dead_code_reinit)
-                self.proprio_vq.track(z[:, -1], enc.tokens[:, -1], cfg.usage_decay, keep_pool=cfg.dead_code_reinit)
+                self.image_vq.track(
+                    z[:, :-1].reshape(-1, d),
+                    enc.tokens[:, :-1].reshape(-1),
+                    cfg.usage_decay,
+                    keep_pool=cfg.dead_code_reinit,
+                )
+                self.proprio_vq.track(
+                    z[:, -1], enc.tokens[:, -1], cfg.usage_decay, keep_pool=cfg.dead_code_reinit
+                )
                 self.num_updates += 1
             img_usage, pro_usage = self.codebook_usage(enc.tokens)
             metrics.update(
-                loss=float(loss), image_l1=float(image_l1), proprio_mse=float(proprio_mse),
-                commitment=float(commitment), perceptual=float(perceptual),
-                image_code_usage=img_usage, proprio_code_usage=pro_usage,
+                loss=float(loss),
+                image_l1=float(image_l1),
+                proprio_mse=float(proprio_mse),
+                commitment=float(commitment),
+                perceptual=float(perceptual),
+                image_code_usage=img_usage,
+                proprio_code_usage=pro_usage,
                 perplexity=codebook_perplexity(enc.tokens[:, :-1], cfg.vocab_size),
                 proprio_perplexity=codebook_perplexity(enc.tokens[:, -1:], cfg.vocab_size),
             )
             if cfg.dead_code_reinit:
-                metrics["image_codes_alive"] = float((self.image_vq.usage_ema >= cfg.dead_code_threshold).sum())
-                metrics["proprio_codes_alive"] = float((self.proprio_vq.usage_ema >= cfg.dead_code_threshold).sum())
+                metrics["image_codes_alive"] = float(
+                    (self.image_vq.usage_ema >= cfg.dead_code_threshold).sum()
+                )
+                metrics["proprio_codes_alive"] = float(
+                    (self.proprio_vq.usage_ema >= cfg.dead_code_threshold).sum()
+                )
         return loss, metrics

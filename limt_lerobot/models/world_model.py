@@ -123,16 +123,28 @@ class WorldModelConfig:
             self.proprio_vocab_size = self.vocab_size
         if self.context_steps is None:
             self.context_steps = self.horizon + 1
-        positive = ["vocab_size", "proprio_vocab_size", "image_tokens", "action_dim", "lang_dim", "horizon",
-                    "embed_dim", "num_layers", "num_heads", "head_layers"]
+        positive = [
+            "vocab_size",
+            "proprio_vocab_size",
+            "image_tokens",
+            "action_dim",
+            "lang_dim",
+            "horizon",
+            "embed_dim",
+            "num_layers",
+            "num_heads",
+            "head_layers",
+        ]
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"WorldModelConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.proprio_tokens < 0:
             raise ValueError(f"WorldModelConfig.proprio_tokens must be >= 0, got {self.proprio_tokens}")
         if self.context_steps < 2:
-            raise ValueError(f"WorldModelConfig.context_steps must be >= 2 (current and next frame), "
-                             f"got {self.context_steps}")
+            raise ValueError(
+                f"WorldModelConfig.context_steps must be >= 2 (current and next frame), "
+                f"got {self.context_steps}"
+            )
         if self.embed_dim % self.num_heads:
             raise ValueError(f"embed_dim {self.embed_dim} must be divisible by num_heads {self.num_heads}")
         if self.proprio_head_position_only:
@@ -140,8 +152,10 @@ class WorldModelConfig:
         if self.proprio_loss_dim_weights is not None:
             w = tuple(float(x) for x in self.proprio_loss_dim_weights)
             if len(w) != self.proprio_dim or min(w) < 0 or sum(w) <= 0:
-                raise ValueError(f"proprio_loss_dim_weights must be {self.proprio_dim} non-negative values with a "
-                                 f"positive sum, got {self.proprio_loss_dim_weights}")
+                raise ValueError(
+                    f"proprio_loss_dim_weights must be {self.proprio_dim} non-negative values with a "
+                    f"positive sum, got {self.proprio_loss_dim_weights}"
+                )
             self.proprio_loss_dim_weights = w
         if self.scene_head_weight > 0 and self.scene_head_dim <= 0:
             raise ValueError("scene_head_weight > 0 needs scene_head_dim > 0 (24 for CALVIN's scene_obs)")
@@ -254,18 +268,19 @@ class _SelfAttention(nn.Module):
         causal = True
         if cache is not None:
             start = cache.length
-            cache.k[layer, :, :, start:start + n] = k
-            cache.v[layer, :, :, start:start + n] = v
-            k = cache.k[layer, :, :, :start + n]
-            v = cache.v[layer, :, :, :start + n]
+            cache.k[layer, :, :, start : start + n] = k
+            cache.v[layer, :, :, start : start + n] = v
+            k = cache.k[layer, :, :, : start + n]
+            v = cache.v[layer, :, :, : start + n]
             if n == 1:
                 causal = False
             elif start > 0:
                 causal = False
                 keys = torch.arange(start + n, device=x.device)
                 mask = keys[None, :] <= (start + torch.arange(n, device=x.device))[:, None]
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, is_causal=causal,
-                                           dropout_p=self.attn_dropout if self.training else 0.0)
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=mask, is_causal=causal, dropout_p=self.attn_dropout if self.training else 0.0
+        )
         y = y.transpose(1, 2).reshape(b, n, d)
         return self.resid_drop(self.proj(y))
 
@@ -277,7 +292,9 @@ class _Block(nn.Module):
         self.ln1 = nn.LayerNorm(d)
         self.attn = _SelfAttention(cfg)
         self.ln2 = nn.LayerNorm(d)
-        self.mlp = nn.Sequential(nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d), nn.Dropout(cfg.resid_dropout))
+        self.mlp = nn.Sequential(
+            nn.Linear(d, 4 * d), nn.GELU(), nn.Linear(4 * d, d), nn.Dropout(cfg.resid_dropout)
+        )
 
     def forward(self, x: torch.Tensor, cache: KVCache | None = None, layer: int = 0) -> torch.Tensor:
         x = x + self.attn(self.ln1(x), cache, layer)
@@ -308,14 +325,17 @@ class WorldModel(nn.Module):
         self.pos_embedding = nn.Parameter(torch.zeros(cfg.max_positions, d))
         self.slot_pos_embedding = nn.Parameter(torch.zeros(cfg.block_size, d)) if cfg.slot_embedding else None
         self.image_hint = nn.Embedding(cfg.vocab_size, d) if cfg.copy_hint else None
-        self.proprio_hint = nn.Embedding(cfg.proprio_vocab_size, d) if cfg.copy_hint and cfg.proprio_tokens else None
+        self.proprio_hint = (
+            nn.Embedding(cfg.proprio_vocab_size, d) if cfg.copy_hint and cfg.proprio_tokens else None
+        )
         self.embed_drop = nn.Dropout(cfg.embed_dropout)
         self.blocks = nn.ModuleList(_Block(cfg) for _ in range(cfg.num_layers))
         self.ln_f = nn.LayerNorm(d)
 
         self.image_head = _mlp_head(d, cfg.vocab_size, cfg.head_layers)
-        self.proprio_token_head = (_mlp_head(d, cfg.proprio_vocab_size, cfg.head_layers)
-                                   if cfg.proprio_tokens else None)
+        self.proprio_token_head = (
+            _mlp_head(d, cfg.proprio_vocab_size, cfg.head_layers) if cfg.proprio_tokens else None
+        )
         self.reward_head = _mlp_head(d, 1, cfg.head_layers)
         self.end_head = _mlp_head(d, 2, cfg.head_layers) if cfg.end_head else None
         self.proprio_head = _mlp_head(d, cfg.proprio_dim, cfg.head_layers) if cfg.has_proprio_head else None
@@ -355,8 +375,13 @@ class WorldModel(nn.Module):
         return bool(self._slot_is_proprio[slot])
 
     # ----------------------------------------------------------------------------------------- embeddings
-    def _lookup(self, tokens: torch.Tensor, slots: slice, image_table: nn.Embedding,
-                proprio_table: nn.Embedding | None) -> torch.Tensor:
+    def _lookup(
+        self,
+        tokens: torch.Tensor,
+        slots: slice,
+        image_table: nn.Embedding,
+        proprio_table: nn.Embedding | None,
+    ) -> torch.Tensor:
         """tokens (..., n) of block-order slots ``slots`` -> (..., n, D) from the table of each slot's type."""
         is_p = self._slot_is_proprio[slots]
         img = image_table(tokens.clamp(0, self.config.vocab_size - 1))
@@ -373,14 +398,19 @@ class WorldModel(nn.Module):
         last = min(first + n, k - 1)  # slot K-1 predicts nothing (the instruction follows)
         if last <= first:
             return None
-        h = self._lookup(prev_frame[..., first + 1:last + 1], slice(first + 1, last + 1), self.image_hint,
-                         self.proprio_hint)
+        h = self._lookup(
+            prev_frame[..., first + 1 : last + 1],
+            slice(first + 1, last + 1),
+            self.image_hint,
+            self.proprio_hint,
+        )
         if last < first + n:
             h = torch.cat([h, h.new_zeros(*h.shape[:-2], first + n - last, h.shape[-1])], dim=-2)
         return h
 
-    def embed_obs(self, tokens: torch.Tensor, first_slot: int = 0,
-                  prev_frame: torch.Tensor | None = None) -> torch.Tensor:
+    def embed_obs(
+        self, tokens: torch.Tensor, first_slot: int = 0, prev_frame: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Block-order tokens of consecutive slots ``first_slot..`` -> embeddings.
 
         tokens: (..., n) long with n + first_slot <= K; prev_frame: (..., K) block-order tokens of the previous
@@ -389,7 +419,9 @@ class WorldModel(nn.Module):
         k = self.config.tokens_per_frame
         if first_slot < 0 or first_slot + n > k:
             raise ValueError(f"slots {first_slot}..{first_slot + n - 1} are outside a frame of K={k} tokens")
-        x = self._lookup(tokens, slice(first_slot, first_slot + n), self.image_embedding, self.proprio_embedding)
+        x = self._lookup(
+            tokens, slice(first_slot, first_slot + n), self.image_embedding, self.proprio_embedding
+        )
         hint = self._hint(prev_frame, first_slot, n)
         return x if hint is None else x + hint
 
@@ -422,7 +454,7 @@ class WorldModel(nn.Module):
 
     # ----------------------------------------------------------------------------------------- transformer
     def _positions(self, start: int, n: int) -> torch.Tensor:
-        pos = self.pos_embedding[start:start + n]
+        pos = self.pos_embedding[start : start + n]
         if self.slot_pos_embedding is None:
             return pos
         slots = torch.arange(start, start + n, device=pos.device) % self.config.block_size
@@ -432,8 +464,10 @@ class WorldModel(nn.Module):
         """Causal pass over embeddings starting at position 0, no cache. x (B, n, D) -> hidden (B, n, D)."""
         n = x.shape[1]
         if n > self.config.max_positions:
-            raise ValueError(f"sequence of {n} positions exceeds max_positions={self.config.max_positions} "
-                             f"(context_steps={self.config.context_steps} x {self.config.block_size})")
+            raise ValueError(
+                f"sequence of {n} positions exceeds max_positions={self.config.max_positions} "
+                f"(context_steps={self.config.context_steps} x {self.config.block_size})"
+            )
         x = self.embed_drop(x + self._positions(0, n))
         for blk in self.blocks:
             x = blk(x)
@@ -445,16 +479,20 @@ class WorldModel(nn.Module):
         cap = capacity or cfg.max_positions
         p = self.pos_embedding
         shape = (cfg.num_layers, batch_size, cfg.num_heads, cap, cfg.embed_dim // cfg.num_heads)
-        return KVCache(torch.empty(shape, device=p.device, dtype=p.dtype),
-                       torch.empty(shape, device=p.device, dtype=p.dtype))
+        return KVCache(
+            torch.empty(shape, device=p.device, dtype=p.dtype),
+            torch.empty(shape, device=p.device, dtype=p.dtype),
+        )
 
     def forward_step(self, cache: KVCache, x: torch.Tensor) -> torch.Tensor:
         """Append embedded positions to the cache. x (B, n, D) -> hidden (B, n, D) of those positions."""
         n = x.shape[1]
         start = cache.length
         if start + n > min(cache.capacity, self.config.max_positions):
-            raise ValueError(f"KV cache overflow: {start} + {n} positions > capacity "
-                             f"{min(cache.capacity, self.config.max_positions)}; slide the window first")
+            raise ValueError(
+                f"KV cache overflow: {start} + {n} positions > capacity "
+                f"{min(cache.capacity, self.config.max_positions)}; slide the window first"
+            )
         if x.shape[0] != cache.batch_size:
             raise ValueError(f"batch {x.shape[0]} does not match the cache's batch {cache.batch_size}")
         x = self.embed_drop(x + self._positions(start, n))
@@ -486,14 +524,23 @@ class WorldModel(nn.Module):
         h = self.transformer(self.embed_blocks(tokens, actions, lang)).view(b, t, cfg.block_size, -1)
         act_h = h[:, :, k + 1]
         # Predictor of slot 0 of frame t+1 is the action position of step t; of slot j>0 the slot j-1 position.
-        pred = torch.cat([act_h[:, :-1, None], h[:, 1:, :k - 1]], dim=2)
+        pred = torch.cat([act_h[:, :-1, None], h[:, 1:, : k - 1]], dim=2)
         logits_img = self.image_head(pred[:, :, self._image_slots])
-        logits_pro = (self.proprio_token_head(pred[:, :, self._proprio_slots])
-                      if self.proprio_token_head is not None else None)
+        logits_pro = (
+            self.proprio_token_head(pred[:, :, self._proprio_slots])
+            if self.proprio_token_head is not None
+            else None
+        )
         heads = self.step_heads(act_h)
-        return WorldModelOutput(hidden=h, token_logits_image=logits_img, token_logits_proprio=logits_pro,
-                                rewards=heads.reward, end_logits=heads.end_logits, proprio=heads.proprio,
-                                scene=heads.scene)
+        return WorldModelOutput(
+            hidden=h,
+            token_logits_image=logits_img,
+            token_logits_proprio=logits_pro,
+            rewards=heads.reward,
+            end_logits=heads.end_logits,
+            proprio=heads.proprio,
+            scene=heads.scene,
+        )
 
     # ----------------------------------------------------------------------------------------- loss
     def _check_inputs(self, tokens, actions, lang, rewards, ends, mask):
@@ -505,19 +552,27 @@ class WorldModel(nn.Module):
         b, t, _ = tokens.shape
         if t > cfg.context_steps:
             raise ValueError(f"T={t} steps exceeds context_steps={cfg.context_steps}; sample shorter windows")
-        img = tokens[..., :cfg.image_tokens]
+        img = tokens[..., : cfg.image_tokens]
         if img.numel() and (int(img.min()) < 0 or int(img.max()) >= cfg.vocab_size):
-            raise ValueError(f"image token ids must be in [0, {cfg.vocab_size}), got range "
-                             f"[{int(img.min())}, {int(img.max())}]")
-        pro = tokens[..., cfg.image_tokens:]
+            raise ValueError(
+                f"image token ids must be in [0, {cfg.vocab_size}), got range "
+                f"[{int(img.min())}, {int(img.max())}]"
+            )
+        pro = tokens[..., cfg.image_tokens :]
         if pro.numel() and (int(pro.min()) < 0 or int(pro.max()) >= cfg.proprio_vocab_size):
-            raise ValueError(f"proprio token ids must be in [0, {cfg.proprio_vocab_size}), got range "
-                             f"[{int(pro.min())}, {int(pro.max())}]")
+            raise ValueError(
+                f"proprio token ids must be in [0, {cfg.proprio_vocab_size}), got range "
+                f"[{int(pro.min())}, {int(pro.max())}]"
+            )
         if actions.shape != (b, t, cfg.action_dim):
-            raise ValueError(f"actions must be (B, T, {cfg.action_dim}) = {(b, t, cfg.action_dim)}, "
-                             f"got {tuple(actions.shape)}")
+            raise ValueError(
+                f"actions must be (B, T, {cfg.action_dim}) = {(b, t, cfg.action_dim)}, "
+                f"got {tuple(actions.shape)}"
+            )
         if lang.shape not in ((b, cfg.lang_dim), (b, t, cfg.lang_dim)):
-            raise ValueError(f"lang must be (B, {cfg.lang_dim}) or (B, T, {cfg.lang_dim}), got {tuple(lang.shape)}")
+            raise ValueError(
+                f"lang must be (B, {cfg.lang_dim}) or (B, T, {cfg.lang_dim}), got {tuple(lang.shape)}"
+            )
         if rewards.shape != (b, t):
             raise ValueError(f"rewards must be (B, T) = {(b, t)}, got {tuple(rewards.shape)}")
         if ends is not None and ends.shape != (b, t):
@@ -527,8 +582,10 @@ class WorldModel(nn.Module):
                 raise ValueError(f"mask must be (B, T) = {(b, t)}, got {tuple(mask.shape)}")
             m = mask.bool()
             if t > 1 and bool((m[:, 1:] & ~m[:, :-1]).any()):
-                raise ValueError("mask must mark a prefix of valid steps per sequence (pad at the end): a valid "
-                                 "step after padding would attend to padded positions")
+                raise ValueError(
+                    "mask must mark a prefix of valid steps per sequence (pad at the end): a valid "
+                    "step after padding would attend to padded positions"
+                )
 
     def compute_loss(
         self,
@@ -576,7 +633,8 @@ class WorldModel(nn.Module):
             hit = torch.zeros(b, t - 1, k, dtype=torch.bool, device=tok.device)
             li = out.token_logits_image
             ce[:, :, self._image_slots] = F.cross_entropy(
-                li.flatten(0, 2), target[:, :, self._image_slots].flatten(), reduction="none").view(li.shape[:3])
+                li.flatten(0, 2), target[:, :, self._image_slots].flatten(), reduction="none"
+            ).view(li.shape[:3])
             hit[:, :, self._image_slots] = li.argmax(-1) == target[:, :, self._image_slots]
             if out.token_logits_proprio is not None:
                 lp = out.token_logits_proprio
@@ -608,8 +666,12 @@ class WorldModel(nn.Module):
         metrics["reward_mse"] = reward_mse.item()
 
         if out.end_logits is not None and ends is not None:
-            end_ce = (F.cross_entropy(out.end_logits.flatten(0, 1), ends.long().flatten(), reduction="none")
-                      .view(b, t) * vf).sum() / n_steps
+            end_ce = (
+                F.cross_entropy(out.end_logits.flatten(0, 1), ends.long().flatten(), reduction="none").view(
+                    b, t
+                )
+                * vf
+            ).sum() / n_steps
             loss = loss + cfg.end_loss_weight * end_ce
             metrics["end_ce"] = end_ce.item()
 
@@ -639,8 +701,12 @@ class WorldModel(nn.Module):
         return per_dim, err.sum() / okf.sum().clamp(min=1)
 
 
-def make_optimizer(model: WorldModel, lr: float | None = None, weight_decay: float | None = None,
-                   betas: tuple[float, float] = (0.9, 0.999)) -> torch.optim.Optimizer:
+def make_optimizer(
+    model: WorldModel,
+    lr: float | None = None,
+    weight_decay: float | None = None,
+    betas: tuple[float, float] = (0.9, 0.999),
+) -> torch.optim.Optimizer:
     """AdamW with weight decay on Linear weights only (not embeddings, positions, LayerNorm, biases).
 
     Defaults come from the model's config (paper: lr 2e-5, weight decay 1e-4, Adam betas 0.9/0.999)."""
@@ -649,6 +715,8 @@ def make_optimizer(model: WorldModel, lr: float | None = None, weight_decay: flo
     for mod in model.modules():
         for name, p in mod.named_parameters(recurse=False):
             (decay if isinstance(mod, nn.Linear) and name == "weight" else no_decay).append(p)
-    groups = [{"params": decay, "weight_decay": cfg.weight_decay if weight_decay is None else weight_decay},
-              {"params": no_decay, "weight_decay": 0.0}]
+    groups = [
+        {"params": decay, "weight_decay": cfg.weight_decay if weight_decay is None else weight_decay},
+        {"params": no_decay, "weight_decay": 0.0},
+    ]
     return torch.optim.AdamW(groups, lr=cfg.learning_rate if lr is None else lr, betas=betas)

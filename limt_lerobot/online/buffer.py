@@ -133,8 +133,15 @@ class OnlineBuffer:
         geometry: the env's geometry (``limt_lerobot.geometry``), whose positions the rewards use.
     """
 
-    def __init__(self, root: str | Path, n_max: int, image_size: int = 64, repo_id: str | None = None,
-                 video: bool = False, geometry: str | None = None):
+    def __init__(
+        self,
+        root: str | Path,
+        n_max: int,
+        image_size: int = 64,
+        repo_id: str | None = None,
+        video: bool = False,
+        geometry: str | None = None,
+    ):
         if int(n_max) < 1:
             raise ValueError(f"n_max must be >= 1 (episodes), got {n_max!r}")
         self.root = Path(root).absolute()
@@ -187,13 +194,16 @@ class OnlineBuffer:
         if len(eps) != meta.total_episodes:
             raise ValueError(f"meta/limt.json lists {len(eps)} episodes, info.json {meta.total_episodes}")
         return ChunkInfo(
-            seq=seq, root=root,
+            seq=seq,
+            root=root,
             lengths=tuple(int(m["length"]) for m in meta.episodes),
             starts=tuple(int(m["dataset_from_index"]) for m in meta.episodes),
             tasks=tuple(str(e["task"]) for e in eps),
             successes=tuple(bool(e.get("success", False)) for e in eps),
             tag=dict(limt.get("tag") or {}),
-            success_steps=tuple(None if e.get("success_step") is None else int(e["success_step"]) for e in eps),
+            success_steps=tuple(
+                None if e.get("success_step") is None else int(e["success_step"]) for e in eps
+            ),
         )
 
     def chunks(self) -> list[ChunkInfo]:
@@ -243,7 +253,9 @@ class OnlineBuffer:
         return self.root / CHUNKS_DIR / f"{seq:06d}"
 
     # ------------------------------------------------------------------ writing
-    def append(self, episodes: list[OnlineEpisode], tag: dict | None = None, progress: bool = False) -> ChunkInfo:
+    def append(
+        self, episodes: list[OnlineEpisode], tag: dict | None = None, progress: bool = False
+    ) -> ChunkInfo:
         """Write ``episodes`` as one new chunk (atomic), then drop what falls outside the newest ``n_max``."""
         from limt_lerobot.data import EpisodeData, EpisodeWriter, validate_dataset
 
@@ -257,8 +269,13 @@ class OnlineBuffer:
         t0 = time.perf_counter()
         writer = None
         try:
-            writer = EpisodeWriter(tmp, f"{self.repo_id}_{seq:06d}", (self.image_size, self.image_size), video=self.video,
-                                   geometry=self.geometry)
+            writer = EpisodeWriter(
+                tmp,
+                f"{self.repo_id}_{seq:06d}",
+                (self.image_size, self.image_size),
+                video=self.video,
+                geometry=self.geometry,
+            )
             it = episodes
             if progress:
                 from tqdm.auto import tqdm
@@ -266,8 +283,18 @@ class OnlineBuffer:
                 it = tqdm(episodes, desc="write online episodes", unit="ep", leave=False)
             for ep in it:
                 T = len(ep)
-                writer.add_episode(EpisodeData(ep.images, ep.robot_obs, ep.scene_obs, ep.actions, [ep.task] * T,
-                                               [ep.instruction] * T, segment_start=None, annotated=False))
+                writer.add_episode(
+                    EpisodeData(
+                        ep.images,
+                        ep.robot_obs,
+                        ep.scene_obs,
+                        ep.actions,
+                        [ep.task] * T,
+                        [ep.instruction] * T,
+                        segment_start=None,
+                        annotated=False,
+                    )
+                )
             writer.finalize()
             writer = None
             _write_chunk_meta(tmp, seq, episodes, tag or {}, self.repo_id, self.image_size, self.geometry)
@@ -281,7 +308,9 @@ class OnlineBuffer:
         info = self._read_chunk(seq, self.chunk_root(seq))
         self._infos[seq] = info
         self.collect_garbage()
-        log.debug("online buffer: chunk %06d, %d episodes in %.1fs", seq, len(episodes), time.perf_counter() - t0)
+        log.debug(
+            "online buffer: chunk %06d, %d episodes in %.1fs", seq, len(episodes), time.perf_counter() - t0
+        )
         return info
 
     def collect_garbage(self) -> list[int]:
@@ -306,21 +335,33 @@ class OnlineBuffer:
 
     def _write_summary(self) -> None:
         chunks = self.live_chunks()
-        atomic_write_json(self.root / SUMMARY_FILE, {
-            "format_version": FORMAT_VERSION,
-            "kind": KIND,
-            "n_max": self.n_max,
-            "episodes": self.num_episodes,
-            "frames": self.num_frames,
-            "image_size": self.image_size,
-            "chunks": [{"seq": i.seq, "dir": f"{CHUNKS_DIR}/{i.seq:06d}", "episodes": i.num_episodes,
-                        "first_live_episode": first, "tag": i.tag} for i, first in chunks],
-            "note": "the chunk directories are authoritative: the live episodes are the newest n_max of them",
-        })
+        atomic_write_json(
+            self.root / SUMMARY_FILE,
+            {
+                "format_version": FORMAT_VERSION,
+                "kind": KIND,
+                "n_max": self.n_max,
+                "episodes": self.num_episodes,
+                "frames": self.num_frames,
+                "image_size": self.image_size,
+                "chunks": [
+                    {
+                        "seq": i.seq,
+                        "dir": f"{CHUNKS_DIR}/{i.seq:06d}",
+                        "episodes": i.num_episodes,
+                        "first_live_episode": first,
+                        "tag": i.tag,
+                    }
+                    for i, first in chunks
+                ],
+                "note": "the chunk directories are authoritative: the live episodes are the newest n_max of them",
+            },
+        )
 
     # ------------------------------------------------------------------ reading
-    def open_chunk(self, seq: int, delta_timestamps: dict | None = None, policy_config=None,
-                   video_backend: str = "pyav"):
+    def open_chunk(
+        self, seq: int, delta_timestamps: dict | None = None, policy_config=None, video_backend: str = "pyav"
+    ):
         """A ``LeRobotDataset`` of chunk ``seq`` (its arrow cache under ``.cache/``), with ``delta_timestamps``
         or those of ``policy_config`` (LeRobot's ``resolve_delta_timestamps``)."""
         from lerobot.datasets.factory import resolve_delta_timestamps
@@ -338,14 +379,24 @@ class OnlineBuffer:
 
             delta_timestamps = resolve_delta_timestamps(policy_config, _Meta)
         with hf_cache(self.root / CACHE_DIR / f"{seq:06d}"):
-            return LeRobotDataset(f"{self.repo_id}_{seq:06d}", root=root, delta_timestamps=delta_timestamps,
-                                  video_backend=video_backend)
+            return LeRobotDataset(
+                f"{self.repo_id}_{seq:06d}",
+                root=root,
+                delta_timestamps=delta_timestamps,
+                video_backend=video_backend,
+            )
 
     def export(self, out: str | Path, repo_id: str | None = None) -> Path:
         """Merge the live episodes into one LeRobot dataset at ``out`` (which must not exist)."""
         from lerobot.datasets.aggregate import aggregate_datasets
 
-        from limt_lerobot.data import LIMT_META, atomic_dataset, quiet_libraries, read_limt_meta, scratch_hf_cache
+        from limt_lerobot.data import (
+            LIMT_META,
+            atomic_dataset,
+            quiet_libraries,
+            read_limt_meta,
+            scratch_hf_cache,
+        )
 
         quiet_libraries()
         out = Path(out).absolute()
@@ -364,25 +415,45 @@ class OnlineBuffer:
                             from lerobot.datasets.dataset_tools import delete_episodes
                             from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-                            ds = LeRobotDataset(f"{self.repo_id}_{info.seq:06d}", root=root, video_backend="pyav")
+                            ds = LeRobotDataset(
+                                f"{self.repo_id}_{info.seq:06d}", root=root, video_backend="pyav"
+                            )
                             root = work / f"{info.seq:06d}"
-                            delete_episodes(ds, list(range(first)), output_dir=root, repo_id=f"local/part{info.seq}")
+                            delete_episodes(
+                                ds, list(range(first)), output_dir=root, repo_id=f"local/part{info.seq}"
+                            )
                         roots.append(root)
                         ids.append(f"{self.repo_id}_{info.seq:06d}")
                     aggregate_datasets(ids, repo_id, roots=roots, aggr_root=tmp)
             finally:
                 shutil.rmtree(work, ignore_errors=True)
             first_meta = read_limt_meta(chunks[0][0].root) or {}
-            episodes = [e for info, first in chunks for e in (read_limt_meta(info.root) or {}).get("episodes", [])[first:]]
+            episodes = [
+                e
+                for info, first in chunks
+                for e in (read_limt_meta(info.root) or {}).get("episodes", [])[first:]
+            ]
             per_task: dict[str, int] = {}
             for e in episodes:
                 per_task[e["task"]] = per_task.get(e["task"], 0) + 1
-            meta = {k: v for k, v in first_meta.items() if k not in ("source", "tag", "repo_id", "episodes",
-                                                                      "episodes_per_task", "created_by")}
-            meta.update({"source": {"type": "online_buffer", "path": str(self.root),
-                                    "chunks": [{"seq": i.seq, "first_live_episode": f, "tag": i.tag} for i, f in chunks]},
-                         "repo_id": repo_id, "episodes_per_task": dict(sorted(per_task.items())), "episodes": episodes,
-                         "created_by": "limt_lerobot.online.buffer.OnlineBuffer.export"})
+            meta = {
+                k: v
+                for k, v in first_meta.items()
+                if k not in ("source", "tag", "repo_id", "episodes", "episodes_per_task", "created_by")
+            }
+            meta.update(
+                {
+                    "source": {
+                        "type": "online_buffer",
+                        "path": str(self.root),
+                        "chunks": [{"seq": i.seq, "first_live_episode": f, "tag": i.tag} for i, f in chunks],
+                    },
+                    "repo_id": repo_id,
+                    "episodes_per_task": dict(sorted(per_task.items())),
+                    "episodes": episodes,
+                    "created_by": "limt_lerobot.online.buffer.OnlineBuffer.export",
+                }
+            )
             (tmp / LIMT_META).write_text(json.dumps(meta, indent=2) + "\n")
         return out
 
@@ -393,9 +464,15 @@ def _check_episode(ep: OnlineEpisode, i: int, image_size: int) -> None:
     if T < 1:
         raise ValueError(f"{where} has no frames")
     if ep.images.shape != (T, image_size, image_size, 3) or ep.images.dtype != np.uint8:
-        raise ValueError(f"{where}: images are {ep.images.dtype}{ep.images.shape}, expected uint8 "
-                         f"({T}, {image_size}, {image_size}, 3)")
-    for name, arr, d in (("robot_obs", ep.robot_obs, 15), ("scene_obs", ep.scene_obs, 24), ("actions", ep.actions, 7)):
+        raise ValueError(
+            f"{where}: images are {ep.images.dtype}{ep.images.shape}, expected uint8 "
+            f"({T}, {image_size}, {image_size}, 3)"
+        )
+    for name, arr, d in (
+        ("robot_obs", ep.robot_obs, 15),
+        ("scene_obs", ep.scene_obs, 24),
+        ("actions", ep.actions, 7),
+    ):
         if np.asarray(arr).shape != (T, d):
             raise ValueError(f"{where}: {name} has shape {np.asarray(arr).shape}, expected ({T}, {d})")
         if not np.all(np.isfinite(arr)):
@@ -405,8 +482,15 @@ def _check_episode(ep: OnlineEpisode, i: int, image_size: int) -> None:
         raise ValueError(f"{where}: the instruction must be a non-empty string, got {ep.instruction!r}")
 
 
-def _write_chunk_meta(root: Path, seq: int, episodes: list[OnlineEpisode], tag: dict, repo_id: str,
-                      image_size: int, geometry: str = "playtable") -> None:
+def _write_chunk_meta(
+    root: Path,
+    seq: int,
+    episodes: list[OnlineEpisode],
+    tag: dict,
+    repo_id: str,
+    image_size: int,
+    geometry: str = "playtable",
+) -> None:
     """``meta/limt.json`` of a chunk: the common fields of every project dataset plus the episodes' tasks."""
     from limt_lerobot.data import FORMAT_VERSION as LIMT_FORMAT
     from limt_lerobot.data import FPS, IMAGE_KEY, LIMT_META, REWARD_RULE, TASK_ID_KEY
@@ -429,8 +513,17 @@ def _write_chunk_meta(root: Path, seq: int, episodes: list[OnlineEpisode], tag: 
         "repo_id": f"{repo_id}_{seq:06d}",
         "tag": tag,
         "episodes_per_task": dict(sorted(per_task.items())),
-        "episodes": [{"task": ep.task, "task_id": task_index(ep.task), "instruction": ep.instruction,
-                      "length": len(ep), "success": bool(ep.success), **_jsonable(ep.info)} for ep in episodes],
+        "episodes": [
+            {
+                "task": ep.task,
+                "task_id": task_index(ep.task),
+                "instruction": ep.instruction,
+                "length": len(ep),
+                "success": bool(ep.success),
+                **_jsonable(ep.info),
+            }
+            for ep in episodes
+        ],
         "created_by": "limt_lerobot.online.buffer.OnlineBuffer.append",
     }
     path = root / LIMT_META

@@ -18,9 +18,11 @@ CONFIG_FILE = "train_online_config.json"
 
 def checkpoint_complete(ckpt: Path) -> bool:
     """Policy config, weights and the loop state: all a resume needs."""
-    return ((ckpt / "pretrained_model" / "config.json").is_file()
-            and (ckpt / "pretrained_model" / "model.safetensors").is_file()
-            and (ckpt / "training_state" / LOOP_STATE).is_file())
+    return (
+        (ckpt / "pretrained_model" / "config.json").is_file()
+        and (ckpt / "pretrained_model" / "model.safetensors").is_file()
+        and (ckpt / "training_state" / LOOP_STATE).is_file()
+    )
 
 
 def find_last_checkpoint(output_dir: Path) -> Path | None:
@@ -37,9 +39,17 @@ def read_loop_state(ckpt: Path) -> dict:
     return json.loads((Path(ckpt) / "training_state" / LOOP_STATE).read_text())
 
 
-def save_checkpoint(output_dir: Path, step: int, policy, optimizer, preprocessor, postprocessor,
-                    loop_state: dict, train_config=None, learner=None
-                    ) -> Path:
+def save_checkpoint(
+    output_dir: Path,
+    step: int,
+    policy,
+    optimizer,
+    preprocessor,
+    postprocessor,
+    loop_state: dict,
+    train_config=None,
+    learner=None,
+) -> Path:
     """Write ``checkpoints/<step>`` (LeRobot layout + loop_state.json) atomically and point ``last`` at it.
     With ``learner`` its ``save`` writes the policy and training state (``policy`` / ``optimizer`` unused)."""
     from lerobot.common.train_utils import save_training_state

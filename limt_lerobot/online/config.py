@@ -52,7 +52,9 @@ class TrainOnlineConfig:
     n_max: int | None = None  # online buffer cap, episodes (paper 5000)
     p_max: float | None = None  # maximum online share (paper 0.5)
     tasks: list[str] | None = None  # target tasks (default: the policy's)
-    eval_episodes: int = 20  # per task (paper 20); 0: no evaluation per epoch (evaluate the checkpoints instead)
+    eval_episodes: int = (
+        20  # per task (paper 20); 0: no evaluation per epoch (evaluate the checkpoints instead)
+    )
     eval_steps: int | None = None  # default T
     eval_at_start: bool = True  # evaluate the pretrained policy as epoch 0
     random_baseline: bool = True  # evaluate a random policy once, the same way
@@ -113,14 +115,24 @@ def resolve(cfg: TrainOnlineConfig, policy_cfg) -> Resolved:
     for t in tasks:
         get_task(t)
     batch = cfg.batch_size or getattr(getattr(policy_cfg, "actor_critic", None), "batch_size", None) or 32
-    r = Resolved(int(pick("n_rollout")), int(pick("episode_steps")), int(pick("steps_per_epoch")), int(batch),
-                 int(pick("n_max")), float(pick("p_max")), tasks, 0)
+    r = Resolved(
+        int(pick("n_rollout")),
+        int(pick("episode_steps")),
+        int(pick("steps_per_epoch")),
+        int(batch),
+        int(pick("n_max")),
+        float(pick("p_max")),
+        tasks,
+        0,
+    )
     r.eval_steps = int(cfg.eval_steps or r.episode_steps)
     for name in ("n_rollout", "episode_steps", "steps_per_epoch", "batch_size", "n_max", "eval_steps"):
         if getattr(r, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(r, name)}")
     if cfg.epochs < 0 or cfg.eval_episodes < 0 or cfg.envs_per_task < 1:
-        raise ValueError("epochs and eval_episodes must be >= 0 (0: no evaluation per epoch), envs_per_task >= 1")
+        raise ValueError(
+            "epochs and eval_episodes must be >= 0 (0: no evaluation per epoch), envs_per_task >= 1"
+        )
     return r
 
 

@@ -24,7 +24,9 @@ class Learner:
         self.policy, self.config = policy, policy_cfg
         preset = policy_cfg.get_optimizer_preset()
         self.optimizer = preset.build(policy.get_optim_params())
-        self.clip = float(getattr(preset, "grad_clip_norm", None) or getattr(policy_cfg, "max_grad_norm", 10.0))
+        self.clip = float(
+            getattr(preset, "grad_clip_norm", None) or getattr(policy_cfg, "max_grad_norm", 10.0)
+        )
         self.scheduler = None
         self._torch = torch
 
@@ -56,7 +58,11 @@ class Learner:
         self.policy.eval()
         try:
             with torch.inference_mode():
-                return self.policy.select_action(batch, sample=True) if sample else self.policy.select_action(batch)
+                return (
+                    self.policy.select_action(batch, sample=True)
+                    if sample
+                    else self.policy.select_action(batch)
+                )
         finally:
             self.policy.train(was_training)
 
@@ -77,7 +83,9 @@ class Learner:
         """Restore optimizer and rng state from ``ckpt_dir``; returns the step (the policy loads separately)."""
         from lerobot.common.train_utils import load_training_state
 
-        step, self.optimizer, self.scheduler = load_training_state(Path(ckpt_dir), self.optimizer, self.scheduler)
+        step, self.optimizer, self.scheduler = load_training_state(
+            Path(ckpt_dir), self.optimizer, self.scheduler
+        )
         return int(step)
 
 
@@ -87,14 +95,16 @@ def make_learner(policy, policy_cfg) -> Learner:
     return factory(policy_cfg) if callable(factory) else Learner(policy, policy_cfg)
 
 
-def make_sampler(offline, buffer, policy_cfg, p_max: float, seed: int, online_ratio: float | None,
-                 in_memory: bool = False):
+def make_sampler(
+    offline, buffer, policy_cfg, p_max: float, seed: int, online_ratio: float | None, in_memory: bool = False
+):
     """The mixture sampler; with ``online_ratio`` the online share is fixed once the buffer holds episodes;
     ``in_memory``: frames decoded once and held in memory."""
     if online_ratio is None:
         return MixtureSampler(offline, buffer, policy_cfg, p_max, seed=seed, in_memory=in_memory)
-    return FixedRatioSampler(offline, buffer, policy_cfg, p_max, seed=seed, online_ratio=online_ratio,
-                             in_memory=in_memory)
+    return FixedRatioSampler(
+        offline, buffer, policy_cfg, p_max, seed=seed, online_ratio=online_ratio, in_memory=in_memory
+    )
 
 
 class FixedRatioSampler(MixtureSampler):

@@ -68,7 +68,7 @@ def quarter_probabilities(n: int, shares=QUARTER_SHARES) -> np.ndarray:
     total = sum(s for s, g in zip(shares, groups) if len(g))
     for s, g in zip(shares, groups):
         if len(g):
-            p[g.start:g.stop] = s / total / len(g)
+            p[g.start : g.stop] = s / total / len(g)
     return p
 
 
@@ -95,18 +95,27 @@ def _episode_table(dataset) -> tuple[np.ndarray, np.ndarray]:
     starts = np.asarray(eps["dataset_from_index"], np.int64)
     ends = np.asarray(eps["dataset_to_index"], np.int64)
     if getattr(dataset, "episodes", None) is not None:
-        raise ValueError("MixtureSampler reads whole datasets; make an episode subset with `limt-dataset filter`")
+        raise ValueError(
+            "MixtureSampler reads whole datasets; make an episode subset with `limt-dataset filter`"
+        )
     return starts, ends - starts
 
 
 def _imitate_until(info) -> np.ndarray:
     """Per episode of a chunk: its success step if it succeeded (no steps of a failed rollout are imitated)."""
     steps = info.success_steps or (None,) * info.num_episodes
-    return np.asarray([(s if s is not None else length) if ok else 0
-                       for ok, s, length in zip(info.successes, steps, info.lengths)], np.int64)
+    return np.asarray(
+        [
+            (s if s is not None else length) if ok else 0
+            for ok, s, length in zip(info.successes, steps, info.lengths)
+        ],
+        np.int64,
+    )
 
 
-def open_offline_dataset(root: str | Path, policy_config, repo_id: str | None = None, video_backend: str = "pyav"):
+def open_offline_dataset(
+    root: str | Path, policy_config, repo_id: str | None = None, video_backend: str = "pyav"
+):
     """The offline (filtered) dataset with the policy's windows (LeRobot's ``resolve_delta_timestamps``)."""
     from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -114,8 +123,10 @@ def open_offline_dataset(root: str | Path, policy_config, repo_id: str | None = 
 
     root = Path(root).absolute()
     if not (root / "meta" / "info.json").is_file():
-        raise FileNotFoundError(f"--dataset.root {root} is not a LeRobot dataset (no meta/info.json); "
-                                "make D_filtered with `limt-dataset filter --src ... --out ...`")
+        raise FileNotFoundError(
+            f"--dataset.root {root} is not a LeRobot dataset (no meta/info.json); "
+            "make D_filtered with `limt-dataset filter --src ... --out ...`"
+        )
     repo_id = repo_id or f"local/{root.name}"
     meta = LeRobotDatasetMetadata(repo_id, root=root)
     delta = resolve_delta_timestamps(policy_config, meta)
@@ -158,14 +169,25 @@ class MixtureSampler:
             window frame in ``FRAME_ID_KEY``; the same batches as reading them from disk, for the same draws.
     """
 
-    def __init__(self, offline, buffer: OnlineBuffer | None, policy_config, p_max: float, seed: int = 0,
-                 in_memory: bool = False):
+    def __init__(
+        self,
+        offline,
+        buffer: OnlineBuffer | None,
+        policy_config,
+        p_max: float,
+        seed: int = 0,
+        in_memory: bool = False,
+    ):
         self.in_memory = bool(in_memory)
         if self.in_memory and offline.meta.video_keys:
-            log.warning("the offline dataset stores %s as videos: windows are read from disk, not from memory",
-                        offline.meta.video_keys)
+            log.warning(
+                "the offline dataset stores %s as videos: windows are read from disk, not from memory",
+                offline.meta.video_keys,
+            )
             self.in_memory = False
-        self._memory: dict[object, tuple[FrameMemory, int]] = {}  # "offline" / chunk seq -> (frames, id offset)
+        self._memory: dict[
+            object, tuple[FrameMemory, int]
+        ] = {}  # "offline" / chunk seq -> (frames, id offset)
         self._next_id = 0
         self.offline = self._source("offline", offline, *_episode_table(offline))
         if len(self.offline.starts) == 0:
@@ -199,7 +221,9 @@ class MixtureSampler:
 
     @property
     def p_online(self) -> float:
-        return 0.0 if self.buffer is None else p_online(self.buffer.num_episodes, self.buffer.n_max, self.p_max)
+        return (
+            0.0 if self.buffer is None else p_online(self.buffer.num_episodes, self.buffer.n_max, self.p_max)
+        )
 
     def refresh(self) -> None:
         """Re-read the buffer's live episodes (call after each ``append``)."""
@@ -214,8 +238,15 @@ class MixtureSampler:
             if info.seq not in self._opened:
                 self._opened[info.seq] = self.buffer.open_chunk(info.seq, policy_config=self.policy_config)
             n = info.num_episodes - first
-            sources.append(self._source(info.seq, self._opened[info.seq], np.asarray(info.starts[first:], np.int64),
-                                        np.asarray(info.lengths[first:], np.int64), _imitate_until(info)[first:]))
+            sources.append(
+                self._source(
+                    info.seq,
+                    self._opened[info.seq],
+                    np.asarray(info.starts[first:], np.int64),
+                    np.asarray(info.lengths[first:], np.int64),
+                    _imitate_until(info)[first:],
+                )
+            )
             index.extend((len(sources) - 1, e) for e in range(n))
         self._online = sources
         self._online_index = np.asarray(index, np.int64).reshape(-1, 2)

@@ -82,8 +82,20 @@ class OnlineTrainer:
     checkpoint); the envs open in ``run`` and close when it ends.
     """
 
-    def __init__(self, cfg: TrainOnlineConfig, res: Resolved, out: Path, learner: Learner, preprocessor,
-                 postprocessor, buffer: OnlineBuffer, sampler, state: dict | None, step: int, doc_config: dict):
+    def __init__(
+        self,
+        cfg: TrainOnlineConfig,
+        res: Resolved,
+        out: Path,
+        learner: Learner,
+        preprocessor,
+        postprocessor,
+        buffer: OnlineBuffer,
+        sampler,
+        state: dict | None,
+        step: int,
+        doc_config: dict,
+    ):
         self.cfg, self.res, self.out = cfg, res, out
         self.learner, self.policy = learner, learner.policy
         self.preprocessor, self.postprocessor = preprocessor, postprocessor
@@ -102,25 +114,38 @@ class OnlineTrainer:
         its processors and learner, reopen the buffer and build the sampler."""
         from lerobot.utils.random_utils import set_seed
 
-        from limt_lerobot.evaluation import ensure_plugins, load_policy, load_policy_config, make_policy_processors
+        from limt_lerobot.evaluation import (
+            ensure_plugins,
+            load_policy,
+            load_policy_config,
+            make_policy_processors,
+        )
 
         ensure_plugins()
         if cfg.env is None:
-            raise ValueError("train-online needs an env: --env.type=limt_playtable (or another registered EnvConfig)")
+            raise ValueError(
+                "train-online needs an env: --env.type=limt_playtable (or another registered EnvConfig)"
+            )
         if not cfg.dataset.root:
-            raise ValueError("train-online needs the offline (filtered) dataset: --dataset.root=DIR "
-                             "(make it with `limt-dataset filter`)")
+            raise ValueError(
+                "train-online needs the offline (filtered) dataset: --dataset.root=DIR "
+                "(make it with `limt-dataset filter`)"
+            )
         if cfg.output_dir is None:
             cfg.output_dir = Path("outputs/train_online") / time.strftime("%Y-%m-%d/%H-%M-%S")
         out = Path(cfg.output_dir).absolute()
 
         ckpt = find_last_checkpoint(out)
         if ckpt is not None and not cfg.resume:
-            raise FileExistsError(f"{out} already holds a train-online run (checkpoint {ckpt.name}); pass --resume "
-                                  "true to continue it or choose another --output_dir")
+            raise FileExistsError(
+                f"{out} already holds a train-online run (checkpoint {ckpt.name}); pass --resume "
+                "true to continue it or choose another --output_dir"
+            )
         if ckpt is None and any((out / BUFFER_DIR / "chunks").glob("[0-9]*")):
-            raise FileExistsError(f"{out / BUFFER_DIR} holds rollouts but {out}/checkpoints no complete checkpoint: "
-                                  "they belong to another run; choose another --output_dir (or remove that folder)")
+            raise FileExistsError(
+                f"{out / BUFFER_DIR} holds rollouts but {out}/checkpoints no complete checkpoint: "
+                "they belong to another run; choose another --output_dir (or remove that folder)"
+            )
         if ckpt is None and cfg.resume:
             log.warning("--resume: no complete checkpoint in %s; starting from --policy.path", out)
         if ckpt is not None:
@@ -129,8 +154,10 @@ class OnlineTrainer:
             policy_cfg = load_policy_config(policy_path, overrides)
         else:
             if cfg.policy is None or not getattr(cfg.policy, "pretrained_path", None):
-                raise ValueError("train-online fine-tunes a pretrained policy: pass "
-                                 "--policy.path=CHECKPOINT/pretrained_model")
+                raise ValueError(
+                    "train-online fine-tunes a pretrained policy: pass "
+                    "--policy.path=CHECKPOINT/pretrained_model"
+                )
             policy_cfg, policy_path = cfg.policy, Path(cfg.policy.pretrained_path)
         res = resolve(cfg, policy_cfg)
         if hasattr(policy_cfg, "online"):
@@ -157,17 +184,41 @@ class OnlineTrainer:
             step = learner.load(ckpt)  # optimizer and rng state
             log.info("resuming from %s: epoch %d, step %d", ckpt, state["epoch"], step)
 
-        offline = open_offline_dataset(cfg.dataset.root, policy_cfg, cfg.dataset.repo_id, cfg.dataset.video_backend)
-        image_size = int(offline.meta.features[IMAGE_KEY]["shape"][0]) if IMAGE_KEY in offline.meta.features else 64
-        buffer = OnlineBuffer(out / BUFFER_DIR, res.n_max, image_size=image_size,
-                              geometry=getattr(cfg.env, "reward_geometry", None))
-        sampler = make_sampler(offline, buffer, policy_cfg, res.p_max, cfg.seed + 7 + step, learner.online_ratio,
-                               in_memory=in_memory)
-        doc_config = {"resolved": dataclasses.asdict(res), "policy_path": str(cfg.policy.pretrained_path)
-                      if cfg.policy is not None and cfg.policy.pretrained_path else str(policy_path),
-                      "policy_type": policy_cfg.type, "dataset": str(cfg.dataset.root), "seed": cfg.seed,
-                      "uses_online_data": learner.uses_online_data, "online_ratio": learner.online_ratio}
-        return cls(cfg, res, out, learner, preprocessor, postprocessor, buffer, sampler, state, step, doc_config)
+        offline = open_offline_dataset(
+            cfg.dataset.root, policy_cfg, cfg.dataset.repo_id, cfg.dataset.video_backend
+        )
+        image_size = (
+            int(offline.meta.features[IMAGE_KEY]["shape"][0]) if IMAGE_KEY in offline.meta.features else 64
+        )
+        buffer = OnlineBuffer(
+            out / BUFFER_DIR,
+            res.n_max,
+            image_size=image_size,
+            geometry=getattr(cfg.env, "reward_geometry", None),
+        )
+        sampler = make_sampler(
+            offline,
+            buffer,
+            policy_cfg,
+            res.p_max,
+            cfg.seed + 7 + step,
+            learner.online_ratio,
+            in_memory=in_memory,
+        )
+        doc_config = {
+            "resolved": dataclasses.asdict(res),
+            "policy_path": str(cfg.policy.pretrained_path)
+            if cfg.policy is not None and cfg.policy.pretrained_path
+            else str(policy_path),
+            "policy_type": policy_cfg.type,
+            "dataset": str(cfg.dataset.root),
+            "seed": cfg.seed,
+            "uses_online_data": learner.uses_online_data,
+            "online_ratio": learner.online_ratio,
+        }
+        return cls(
+            cfg, res, out, learner, preprocessor, postprocessor, buffer, sampler, state, step, doc_config
+        )
 
     def open_envs(self) -> None:
         """The collection envs (training instructions) and, with ``eval_episodes``, the evaluation envs
@@ -176,16 +227,29 @@ class OnlineTrainer:
 
         cfg, res = self.cfg, self.res
         per_task_max = max(split_counts(res.n_rollout, len(res.tasks)))
-        self.train_envs = TaskEnvs(cfg.env, res.tasks, max(1, min(cfg.envs_per_task, per_task_max)), split="train",
-                                   max_steps=res.episode_steps, use_async_envs=cfg.use_async_envs)
+        self.train_envs = TaskEnvs(
+            cfg.env,
+            res.tasks,
+            max(1, min(cfg.envs_per_task, per_task_max)),
+            split="train",
+            max_steps=res.episode_steps,
+            use_async_envs=cfg.use_async_envs,
+        )
         if cfg.eval_episodes > 0:
-            self.eval_envs = TaskEnvs(cfg.env, res.tasks, min(cfg.eval_envs_per_task or cfg.envs_per_task,
-                                                              cfg.eval_episodes),
-                                      split="val", max_steps=res.eval_steps, use_async_envs=cfg.use_async_envs)
-        self.collector = self.learner.actor(self.train_envs.env_cfg, self.preprocessor, self.postprocessor,
-                                            sample=cfg.rollout_sampling)
-        self.evaluator = self.learner.actor((self.eval_envs or self.train_envs).env_cfg, self.preprocessor,
-                                            self.postprocessor)
+            self.eval_envs = TaskEnvs(
+                cfg.env,
+                res.tasks,
+                min(cfg.eval_envs_per_task or cfg.envs_per_task, cfg.eval_episodes),
+                split="val",
+                max_steps=res.eval_steps,
+                use_async_envs=cfg.use_async_envs,
+            )
+        self.collector = self.learner.actor(
+            self.train_envs.env_cfg, self.preprocessor, self.postprocessor, sample=cfg.rollout_sampling
+        )
+        self.evaluator = self.learner.actor(
+            (self.eval_envs or self.train_envs).env_cfg, self.preprocessor, self.postprocessor
+        )
 
     def close(self) -> None:
         for envs in (self.train_envs, self.eval_envs):
@@ -225,12 +289,18 @@ class OnlineTrainer:
         entry = {"epoch": 0, "step": 0, "buffer_episodes": 0, "p_online": 0.0}
         if cfg.eval_at_start and self.eval_envs is not None:
             entry["eval"] = self.evaluate(self.evaluator, "eval epoch 0 (pretrained)")
-            log.info("epoch 0 (pretrained): multi-task success %.3f %s", entry["eval"]["multi_task"],
-                     _fmt(entry["eval"]["per_task"]))
+            log.info(
+                "epoch 0 (pretrained): multi-task success %.3f %s",
+                entry["eval"]["multi_task"],
+                _fmt(entry["eval"]["per_task"]),
+            )
         if cfg.random_baseline and self.eval_envs is not None:
             self.baseline = self.evaluate(RandomActor(cfg.seed), "eval random policy")
-            log.info("random policy: multi-task success %.3f %s", self.baseline["multi_task"],
-                     _fmt(self.baseline["per_task"]))
+            log.info(
+                "random policy: multi-task success %.3f %s",
+                self.baseline["multi_task"],
+                _fmt(self.baseline["per_task"]),
+            )
         self.history.append(entry)
         self.checkpoint(0)
 
@@ -243,15 +313,28 @@ class OnlineTrainer:
         t0 = time.perf_counter()
         ev = self.evaluate(self.evaluator, f"eval epoch {epoch}")
         times["eval_s"] = time.perf_counter() - t0
-        entry = {"epoch": epoch, "step": self.step, "buffer_episodes": self.buffer.num_episodes,
-                 "p_online": self.sampler.p_online,
-                 "online_sample_share": n_online / max(1, len(rows) * self.res.batch_size),
-                 "rollout_success": rollout_success, "train": _mean_metrics(rows), "eval": ev, "times": times}
+        entry = {
+            "epoch": epoch,
+            "step": self.step,
+            "buffer_episodes": self.buffer.num_episodes,
+            "p_online": self.sampler.p_online,
+            "online_sample_share": n_online / max(1, len(rows) * self.res.batch_size),
+            "rollout_success": rollout_success,
+            "train": _mean_metrics(rows),
+            "eval": ev,
+            "times": times,
+        }
         self.history.append(entry)
-        log.info("epoch %d: multi-task success %s %s | buffer %d, p_online %.3f, loss %.4f, %.2fs/update",
-                 epoch, "n/a" if ev is None else f"{ev['multi_task']:.3f}", "" if ev is None else _fmt(ev["per_task"]),
-                 self.buffer.num_episodes, self.sampler.p_online, entry["train"].get("loss", float("nan")),
-                 times["update_s"])
+        log.info(
+            "epoch %d: multi-task success %s %s | buffer %d, p_online %.3f, loss %.4f, %.2fs/update",
+            epoch,
+            "n/a" if ev is None else f"{ev['multi_task']:.3f}",
+            "" if ev is None else _fmt(ev["per_task"]),
+            self.buffer.num_episodes,
+            self.sampler.p_online,
+            entry["train"].get("loss", float("nan")),
+            times["update_s"],
+        )
         self.checkpoint(epoch)
         return entry
 
@@ -268,20 +351,32 @@ class OnlineTrainer:
         if not self.learner.uses_online_data:
             pass  # the method learns from the offline dataset only (LC-BC): nothing to collect
         elif tag.get("epoch") == epoch:
-            log.info("epoch %d: its %d rollouts reached the buffer before the interruption; keeping them",
-                     epoch, self.buffer.chunks()[-1].num_episodes)
+            log.info(
+                "epoch %d: its %d rollouts reached the buffer before the interruption; keeping them",
+                epoch,
+                self.buffer.chunks()[-1].num_episodes,
+            )
             chunk = self.buffer.chunks()[-1]
             rollout_success = _success_by_task(chunk.tasks, chunk.successes)
         else:
             self.progress(epoch=epoch, phase="collect", step=self.step)
             counts = split_counts(res.n_rollout, len(res.tasks), offset=epoch - 1)
-            rollouts = run_rollouts(self.train_envs, self.collector, counts, res.episode_steps,
-                                    self.cfg.seed + ROLLOUT_SEED_STRIDE * epoch, record=True,
-                                    progress=self.cfg.progress, desc=f"collect epoch {epoch}")
+            rollouts = run_rollouts(
+                self.train_envs,
+                self.collector,
+                counts,
+                res.episode_steps,
+                self.cfg.seed + ROLLOUT_SEED_STRIDE * epoch,
+                record=True,
+                progress=self.cfg.progress,
+                desc=f"collect epoch {epoch}",
+            )
             times["rollout_env_steps"] = int(sum(r.steps for r in rollouts))
             times["collect_s"] = time.perf_counter() - t0
             t1 = time.perf_counter()
-            self.buffer.append(_rollouts_to_episodes(rollouts, epoch), tag={"epoch": epoch, "step": self.step})
+            self.buffer.append(
+                _rollouts_to_episodes(rollouts, epoch), tag={"epoch": epoch, "step": self.step}
+            )
             times["write_s"] = time.perf_counter() - t1
             rollout_success = _success_by_task([r.task for r in rollouts], [r.success for r in rollouts])
         self.sampler.refresh()
@@ -324,17 +419,31 @@ class OnlineTrainer:
 
         if self.eval_envs is None:
             return None
-        r = evaluate(actor, self.eval_envs, self.cfg.eval_episodes, self.res.eval_steps, self.eval_seed,
-                     progress=self.cfg.progress, desc=desc)
+        r = evaluate(
+            actor,
+            self.eval_envs,
+            self.cfg.eval_episodes,
+            self.res.eval_steps,
+            self.eval_seed,
+            progress=self.cfg.progress,
+            desc=desc,
+        )
         return r.as_dict()
 
     def checkpoint(self, epoch: int) -> Path:
         """``checkpoints/<step>`` with the loop state, then the metrics files."""
         self.progress(epoch=epoch, phase="checkpoint", step=self.step)
-        path = save_checkpoint(self.out, self.step, self.policy, self.learner.optimizer, self.preprocessor,
-                               self.postprocessor, {"epoch": epoch, "step": self.step, "history": self.history,
-                                                    "random_baseline": self.baseline}, self.cfg,
-                               learner=self.learner)
+        path = save_checkpoint(
+            self.out,
+            self.step,
+            self.policy,
+            self.learner.optimizer,
+            self.preprocessor,
+            self.postprocessor,
+            {"epoch": epoch, "step": self.step, "history": self.history, "random_baseline": self.baseline},
+            self.cfg,
+            learner=self.learner,
+        )
         if epoch > 0:
             prune_checkpoints(self.out, self.cfg.keep_checkpoints)
         self.write_metrics()
@@ -366,8 +475,19 @@ def train_online(cfg: TrainOnlineConfig) -> dict:
 
 
 def _rollouts_to_episodes(rollouts, epoch: int) -> list[OnlineEpisode]:
-    return [OnlineEpisode(r.images, r.robot_obs, r.scene_obs, r.actions, r.task, r.instruction, r.success,
-                          {"seed": r.seed, "epoch": epoch, "success_step": r.success_step}) for r in rollouts]
+    return [
+        OnlineEpisode(
+            r.images,
+            r.robot_obs,
+            r.scene_obs,
+            r.actions,
+            r.task,
+            r.instruction,
+            r.success,
+            {"seed": r.seed, "epoch": epoch, "success_step": r.success_step},
+        )
+        for r in rollouts
+    ]
 
 
 def _mean_metrics(rows: list[dict]) -> dict:

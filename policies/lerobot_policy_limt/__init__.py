@@ -15,14 +15,22 @@ LeRobot's CLIs import this package automatically (its distribution name starts w
 ``lerobot_policy_``); in a plain script, ``import lerobot_policy_limt`` before ``from_pretrained``.
 """
 
-from .configuration_limt import LIMTConfig
-from .env_playtable import PlayTableEnvConfig  # noqa: F401  (registers limt_playtable)
-from .env_calvin import CalvinEnvConfig  # noqa: F401  (registers calvin; needs calvin_env only to make envs)
-from .modeling_limt import LIMTPolicy
-from .processor_limt import make_limt_pre_post_processors
 from .configuration_lcbc import LCBCConfig
+from .configuration_limt import LIMTConfig
 from .configuration_mbrl_st import MBRLSTConfig
 from .configuration_mtsac import MTSACConfig
+from .env_calvin import CalvinEnvConfig  # noqa: F401  (registers calvin; needs calvin_env only to make envs)
+from .env_playtable import PlayTableEnvConfig  # noqa: F401  (registers limt_playtable)
+from .modeling_limt import LIMTPolicy
+from .processor_limt import make_limt_pre_post_processors
 
-__all__ = ["LIMTConfig", "LIMTPolicy", "make_limt_pre_post_processors", "MTSACConfig", "MBRLSTConfig",
-           "LCBCConfig", "PlayTableEnvConfig", "CalvinEnvConfig"]
+__all__ = [
+    "LIMTConfig",
+    "LIMTPolicy",
+    "make_limt_pre_post_processors",
+    "MTSACConfig",
+    "MBRLSTConfig",
+    "LCBCConfig",
+    "PlayTableEnvConfig",
+    "CalvinEnvConfig",
+]

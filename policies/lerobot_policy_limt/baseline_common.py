@@ -8,7 +8,6 @@ proprioception repeated b times (the critic of SAC also gets the action, repeate
 
 from __future__ import annotations
 
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -18,13 +17,28 @@ from limt_lerobot import scene as S
 from limt_lerobot.data.keys import IMAGE_KEY, REWARD_KEY, SCENE_KEY, STATE_KEY, TASK_ID_KEY
 from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import ResidualMLP
-from limt_lerobot.processing import resize_images
 from limt_lerobot.models.instructions import registry_encoder, training_paraphrases
+from limt_lerobot.processing import resize_images
 
-__all__ = ["ConvEncoder", "InputMLP", "ProprioNorm", "InstructionInput", "observation_inputs",
-           "batch_task_ids", "binarize_gripper",
-           "straight_through_gripper", "env_action", "random_shift", "train_instruction_embeddings", "IMAGE_KEY", "STATE_KEY",
-           "SCENE_KEY", "REWARD_KEY", "TASK_ID_KEY"]
+__all__ = [
+    "ConvEncoder",
+    "InputMLP",
+    "ProprioNorm",
+    "InstructionInput",
+    "observation_inputs",
+    "batch_task_ids",
+    "binarize_gripper",
+    "straight_through_gripper",
+    "env_action",
+    "random_shift",
+    "train_instruction_embeddings",
+    "IMAGE_KEY",
+    "STATE_KEY",
+    "SCENE_KEY",
+    "REWARD_KEY",
+    "TASK_ID_KEY",
+]
+
 
 # ------------------------------------------------------------------------------------------------ instructions
 def train_instruction_embeddings(kind: str) -> Tensor:
@@ -66,8 +80,8 @@ def random_shift(images: Tensor, pad: int) -> Tensor:
     padded = F.pad(images, (pad, pad, pad, pad), mode="replicate")
     ox = torch.randint(0, 2 * pad + 1, (b,), device=images.device)
     oy = torch.randint(0, 2 * pad + 1, (b,), device=images.device)
-    rows = (oy[:, None] + torch.arange(h, device=images.device)[None])  # (B, H)
-    cols = (ox[:, None] + torch.arange(w, device=images.device)[None])  # (B, W)
+    rows = oy[:, None] + torch.arange(h, device=images.device)[None]  # (B, H)
+    cols = ox[:, None] + torch.arange(w, device=images.device)[None]  # (B, W)
     idx_b = torch.arange(b, device=images.device)[:, None, None]
     return padded.permute(0, 2, 3, 1)[idx_b, rows[:, :, None], cols[:, None, :]].permute(0, 3, 1, 2)
 
@@ -100,15 +114,31 @@ class InputMLP(nn.Module):
     """LIMT's actor-critic network shape: [LayerNorm(obs vectors) flattened, Linear(instruction), proprio x b,
     (action x b)] -> ResidualMLP -> ``out_dim``."""
 
-    def __init__(self, num_vectors: int, vector_dim: int, out_dim: int, lang_dim: int = 384, lang_proj_dim: int = 256,
-                 proprio_dim: int = 7, proprio_repeats: int = 10, action_dim: int = 0, action_repeats: int = 10,
-                 hidden_dim: int = 2048, hidden_layers: int = 9):
+    def __init__(
+        self,
+        num_vectors: int,
+        vector_dim: int,
+        out_dim: int,
+        lang_dim: int = 384,
+        lang_proj_dim: int = 256,
+        proprio_dim: int = 7,
+        proprio_repeats: int = 10,
+        action_dim: int = 0,
+        action_repeats: int = 10,
+        hidden_dim: int = 2048,
+        hidden_layers: int = 9,
+    ):
         super().__init__()
         self.proprio_repeats, self.action_repeats = proprio_repeats, action_repeats
         self.action_dim = action_dim
         self.obs_norm = nn.LayerNorm(vector_dim)
         self.lang_proj = nn.Linear(lang_dim, lang_proj_dim)
-        in_dim = num_vectors * vector_dim + lang_proj_dim + proprio_dim * proprio_repeats + action_dim * action_repeats
+        in_dim = (
+            num_vectors * vector_dim
+            + lang_proj_dim
+            + proprio_dim * proprio_repeats
+            + action_dim * action_repeats
+        )
         self.mlp = ResidualMLP(in_dim, hidden_dim, hidden_layers, out_dim)
 
     def forward(self, obs: Tensor, lang: Tensor, proprio: Tensor, action: Tensor | None = None) -> Tensor:
@@ -170,13 +200,16 @@ class InstructionInput(nn.Module):
         return emb
 
 
-def observation_inputs(batch: dict, image_key: str = IMAGE_KEY, image_size: int | None = None
-                       ) -> tuple[Tensor, Tensor, list[str]]:
+def observation_inputs(
+    batch: dict, image_key: str = IMAGE_KEY, image_size: int | None = None
+) -> tuple[Tensor, Tensor, list[str]]:
     """images (B, 3, S, S) at ``image_size``, state (B, D) and B instructions from an acting batch (the last frame
     of a window)."""
     for k in (image_key, STATE_KEY, "task"):
         if k not in batch:
-            raise KeyError(f"the batch lacks {k!r}; acting needs {image_key}, {STATE_KEY} and task (the instruction)")
+            raise KeyError(
+                f"the batch lacks {k!r}; acting needs {image_key}, {STATE_KEY} and task (the instruction)"
+            )
     images, state = batch[image_key], batch[STATE_KEY]
     if images.dim() == 5:
         images, state = images[:, -1], state[:, -1]
@@ -186,7 +219,9 @@ def observation_inputs(batch: dict, image_key: str = IMAGE_KEY, image_size: int 
     if isinstance(texts, str):
         texts = [texts] * images.shape[0]
     if len(texts) != images.shape[0] or any(not t for t in texts):
-        raise ValueError(f"select_action needs one non-empty instruction per observation in batch['task'], got {texts!r}")
+        raise ValueError(
+            f"select_action needs one non-empty instruction per observation in batch['task'], got {texts!r}"
+        )
     return images.float(), state.float(), list(texts)
 
 

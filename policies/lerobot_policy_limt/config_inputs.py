@@ -24,4 +24,4 @@ class FeatureInputs:
 
     def validate_features(self) -> None:
         """A ValueError naming what is missing when the features lack a camera, the state or the action."""
-        self.inputs
+        _ = self.inputs

@@ -30,8 +30,13 @@ class LCBCConfig(FeatureInputs, PreTrainedConfig):
     n_action_steps: int = 1
     image_size: int = 64
     normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.IDENTITY,
-                                 "ENV": NormalizationMode.IDENTITY, "ACTION": NormalizationMode.IDENTITY})
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ENV": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
     # The camera the policy reads (a visual input feature's key); None = the first visual feature. The preprocessor
     # resizes it to image_size; observation.state and action may have any size (read from the features).
     image_key: str | None = None
@@ -59,7 +64,9 @@ class LCBCConfig(FeatureInputs, PreTrainedConfig):
     def __post_init__(self):
         super().__post_init__()
         if self.instruction_encoder not in ("minilm", "task_id"):
-            raise ValueError(f"instruction_encoder must be 'minilm' or 'task_id', got {self.instruction_encoder!r}")
+            raise ValueError(
+                f"instruction_encoder must be 'minilm' or 'task_id', got {self.instruction_encoder!r}"
+            )
         if not 0 < self.action_clip < 1:
             raise ValueError(f"action_clip must be in (0, 1), got {self.action_clip}")
 

@@ -35,34 +35,60 @@ __all__ = ["LIMTConfig", "LEGACY_FIELDS", "migrate_flat_config", "STAGES", "SCEN
 
 # The flat fields of configs written before the nested layout -> their nested path (None: dropped / derived).
 LEGACY_FIELDS: dict[str, str | None] = {
-    "vocab_size": "tokenizer.vocab_size", "tokenizer_embed_dim": "tokenizer.embed_dim",
-    "tokenizer_channels": "tokenizer.channels", "tokenizer_ch_mult": "tokenizer.ch_mult",
-    "tokenizer_res_blocks": "tokenizer.num_res_blocks", "tokenizer_attn_resolutions": "tokenizer.attn_resolutions",
-    "tokenizer_lr": "tokenizer.learning_rate", "tokenizer_batch_size": "tokenizer.batch_size",
-    "perceptual_weight": "tokenizer.perceptual_weight", "perceptual_every": "tokenizer.perceptual_every",
-    "dead_code_reinit": "tokenizer.dead_code_reinit", "foreground_weight": "tokenizer.foreground_weight",
+    "vocab_size": "tokenizer.vocab_size",
+    "tokenizer_embed_dim": "tokenizer.embed_dim",
+    "tokenizer_channels": "tokenizer.channels",
+    "tokenizer_ch_mult": "tokenizer.ch_mult",
+    "tokenizer_res_blocks": "tokenizer.num_res_blocks",
+    "tokenizer_attn_resolutions": "tokenizer.attn_resolutions",
+    "tokenizer_lr": "tokenizer.learning_rate",
+    "tokenizer_batch_size": "tokenizer.batch_size",
+    "perceptual_weight": "tokenizer.perceptual_weight",
+    "perceptual_every": "tokenizer.perceptual_every",
+    "dead_code_reinit": "tokenizer.dead_code_reinit",
+    "foreground_weight": "tokenizer.foreground_weight",
     "tokenizer_background_residual": "tokenizer.background_residual",
-    "instruction_encoder": "language.encoder", "actor_critic_instruction": "language.actor_critic_encoder",
-    "lang_dim": "language.dim", "ac_standardize_instructions": "language.standardize",
-    "instruction_snap": "language.snap", "instruction_snap_by": "language.snap_by",
+    "instruction_encoder": "language.encoder",
+    "actor_critic_instruction": "language.actor_critic_encoder",
+    "lang_dim": "language.dim",
+    "ac_standardize_instructions": "language.standardize",
+    "instruction_snap": "language.snap",
+    "instruction_snap_by": "language.snap_by",
     "ac_instruction_prototype": "language.prototype",
-    "wm_embed_dim": "world_model.embed_dim", "wm_layers": "world_model.num_layers", "wm_heads": "world_model.num_heads",
-    "wm_embed_dropout": "world_model.embed_dropout", "wm_resid_dropout": "world_model.resid_dropout",
-    "wm_attn_dropout": "world_model.attn_dropout", "wm_weight_decay": "world_model.weight_decay",
-    "wm_lr": "world_model.learning_rate", "wm_head_layers": "world_model.head_layers",
-    "reward_loss_weight": "world_model.reward_loss_weight", "proprio_head_weight": "world_model.proprio_head_weight",
+    "wm_embed_dim": "world_model.embed_dim",
+    "wm_layers": "world_model.num_layers",
+    "wm_heads": "world_model.num_heads",
+    "wm_embed_dropout": "world_model.embed_dropout",
+    "wm_resid_dropout": "world_model.resid_dropout",
+    "wm_attn_dropout": "world_model.attn_dropout",
+    "wm_weight_decay": "world_model.weight_decay",
+    "wm_lr": "world_model.learning_rate",
+    "wm_head_layers": "world_model.head_layers",
+    "reward_loss_weight": "world_model.reward_loss_weight",
+    "proprio_head_weight": "world_model.proprio_head_weight",
     "scene_head_weight": "world_model.scene_head_weight",
     "proprio_head_position_only": "world_model.proprio_head_position_only",
-    "wm_slot_embedding": "world_model.slot_embedding", "wm_copy_hint": "world_model.copy_hint",
-    "ac_hidden_layers": "actor_critic.hidden_layers", "ac_width": "actor_critic.hidden_dim", "lam": "actor_critic.lam",
-    "gamma": "actor_critic.gamma", "ac_lr": "actor_critic.learning_rate",
+    "wm_slot_embedding": "world_model.slot_embedding",
+    "wm_copy_hint": "world_model.copy_hint",
+    "ac_hidden_layers": "actor_critic.hidden_layers",
+    "ac_width": "actor_critic.hidden_dim",
+    "lam": "actor_critic.lam",
+    "gamma": "actor_critic.gamma",
+    "ac_lr": "actor_critic.learning_rate",
     "critic_update_interval": "actor_critic.target_update_interval",
-    "proprio_repeats": "actor_critic.proprio_repeats", "entropy_weight": "actor_critic.entropy_weight",
-    "return_normalization": "actor_critic.return_normalization", "bc_weight": "actor_critic.bc_weight",
+    "proprio_repeats": "actor_critic.proprio_repeats",
+    "entropy_weight": "actor_critic.entropy_weight",
+    "return_normalization": "actor_critic.return_normalization",
+    "bc_weight": "actor_critic.bc_weight",
     "ac_batch_size": "actor_critic.batch_size",
-    "plan_samples": "planning.samples", "plan_iterations": "planning.iterations", "plan_elites": "planning.elites",
-    "plan_std": "planning.std", "plan_execute_steps": "planning.execute_steps",
-    "image_tokens": None, "proprio_tokens": None, "wm_batch_size": None,
+    "plan_samples": "planning.samples",
+    "plan_iterations": "planning.iterations",
+    "plan_elites": "planning.elites",
+    "plan_std": "planning.std",
+    "plan_execute_steps": "planning.execute_steps",
+    "image_tokens": None,
+    "proprio_tokens": None,
+    "wm_batch_size": None,
 }
 
 
@@ -187,16 +213,19 @@ class LIMTConfig(PreTrainedConfig):
     def __post_init__(self):
         bad = sorted(set(self.online_frozen) - {"tokenizer", "world_model"})
         if bad:
-            raise ValueError(f"online_frozen may name 'tokenizer' and 'world_model', got {list(self.online_frozen)} "
-                             "(on the command line as JSON: --policy.online_frozen='[\"tokenizer\",\"world_model\"]')")
+            raise ValueError(
+                f"online_frozen may name 'tokenizer' and 'world_model', got {list(self.online_frozen)} "
+                '(on the command line as JSON: --policy.online_frozen=\'["tokenizer","world_model"]\')'
+            )
         super().__post_init__()
         self.planning.check(self.horizon)
         from limt_lerobot.geometry import get_geometry
 
         get_geometry(self.reward_geometry)  # a ValueError names the known geometries
         if len(self.task_weights) != len(self.target_tasks):
-            raise ValueError(f"task_weights has {len(self.task_weights)} entries for {len(self.target_tasks)} target "
-                             "tasks")
+            raise ValueError(
+                f"task_weights has {len(self.task_weights)} entries for {len(self.target_tasks)} target tasks"
+            )
         self.sync_parts()
 
     @staticmethod
@@ -208,18 +237,35 @@ class LIMTConfig(PreTrainedConfig):
         """Set the shapes the parts share from this config and the features (what a user gives for them is
         overwritten: they are not choices)."""
         state_dim, action_dim = self._dims()
-        tok = self.tokenizer = dataclasses.replace(self.tokenizer, image_size=self.image_size, proprio_dim=state_dim)
+        tok = self.tokenizer = dataclasses.replace(
+            self.tokenizer, image_size=self.image_size, proprio_dim=state_dim
+        )
         self.world_model = dataclasses.replace(
-            self.world_model, vocab_size=tok.vocab_size, proprio_vocab_size=tok.vocab_size,
-            image_tokens=tok.num_image_tokens, proprio_tokens=1, action_dim=action_dim, proprio_dim=state_dim,
-            lang_dim=self.language.dim, horizon=self.horizon, context_steps=self.horizon + 1,
-            scene_head_dim=24 if self.world_model.scene_head_weight > 0 else 0, max_grad_norm=self.max_grad_norm,
-            proprio_loss_dim_weights=None if self.world_model.proprio_head_position_only
-            else self.world_model.proprio_loss_dim_weights)
+            self.world_model,
+            vocab_size=tok.vocab_size,
+            proprio_vocab_size=tok.vocab_size,
+            image_tokens=tok.num_image_tokens,
+            proprio_tokens=1,
+            action_dim=action_dim,
+            proprio_dim=state_dim,
+            lang_dim=self.language.dim,
+            horizon=self.horizon,
+            context_steps=self.horizon + 1,
+            scene_head_dim=24 if self.world_model.scene_head_weight > 0 else 0,
+            max_grad_norm=self.max_grad_norm,
+            proprio_loss_dim_weights=None
+            if self.world_model.proprio_head_position_only
+            else self.world_model.proprio_loss_dim_weights,
+        )
         self.actor_critic = dataclasses.replace(
-            self.actor_critic, obs_tokens=tok.num_tokens, token_dim=tok.embed_dim, lang_dim=self.language.dim,
-            proprio_dim=state_dim + (SCENE_PROBE_DIMS if self.ac_scene_input else 0), action_dim=action_dim,
-            max_grad_norm=self.max_grad_norm)
+            self.actor_critic,
+            obs_tokens=tok.num_tokens,
+            token_dim=tok.embed_dim,
+            lang_dim=self.language.dim,
+            proprio_dim=state_dim + (SCENE_PROBE_DIMS if self.ac_scene_input else 0),
+            action_dim=action_dim,
+            max_grad_norm=self.max_grad_norm,
+        )
 
     # ------------------------------------------------------------------ LeRobot contract
     @property
@@ -253,7 +299,9 @@ class LIMTConfig(PreTrainedConfig):
 
     def get_optimizer_preset(self) -> AdamConfig:
         # per-part learning rates live in the parameter groups of LIMTPolicy.get_optim_params()
-        return AdamConfig(lr=self.tokenizer.learning_rate, betas=self.adam_betas, grad_clip_norm=self.max_grad_norm)
+        return AdamConfig(
+            lr=self.tokenizer.learning_rate, betas=self.adam_betas, grad_clip_norm=self.max_grad_norm
+        )
 
     def get_scheduler_preset(self):
         return None
@@ -276,20 +324,32 @@ class LIMTConfig(PreTrainedConfig):
         state = (self.input_features or {}).get(STATE_KEY)
         action = (self.output_features or {}).get("action")
         # before the features are known (or while validate_features has yet to name what is missing): 7 / 7
-        return (int(state.shape[0]) if state is not None else 7), (int(action.shape[0]) if action is not None else 7)
+        return (int(state.shape[0]) if state is not None else 7), (
+            int(action.shape[0]) if action is not None else 7
+        )
 
     def validate_features(self) -> None:
         spec = self.inputs  # raises, naming what is missing
         self.sync_parts()
-        needs_scene = [n for n, on in (("ac_scene_input", self.ac_scene_input),
-                                       ("world_model.scene_head_weight > 0", self.world_model.scene_head_weight > 0),
-                                       ("reward_from_state", self.reward_from_state)) if on]
+        needs_scene = [
+            n
+            for n, on in (
+                ("ac_scene_input", self.ac_scene_input),
+                ("world_model.scene_head_weight > 0", self.world_model.scene_head_weight > 0),
+                ("reward_from_state", self.reward_from_state),
+            )
+            if on
+        ]
         if needs_scene and spec.scene_key is None:
-            raise ValueError(f"LIMT: {', '.join(needs_scene)} need a 24-d scene state (observation.scene_state or "
-                             "observation.environment_state, CALVIN's scene_obs layout), which the features lack")
+            raise ValueError(
+                f"LIMT: {', '.join(needs_scene)} need a 24-d scene state (observation.scene_state or "
+                "observation.environment_state, CALVIN's scene_obs layout), which the features lack"
+            )
         if self.reward_from_state and not spec.registry_state:
-            raise ValueError(f"LIMT: reward_from_state needs {STATE_KEY} to begin with CALVIN's 7 values (TCP position, "
-                             f"euler, gripper width); it has {spec.state_dim}")
+            raise ValueError(
+                f"LIMT: reward_from_state needs {STATE_KEY} to begin with CALVIN's 7 values (TCP position, "
+                f"euler, gripper width); it has {spec.state_dim}"
+            )
 
 
 _decode_dataclass = _draccus_decoding.decode_dataclass

@@ -38,7 +38,13 @@ class MBRLSTConfig(LIMTConfig):
         """The LIMT config of the member for ``task`` (the same fields, one target task)."""
         kw = {f.name: copy.deepcopy(getattr(self, f.name)) for f in dataclasses.fields(LIMTConfig) if f.init}
         n = len(self.target_tasks)
-        kw.update(target_tasks=(task,), task_weights=(1.0,), push_to_hub=False, repo_id=None,
-                  tokenizer=dataclasses.replace(self.tokenizer, batch_size=max(1, math.ceil(self.tokenizer.batch_size / n))))
+        kw.update(
+            target_tasks=(task,),
+            task_weights=(1.0,),
+            push_to_hub=False,
+            repo_id=None,
+            tokenizer=dataclasses.replace(
+                self.tokenizer, batch_size=max(1, math.ceil(self.tokenizer.batch_size / n))
+            ),
+        )
         return LIMTConfig(**kw)
-

@@ -51,8 +51,13 @@ class MTSACConfig(FeatureInputs, PreTrainedConfig):
     image_size: int = 64
     # inputs reach the policy raw: proprioception is standardised inside with the dataset's statistics
     normalization_mapping: dict[str, NormalizationMode] = field(
-        default_factory=lambda: {"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.IDENTITY,
-                                 "ENV": NormalizationMode.IDENTITY, "ACTION": NormalizationMode.IDENTITY})
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.IDENTITY,
+            "ENV": NormalizationMode.IDENTITY,
+            "ACTION": NormalizationMode.IDENTITY,
+        }
+    )
 
     # The camera the policy reads (a visual input feature's key); None = the first visual feature. The preprocessor
     # resizes it to image_size; observation.state and action may have any size (read from the features).
@@ -61,7 +66,12 @@ class MTSACConfig(FeatureInputs, PreTrainedConfig):
     binary_gripper: bool | None = None
     # ------------------------------------------------------------------ observation encoder
     encoder: str = "raw"
-    conv_channels: tuple[int, ...] = (32, 64, 128, 512)  # raw: 4 stride-2 convs, 64 -> 4x4 x 512 (d_enc of LIMT)
+    conv_channels: tuple[int, ...] = (
+        32,
+        64,
+        128,
+        512,
+    )  # raw: 4 stride-2 convs, 64 -> 4x4 x 512 (d_enc of LIMT)
     random_shift: int = 4  # raw: DrQ's pad-and-crop, pixels (0 = off)
     # token: the TokenizerConfig of the pretrained LIMT whose tokenizer this policy holds, as JSON (every field,
     # so a new tokenizer option travels with it); ``mtsac_token_config`` / ``tokenizer_spec_of`` fill it in
@@ -109,14 +119,22 @@ class MTSACConfig(FeatureInputs, PreTrainedConfig):
         if self.encoder not in ENCODERS:
             raise ValueError(f"mtsac encoder must be one of {ENCODERS}, got {self.encoder!r}")
         if self.instruction_encoder not in ("minilm", "task_id"):
-            raise ValueError(f"instruction_encoder must be 'minilm' or 'task_id', got {self.instruction_encoder!r}")
+            raise ValueError(
+                f"instruction_encoder must be 'minilm' or 'task_id', got {self.instruction_encoder!r}"
+            )
         if len(self.task_weights) != len(self.target_tasks):
-            raise ValueError(f"task_weights has {len(self.task_weights)} entries for {len(self.target_tasks)} tasks")
+            raise ValueError(
+                f"task_weights has {len(self.task_weights)} entries for {len(self.target_tasks)} tasks"
+            )
         if self.num_critics < 1 or not 0 < self.target_tau <= 1:
-            raise ValueError(f"need num_critics >= 1 and 0 < target_tau <= 1, got {self.num_critics}, {self.target_tau}")
+            raise ValueError(
+                f"need num_critics >= 1 and 0 < target_tau <= 1, got {self.num_critics}, {self.target_tau}"
+            )
         if self.encoder == "token" and not self.tokenizer_spec:
-            raise ValueError("MT-SAC:token (encoder='token') needs tokenizer_spec, the pretrained LIMT tokenizer's "
-                             "config: build it with lerobot_policy_limt.configuration_mtsac.mtsac_token_config")
+            raise ValueError(
+                "MT-SAC:token (encoder='token') needs tokenizer_spec, the pretrained LIMT tokenizer's "
+                "config: build it with lerobot_policy_limt.configuration_mtsac.mtsac_token_config"
+            )
         if self.online_ratio is not None and not 0 <= self.online_ratio <= 1:
             raise ValueError(f"online_ratio must lie in [0, 1] or be None, got {self.online_ratio}")
 
@@ -154,9 +172,15 @@ def tokenizer_spec_of(limt_config) -> str:
 
 def mtsac_token_config(limt_config, **fields) -> MTSACConfig:
     """An MT-SAC:token config holding a pretrained LIMT's tokenizer config (and its features)."""
-    kw = dict(input_features=dict(limt_config.input_features), output_features=dict(limt_config.output_features),
-              device=limt_config.device, push_to_hub=False, encoder="token", image_size=limt_config.image_size,
-              tokenizer_spec=tokenizer_spec_of(limt_config),
-              tokenizer_source=str(getattr(limt_config, "pretrained_path", None) or "") or None)
+    kw = dict(
+        input_features=dict(limt_config.input_features),
+        output_features=dict(limt_config.output_features),
+        device=limt_config.device,
+        push_to_hub=False,
+        encoder="token",
+        image_size=limt_config.image_size,
+        tokenizer_spec=tokenizer_spec_of(limt_config),
+        tokenizer_source=str(getattr(limt_config, "pretrained_path", None) or "") or None,
+    )
     kw.update(fields)
     return MTSACConfig(**kw)

@@ -22,18 +22,20 @@ from limt_lerobot.frame_memory import FRAME_ID_KEY, FrameMemory
 class DatasetWindows:
     """A LeRobot dataset's windowed keys in memory; ``windows(index)`` is lerobot-train's windowed batch."""
 
-    def __init__(self, root: str | Path, repo_id: str, image_key: str, keys: list[str], image_size: int,
-                 horizon: int):
+    def __init__(
+        self, root: str | Path, repo_id: str, image_key: str, keys: list[str], image_size: int, horizon: int
+    ):
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         ds = LeRobotDataset(repo_id, root=root, video_backend="pyav")
         if ds.meta.video_keys:
-            raise ValueError(f"cache_dataset reads image frames stored in the dataset; {ds.meta.video_keys} are videos "
-                             "(train without --policy.cache_dataset)")
+            raise ValueError(
+                f"cache_dataset reads image frames stored in the dataset; {ds.meta.video_keys} are videos "
+                "(train without --policy.cache_dataset)"
+            )
         self.image_key = image_key
         self.memory = FrameMemory(ds, [image_key, *keys], image_size=image_size)
-        self.delta = {k: list(range(horizon + 1)) for k in self.memory.keys
-                      if k == image_key or k in keys}
+        self.delta = {k: list(range(horizon + 1)) for k in self.memory.keys if k == image_key or k in keys}
 
     def __len__(self) -> int:
         return len(self.memory)
@@ -80,7 +82,9 @@ class TokenCache:
             miss = (~hit).nonzero().flatten()
             uniq, first = np.unique(flat[miss].numpy(), return_index=True)
             pos = miss[torch.as_tensor(first)]
-            tok = tokenize(images.flatten(0, 1)[pos.to(images.device)], state.flatten(0, 1)[pos.to(state.device)])
+            tok = tokenize(
+                images.flatten(0, 1)[pos.to(images.device)], state.flatten(0, 1)[pos.to(state.device)]
+            )
             self._grow(int(flat.max()) + 1, tok.shape[-1])
             u = torch.as_tensor(uniq)
             self.tokens[u], self.version[u], self.checksum[u] = tok.cpu(), version, sums[pos]

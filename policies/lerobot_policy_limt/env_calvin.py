@@ -63,17 +63,29 @@ class CalvinEnvConfig(PlayTableEnvConfig):
         unknown = [t for t in names if t not in CALVIN_TASKS]
         if unknown or not names:
             contact = [t for t in unknown if t in ALL_TASKS]
-            why = (f" ({', '.join(contact)}: CALVIN decides their success with contact information, which the scene "
-                   "state does not carry)" if contact else "")
-            raise ValueError(f"env.task={self.task!r}: unknown CALVIN task(s) {unknown}{why}; use 'multi', one of "
-                             f"{', '.join(CALVIN_TASKS)}, or a comma-separated list")
+            why = (
+                f" ({', '.join(contact)}: CALVIN decides their success with contact information, which the scene "
+                "state does not carry)"
+                if contact
+                else ""
+            )
+            raise ValueError(
+                f"env.task={self.task!r}: unknown CALVIN task(s) {unknown}{why}; use 'multi', one of "
+                f"{', '.join(CALVIN_TASKS)}, or a comma-separated list"
+            )
         return names
 
     def gym_kwargs_for(self, task: str) -> dict:
-        return {**super().gym_kwargs_for(task), "data_path": self.data_path, "use_egl": self.use_egl,
-                "render_size": self.render_size}
+        return {
+            **super().gym_kwargs_for(task),
+            "data_path": self.data_path,
+            "use_egl": self.use_egl,
+            "render_size": self.render_size,
+        }
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+    def create_envs(
+        self, n_envs: int, use_async_envs: bool = False
+    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         require_calvin_env()  # the install instructions, before any vector env starts
         resolve_data_path(self.data_path)  # a wrong assets path, named, before any vector env starts
         if n_envs < 1:

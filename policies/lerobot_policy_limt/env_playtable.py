@@ -61,7 +61,9 @@ class PlayTableEnvConfig(EnvConfig):
     )
 
     def __post_init__(self):
-        self.features["pixels"] = PolicyFeature(type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3))
+        self.features["pixels"] = PolicyFeature(
+            type=FeatureType.VISUAL, shape=(self.image_size, self.image_size, 3)
+        )
         self.task_names()  # validate early, with the list of known tasks
 
     @property
@@ -87,8 +89,10 @@ class PlayTableEnvConfig(EnvConfig):
             names = tuple(t.strip() for t in str(self.task).split(",") if t.strip())
         unknown = [t for t in names if t not in PLAY_TASKS]
         if unknown or not names:
-            raise ValueError(f"env.task={self.task!r}: unknown play-table task(s) {unknown}; use 'multi', one of "
-                             f"{', '.join(PLAY_TASKS)}, or a comma-separated list")
+            raise ValueError(
+                f"env.task={self.task!r}: unknown play-table task(s) {unknown}; use 'multi', one of "
+                f"{', '.join(PLAY_TASKS)}, or a comma-separated list"
+            )
         return names
 
     def gym_kwargs_for(self, task: str) -> dict:
@@ -105,7 +109,9 @@ class PlayTableEnvConfig(EnvConfig):
     def gym_kwargs(self) -> dict:
         return self.gym_kwargs_for(self.task_names()[0])
 
-    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+    def create_envs(
+        self, n_envs: int, use_async_envs: bool = False
+    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
         if n_envs < 1:
             raise ValueError(f"n_envs must be >= 1, got {n_envs!r}")
         use_async = use_async_envs and n_envs > 1

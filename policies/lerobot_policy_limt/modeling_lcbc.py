@@ -42,16 +42,26 @@ class LCBCPolicy(PreTrainedPolicy):
         self.proprio = ProprioNorm(dataset_stats, spec.state_dim)
         self.instructions = InstructionInput(c.instruction_encoder, c.standardize_instructions, c.lang_dim)
         self.encoder = ConvEncoder(tuple(c.conv_channels), c.image_size)
-        self.actor = InputMLP(self.encoder.num_vectors, self.encoder.dim, 2 * self.action_dim, c.lang_dim,
-                              c.lang_proj_dim, proprio_dim=spec.state_dim, proprio_repeats=c.proprio_repeats, hidden_dim=c.hidden_dim,
-                              hidden_layers=c.hidden_layers)
+        self.actor = InputMLP(
+            self.encoder.num_vectors,
+            self.encoder.dim,
+            2 * self.action_dim,
+            c.lang_dim,
+            c.lang_proj_dim,
+            proprio_dim=spec.state_dim,
+            proprio_repeats=c.proprio_repeats,
+            hidden_dim=c.hidden_dim,
+            hidden_layers=c.hidden_layers,
+        )
         nn.init.zeros_(self.actor.mlp.out.weight)
         nn.init.zeros_(self.actor.mlp.out.bias)
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
         self.reset()
 
     def get_optim_params(self):
-        return [{"params": list(self.encoder.parameters()) + list(self.actor.parameters()), "lr": self.config.lr}]
+        return [
+            {"params": list(self.encoder.parameters()) + list(self.actor.parameters()), "lr": self.config.lr}
+        ]
 
     def reset(self):
         self._action_queue = deque(maxlen=self.config.n_action_steps)
@@ -75,8 +85,9 @@ class LCBCPolicy(PreTrainedPolicy):
         state, action = batch[STATE_KEY].float(), batch["action"].float()
         ids = batch_tasks(batch, state.device).ids if c.instruction_encoder == "task_id" else None
         if images.dim() == 5:  # windows (another policy's delta indices): every valid frame is a sample
-            valid = ~batch.get(f"{STATE_KEY}_is_pad", torch.zeros(images.shape[:2], dtype=torch.bool,
-                                                                    device=images.device))
+            valid = ~batch.get(
+                f"{STATE_KEY}_is_pad", torch.zeros(images.shape[:2], dtype=torch.bool, device=images.device)
+            )
             k = images.shape[1]
             texts = [t for t in batch["task"] for _ in range(k)]
             keep = valid.flatten().tolist()
@@ -94,8 +105,12 @@ class LCBCPolicy(PreTrainedPolicy):
         if not torch.isfinite(nll):
             raise FloatingPointError(f"LC-BC: the loss became {nll.item()} at update {int(self.train_step)}")
         mse = ((d.mode().detach() - action.reshape(-1, self.action_dim)) ** 2).mean()
-        return nll, {"loss": nll.item(), "bc_nll": nll.item(), "bc_mode_mse": mse.item(),
-                     "train_step": float(int(self.train_step))}
+        return nll, {
+            "loss": nll.item(),
+            "bc_nll": nll.item(),
+            "bc_mode_mse": mse.item(),
+            "train_step": float(int(self.train_step)),
+        }
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], **kwargs) -> Tensor:

@@ -25,8 +25,17 @@ from .configuration_limt import LIMTConfig
 from .dataset_cache import FRAME_ID_KEY, TokenCache
 
 log = logging.getLogger(__name__)
-LEGACY_TOP_LEVEL = ("tokenizer.", "world_model.", "actor_critic.", "scene_probe.", "proprio_mean", "proprio_std",
-                    "instruction_stats_set", "scene_mean", "scene_std")
+LEGACY_TOP_LEVEL = (
+    "tokenizer.",
+    "world_model.",
+    "actor_critic.",
+    "scene_probe.",
+    "proprio_mean",
+    "proprio_std",
+    "instruction_stats_set",
+    "scene_mean",
+    "scene_std",
+)
 
 
 class LIMTPolicy(PreTrainedPolicy):
@@ -39,8 +48,11 @@ class LIMTPolicy(PreTrainedPolicy):
         self.config = config
         self.spec = spec = config.inputs
         stats = dataset_stats or {}
-        self.model = LIMTModel(config, proprio_stats=stats.get(STATE_KEY),
-                               scene_stats=stats.get(spec.scene_key) if spec.scene_key else None)
+        self.model = LIMTModel(
+            config,
+            proprio_stats=stats.get(STATE_KEY),
+            scene_stats=stats.get(spec.scene_key) if spec.scene_key else None,
+        )
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
         self._dataset_meta = dataset_meta
         # why relabeling / D_filtered are off for the training dataset (None: on, or no dataset to judge by)
@@ -75,7 +87,9 @@ class LIMTPolicy(PreTrainedPolicy):
 
     def reset(self):
         c = self.config
-        self._action_queue = deque(maxlen=max(c.n_action_steps, c.planning.execute_steps if c.planning.samples else 1))
+        self._action_queue = deque(
+            maxlen=max(c.n_action_steps, c.planning.execute_steps if c.planning.samples else 1)
+        )
 
     def update(self):
         """Called by lerobot-train (and the online learner) after every optimiser step."""
@@ -91,11 +105,20 @@ class LIMTPolicy(PreTrainedPolicy):
             batch = self._cached_windows(batch)
         mb = self.model_batch(batch)
         ids = batch.get(FRAME_ID_KEY)
-        if ids is not None and ids.shape == mb.valid.shape and stage != "tokenizer" \
-                and not self.model.tokenizer_trains(stage):
+        if (
+            ids is not None
+            and ids.shape == mb.valid.shape
+            and stage != "tokenizer"
+            and not self.model.tokenizer_trains(stage)
+        ):
             model = self.model
-            mb.tokens = self._token_cache.tokens_for(ids, self._tokenizer_version, mb.images, mb.state,
-                                                     lambda im, st: model.tokenize(im, model.normalize_proprio(st)))
+            mb.tokens = self._token_cache.tokens_for(
+                ids,
+                self._tokenizer_version,
+                mb.images,
+                mb.state,
+                lambda im, st: model.tokenize(im, model.normalize_proprio(st)),
+            )
         loss, metrics = self.model.compute_loss(mb, stage, update=int(self.train_step))
         metrics.update({"stage": float(STAGES.index(stage)), "train_step": float(int(self.train_step))})
         return loss, metrics
@@ -125,27 +148,46 @@ class LIMTPolicy(PreTrainedPolicy):
         if off:
             self._notice("relabel", f"relabeling, D_filtered and directive relabeling are off: {off}")
         imitate = batch.get(IMITATE_KEY)
-        return LIMTBatch(state=state.float(), actions=actions.float(), valid=valid, action_valid=action_valid,
-                         texts=list(batch["task"]), task_ids=tasks.ids, relabel_off=off, images=images.float(),
-                         rewards=rewards, scene=None if scene is None else scene.float(),
-                         imitate=None if imitate is None else imitate.reshape(b, -1).bool())
+        return LIMTBatch(
+            state=state.float(),
+            actions=actions.float(),
+            valid=valid,
+            action_valid=action_valid,
+            texts=list(batch["task"]),
+            task_ids=tasks.ids,
+            relabel_off=off,
+            images=images.float(),
+            rewards=rewards,
+            scene=None if scene is None else scene.float(),
+            imitate=None if imitate is None else imitate.reshape(b, -1).bool(),
+        )
 
     def _cached_windows(self, batch: dict) -> dict:
         if "index" not in batch:
-            raise KeyError("cache_dataset reads each sample's window by its frame index: the batch has no 'index' "
-                           "(LeRobot datasets provide it)")
+            raise KeyError(
+                "cache_dataset reads each sample's window by its frame index: the batch has no 'index' "
+                "(LeRobot datasets provide it)"
+            )
         if self._cache is None:
             meta = self._dataset_meta
             if meta is None or getattr(meta, "root", None) is None:
-                raise ValueError("cache_dataset needs the training dataset's metadata (lerobot-train passes it to the "
-                                 "policy); call policy.attach_dataset(meta) first")
+                raise ValueError(
+                    "cache_dataset needs the training dataset's metadata (lerobot-train passes it to the "
+                    "policy); call policy.attach_dataset(meta) first"
+                )
             from .dataset_cache import DatasetWindows
 
             keys = [STATE_KEY, "action", REWARD_KEY, TASK_ID_KEY, IMITATE_KEY]
             if self.spec.scene_key:
                 keys.append(self.spec.scene_key)
-            self._cache = DatasetWindows(meta.root, meta.repo_id, self.spec.image_key, keys, self.config.image_size,
-                                         self.config.horizon)
+            self._cache = DatasetWindows(
+                meta.root,
+                meta.repo_id,
+                self.spec.image_key,
+                keys,
+                self.config.image_size,
+                self.config.horizon,
+            )
         return self._cache.windows(batch["index"], self.model.proprio_mean.device)
 
     @property
@@ -168,7 +210,8 @@ class LIMTPolicy(PreTrainedPolicy):
             raise KeyError(
                 f"LIMT: the batch lacks {missing}; the policy reads {self.spec.image_key} (its camera), {STATE_KEY}, "
                 f"action, {REWARD_KEY} (or a scene state to compute it from) and task (the instruction). "
-                f"Batch keys: {sorted(k for k in batch if not k.endswith('_is_pad'))}")
+                f"Batch keys: {sorted(k for k in batch if not k.endswith('_is_pad'))}"
+            )
 
     def _notice(self, key: str, message: str) -> None:
         """Log ``message`` once per policy (a switched-off option, not an error)."""
@@ -183,7 +226,9 @@ class LIMTPolicy(PreTrainedPolicy):
         if not tasks.registry:
             return f"the batch's tasks are not in the task registry (they come from {tasks.source})"
         if scene is None:
-            return "the batch has no 24-d scene state (observation.scene_state / observation.environment_state)"
+            return (
+                "the batch has no 24-d scene state (observation.scene_state / observation.environment_state)"
+            )
         if not self.spec.registry_state:
             return f"{STATE_KEY} has {self.spec.state_dim} values, not CALVIN's 7 TCP/gripper values first"
         return None
@@ -200,10 +245,14 @@ class LIMTPolicy(PreTrainedPolicy):
         if isinstance(texts, str):
             texts = [texts] * images.shape[0]
         if len(texts) != images.shape[0] or any(not t for t in texts):
-            raise ValueError(f"LIMT.select_action needs one non-empty instruction per observation in batch['task'], "
-                             f"got {texts!r}")
+            raise ValueError(
+                f"LIMT.select_action needs one non-empty instruction per observation in batch['task'], "
+                f"got {texts!r}"
+            )
         ids = None
-        if TASK_ID_KEY in batch or TASK_INDEX_KEY in batch:  # task-id encoders: ids given with the observation
+        if (
+            TASK_ID_KEY in batch or TASK_INDEX_KEY in batch
+        ):  # task-id encoders: ids given with the observation
             ids = batch_tasks({**batch, "task": list(texts)}).ids
         return self.model.act(images, state, list(texts), ids, sample=kwargs.get("sample", False))
 
@@ -224,16 +273,22 @@ class LIMTPolicy(PreTrainedPolicy):
             log.warning("LIMT checkpoint: missing %s, unexpected %s", missing, unexpected)
         return model
 
-    def generate_model_card(self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None, **kwargs):
+    def generate_model_card(
+        self, dataset_repo_id, model_type, license, tags, cfg=None, dataset_meta=None, **kwargs
+    ):
         from .hub import make_model_card
 
-        return make_model_card(self.config, dataset_repo_id, license, tags, cfg=cfg, dataset_meta=dataset_meta)
+        return make_model_card(
+            self.config, dataset_repo_id, license, tags, cfg=cfg, dataset_meta=dataset_meta
+        )
 
     def push_model_to_hub(self, cfg, peft_model=None, state_dict=None, dataset_meta=None):
         from .hub import hub_errors_as_messages
 
         with hub_errors_as_messages(self.config.repo_id):
-            return super().push_model_to_hub(cfg, peft_model=peft_model, state_dict=state_dict, dataset_meta=dataset_meta)
+            return super().push_model_to_hub(
+                cfg, peft_model=peft_model, state_dict=state_dict, dataset_meta=dataset_meta
+            )
 
 
 def _check_dataset(config: LIMTConfig, spec, dataset_meta) -> str | None:
@@ -246,5 +301,8 @@ def _check_dataset(config: LIMTConfig, spec, dataset_meta) -> str | None:
     names = list(tasks.index) if tasks is not None else []
     reason = relabel_unavailable(spec, dataset_meta.features, names, "LIMT")
     if reason:
-        log.warning("LIMT: relabeling and D_filtered are off (the dataset's own rewards and tasks are used): %s", reason)
+        log.warning(
+            "LIMT: relabeling and D_filtered are off (the dataset's own rewards and tasks are used): %s",
+            reason,
+        )
     return reason

@@ -4,15 +4,14 @@
 import torch
 import torch.nn as nn
 from lerobot.policies.pretrained import PreTrainedPolicy
-from .modeling_limt import LIMTPolicy
 from torch import Tensor
 
-from limt_lerobot.tasks import task_index, task_of_instruction
-
 from limt_lerobot.features import batch_tasks
+from limt_lerobot.tasks import task_index, task_of_instruction
 
 from .baseline_common import observation_inputs
 from .configuration_mbrl_st import MBRLSTConfig
+from .modeling_limt import LIMTPolicy
 
 
 def _sub_batch(batch: dict, idx: Tensor, size: int) -> dict:
@@ -37,8 +36,9 @@ class MBRLSTPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
-        self.members = nn.ModuleList(LIMTPolicy(config.member_config(t), dataset_stats=dataset_stats)
-                                     for t in config.target_tasks)
+        self.members = nn.ModuleList(
+            LIMTPolicy(config.member_config(t), dataset_stats=dataset_stats) for t in config.target_tasks
+        )
         # one instruction encoder for all members (MiniLM loads once), not part of the checkpoint
         self.__dict__["_encoders"] = {}
         for m in self.members:
@@ -99,8 +99,10 @@ class MBRLSTPolicy(PreTrainedPolicy):
         for text in texts:
             name = task_of_instruction(text)
             if name not in self.config.target_tasks:
-                raise ValueError(f"MBRL-ST has one model per target task {self.config.target_tasks}; the instruction "
-                                 f"{text!r} belongs to {name!r}")
+                raise ValueError(
+                    f"MBRL-ST has one model per target task {self.config.target_tasks}; the instruction "
+                    f"{text!r} belongs to {name!r}"
+                )
             route.append(self.config.target_tasks.index(name))
         route = torch.tensor(route)
         out = None

@@ -18,13 +18,12 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
 from limt_lerobot.data import check_training_dataset
+from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import TanhNormal
+from limt_lerobot.models.instructions import relabel_goals
 from limt_lerobot.processing import resize_images
 from limt_lerobot.rewards import reward_torch
 from limt_lerobot.tasks import task_index
-
-from limt_lerobot.features import batch_tasks
-from limt_lerobot.models.instructions import relabel_goals
 
 from .baseline_common import (
     REWARD_KEY,
@@ -33,8 +32,8 @@ from .baseline_common import (
     InputMLP,
     InstructionInput,
     ProprioNorm,
-    env_action,
     acting_task_ids,
+    env_action,
     observation_inputs,
     random_shift,
     straight_through_gripper,
@@ -68,11 +67,21 @@ class MTSACPolicy(PreTrainedPolicy):
             self.tokenizer = Tokenizer(c.tokenizer_config()).requires_grad_(False)
             self.encoder = self.target_encoder = None
             k, d = self.tokenizer.num_tokens, self.tokenizer.config.embed_dim
-        net = dict(num_vectors=k, vector_dim=d, lang_dim=c.lang_dim, lang_proj_dim=c.lang_proj_dim,
-                   proprio_dim=spec.state_dim, proprio_repeats=c.proprio_repeats, hidden_dim=c.hidden_dim, hidden_layers=c.hidden_layers)
+        net = dict(
+            num_vectors=k,
+            vector_dim=d,
+            lang_dim=c.lang_dim,
+            lang_proj_dim=c.lang_proj_dim,
+            proprio_dim=spec.state_dim,
+            proprio_repeats=c.proprio_repeats,
+            hidden_dim=c.hidden_dim,
+            hidden_layers=c.hidden_layers,
+        )
         self.actor = InputMLP(out_dim=2 * self.action_dim, **net)
-        self.critics = nn.ModuleList(InputMLP(out_dim=1, action_dim=self.action_dim, action_repeats=c.action_repeats, **net)
-                                     for _ in range(c.num_critics))
+        self.critics = nn.ModuleList(
+            InputMLP(out_dim=1, action_dim=self.action_dim, action_repeats=c.action_repeats, **net)
+            for _ in range(c.num_critics)
+        )
         nn.init.zeros_(self.actor.mlp.out.weight)
         nn.init.zeros_(self.actor.mlp.out.bias)
         self.target_critics = copy.deepcopy(self.critics).requires_grad_(False)
@@ -87,10 +96,14 @@ class MTSACPolicy(PreTrainedPolicy):
     # ------------------------------------------------------------------ LeRobot API
     def get_optim_params(self) -> list[dict]:
         c = self.config
-        critic = list(self.critics.parameters()) + (list(self.encoder.parameters()) if self.encoder is not None else [])
-        return [{"params": critic, "lr": c.critic_lr},
-                {"params": list(self.actor.parameters()), "lr": c.actor_lr},
-                {"params": [self.log_alpha], "lr": c.temperature_lr}]
+        critic = list(self.critics.parameters()) + (
+            list(self.encoder.parameters()) if self.encoder is not None else []
+        )
+        return [
+            {"params": critic, "lr": c.critic_lr},
+            {"params": list(self.actor.parameters()), "lr": c.actor_lr},
+            {"params": [self.log_alpha], "lr": c.temperature_lr},
+        ]
 
     def reset(self):
         self._action_queue = deque(maxlen=self.config.n_action_steps)
@@ -118,11 +131,20 @@ class MTSACPolicy(PreTrainedPolicy):
         """MT-SAC:token: take a pretrained LIMT's tokenizer (weights and proprio statistics), frozen."""
         if self.tokenizer is None:
             raise ValueError("copy_tokenizer_from needs encoder='token'")
-        mine, theirs = json.loads(self.config.tokenizer_spec), json.loads(tokenizer_spec_of(limt_policy.config))
-        diff = {k: (mine.get(k), theirs.get(k)) for k in sorted(set(mine) | set(theirs)) if mine.get(k) != theirs.get(k)}
+        mine, theirs = (
+            json.loads(self.config.tokenizer_spec),
+            json.loads(tokenizer_spec_of(limt_policy.config)),
+        )
+        diff = {
+            k: (mine.get(k), theirs.get(k))
+            for k in sorted(set(mine) | set(theirs))
+            if mine.get(k) != theirs.get(k)
+        }
         if diff:
-            raise ValueError(f"the MT-SAC tokenizer config differs from the LIMT checkpoint's: {diff}; build the "
-                             "config with lerobot_policy_limt.configuration_mtsac.mtsac_token_config(limt_config)")
+            raise ValueError(
+                f"the MT-SAC tokenizer config differs from the LIMT checkpoint's: {diff}; build the "
+                "config with lerobot_policy_limt.configuration_mtsac.mtsac_token_config(limt_config)"
+            )
         self.tokenizer.load_state_dict(limt_policy.tokenizer.state_dict())
         self.proprio.mean.copy_(limt_policy.model.proprio_mean)
         self.proprio.std.copy_(limt_policy.model.proprio_std)
@@ -142,7 +164,9 @@ class MTSACPolicy(PreTrainedPolicy):
         log_std = c.log_std_min + 0.5 * (c.log_std_max - c.log_std_min) * (torch.tanh(log_std) + 1)
         return TanhNormal(mean, log_std.exp())
 
-    def q_values(self, obs: Tensor, lang: Tensor, proprio_n: Tensor, action: Tensor, target: bool = False) -> Tensor:
+    def q_values(
+        self, obs: Tensor, lang: Tensor, proprio_n: Tensor, action: Tensor, target: bool = False
+    ) -> Tensor:
         """(num_critics, B) Q-values of ``action`` (the gripper binarised straight-through)."""
         nets = self.target_critics if target else self.critics
         a = straight_through_gripper(action) if self.config.gripper_is_binary else action
@@ -158,33 +182,41 @@ class MTSACPolicy(PreTrainedPolicy):
         c = self.config
         for k in (self.spec.image_key, STATE_KEY, "action", REWARD_KEY, "task"):
             if k not in batch:
-                raise KeyError(f"MT-SAC: the batch lacks {k!r}; train with windows of 2 frames (delta indices "
-                               f"[0, 1]) from a dataset in the data contract. Keys: {sorted(batch)}")
+                raise KeyError(
+                    f"MT-SAC: the batch lacks {k!r}; train with windows of 2 frames (delta indices "
+                    f"[0, 1]) from a dataset in the data contract. Keys: {sorted(batch)}"
+                )
         images, state = batch[self.spec.image_key], batch[STATE_KEY]
         if images.dim() != 5 or images.shape[1] < 2:
             raise ValueError(f"MT-SAC needs (B, 2, 3, S, S) windows (s_t, s_t+1), got {tuple(images.shape)}")
         b = images.shape[0]
-        valid = ~batch.get(f"{STATE_KEY}_is_pad", torch.zeros(state.shape[:2], dtype=torch.bool,
-                                                                 device=state.device))[:, 1]
+        valid = ~batch.get(
+            f"{STATE_KEY}_is_pad", torch.zeros(state.shape[:2], dtype=torch.bool, device=state.device)
+        )[:, 1]
         action = batch["action"].reshape(b, -1, self.action_dim)[:, 0].float()
         reward = batch[REWARD_KEY].reshape(b, -1)[:, 0].float()
         tasks = batch_tasks(batch, state.device)
         scene_key = self.spec.scene_key
         if tasks.registry and scene_key in batch and self.spec.registry_state:
-            task_ids, texts, swapped = relabel_goals(tasks.ids, list(batch["task"]), self._target_ids,
-                                                     self._task_weights, c.relabel_probability)
+            task_ids, texts, swapped = relabel_goals(
+                tasks.ids, list(batch["task"]), self._target_ids, self._task_weights, c.relabel_probability
+            )
         else:  # tasks the registry does not know, or no scene state to recompute rewards from: own goals, own rewards
             task_ids, texts = tasks.ids, list(batch["task"])
             swapped = torch.zeros_like(task_ids, dtype=torch.bool)
         if bool(swapped.any()):
             scene = batch[scene_key].float()
-            r_new = reward_torch(task_ids, state[:, 1, :7].float(), scene[:, 1], scene[:, 0], c.reward_geometry)
+            r_new = reward_torch(
+                task_ids, state[:, 1, :7].float(), scene[:, 1], scene[:, 0], c.reward_geometry
+            )
             reward = torch.where(swapped, r_new, reward)
         lang = self.instructions(texts, task_ids)
         pro0, pro1 = self.proprio(state[:, 0]), self.proprio(state[:, 1])
         images = resize_images(images, c.image_size)  # the preprocessor resizes; a direct caller may not have
         img0, img1 = images[:, 0].float(), images[:, 1].float()
-        if self.encoder is not None and self.training:  # DrQ: one random shift per frame, shared by both encoders
+        if (
+            self.encoder is not None and self.training
+        ):  # DrQ: one random shift per frame, shared by both encoders
             img0, img1 = random_shift(img0, c.random_shift), random_shift(img1, c.random_shift)
         obs0 = self.observe(img0, pro0)
         with torch.no_grad():
@@ -214,14 +246,24 @@ class MTSACPolicy(PreTrainedPolicy):
 
         loss = critic_loss + actor_loss + alpha_loss
         if not torch.isfinite(loss):
-            raise FloatingPointError(f"MT-SAC: the loss became {loss.item()} at update {int(self.train_step)} "
-                                     f"(critic {critic_loss.item()}, actor {actor_loss.item()}); lower the learning rates")
-        metrics = {"loss": loss.item(), "critic_loss": critic_loss.item(), "actor_loss": actor_loss.item(),
-                   "temperature_loss": alpha_loss.item(), "q_mean": float((q.detach().mean(0) * w).sum() / n),
-                   "target_q_mean": float((y * w).sum() / n), "reward_mean": float((reward * w).sum() / n),
-                   "entropy": float((-logp0.detach() * w).sum() / n), "temperature": float(alpha.detach().mean()),
-                   "relabeled_frac": float(swapped.float().mean()), "valid_frac": float(w.mean()),
-                   "train_step": float(int(self.train_step))}
+            raise FloatingPointError(
+                f"MT-SAC: the loss became {loss.item()} at update {int(self.train_step)} "
+                f"(critic {critic_loss.item()}, actor {actor_loss.item()}); lower the learning rates"
+            )
+        metrics = {
+            "loss": loss.item(),
+            "critic_loss": critic_loss.item(),
+            "actor_loss": actor_loss.item(),
+            "temperature_loss": alpha_loss.item(),
+            "q_mean": float((q.detach().mean(0) * w).sum() / n),
+            "target_q_mean": float((y * w).sum() / n),
+            "reward_mean": float((reward * w).sum() / n),
+            "entropy": float((-logp0.detach() * w).sum() / n),
+            "temperature": float(alpha.detach().mean()),
+            "relabeled_frac": float(swapped.float().mean()),
+            "valid_frac": float(w.mean()),
+            "train_step": float(int(self.train_step)),
+        }
         return loss, metrics
 
     # ------------------------------------------------------------------ acting
@@ -253,4 +295,3 @@ class _frozen:
     def __exit__(self, *exc):
         for p in self.params:
             p.requires_grad_(True)
-

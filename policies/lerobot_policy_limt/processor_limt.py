@@ -20,5 +20,8 @@ from .configuration_limt import LIMTConfig
 
 def make_limt_pre_post_processors(
     config: LIMTConfig, dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None, **kwargs
-) -> tuple[PolicyProcessorPipeline[dict[str, Any], dict[str, Any]], PolicyProcessorPipeline[PolicyAction, PolicyAction]]:
+) -> tuple[
+    PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
+    PolicyProcessorPipeline[PolicyAction, PolicyAction],
+]:
     return make_pre_post_processors(config, dataset_stats, config.image_size, [config.inputs.image_key])
