@@ -32,7 +32,7 @@ def run(tasks, trials: int, noise: float, seed: int, max_steps: int = 360) -> di
                 ctrl = backend.make_controller(noise, seed + i)
                 ctrl.reset(task)
                 success = False
-                for _ in range(max_steps):
+                for t in range(max_steps):  # noqa: B007 (t: the steps taken, read after the loop)
                     obs, _, _, _, info = env.step(ctrl.act(obs))
                     success |= bool(info["is_success"])
                     if success or ctrl.done:
