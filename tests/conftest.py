@@ -10,6 +10,18 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One intra-op thread (TrainOnlineConfig.torch_threads) for a module: on a shared 2-core machine the tiny
+    updates run far faster than with two threads fighting the other processes."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def play_dataset(tmp_path_factory):
     """Annotated play windows (LeRobot v3 dataset root) of 16 episodes; its unsegmented play sits beside it."""

@@ -78,6 +78,32 @@ ONLINE_T = 6  # rollout length
 ONLINE_HORIZON = 2
 
 
+def tiny_limt_fields(**kw) -> dict:
+    """A few-thousand-parameter LIMT in the flat (pre-nesting) field names, integer task ids, no LPIPS, no
+    offline stages; ``kw`` overrides."""
+    return {
+        "horizon": ONLINE_HORIZON,
+        "vocab_size": 16,
+        "tokenizer_embed_dim": 8,
+        "tokenizer_channels": 4,
+        "tokenizer_res_blocks": 1,
+        "tokenizer_attn_resolutions": (),
+        "tokenizer_batch_size": 8,
+        "wm_embed_dim": 16,
+        "wm_layers": 1,
+        "wm_heads": 2,
+        "ac_hidden_layers": 1,
+        "ac_width": 16,
+        "perceptual_weight": 0.0,
+        "instruction_encoder": "task_id",
+        "actor_critic_instruction": "task_id",
+        "tokenizer_steps": 0,
+        "world_model_steps": 0,
+        "filtered_steps": 0,
+        **kw,
+    }
+
+
 def make_tiny_policy(horizon: int = ONLINE_HORIZON, **overrides):
     """A tiny LIMT through LeRobot's registry (integer task ids: no MiniLM; no LPIPS)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
@@ -97,24 +123,7 @@ def make_tiny_policy(horizon: int = ONLINE_HORIZON, **overrides):
         output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
         device="cpu",
         push_to_hub=False,
-        horizon=horizon,
-        vocab_size=16,
-        tokenizer_embed_dim=8,
-        tokenizer_channels=4,
-        tokenizer_res_blocks=1,
-        tokenizer_attn_resolutions=(),
-        tokenizer_batch_size=8,
-        wm_embed_dim=16,
-        wm_layers=1,
-        wm_heads=2,
-        ac_hidden_layers=1,
-        ac_width=16,
-        perceptual_weight=0.0,
-        instruction_encoder="task_id",
-        actor_critic_instruction="task_id",
-        tokenizer_steps=0,
-        world_model_steps=0,
-        filtered_steps=0,
+        **tiny_limt_fields(horizon=horizon),
     )
     kw.update(overrides)
     cfg = make_config("limt", **kw)
@@ -139,19 +148,7 @@ def as_episodes(rollouts, **info):
     """Rollouts as online-buffer episodes."""
     from limt_lerobot.online.buffer import OnlineEpisode
 
-    return [
-        OnlineEpisode(
-            r.images,
-            r.robot_obs,
-            r.scene_obs,
-            r.actions,
-            r.task,
-            r.instruction,
-            r.success,
-            {"seed": r.seed, **info},
-        )
-        for r in rollouts
-    ]
+    return [OnlineEpisode.from_rollout(r, **info) for r in rollouts]
 
 
 # ------------------------------------------------------------------------------------------------ lerobot-train tests

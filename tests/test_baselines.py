@@ -13,6 +13,7 @@ import json
 
 import pytest
 import torch
+from factories import tiny_limt_fields
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from limt_lerobot.tasks import get_task, task_index
@@ -33,12 +34,7 @@ TINY_SAC = dict(
 )
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def features(size: int = 64):
@@ -104,31 +100,6 @@ def acting_obs(n: int = 2, size: int = 64, seed: int = 1) -> dict:
         STATE: torch.randn(n, 7, generator=g),
         "task": [get_task(TASKS[i % 2]).val_instruction for i in range(n)],
     }
-
-
-def tiny_limt_fields(**kw):
-    d = dict(
-        horizon=2,
-        vocab_size=16,
-        tokenizer_embed_dim=8,
-        tokenizer_channels=4,
-        tokenizer_res_blocks=1,
-        tokenizer_attn_resolutions=(),
-        tokenizer_batch_size=8,
-        wm_embed_dim=16,
-        wm_layers=1,
-        wm_heads=2,
-        ac_hidden_layers=1,
-        ac_width=16,
-        perceptual_weight=0.0,
-        instruction_encoder="task_id",
-        actor_critic_instruction="task_id",
-        tokenizer_steps=0,
-        world_model_steps=0,
-        filtered_steps=0,
-    )
-    d.update(kw)
-    return d
 
 
 def mtsac_token():

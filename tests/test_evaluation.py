@@ -11,19 +11,11 @@ import json
 
 import numpy as np
 import pytest
-import torch
 from factories import make_tiny_policy
 
 from limt_lerobot.tasks import get_task, task_of_instruction
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """One intra-op thread (TrainOnlineConfig.torch_threads): on a shared 2-core machine far faster than two."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 class ScriptedActor:

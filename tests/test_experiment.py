@@ -16,28 +16,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from factories import tiny_limt_fields
 
 TASKS = ["open_drawer", "turn_on_led"]
-TINY_LIMT = dict(
-    horizon=2,
-    vocab_size=16,
-    tokenizer_embed_dim=8,
-    tokenizer_channels=4,
-    tokenizer_res_blocks=1,
-    tokenizer_attn_resolutions=[],
-    tokenizer_batch_size=8,
-    wm_embed_dim=16,
-    wm_layers=1,
-    wm_heads=2,
-    ac_hidden_layers=1,
-    ac_width=16,
-    perceptual_weight=0.0,
-    instruction_encoder="task_id",
-    actor_critic_instruction="task_id",
-    tokenizer_steps=1,
-    world_model_steps=1,
-    filtered_steps=0,
-)
+TINY_LIMT = tiny_limt_fields(
+    tokenizer_attn_resolutions=[], tokenizer_steps=1, world_model_steps=1
+)  # JSON-able
 TINY_SAC = dict(conv_channels=[4, 4, 4, 8], hidden_layers=1, hidden_dim=16, instruction_encoder="task_id")
 
 

@@ -37,14 +37,7 @@ from limt_lerobot.online.sampling import (
 from limt_lerobot.rewards import reward_np
 from limt_lerobot.tasks import ALL_TASKS, get_task, task_index
 
-
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """One intra-op thread (TrainOnlineConfig.torch_threads): on a shared 2-core machine far faster than two."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -77,6 +77,20 @@ class OnlineEpisode:
     def __len__(self) -> int:
         return int(self.actions.shape[0])
 
+    @classmethod
+    def from_rollout(cls, r, **info) -> "OnlineEpisode":
+        """A recorded rollout (``limt_lerobot.evaluation.Rollout``) as an episode; ``info`` after its seed."""
+        return cls(
+            r.images,
+            r.robot_obs,
+            r.scene_obs,
+            r.actions,
+            r.task,
+            r.instruction,
+            r.success,
+            {"seed": r.seed, **info},
+        )
+
 
 @dataclass(frozen=True)
 class ChunkInfo:

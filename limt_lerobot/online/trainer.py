@@ -375,7 +375,8 @@ class OnlineTrainer:
             times["collect_s"] = time.perf_counter() - t0
             t1 = time.perf_counter()
             self.buffer.append(
-                _rollouts_to_episodes(rollouts, epoch), tag={"epoch": epoch, "step": self.step}
+                [OnlineEpisode.from_rollout(r, epoch=epoch, success_step=r.success_step) for r in rollouts],
+                tag={"epoch": epoch, "step": self.step},
             )
             times["write_s"] = time.perf_counter() - t1
             rollout_success = _success_by_task([r.task for r in rollouts], [r.success for r in rollouts])
@@ -472,22 +473,6 @@ class OnlineTrainer:
 def train_online(cfg: TrainOnlineConfig) -> dict:
     """Run (or resume) the online phase of ``cfg``; returns the metrics document (``OUTPUT/metrics.json``)."""
     return OnlineTrainer.from_config(cfg).run()
-
-
-def _rollouts_to_episodes(rollouts, epoch: int) -> list[OnlineEpisode]:
-    return [
-        OnlineEpisode(
-            r.images,
-            r.robot_obs,
-            r.scene_obs,
-            r.actions,
-            r.task,
-            r.instruction,
-            r.success,
-            {"seed": r.seed, "epoch": epoch, "success_step": r.success_step},
-        )
-        for r in rollouts
-    ]
 
 
 def _mean_metrics(rows: list[dict]) -> dict:
