@@ -98,7 +98,7 @@ def warn_scene_a(path: Path) -> None:
     bar = "!" * 100
     print(
         f"{bar}\nWARNING: {path} says every frame is calvin_scene_A. Old downloads of task_D_D carry exactly this "
-        "mislabel (mees/calvin#40):\nif this is environment D's data, rerun with --scene D (the block order of A is "
+        "mislabel (mees/calvin#40):\nif this is environment D's data, rerun with --scene=D (the block order of A is "
         f"pink, blue, red; D's is red, blue, pink).\n{bar}",
         file=sys.stderr,
         flush=True,
@@ -200,7 +200,9 @@ class CalvinSplit:
         for name, rng in info.items():
             letter = scene_letter(name)
             if letter is None:
-                raise BadInputError(f"{p}: unknown scene {name!r} (expected calvin_scene_A..D); pass --scene")
+                raise BadInputError(
+                    f"{p}: unknown scene {name!r} (expected calvin_scene_A..D); pass --scene=A|B|C|D"
+                )
             out.append((letter, int(rng[0]), int(rng[1])))
         if {letter for letter, _, _ in out} == {"A"}:
             warn_scene_a(p)

@@ -222,7 +222,7 @@ def test_scene_a_label_warns_loudly_and_says_how_to_force_d(tmp_path, capsys):
     make_synthetic_split(split, 1, 100, seed=4, compressed=False, scene_info={"calvin_scene_A": [0, 99]})
     cc.convert_calvin(split, tmp_path / "as_a", progress=False)
     err = capsys.readouterr().err
-    assert "WARNING" in err and "calvin_scene_A" in err and "--scene D" in err and "mees/calvin#40" in err
+    assert "WARNING" in err and "calvin_scene_A" in err and "--scene=D" in err and "mees/calvin#40" in err
     cc.convert_calvin(split, tmp_path / "as_d", scene="D", progress=False)
     assert "WARNING" not in capsys.readouterr().err
 

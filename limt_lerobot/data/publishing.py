@@ -42,7 +42,7 @@ def check_output(out: Path, overwrite: bool, src: Path | None = None) -> Path:
     if src is not None and Path(src).absolute() == out:
         raise BadInputError(f"--out {out} is the source itself; write to another directory")
     if out.exists() and not overwrite:
-        raise OutputExistsError(f"{out} already exists; pass --overwrite to replace it (it is replaced only "
+        raise OutputExistsError(f"{out} already exists; pass --overwrite=true to replace it (it is replaced only "
                                 "once the new dataset is complete)")
     if out.exists() and not out.is_dir():
         raise OutputExistsError(f"{out} exists and is not a directory")
