@@ -128,7 +128,11 @@ def main(argv=None) -> int:
         "world_model_changed_tokens_beat_copy": wm["changed_token_acc"] > wm["changed_token_copy_acc"],
         "reward_mse_under_half_variance": wm["reward_mse_over_variance"] < 0.5,
         "effector_tracked_open_loop": wm.get("open_loop_error_ratio", 9.0) < 0.5,
-        "expert_ranked_above_random": wm.get("expert_ranked_above_random", 0.0) > 0.5,
+        # the recorded actions are expert only for their own instruction: the target-task windows
+        "expert_ranked_above_random": wm["by_group"]
+        .get("target_task", wm)
+        .get("expert_ranked_above_random", 0.0)
+        > 0.5,
         "actions_depend_on_instruction": report["select_action"]["min_pairwise_max_abs_diff"] > 1e-3,
     }
     path = out / "offline_learning.json"

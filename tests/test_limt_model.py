@@ -181,6 +181,7 @@ PAPER_OFF = {
     "world_model.scene_head_weight": 0.0,
     "world_model.slot_embedding": False,
     "world_model.copy_hint": False,
+    "world_model.reward_target": "raw",
     "actor_critic.bc_weight": 0.0,
     "actor_critic.return_normalization": "none",
     "language.encoder": "minilm",

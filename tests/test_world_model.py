@@ -215,3 +215,40 @@ def test_optimizer_decays_only_linear_weights():
     assert id(wm.pos_embedding) in ids and id(wm.image_embedding.weight) in ids
     assert id(wm.blocks[0].ln1.weight) in ids and id(wm.blocks[0].attn.qkv.weight) not in ids
     assert len(decay["params"]) + len(no_decay["params"]) == len(list(wm.parameters()))
+
+
+def test_symlog_reward_target_learns_in_reward_units():
+    """``reward_target="symlog"``: the head fits symlog(r), every reader gets r back (teacher-forced and cached
+    heads alike), and ``reward_mse`` stays in reward units. Rewards here have a far-negative tail, the shape
+    relabeling gives them."""
+    from limt_lerobot.models.world_model import symexp, symlog
+
+    torch.manual_seed(0)
+    wm = WorldModel(tiny_config(reward_target="symlog"))
+    opt = make_optimizer(wm, lr=3e-3, weight_decay=0.0)
+    table = instruction_table()
+
+    def stretched(b, g):
+        tok, acts, lang, rew, ends, pnext = synthetic_batch(b, g, table)
+        return tok, acts, lang, torch.where(rew < 0.5, 8 * rew - 7, rew), ends, pnext
+
+    held = stretched(256, torch.Generator().manual_seed(123))
+    g = torch.Generator().manual_seed(1)
+    for _ in range(300):
+        loss, _ = wm_loss(wm, stretched(32, g))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    wm.eval()
+    tok, acts, lang, rew, ends, pnext = held
+    with torch.no_grad():
+        _, m = wm_loss(wm, held)
+        out = wm(wm.to_block_order(tok), acts, lang[:, None].expand(-1, T, -1))
+    torch.testing.assert_close(out.rewards, symexp(out.rewards_raw))
+    torch.testing.assert_close(
+        m["reward_mse"], ((out.rewards - rew) ** 2).mean().item(), rtol=1e-4, atol=1e-6
+    )
+    torch.testing.assert_close(
+        m["reward_symlog_mse"], ((out.rewards_raw - symlog(rew)) ** 2).mean().item(), rtol=1e-4, atol=1e-6
+    )
+    assert m["reward_mse"] < 0.5 * rew.var().item(), (m["reward_mse"], rew.var().item())

@@ -53,7 +53,21 @@ __all__ = [
     "StepHeads",
     "KVCache",
     "make_optimizer",
+    "symlog",
+    "symexp",
 ]
+
+REWARD_TARGETS = ("raw", "symlog")
+
+
+def symlog(x: torch.Tensor) -> torch.Tensor:
+    """sign(x) log(1 + |x|): compresses large magnitudes, near identity around 0."""
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x: torch.Tensor) -> torch.Tensor:
+    """The inverse of :func:`symlog`."""
+    return torch.sign(x) * torch.expm1(x.abs())
 
 
 @dataclass
@@ -82,6 +96,10 @@ class WorldModelConfig:
     """Linear layers in each MLP head (the last one is the output layer)."""
     reward_loss_weight: float = 10.0
     """rho: weight of the reward MSE."""
+    reward_target: str = "raw"
+    """What the reward head regresses: ``raw`` r_t (the paper) or ``symlog`` sign(r) log(1 + |r|), decoded with
+    its inverse wherever rewards are read, so that relabeled far-goal rewards (large negative distance terms)
+    do not dominate the loss (departure, docs/departures.md). ``reward_mse`` is reported in reward units."""
     end_head: bool = True
     """Predict episode end d_t (2-way CE at the action position)."""
     end_loss_weight: float = 1.0
@@ -138,6 +156,8 @@ class WorldModelConfig:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise ValueError(f"WorldModelConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.reward_target not in REWARD_TARGETS:
+            raise ValueError(f"reward_target must be one of {REWARD_TARGETS}, got {self.reward_target!r}")
         if self.proprio_tokens < 0:
             raise ValueError(f"WorldModelConfig.proprio_tokens must be >= 0, got {self.proprio_tokens}")
         if self.context_steps < 2:
@@ -200,7 +220,9 @@ class WorldModelOutput:
     token_logits_proprio: torch.Tensor | None
     """(B, T-1, K_p, N_p) logits of the proprio slots of frames 1..T-1, or None without proprio tokens."""
     rewards: torch.Tensor
-    """(B, T) predicted r_t."""
+    """(B, T) predicted r_t in reward units."""
+    rewards_raw: torch.Tensor
+    """(B, T) the reward head's output in the space of ``config.reward_target``."""
     end_logits: torch.Tensor | None
     """(B, T, 2)."""
     proprio: torch.Tensor | None
@@ -214,7 +236,9 @@ class StepHeads:
     """Per-step predictions read at one action position."""
 
     reward: torch.Tensor
-    """(B,)"""
+    """(B,) predicted r_t in reward units."""
+    reward_raw: torch.Tensor
+    """(B,) the head's output in the space of ``reward_target`` (what the loss compares)."""
     end_logits: torch.Tensor | None
     """(B, 2)"""
     proprio: torch.Tensor | None
@@ -510,8 +534,10 @@ class WorldModel(nn.Module):
 
     def step_heads(self, hidden: torch.Tensor) -> StepHeads:
         """Per-step heads at action positions. hidden (..., D)."""
+        raw = self.reward_head(hidden).squeeze(-1)
         return StepHeads(
-            reward=self.reward_head(hidden).squeeze(-1),
+            reward=symexp(raw) if self.config.reward_target == "symlog" else raw,
+            reward_raw=raw,
             end_logits=self.end_head(hidden) if self.end_head is not None else None,
             proprio=self.proprio_head(hidden) if self.proprio_head is not None else None,
             scene=self.scene_head(hidden) if self.scene_head is not None else None,
@@ -537,6 +563,7 @@ class WorldModel(nn.Module):
             token_logits_image=logits_img,
             token_logits_proprio=logits_pro,
             rewards=heads.reward,
+            rewards_raw=heads.reward_raw,
             end_logits=heads.end_logits,
             proprio=heads.proprio,
             scene=heads.scene,
@@ -661,8 +688,14 @@ class WorldModel(nn.Module):
 
         vf = valid.to(out.rewards.dtype)
         n_steps = vf.sum().clamp(min=1)
-        reward_mse = (((out.rewards - rewards.to(out.rewards.dtype)) ** 2) * vf).sum() / n_steps
-        loss = loss + cfg.reward_loss_weight * reward_mse
+        rewards = rewards.to(out.rewards.dtype)
+        reward_mse = (((out.rewards - rewards) ** 2) * vf).sum() / n_steps
+        if cfg.reward_target == "symlog":
+            fit = (((out.rewards_raw - symlog(rewards)) ** 2) * vf).sum() / n_steps
+            metrics["reward_symlog_mse"] = fit.item()
+        else:
+            fit = reward_mse
+        loss = loss + cfg.reward_loss_weight * fit
         metrics["reward_mse"] = reward_mse.item()
 
         if out.end_logits is not None and ends is not None:
