@@ -154,6 +154,21 @@ def val_instruction(task: str) -> str:
     return CALVIN_VALIDATION[task]
 
 
+def instructions_of(task: str, split: str) -> tuple[str, ...]:
+    """CALVIN-side instruction split of ``task``: ``train`` its training directives, ``test`` (and ``val``) its
+    validation directive (the paper's evaluation), ``dev`` the play-table registry's development instructions
+    of the task (this project's wording, in none of CALVIN's lists)."""
+    from limt_lerobot.tasks import INSTRUCTION_SPLITS, get_task
+
+    if split == "train":
+        return train_instructions(task)
+    if split in ("test", "val"):
+        return (val_instruction(task),)
+    if split == "dev":
+        return get_task(task).dev_instructions
+    raise ValueError(f"instruction split {split!r} must be one of {', '.join(INSTRUCTION_SPLITS)}")
+
+
 def task_of(text: str) -> str | None:
     """The task whose CALVIN directive (training or validation) ``text`` is, else None."""
     text = text.strip()

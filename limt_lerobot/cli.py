@@ -41,12 +41,18 @@ except ImportError:  # pragma: no cover
 
 @dataclass
 class EvalCommandConfig:
-    """``limt eval``: success with the validation instructions; without ``--policy.path`` a random policy."""
+    """``limt eval``: success with an instruction set; without ``--policy.path`` a random policy.
+
+    ``instructions``: ``train``, ``dev``, ``test`` (limt_lerobot.tasks: the development set is for every choice
+    of recipe, lever and checkpoint, the test set for final tables only), ``val`` (the one validation
+    instruction per task, the default as before), or a JSON file ``{task: [instruction, ...]}``.
+    """
 
     env: EnvConfig | None = None
     policy: PreTrainedConfig | None = None
     output_dir: Path | None = None
     tasks: list[str] | None = None  # default: the policy's target tasks, else the paper's six
+    instructions: str = "val"
     episodes_per_task: int = 20
     steps: int = 50  # T
     seed: int = 1000
@@ -79,11 +85,25 @@ def run_eval(cfg: EvalCommandConfig) -> dict:
     """``limt eval``: writes ``OUTPUT/eval.json`` (and the task-switching figure); returns its content."""
     from lerobot.utils.random_utils import set_seed
 
-    from limt_lerobot.evaluation import PolicyActor, RandomActor, evaluate_policy, load_policy, task_switching
-    from limt_lerobot.tasks import TARGET_TASKS
+    from limt_lerobot.evaluation import (
+        PolicyActor,
+        RandomActor,
+        evaluate_policy,
+        load_instructions,
+        load_policy,
+        task_switching,
+    )
+    from limt_lerobot.tasks import INSTRUCTION_SPLITS, TARGET_TASKS
 
     if cfg.env is None:
         raise ValueError("limt eval needs an env: --env.type=limt_playtable")
+    split, given = cfg.instructions, None
+    if split not in INSTRUCTION_SPLITS:
+        if not Path(split).is_file():
+            raise ValueError(
+                f"--instructions={split!r} is neither a split ({', '.join(INSTRUCTION_SPLITS)}) nor a file"
+            )
+        given = load_instructions(split)
     out = Path(cfg.output_dir or Path("outputs/eval") / time.strftime("%Y-%m-%d/%H-%M-%S")).absolute()
     out.mkdir(parents=True, exist_ok=True)
     if cfg.torch_threads > 0:
@@ -97,6 +117,7 @@ def run_eval(cfg: EvalCommandConfig) -> dict:
         actor, policy_type = PolicyActor(policy, cfg.env), cfg.policy.type
     tasks = tuple(
         cfg.tasks
+        or (list(given) if given is not None else None)
         or (getattr(cfg.policy, "target_tasks", None) if cfg.policy is not None else None)
         or TARGET_TASKS
     )
@@ -105,11 +126,14 @@ def run_eval(cfg: EvalCommandConfig) -> dict:
         "policy_type": policy_type,
         "env": cfg.env.type,
         "tasks": list(tasks),
+        "instructions": cfg.instructions,
         "episodes_per_task": cfg.episodes_per_task,
         "steps": cfg.steps,
         "seed": cfg.seed,
     }
     kw = dict(
+        split="val" if given is not None else split,
+        instructions=given,
         tasks=tasks,
         episodes_per_task=cfg.episodes_per_task,
         steps=cfg.steps,
@@ -119,13 +143,15 @@ def run_eval(cfg: EvalCommandConfig) -> dict:
     )
     if actor is not None:
         doc["eval"] = evaluate_policy(actor, cfg.env, desc="eval policy", **kw).as_dict()
-        print(f"policy: multi-task success {doc['eval']['multi_task']:.3f}  {_fmt(doc['eval']['per_task'])}")
+        print(
+            f"policy ({cfg.instructions}): multi-task success {doc['eval']['multi_task']:.3f}  {_fmt(doc['eval']['per_task'])}"
+        )
     if actor is None or cfg.random_baseline:
         doc["random_baseline"] = evaluate_policy(
             RandomActor(cfg.seed), cfg.env, desc="eval random", **kw
         ).as_dict()
         print(
-            f"random: multi-task success {doc['random_baseline']['multi_task']:.3f}  "
+            f"random ({cfg.instructions}): multi-task success {doc['random_baseline']['multi_task']:.3f}  "
             f"{_fmt(doc['random_baseline']['per_task'])}"
         )
     if cfg.task_switching:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -299,9 +299,15 @@ def run_rollouts(
     stop_when_all_succeeded: bool = False,
     progress: bool = False,
     desc: str = "rollouts",
+    instructions: Mapping[str, Sequence[str]] | None = None,
 ) -> list[Rollout]:
     """``counts[j]`` rollouts of ``steps`` steps on task ``envs.tasks[j]``, all tasks stepped in lockstep with
-    one actor call per step. Rollout k of task j resets with seed ``seed + 100_000 * j + k``."""
+    one actor call per step. Rollout k of task j resets with seed ``seed + 100_000 * j + k``. The actor gets
+    the env's instruction, or with ``instructions`` (task -> texts) text ``k % len(texts)`` of its task."""
+    if instructions is not None:
+        missing = [t for t in envs.tasks if not instructions.get(t)]
+        if missing:
+            raise ValueError(f"instructions has no text for the task(s) {missing}")
     if len(counts) != len(envs.tasks):
         raise ValueError(f"counts has {len(counts)} entries for {len(envs.tasks)} tasks")
     if steps > envs.max_steps:
@@ -325,7 +331,16 @@ def run_rollouts(
             obs = {}
             for j in active:
                 obs[j], _ = envs.vecs[j].reset(seed=seeds[j])
-            texts = {j: _instructions(envs.vecs[j]) for j in active}
+            if instructions is None:
+                texts = {j: _instructions(envs.vecs[j]) for j in active}
+            else:
+                texts = {
+                    j: [
+                        instructions[envs.tasks[j]][(done_per_task[j] + i) % len(instructions[envs.tasks[j]])]
+                        for i in range(n_env)
+                    ]
+                    for j in active
+                }
             success = {j: np.zeros(n_env, bool) for j in active}
             first = {j: np.zeros(n_env, np.int64) for j in active}
             ended = {j: np.zeros(n_env, bool) for j in active}
@@ -410,6 +425,8 @@ class EvalResult:
     steps: int
     split: str
     successes: dict[str, list[bool]] = field(default_factory=dict)
+    # task -> instruction -> success rate of the rollouts given it (what a wording costs)
+    by_instruction: dict[str, dict[str, float]] = field(default_factory=dict)
     steps_to_success: dict[str, float | None] = field(default_factory=dict)
     seconds: float = 0.0
     env_steps: int = 0
@@ -428,8 +445,11 @@ def evaluate(
     seed: int = 10_000,
     progress: bool = True,
     desc: str = "eval",
+    instructions: Mapping[str, Sequence[str]] | None = None,
 ) -> EvalResult:
-    """``episodes_per_task`` rollouts per task of ``envs`` (fixed seeds: the same start states every call)."""
+    """``episodes_per_task`` rollouts per task of ``envs`` (fixed seeds: the same start states every call), with
+    the envs' instruction split, or ``instructions`` (task -> texts, cycled over the rollouts: split
+    ``"given"``)."""
     t0 = time.perf_counter()
     rollouts = run_rollouts(
         envs,
@@ -440,8 +460,12 @@ def evaluate(
         stop_when_all_succeeded=True,
         progress=progress,
         desc=desc,
+        instructions=instructions,
     )
     succ = {t: [r.success for r in rollouts if r.task == t] for t in envs.tasks}
+    by_text: dict[str, dict[str, list[bool]]] = {t: {} for t in envs.tasks}
+    for r in rollouts:
+        by_text[r.task].setdefault(r.instruction, []).append(r.success)
     per_task = {t: float(np.mean(v)) if v else 0.0 for t, v in succ.items()}
     to_success = {}
     for t in envs.tasks:
@@ -452,8 +476,9 @@ def evaluate(
         multi_task=float(np.mean(list(per_task.values()))),
         episodes_per_task=int(episodes_per_task),
         steps=int(steps),
-        split=envs.split,
+        split=envs.split if instructions is None else "given",
         successes=succ,
+        by_instruction={t: {x: float(np.mean(v)) for x, v in d.items()} for t, d in by_text.items()},
         steps_to_success=to_success,
         seconds=time.perf_counter() - t0,
         env_steps=int(sum(r.steps for r in rollouts)),
@@ -472,11 +497,54 @@ def evaluate_policy(
     use_async_envs: bool = False,
     progress: bool = True,
     desc: str = "eval",
+    split: str = "val",
+    instructions: Mapping[str, Sequence[str]] | None = None,
 ) -> EvalResult:
-    """``evaluate`` on fresh validation-instruction envs made from ``env_cfg`` (closed afterwards)."""
+    """``evaluate`` on fresh envs made from ``env_cfg`` (closed afterwards) with instruction split ``split``
+    (``train`` / ``dev`` / ``test`` / ``val``), or the given ``instructions`` (task -> texts)."""
     n = int(n_envs or min(episodes_per_task, 4))
-    with TaskEnvs(env_cfg, tasks, n, split="val", max_steps=steps, use_async_envs=use_async_envs) as envs:
-        return evaluate(actor, envs, episodes_per_task, steps, seed, progress=progress, desc=desc)
+    with TaskEnvs(env_cfg, tasks, n, split=split, max_steps=steps, use_async_envs=use_async_envs) as envs:
+        return evaluate(
+            actor,
+            envs,
+            episodes_per_task,
+            steps,
+            seed,
+            progress=progress,
+            desc=desc,
+            instructions=instructions,
+        )
+
+
+def load_instructions(path) -> dict[str, list[str]]:
+    """A JSON file of ``{task: [instruction, ...]}`` -> that dict; a clear error names what is wrong where."""
+    import json
+
+    from limt_lerobot.tasks import ALL_TASKS
+
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"instructions file {path}: {exc}") from None
+    if not isinstance(doc, dict) or not doc:
+        raise ValueError(f"instructions file {path}: expected an object {{task: [instruction, ...]}}")
+    for task, texts in doc.items():
+        if task not in ALL_TASKS:
+            raise ValueError(
+                f"instructions file {path}: unknown task {task!r}; known: {', '.join(ALL_TASKS)}"
+            )
+        if isinstance(texts, str):
+            texts = doc[task] = [texts]
+        if (
+            not isinstance(texts, list)
+            or not texts
+            or not all(isinstance(t, str) and t.strip() for t in texts)
+        ):
+            raise ValueError(
+                f"instructions file {path}: {task!r} needs a non-empty list of non-empty strings"
+            )
+    return doc
 
 
 # ------------------------------------------------------------------------------------------------ task switching

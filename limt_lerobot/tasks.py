@@ -79,6 +79,8 @@ class Task:
     is_target: bool = False
     in_playtable: bool = True
     rule: Rule = field(default_factory=ContactRule)  # success, feasibility, start states (task_rules)
+    more_dev_instructions: tuple[str, ...] = ()
+    test_instructions: tuple[str, ...] = ()
 
     @property
     def reward(self) -> RewardSpec:
@@ -112,8 +114,27 @@ class Task:
         return self.rule.feasible(np.asarray(scene_obs, dtype=np.float64), get_geometry(geometry))
 
     @property
+    def dev_instructions(self) -> tuple[str, ...]:
+        """The development set: the validation instruction first, then the others; every choice of recipe,
+        lever and checkpoint is made on it."""
+        return ((self.val_instruction,) if self.val_instruction else ()) + self.more_dev_instructions
+
+    def instructions_of(self, split: str) -> tuple[str, ...]:
+        """The instructions of ``split``: ``train``, ``dev``, ``test`` (or ``val``: the validation one)."""
+        sets = {
+            "train": self.train_instructions,
+            "dev": self.dev_instructions,
+            "test": self.test_instructions,
+            "val": self.dev_instructions[:1],
+        }
+        if split not in sets:
+            raise ValueError(f"instruction split {split!r} must be one of {', '.join(INSTRUCTION_SPLITS)}")
+        return sets[split]
+
+    @property
     def instructions(self) -> tuple[str, ...]:
-        return self.train_instructions + ((self.val_instruction,) if self.val_instruction else ())
+        """Every instruction that names this task (training, development and test)."""
+        return self.train_instructions + self.dev_instructions + self.test_instructions
 
 
 # ------------------------------------------------------------------------------ reward specs
@@ -154,7 +175,10 @@ def _spec(kind, goal, scene_index=None, desired=0.0) -> RewardSpec:
 
 # ------------------------------------------------------------------------------ instructions
 # This project's own paraphrases (not CALVIN's strings). The validation instruction of each task
-# appears in no training list; evaluation always uses it.
+# appears in no training list. Instruction splits (issue 16's protocol): ``train`` the paraphrases the methods
+# learn from, ``dev`` the validation instruction and the others of ``_EVALUATION_INSTRUCTIONS`` (every choice of
+# recipe, lever and checkpoint is made on them), ``test`` instructions written for the final tables only.
+INSTRUCTION_SPLITS: tuple[str, ...] = ("train", "dev", "test", "val")
 _INSTRUCTIONS: dict[str, tuple[tuple[str, ...], str]] = {
     "open_drawer": (
         (
@@ -313,6 +337,36 @@ def _push_instructions(color: str, side: str) -> tuple[tuple[str, ...], str]:
     return train, f"give the {color} box a shove in the {side} direction without lifting it"
 
 
+# Per target task: (more development instructions, test instructions). The test instructions were written
+# on 2026-12-18, before any method was evaluated on them; nothing may be tuned on them.
+_EVALUATION_INSTRUCTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "open_drawer": (
+        ("draw the drawer out towards you",),
+        ("haul the drawer out of the desk", "get the drawer open by pulling its handle"),
+    ),
+    "close_drawer": (
+        ("slide the drawer back until it is closed",),
+        ("tuck the drawer back under the table top", "press the drawer shut against the desk"),
+    ),
+    "move_slider_left": (
+        ("glide the sliding door towards the left side",),
+        ("drag the cabinet's sliding door leftwards", "send the sliding panel all the way left"),
+    ),
+    "move_slider_right": (
+        ("glide the sliding door towards the right side",),
+        ("drag the cabinet's sliding door rightwards", "send the sliding panel all the way right"),
+    ),
+    "turn_on_lightbulb": (
+        ("flick the switch upwards to light the lamp",),
+        ("raise the toggle to make the yellow bulb shine", "get the yellow lamp burning"),
+    ),
+    "turn_on_led": (
+        ("press the push-button to make the green light shine",),
+        ("push down the round button to light the green lamp", "make the little green light turn on"),
+    ),
+}
+
+
 # ------------------------------------------------------------------------------ the registry
 TARGET_TASKS: tuple[str, ...] = (
     "open_drawer",
@@ -332,7 +386,8 @@ def _build() -> dict[str, Task]:
         """``reward``: geometry -> RewardSpec (built for every known geometry)."""
         train, val = instructions if instructions else ((), None)
         rewards = {g.name: reward(g) for g in GEOMETRIES.values()}
-        t[name] = Task(name, tuple(train), val, rewards, name in TARGET_TASKS, in_playtable, rule)
+        dev, test = _EVALUATION_INSTRUCTIONS.get(name, ((), ()))
+        t[name] = Task(name, tuple(train), val, rewards, name in TARGET_TASKS, in_playtable, rule, dev, test)
 
     def fixture(kind, goal, scene_index, desired):
         return lambda geo: _spec(kind, _goals(geo)[goal], scene_index, desired)

@@ -321,3 +321,19 @@ def test_lerobot_env_config_make_env_and_success_info():
         assert succeeded.all()
     finally:
         vec.close()
+
+
+def test_dev_and_test_splits_draw_their_own_instructions():
+    task = get_task("close_drawer")
+    for split, texts in (("dev", task.dev_instructions), ("test", task.test_instructions)):
+        e = PlayTableEnv(task="close_drawer", instruction_split=split)
+        try:
+            seen = set()
+            for seed in range(12):
+                e.reset(seed=seed)
+                seen.add(e.task_description)
+            assert seen == set(texts), (split, seen)
+        finally:
+            e.close()
+    with pytest.raises(ValueError, match="must be one of train, dev, test, val"):
+        PlayTableEnv(task="close_drawer", instruction_split="held_out")

@@ -91,6 +91,34 @@ def test_policy_and_random_baseline_per_task(env_cfg):
     assert len(seen) == 3 and seen[0] == [get_task(t).val_instruction for t in tasks for _ in range(2)]
 
 
+def test_given_instructions_are_cycled_and_scored_per_wording(env_cfg, tmp_path):
+    from limt_lerobot.evaluation import TaskEnvs, evaluate, load_instructions
+
+    texts = ["light the green one", "press it"]
+    seen = []
+
+    class Spy(ScriptedActor):
+        def act(self, raw_obs, instructions):
+            seen.append(list(instructions))
+            return super().act(raw_obs, instructions)
+
+    with TaskEnvs(env_cfg, ("turn_on_led",), 2, split="test", max_steps=15) as envs:
+        res = evaluate(Spy(), envs, 3, 15, seed=3, progress=False, instructions={"turn_on_led": texts})
+        test = evaluate(ScriptedActor(), envs, 4, 15, seed=3, progress=False)
+    assert res.split == "given" and seen[0] == texts and ["light the green one", "press it"] in seen
+    assert res.by_instruction == {"turn_on_led": {"light the green one": 1.0, "press it": 1.0}}
+    assert test.split == "test" and set(test.by_instruction["turn_on_led"]) <= set(
+        get_task("turn_on_led").test_instructions
+    )
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"open_the_drawer": ["open it"]}))
+    with pytest.raises(ValueError, match="unknown task 'open_the_drawer'"):
+        load_instructions(bad)
+    bad.write_text(json.dumps({"open_drawer": []}))
+    with pytest.raises(ValueError, match="non-empty list"):
+        load_instructions(bad)
+
+
 def test_task_switching_writes_strip_and_gif(env_cfg, tmp_path):
     from limt_lerobot.evaluation import task_switching
 
@@ -126,6 +154,7 @@ def test_limt_eval_command(tiny_ckpt, tmp_path):
             f"--policy.path={tiny_ckpt}",
             "--env.type=limt_playtable",
             "--tasks=[turn_on_led]",
+            "--instructions=test",
             "--episodes_per_task=1",
             "--steps=2",
             "--random_baseline=true",
@@ -139,6 +168,8 @@ def test_limt_eval_command(tiny_ckpt, tmp_path):
     assert rc == 0
     doc = json.loads((out / "eval.json").read_text())
     assert doc["policy_type"] == "limt" and set(doc["eval"]["per_task"]) == {"turn_on_led"}
+    assert doc["instructions"] == "test" and doc["eval"]["split"] == "test"
+    assert set(doc["eval"]["by_instruction"]["turn_on_led"]) <= set(get_task("turn_on_led").test_instructions)
     assert set(doc["random_baseline"]["per_task"]) == {"turn_on_led"}
     assert (out / "task_switching.png").is_file() and doc["task_switching"]["figure"].endswith(
         "task_switching.png"

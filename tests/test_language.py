@@ -103,3 +103,25 @@ def test_factory_rejects_unknown_kind():
         make_instruction_encoder("clip")
     with pytest.raises(ValueError, match="task_names"):
         make_instruction_encoder("task_id")
+
+
+def test_instruction_protocol_sets_are_disjoint_and_unseen():
+    """Issue 16's protocol: per target task >= 2 development instructions (the validation one first) and >= 2
+    test instructions, none of them a training paraphrase of any task or one of CALVIN's directives; in
+    CALVIN D the test instruction is CALVIN's validation directive."""
+    from limt_lerobot import calvin_language
+    from limt_lerobot.tasks import ALL_TASKS, TARGET_TASKS, get_task, task_of_instruction
+
+    training = {x for t in ALL_TASKS for x in get_task(t).train_instructions}
+    for name in TARGET_TASKS:
+        task = get_task(name)
+        dev, test = task.dev_instructions, task.test_instructions
+        assert len(dev) >= 2 and len(test) >= 2 and dev[0] == task.val_instruction, name
+        assert not set(dev) & set(test) and not (set(dev) | set(test)) & training, name
+        for text in dev + test:
+            assert calvin_language.task_of(text) is None and task_of_instruction(text) == name, text
+        assert task.instructions_of("val") == (task.val_instruction,)
+        assert calvin_language.instructions_of(name, "test") == (calvin_language.val_instruction(name),)
+        assert calvin_language.instructions_of(name, "dev") == dev
+    with pytest.raises(ValueError, match="must be one of"):
+        get_task("open_drawer").instructions_of("holdout")

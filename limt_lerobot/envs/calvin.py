@@ -14,7 +14,8 @@ evaluation and the online loop treat both alike:
   registry's ``Task.feasible`` in scene D's geometry (rejection sampling over the fixture joints, lights
   consistent with the switch, blocks on scene D's surfaces, robot at CALVIN's neutral evaluation pose);
 * instructions are CALVIN's own (``limt_lerobot.calvin_language``): a training directive per episode, or the
-  validation directive with ``instruction_split="val"``;
+  validation directive with ``instruction_split="test"`` (the paper's evaluation; ``"val"`` is the same);
+  ``"dev"`` draws this project's development instructions of the task;
 * ``info["is_success"]`` and the reward (1.0 on successful steps) come from the registry's success rule
   on the scene state at the episode start (or the last ``set_task``) and now, as in the play table;
   ``tests/test_calvin_real.py`` and ``bench/calvin_oracle.py`` check that rule against calvin_env's own
@@ -264,8 +265,11 @@ class CalvinEnv(gym.Env):
         super().__init__()
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r} is not supported; use 'rgb_array' (or None)")
-        if instruction_split not in ("train", "val"):
-            raise ValueError(f"instruction_split {instruction_split!r} must be 'train' or 'val'")
+        if instruction_split not in task_registry.INSTRUCTION_SPLITS:
+            raise ValueError(
+                f"instruction_split {instruction_split!r} must be one of "
+                f"{', '.join(task_registry.INSTRUCTION_SPLITS)}"
+            )
         self._task = self._calvin_task(task)
         self.render_mode = render_mode
         self.image_size = int(image_size)
@@ -299,11 +303,7 @@ class CalvinEnv(gym.Env):
         self._surfaces = {
             k: np.asarray([list(map(float, v[0])), list(map(float, v[1]))]) for k, v in surfaces.items()
         }
-        self.task_description = (
-            calvin_language.val_instruction(self._task.name)
-            if instruction_split == "val"
-            else calvin_language.train_instructions(self._task.name)[0]
-        )
+        self.task_description = calvin_language.instructions_of(self._task.name, instruction_split)[0]
         self._start_scene = np.zeros(S.SCENE_OBS_DIM, np.float32)
         self._robot = np.zeros(S.ROBOT_OBS_DIM, np.float32)
         self._scene_obs = np.zeros(S.SCENE_OBS_DIM, np.float32)
@@ -330,10 +330,8 @@ class CalvinEnv(gym.Env):
     def _pick_instruction(self, instruction: str | None) -> str:
         if instruction is not None:
             return instruction
-        if self.instruction_split == "val":
-            return calvin_language.val_instruction(self._task.name)
-        train = calvin_language.train_instructions(self._task.name)
-        return train[int(self.np_random.integers(len(train)))]
+        texts = calvin_language.instructions_of(self._task.name, self.instruction_split)
+        return texts[int(self.np_random.integers(len(texts)))]
 
     def set_task(self, name: str, instruction: str | None = None) -> None:
         """Switch to task ``name`` mid-episode; success is then measured from the current state."""

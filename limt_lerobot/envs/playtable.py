@@ -480,8 +480,9 @@ class PlayTableEnv(gym.Env):
         task: canonical task name from ``limt_lerobot.tasks.PLAY_TASKS`` (default ``open_drawer``).
         image_size: side of the square static-camera image (64 = the paper's input; 200 = CALVIN's).
         render_mode: only ``"rgb_array"`` (``render()`` returns the last camera frame).
-        instruction_split: ``"train"`` (a random training paraphrase per episode) or ``"val"`` (the
-            held-out validation instruction).
+        instruction_split: which instructions an episode draws from (``limt_lerobot.tasks``): ``"train"``
+            (a random training paraphrase per episode), ``"dev"`` / ``"test"`` (a random development / test
+            instruction per episode) or ``"val"`` (the one validation instruction, the first of ``dev``).
         terminate_on_success: end the episode (``terminated=True``) at the first successful step.
         max_target_lead: how far (metres, and x 5 in radians) the internal target pose may run ahead of
             the measured TCP pose.
@@ -503,8 +504,11 @@ class PlayTableEnv(gym.Env):
         super().__init__()
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r} is not supported; use 'rgb_array' (or None)")
-        if instruction_split not in ("train", "val"):
-            raise ValueError(f"instruction_split {instruction_split!r} must be 'train' or 'val'")
+        if instruction_split not in task_registry.INSTRUCTION_SPLITS:
+            raise ValueError(
+                f"instruction_split {instruction_split!r} must be one of "
+                f"{', '.join(task_registry.INSTRUCTION_SPLITS)}"
+            )
         if int(image_size) < 8:
             raise ValueError(f"image_size {image_size!r} is too small; use e.g. 64 or 200")
         self._task = self._play_task(task)
@@ -525,10 +529,8 @@ class PlayTableEnv(gym.Env):
             }
         )
         self.scene = PlayScene(self.image_size)
-        # until the first reset: the validation instruction, or the first training paraphrase
-        self.task_description = (
-            self._task.val_instruction if instruction_split == "val" else self._task.train_instructions[0]
-        )
+        # until the first reset: the split's first instruction
+        self.task_description = self._split_instructions()[0]
         self._start_scene = np.zeros(S.SCENE_OBS_DIM, np.float32)
         self._robot = np.zeros(S.ROBOT_OBS_DIM, np.float32)
         self._scene_obs = np.zeros(S.SCENE_OBS_DIM, np.float32)
@@ -561,10 +563,14 @@ class PlayTableEnv(gym.Env):
             if not isinstance(instruction, str) or not instruction.strip():
                 raise ValueError(f"instruction must be a non-empty string, got {instruction!r}")
             return instruction
-        if self.instruction_split == "val":
-            return self._task.val_instruction
-        train = self._task.train_instructions
-        return train[int(self.np_random.integers(len(train)))]
+        texts = self._split_instructions()
+        return texts[int(self.np_random.integers(len(texts)))]
+
+    def _split_instructions(self) -> tuple[str, ...]:
+        texts = self._task.instructions_of(self.instruction_split)
+        if not texts:
+            raise ValueError(f"task {self._task.name!r} has no {self.instruction_split!r} instructions")
+        return texts
 
     def set_task(self, name: str, instruction: str | None = None) -> None:
         """Switch to task ``name`` mid-episode; success is then measured from the current state."""

@@ -56,6 +56,7 @@ class TrainOnlineConfig:
         20  # per task (paper 20); 0: no evaluation per epoch (evaluate the checkpoints instead)
     )
     eval_steps: int | None = None  # default T
+    eval_instructions: str = "val"  # the per-epoch evaluation's instruction split: train / dev / test / val
     eval_at_start: bool = True  # evaluate the pretrained policy as epoch 0
     random_baseline: bool = True  # evaluate a random policy once, the same way
     envs_per_task: int = 2  # parallel sub-envs per task while collecting
@@ -129,6 +130,12 @@ def resolve(cfg: TrainOnlineConfig, policy_cfg) -> Resolved:
     for name in ("n_rollout", "episode_steps", "steps_per_epoch", "batch_size", "n_max", "eval_steps"):
         if getattr(r, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(r, name)}")
+    from limt_lerobot.tasks import INSTRUCTION_SPLITS
+
+    if cfg.eval_instructions not in INSTRUCTION_SPLITS:
+        raise ValueError(
+            f"--eval_instructions={cfg.eval_instructions!r} must be one of {', '.join(INSTRUCTION_SPLITS)}"
+        )
     if cfg.epochs < 0 or cfg.eval_episodes < 0 or cfg.envs_per_task < 1:
         raise ValueError(
             "epochs and eval_episodes must be >= 0 (0: no evaluation per epoch), envs_per_task >= 1"

@@ -240,7 +240,7 @@ class OnlineTrainer:
                 cfg.env,
                 res.tasks,
                 min(cfg.eval_envs_per_task or cfg.envs_per_task, cfg.eval_episodes),
-                split="val",
+                split=cfg.eval_instructions,
                 max_steps=res.eval_steps,
                 use_async_envs=cfg.use_async_envs,
             )
