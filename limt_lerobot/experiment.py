@@ -11,8 +11,11 @@ For every seed, then every method (so that a partial experiment already compares
    steps, ``steps_per_epoch`` updates of ``batch_size``), evaluating every epoch with the held-out validation
    instructions (``eval_episodes`` per task) from start states fixed per seed (the same for every method);
    it resumes from its last epoch checkpoint after a kill;
-3. **done**: ``runs/<method>/seed<k>/DONE.json`` is written atomically with the final evaluation and the
-   history; a run that has it is skipped on the next call.
+3. **record**: ``results_dir/<method>/seed<k>.json`` (default ``output_dir/results``; a committed folder such
+   as ``results/<name>`` lets an experiment be finished over several sittings and clones) is written
+   atomically: method, tier, seed, budget, fingerprint, the final evaluation on each instruction set of
+   ``eval_sets``, the curve over env steps, compute; a run that has it is skipped on the next call, and
+   ``results.md`` is regenerated from those files alone.
 
 After each run ``results.md`` / ``results.json`` are rewritten (methods x tasks + multi-task success of the
 final epoch, mean +- std over the finished seeds, with the budget), with ``success_by_task.png`` (success over
@@ -61,7 +64,6 @@ from limt_lerobot.phases import Phase, PhaseError, PhaseRunner, fingerprint, ler
 
 log = logging.getLogger("limt.experiment")
 
-DONE_FILE = "DONE.json"
 RUN_STATE = "run_state.json"
 PRETRAIN_DONE = "PRETRAIN_DONE.json"
 RESULTS_MD = "results.md"
@@ -97,6 +99,9 @@ TOP_KEYS = {
     "run",
     "figures",
     "methods",
+    "tier",
+    "results_dir",
+    "eval_sets",
 }
 METHOD_KEYS = {
     "name",
@@ -143,6 +148,13 @@ class Experiment:
     methods: list[Method]
     figures: dict = field(default_factory=dict)
     source: Path | None = None
+    tier: str | None = None
+    results_dir: Path | None = None  # one small JSON per finished run (committed); default output_dir/results
+    eval_sets: tuple[str, ...] = ()  # instruction splits the final checkpoint is also evaluated on
+
+    def __post_init__(self) -> None:
+        if self.results_dir is None:
+            self.results_dir = self.output_dir / "results"
 
     def method(self, name: str) -> Method:
         for m in self.methods:
@@ -286,6 +298,14 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
             raw.get("output_dir") or f"outputs/experiments/{raw.get('name') or path.stem}", base
         )
     )
+    from limt_lerobot.tasks import INSTRUCTION_SPLITS
+
+    eval_sets = tuple(raw.get("eval_sets") or ())
+    bad = [x for x in eval_sets if x not in INSTRUCTION_SPLITS]
+    if bad:
+        raise ValueError(
+            f"{where}: eval_sets {bad} are not instruction splits ({', '.join(INSTRUCTION_SPLITS)})"
+        )
     return Experiment(
         name=str(raw.get("name") or path.stem),
         output_dir=out,
@@ -299,6 +319,9 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
         methods=methods,
         figures=dict(raw.get("figures") or {}),
         source=path,
+        tier=raw.get("tier"),
+        results_dir=_resolve_path(raw.get("results_dir"), base),
+        eval_sets=eval_sets,
     )
 
 
@@ -479,10 +502,14 @@ class Runner:
     def run_dir(self, method: Method, seed: int) -> Path:
         return self.out / "runs" / method.slug / f"seed{seed}"
 
+    def result_path(self, method: Method, seed: int) -> Path:
+        return self.exp.results_dir / method.slug / f"seed{seed}.json"
+
     def done(self, method: Method, seed: int) -> dict | None:
-        """The finished run's record, or None. A run finished under another budget is an error (results would mix
-        budgets): rerun it into another output_dir or delete its folder."""
-        d = _read_json(self.run_dir(method, seed) / DONE_FILE)
+        """The finished run's result (``results_dir``, which may be all a fresh clone has of it), or None. A run
+        finished under another budget is an error (results would mix budgets): rerun it into another
+        output_dir / results_dir or delete its files."""
+        d = _read_json(self.result_path(method, seed))
         if d is not None and d.get("budget") not in (None, self.exp.budget):
             raise ValueError(
                 f"{self.run_dir(method, seed)} finished under the budget {d['budget']}, but the config now "
@@ -570,16 +597,8 @@ class Runner:
         )
         return train_online(cfg)
 
-    def phases(self, method: Method, seed: int, random_baseline: bool) -> tuple[PhaseRunner, list[Phase]]:
-        """One run as resumable phases (``RUN/run_state.json``): pretrain (or initialise), online, record."""
-        from limt_lerobot.online.checkpoints import find_last_checkpoint, read_loop_state
-
-        run_dir = self.run_dir(method, seed)
-        runner = PhaseRunner(
-            run_dir / RUN_STATE,
-            say=lambda text: log.info("%s seed %d: %s", method.name, seed, text),
-            adopt_unrecorded=True,
-        )
+    def fingerprints(self, method: Method, seed: int, random_baseline: bool) -> tuple[str, str, str]:
+        """Fingerprints of the run's pretrain, online and record phases (what each one's result depends on)."""
         spec = {k: str(v) if isinstance(v, Path) else v for k, v in vars(method).items()}
         fp_pre = fingerprint(
             "pretrain",
@@ -592,7 +611,19 @@ class Runner:
         fp_online = fingerprint(
             "online", fp_pre, self.exp.budget, list(self.exp.tasks), self.exp.env, random_baseline
         )
-        fp_done = fingerprint("done", fp_online)
+        return fp_pre, fp_online, fingerprint("done", fp_online, list(self.exp.eval_sets))
+
+    def phases(self, method: Method, seed: int, random_baseline: bool) -> tuple[PhaseRunner, list[Phase]]:
+        """One run as resumable phases (``RUN/run_state.json``): pretrain (or initialise), online, record."""
+        from limt_lerobot.online.checkpoints import find_last_checkpoint, read_loop_state
+
+        run_dir = self.run_dir(method, seed)
+        runner = PhaseRunner(
+            run_dir / RUN_STATE,
+            say=lambda text: log.info("%s seed %d: %s", method.name, seed, text),
+            adopt_unrecorded=True,
+        )
+        fp_pre, fp_online, fp_done = self.fingerprints(method, seed, random_baseline)
 
         def pretrain_done() -> bool:
             return self.start_checkpoint(method, seed, create=False) is not None
@@ -619,8 +650,8 @@ class Runner:
             Phase("online", online, online_done, fp_online, [run_dir / "online"]),
             Phase(
                 "record",
-                lambda: self.record(method, seed, runner),
-                lambda: (run_dir / DONE_FILE).is_file(),
+                lambda: self.record(method, seed, runner, fp_done),
+                lambda: self.result_path(method, seed).is_file(),
                 fp_done,
                 [],
             ),
@@ -630,10 +661,44 @@ class Runner:
     def run_one(self, method: Method, seed: int, random_baseline: bool) -> dict:
         runner, phases = self.phases(method, seed, random_baseline)
         runner.run(phases)
-        return _read_json(self.run_dir(method, seed) / DONE_FILE)
+        return _read_json(self.result_path(method, seed))
 
-    def record(self, method: Method, seed: int, runner: PhaseRunner) -> dict:
-        """``RUN/DONE.json``: the run's final evaluation, curve, budget and compute, from the online metrics."""
+    def final_by_set(self, checkpoint: Path, seed: int, online_final: dict | None) -> dict:
+        """The final checkpoint's evaluation on each of ``eval_sets`` (the online phase's own final evaluation
+        stands for its split), from the run's fixed start states."""
+        from lerobot.envs.configs import EnvConfig
+
+        from limt_lerobot.evaluation import PolicyActor, evaluate_policy, load_policy
+        from limt_lerobot.online.trainer import EVAL_SEED_OFFSET
+
+        out = {online_final["split"]: online_final} if online_final else {}
+        todo = [s for s in self.exp.eval_sets if s not in out]
+        if not todo:
+            return out
+        env_fields = dict(self.exp.env)
+        env_cfg = EnvConfig.get_choice_class(env_fields.pop("type", "limt_playtable"))(**env_fields)
+        policy = load_policy(checkpoint)
+        b = self.exp.budget
+        for split in todo:
+            out[split] = evaluate_policy(
+                PolicyActor(policy, env_cfg),
+                env_cfg,
+                tasks=self.exp.tasks,
+                episodes_per_task=int(b["eval_episodes"]),
+                steps=int(b.get("eval_steps") or b["episode_steps"]),
+                seed=int(seed) + EVAL_SEED_OFFSET,
+                n_envs=min(
+                    int(b.get("eval_envs_per_task") or b.get("envs_per_task", 2)), int(b["eval_episodes"])
+                ),
+                progress=bool(self.exp.run.get("progress", False)),
+                desc=f"final eval ({split})",
+                split=split,
+            ).as_dict()
+        return out
+
+    def record(self, method: Method, seed: int, runner: PhaseRunner, fp: str | None = None) -> dict:
+        """The run's result, ``results_dir/<method>/seed<k>.json`` (small: commit it): the run's final
+        evaluation (by instruction set), curve over env steps, budget and compute, from the online metrics."""
         run_dir = self.run_dir(method, seed)
         start = self.start_checkpoint(method, seed)
         doc = json.loads((run_dir / "online" / "metrics.json").read_text())
@@ -666,7 +731,22 @@ class Runner:
             "seconds": seconds["pretrain"] + seconds["online"],
             "checkpoint": str(run_dir / "online" / "checkpoints" / "last" / "pretrained_model"),
         }
-        atomic_write_json(run_dir / DONE_FILE, done)
+        per_epoch = self.exp.env_steps_per_run / max(int(self.exp.budget["epochs"]), 1)
+        done.update(
+            tier=self.exp.tier,
+            fingerprint=fp,
+            final_by_set=self.final_by_set(Path(done["checkpoint"]), seed, done["final"]),
+            curve=[
+                {
+                    "epoch": h["epoch"],
+                    "env_steps": int(h["epoch"] * per_epoch),
+                    "multi_task": (h.get("eval") or {}).get("multi_task"),
+                    "split": (h.get("eval") or {}).get("split"),
+                }
+                for h in hist
+            ],
+        )
+        atomic_write_json(self.result_path(method, seed), done)
         return done
 
     def run(self) -> dict:
@@ -706,6 +786,14 @@ class Runner:
                 table[name] = _summarise([d["final"] for d in runs], exp.tasks)
                 table[name]["seeds"] = [d["seed"] for d in runs]
         random_row = _summarise(got["random"], exp.tasks) if got["random"] else None
+        by_set = {}  # method -> instruction set -> multi-task summary over seeds
+        for name, runs in got["methods"].items():
+            sets = sorted({k for d in runs for k in (d.get("final_by_set") or {})})
+            rows = {
+                k: [d["final_by_set"][k] for d in runs if k in (d.get("final_by_set") or {})] for k in sets
+            }
+            if rows:
+                by_set[name] = {k: _summarise(v, exp.tasks)["multi_task"] for k, v in rows.items()}
         curves = {name: _curves(runs, exp.tasks) for name, runs in got["methods"].items() if runs}
         doc = {
             "name": exp.name,
@@ -714,7 +802,9 @@ class Runner:
             "budget": exp.budget,
             "env_steps_per_run": exp.env_steps_per_run,
             "updates_per_run": exp.updates_per_run,
+            "tier": exp.tier,
             "table": table,
+            "by_instruction_set": by_set,
             "random_policy": random_row,
             "curves": curves,
             "runs": {
@@ -909,6 +999,20 @@ def _results_markdown(exp: Experiment, doc: dict) -> str:
             + f" | **{_pct(row['multi_task'])}** | {row['multi_task']['n']} |"
         )
     lines += ["", "Std is the sample standard deviation over seeds (0 with one seed).", ""]
+    sets = sorted({k for v in (doc.get("by_instruction_set") or {}).values() for k in v})
+    if sets:
+        lines += [
+            "## Multi-task success (%) of the final checkpoint by instruction set",
+            "",
+            "train: the paraphrases the methods learn from; dev: the set every choice was made on; test: written for",
+            "the final tables only; val: the one validation instruction per task (the first of dev).",
+            "",
+            "| method | " + " | ".join(sets) + " |",
+            "|" + "---|" * (len(sets) + 1),
+        ]
+        for name, row in doc["by_instruction_set"].items():
+            lines.append(f"| {name} | " + " | ".join(_pct(row.get(k)) for k in sets) + " |")
+        lines.append("")
     lines += [
         "## Runs",
         "",

@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 from factories import tiny_limt_fields
 
+from limt_lerobot.tasks import get_task
+
 TASKS = ["open_drawer", "turn_on_led"]
 TINY_LIMT = tiny_limt_fields(
     tokenizer_attn_resolutions=[], tokenizer_steps=1, world_model_steps=1
@@ -77,9 +79,9 @@ def finished(tmp_path_factory, data_root):
     from limt_lerobot import cli
 
     root = tmp_path_factory.mktemp("experiment")
-    cfg = write_config(root / "tiny.json", data_root)
+    cfg = write_config(root / "tiny.json", data_root, tier="b", eval_sets=["dev", "test"])
     out = root / "out"
-    first = out / "runs" / "LIMT" / "seed0" / "DONE.json"
+    first = out / "results" / "LIMT" / "seed0.json"
     t0 = time.perf_counter()
     env = {**os.environ, "TQDM_DISABLE": "1", "HF_HUB_OFFLINE": "1"}
     proc = subprocess.Popen(
@@ -103,34 +105,42 @@ def finished(tmp_path_factory, data_root):
         proc.send_signal(signal.SIGKILL)
         proc.wait()
     killed_first = _stamp(first)
-    others_at_kill = sorted(p.relative_to(out).as_posix() for p in out.glob("runs/*/*/DONE.json"))
+    others_at_kill = sorted(p.relative_to(out).as_posix() for p in out.glob("results/*/seed*.json"))
     assert cli.main(["experiment", f"--config={cfg}"]) == 0
     return cfg, out, killed_first, others_at_kill, time.perf_counter() - t0
 
 
 def test_experiment_end_to_end_with_kill_and_resume(finished):
     cfg, out, killed_first, others_at_kill, seconds = finished
-    assert others_at_kill == ["runs/LIMT/seed0/DONE.json"]  # killed right after the first run
-    done = sorted(p.relative_to(out).as_posix() for p in out.glob("runs/*/*/DONE.json"))
+    assert others_at_kill == ["results/LIMT/seed0.json"]  # killed right after the first run
+    done = sorted(p.relative_to(out).as_posix() for p in out.glob("results/*/seed*.json"))
     assert done == [
-        "runs/LIMT/seed0/DONE.json",
-        "runs/LIMT/seed1/DONE.json",
-        "runs/MT-SAC_raw/seed0/DONE.json",
-        "runs/MT-SAC_raw/seed1/DONE.json",
+        "results/LIMT/seed0.json",
+        "results/LIMT/seed1.json",
+        "results/MT-SAC_raw/seed0.json",
+        "results/MT-SAC_raw/seed1.json",
     ]
-    assert _stamp(out / "runs" / "LIMT" / "seed0" / "DONE.json") == killed_first  # not redone after the kill
+    assert _stamp(out / "results" / "LIMT" / "seed0.json") == killed_first  # not redone after the kill
 
     for name in ("LIMT", "MT-SAC_raw"):
         for seed in (0, 1):
-            d = json.loads((out / "runs" / name / f"seed{seed}" / "DONE.json").read_text())
+            d = json.loads((out / "results" / name / f"seed{seed}.json").read_text())
             assert d["seed"] == seed and d["epochs"] == 1 and d["updates"] == 1 and d["env_steps"] == 2 * 4
             assert set(d["final"]["per_task"]) == set(TASKS) and d["final"]["split"] == "val"
             assert [h["epoch"] for h in d["history"]] == [0, 1]
+            assert d["tier"] == "b" and len(d["fingerprint"]) > 8
+            # the final checkpoint on each instruction set, each report naming its set
+            assert set(d["final_by_set"]) == {"val", "dev", "test"}
+            for split, ev in d["final_by_set"].items():
+                assert ev["split"] == split and set(ev["per_task"]) == set(TASKS)
+                texts = {x for t in TASKS for x in ev["by_instruction"][t]}
+                assert texts <= {x for t in TASKS for x in get_task(t).instructions_of(split)}
+            assert [c["env_steps"] for c in d["curve"]] == [0, 8]
             assert (Path(d["checkpoint"]) / "model.safetensors").is_file()
-    limt = json.loads((out / "runs" / "LIMT" / "seed0" / "DONE.json").read_text())
+    limt = json.loads((out / "results" / "LIMT" / "seed0.json").read_text())
     assert limt["pretrain"]["kind"] == "lerobot-train" and limt["pretrain"]["updates"] == 2
     assert limt["random_baseline"] is not None  # the first method's runs also evaluate a random policy
-    sac = json.loads((out / "runs" / "MT-SAC_raw" / "seed0" / "DONE.json").read_text())
+    sac = json.loads((out / "results" / "MT-SAC_raw" / "seed0.json").read_text())
     assert sac["pretrain"]["kind"] == "fresh"
     # the pretraining is LeRobot's: its checkpoint layout, its step count
     pre = out / "runs" / "LIMT" / "seed0" / "pretrain" / "train" / "checkpoints" / "last" / "pretrained_model"
@@ -143,11 +153,10 @@ def test_experiment_end_to_end_with_kill_and_resume(finished):
         row = next(line for line in md.splitlines() if line.startswith(f"| {name} |") and "±" in line)
         assert row.rstrip().endswith("| 2 |"), row
     assert "**8 env steps and 1 update per run**" in md
+    assert "by instruction set" in md and "| method | dev | test | val |" in md
     doc = json.loads((out / "results.json").read_text())
     row = doc["table"]["LIMT"]
-    finals = [
-        json.loads((out / "runs" / "LIMT" / f"seed{s}" / "DONE.json").read_text())["final"] for s in (0, 1)
-    ]
+    finals = [json.loads((out / "results" / "LIMT" / f"seed{s}.json").read_text())["final"] for s in (0, 1)]
     assert row["multi_task"]["mean"] == pytest.approx(np.mean([f["multi_task"] for f in finals]))
     assert row["multi_task"]["std"] == pytest.approx(np.std([f["multi_task"] for f in finals], ddof=1))
     assert doc["curves"]["MT-SAC:raw"]["epochs"] == [0, 1]
@@ -173,6 +182,25 @@ def test_finished_runs_are_skipped(finished):
     assert time.perf_counter() - t0 < 60
     assert {p: _stamp(p) for p in stamps} == stamps  # nothing under runs/ was touched: no run was redone
     assert "4 of 4 runs finished" in (out / "results.md").read_text()
+
+
+def test_results_regenerate_from_the_result_files_alone(finished, tmp_path):
+    """A fresh clone holds only the committed results folder: nothing is rerun, the table is the same."""
+    import shutil
+
+    from limt_lerobot import cli
+
+    cfg, out, *_ = finished
+    raw = json.loads(Path(cfg).read_text())
+    shutil.copytree(out / "results", tmp_path / "committed")
+    raw.update(output_dir=str(tmp_path / "clone_out"), results_dir=str(tmp_path / "committed"))
+    raw["figures"] = {"tsne": False, "imagined": None}
+    clone = tmp_path / "clone.json"
+    clone.write_text(json.dumps(raw))
+    assert cli.main(["experiment", f"--config={clone}"]) == 0
+    assert not (tmp_path / "clone_out" / "runs").exists()
+    table = lambda p: json.loads((p / "results.json").read_text())["table"]  # noqa: E731
+    assert table(tmp_path / "clone_out") == table(out)
 
 
 def test_a_changed_budget_is_refused(finished, tmp_path):
