@@ -94,7 +94,8 @@ def test_policy_and_random_baseline_per_task(env_cfg):
 def test_given_instructions_are_cycled_and_scored_per_wording(env_cfg, tmp_path):
     from limt_lerobot.evaluation import TaskEnvs, evaluate, load_instructions
 
-    texts = ["light the green one", "press it"]
+    led = get_task("turn_on_led")
+    texts = [led.test_instructions[1], led.train_instructions[2]]  # the scripted actor reads the task from them
     seen = []
 
     class Spy(ScriptedActor):
@@ -105,8 +106,8 @@ def test_given_instructions_are_cycled_and_scored_per_wording(env_cfg, tmp_path)
     with TaskEnvs(env_cfg, ("turn_on_led",), 2, split="test", max_steps=15) as envs:
         res = evaluate(Spy(), envs, 3, 15, seed=3, progress=False, instructions={"turn_on_led": texts})
         test = evaluate(ScriptedActor(), envs, 4, 15, seed=3, progress=False)
-    assert res.split == "given" and seen[0] == texts and ["light the green one", "press it"] in seen
-    assert res.by_instruction == {"turn_on_led": {"light the green one": 1.0, "press it": 1.0}}
+    assert res.split == "given" and all(x == texts for x in seen)  # rollout k of the task gets text k % 2
+    assert res.by_instruction == {"turn_on_led": {texts[0]: 1.0, texts[1]: 1.0}}
     assert test.split == "test" and set(test.by_instruction["turn_on_led"]) <= set(
         get_task("turn_on_led").test_instructions
     )
