@@ -290,6 +290,39 @@ def test_mtsac_critic_bootstraps_to_the_discounted_return():
     )
 
 
+def test_mtsac_bc_term_clones_the_recorded_actions_it_may_imitate():
+    """``bc_weight``: with no reward to follow, the actor's mode goes to each task's recorded action; frames
+    flagged not worth imitating and relabeled samples are left out of the term."""
+    from limt_lerobot.data.keys import IMITATE_KEY
+    from limt_lerobot.online.learner import make_learner
+
+    size = 32
+    kw = dict(size=size, image_size=size, conv_channels=(4, 4, 8), hidden_layers=2, hidden_dim=64)
+    kw.update(instruction_encoder="task_id", standardize_instructions=True, random_shift=0, actor_lr=1e-3)
+    policy = make("mtsac", **kw, relabel_probability=0.0, bc_weight=1.0)
+    learner = make_learner(policy, policy.config)
+    goal = torch.tensor([0.6, -0.6])
+    nll = []
+    for step in range(150):
+        b = window_batch(16, 2, size=size, seed=step)
+        b["action"][:, :, 0] = goal[torch.tensor([i % 2 for i in range(16)])][:, None]
+        b["next.reward"] = torch.zeros(16, 2)
+        m = learner.update(b)
+        nll.append(m["bc_nll"])
+    assert m["bc_frac"] == 1.0 and sum(nll[-20:]) < sum(nll[:20]) - 20 * 1.0, (nll[:3], nll[-3:])
+    policy.eval()
+    mode = policy.predict_action_chunk(acting_obs(2, size=size))[:, 0, 0]
+    assert torch.allclose(mode, goal, atol=0.2), f"cloned {mode.tolist()}, recorded {goal.tolist()}"
+
+    b = window_batch(4, 2, size=size)
+    b[IMITATE_KEY] = torch.tensor([[True, True], [False, False], [True, True], [False, False]])
+    assert policy.forward(b)[1]["bc_frac"] == 0.5
+    swapped = make("mtsac", **kw, relabel_probability=1.0, task_weights=(1.0, 0.0), bc_weight=1.0)
+    m = swapped.forward(window_batch(4, 2, size=size, tasks=["turn_on_led"] * 4))[1]
+    assert m["relabeled_frac"] == 1.0 and m["bc_frac"] == 0.0 and "bc_nll" not in m
+    assert "bc_frac" in make("mtsac", **kw).forward(b)[1]  # off (the paper): no term, the metric reads 0
+
+
 def test_mtsac_relabels_goals_with_rewards_from_the_state():
     """A swapped goal gets the registry's reward of the new task, computed from the stored states."""
     from limt_lerobot.rewards import reward_torch

@@ -95,7 +95,10 @@ def test_given_instructions_are_cycled_and_scored_per_wording(env_cfg, tmp_path)
     from limt_lerobot.evaluation import TaskEnvs, evaluate, load_instructions
 
     led = get_task("turn_on_led")
-    texts = [led.test_instructions[1], led.train_instructions[2]]  # the scripted actor reads the task from them
+    texts = [
+        led.test_instructions[1],
+        led.train_instructions[2],
+    ]  # the scripted actor reads the task from them
     seen = []
 
     class Spy(ScriptedActor):

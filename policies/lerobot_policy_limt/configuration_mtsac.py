@@ -26,6 +26,10 @@ off-policy learner of its own data early on). Same updates per epoch and batch s
 relabeled goal (non-target samples always, others with ``relabel_probability``) are recomputed from the stored
 states with the task registry's R_b / R_c, as LIMT's relabeling does. No pretraining: the paper trains MT-SAC
 under the online budget only.
+
+``bc_weight`` (0 in the paper) adds to the actor's loss a behaviour-cloning term on the recorded actions, the
+lever LIMT's actor-critic has as ``actor_critic.bc_weight``: over the samples with their own goal (not relabeled)
+whose frame is worth imitating (``limt.imitate``: offline play, and online rollouts up to their success).
 """
 
 from __future__ import annotations
@@ -105,6 +109,10 @@ class MTSACConfig(FeatureInputs, PreTrainedConfig):
     mean_limit: float = 4.0  # pre-tanh mean softly bounded (as LIMT's actor)
     max_grad_norm: float = 10.0  # the paper's general max gradient norm
     adam_betas: tuple[float, float] = (0.9, 0.999)
+    bc_weight: float = (
+        0.0  # not in the paper: + bc_weight x -log pi(recorded action) on the frames worth imitating
+    )
+    bc_action_clip: float = 0.98  # recorded actions (gripper exactly +-1) are clipped before atanh
 
     # ------------------------------------------------------------------ data
     target_tasks: tuple[str, ...] = TARGET_TASKS
@@ -125,6 +133,10 @@ class MTSACConfig(FeatureInputs, PreTrainedConfig):
         if len(self.task_weights) != len(self.target_tasks):
             raise ValueError(
                 f"task_weights has {len(self.task_weights)} entries for {len(self.target_tasks)} tasks"
+            )
+        if self.bc_weight < 0 or not 0 < self.bc_action_clip < 1:
+            raise ValueError(
+                f"bc_weight must be >= 0 and bc_action_clip in (0, 1), got {self.bc_weight}, {self.bc_action_clip}"
             )
         if self.num_critics < 1 or not 0 < self.target_tau <= 1:
             raise ValueError(

@@ -18,6 +18,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
 from limt_lerobot.data import check_training_dataset
+from limt_lerobot.data.keys import IMITATE_KEY
 from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import TanhNormal
 from limt_lerobot.models.instructions import relabel_goals
@@ -241,6 +242,18 @@ class MTSACPolicy(PreTrainedPolicy):
         with _frozen(self.critics):
             q_pi = self.q_values(obs0_d, lang, pro0, a0).min(0).values
         actor_loss = ((alpha.detach() * logp0 - q_pi) * w).sum() / n
+        bc_nll, bc_frac = None, 0.0
+        if c.bc_weight > 0:
+            imitate = batch.get(IMITATE_KEY)
+            keep = (w > 0) & ~swapped
+            if imitate is not None:
+                keep = keep & imitate.reshape(b, -1)[:, 0].to(keep.device).bool()
+            bc_frac = float(keep.float().mean())
+            if bool(keep.any()):
+                target = action[keep].clamp(-c.bc_action_clip, c.bc_action_clip)
+                d = self.dist(obs0_d[keep], lang[keep], pro0[keep])
+                bc_nll = -d.log_prob(target, clip=c.bc_action_clip).mean()
+                actor_loss = actor_loss + c.bc_weight * bc_nll
         # temperature: entropy towards target_entropy, per task
         alpha_loss = (-(self.log_alpha[slot] * (logp0.detach() + self.target_entropy)) * w).sum() / n
 
@@ -261,6 +274,8 @@ class MTSACPolicy(PreTrainedPolicy):
             "entropy": float((-logp0.detach() * w).sum() / n),
             "temperature": float(alpha.detach().mean()),
             "relabeled_frac": float(swapped.float().mean()),
+            "bc_frac": bc_frac,
+            **({"bc_nll": bc_nll.item()} if bc_nll is not None else {}),
             "valid_frac": float(w.mean()),
             "train_step": float(int(self.train_step)),
         }
