@@ -34,6 +34,16 @@ TINY_SAC = dict(
 )
 
 
+# the learning tests' MT-SAC: 32-pixel frames, task ids, no augmentation (each test sets its own widths and rates)
+SMALL_SAC = dict(
+    size=32,
+    image_size=32,
+    conv_channels=(4, 4, 8),
+    instruction_encoder="task_id",
+    standardize_instructions=True,
+    random_shift=0,
+)
+
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
@@ -204,18 +214,13 @@ def _bandit(steps: int, seed: int = 0):
     (the best actions are opposite). Returns the policy, the critic losses and the modes per task."""
     from limt_lerobot.online.learner import make_learner
 
-    size = 32
+    size = SMALL_SAC["size"]
     policy = make(
         "mtsac",
-        size=size,
-        image_size=size,
-        conv_channels=(4, 4, 8),
+        **SMALL_SAC,
         hidden_layers=2,
         hidden_dim=64,
-        instruction_encoder="task_id",
-        standardize_instructions=True,
         relabel_probability=0.0,
-        random_shift=0,
         critic_lr=1e-3,
         actor_lr=1e-3,
     )
@@ -262,18 +267,13 @@ def test_mtsac_critic_bootstraps_to_the_discounted_return():
     """Constant reward 1, no entropy term: Q must rise to 1 / (1 - gamma) through the target critics."""
     from limt_lerobot.online.learner import make_learner
 
-    size = 32
+    size = SMALL_SAC["size"]
     policy = make(
         "mtsac",
-        size=size,
-        image_size=size,
-        conv_channels=(4, 4, 8),
+        **SMALL_SAC,
         hidden_layers=1,
         hidden_dim=32,
-        instruction_encoder="task_id",
-        standardize_instructions=True,
         relabel_probability=0.0,
-        random_shift=0,
         critic_lr=3e-3,
         init_temperature=1e-8,
         temperature_lr=0.0,
@@ -296,9 +296,8 @@ def test_mtsac_bc_term_clones_the_recorded_actions_it_may_imitate():
     from limt_lerobot.data.keys import IMITATE_KEY
     from limt_lerobot.online.learner import make_learner
 
-    size = 32
-    kw = dict(size=size, image_size=size, conv_channels=(4, 4, 8), hidden_layers=2, hidden_dim=64)
-    kw.update(instruction_encoder="task_id", standardize_instructions=True, random_shift=0, actor_lr=1e-3)
+    size = SMALL_SAC["size"]
+    kw = dict(SMALL_SAC, hidden_layers=2, hidden_dim=64, actor_lr=1e-3)
     policy = make("mtsac", **kw, relabel_probability=0.0, bc_weight=1.0)
     learner = make_learner(policy, policy.config)
     goal = torch.tensor([0.6, -0.6])
