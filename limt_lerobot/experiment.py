@@ -555,17 +555,23 @@ class Runner:
         )
         return ckpt
 
-    def online(self, method: Method, seed: int, start: Path, random_baseline: bool) -> dict:
+    def env_config(self):
+        """The experiment's env as a LeRobot ``EnvConfig`` (its registries loaded)."""
         from lerobot.envs.configs import EnvConfig
 
-        from limt_lerobot.evaluation import ensure_plugins, load_policy_config
+        from limt_lerobot.evaluation import ensure_plugins
+
+        ensure_plugins()  # the env and policy registries (limt_playtable, limt, the baselines)
+        fields = dict(self.exp.env)
+        return EnvConfig.get_choice_class(fields.pop("type", "limt_playtable"))(**fields)
+
+    def online(self, method: Method, seed: int, start: Path, random_baseline: bool) -> dict:
+        from limt_lerobot.evaluation import load_policy_config
         from limt_lerobot.online.config import OfflineDatasetConfig, TrainOnlineConfig
         from limt_lerobot.online.trainer import train_online
 
         exp = self.exp
-        ensure_plugins()  # the env and policy registries (limt_playtable, limt, the baselines)
-        env_fields = dict(exp.env)
-        env_cfg = EnvConfig.get_choice_class(env_fields.pop("type", "limt_playtable"))(**env_fields)
+        env_cfg = self.env_config()
         policy_cfg = load_policy_config(start)
         b, r = exp.budget, exp.run
         cfg = TrainOnlineConfig(
@@ -666,8 +672,6 @@ class Runner:
     def final_by_set(self, checkpoint: Path, seed: int, online_final: dict | None) -> dict:
         """The final checkpoint's evaluation on each of ``eval_sets`` (the online phase's own final evaluation
         stands for its split), from the run's fixed start states."""
-        from lerobot.envs.configs import EnvConfig
-
         from limt_lerobot.evaluation import PolicyActor, evaluate_policy, load_policy
         from limt_lerobot.online.trainer import EVAL_SEED_OFFSET
 
@@ -675,8 +679,7 @@ class Runner:
         todo = [s for s in self.exp.eval_sets if s not in out]
         if not todo:
             return out
-        env_fields = dict(self.exp.env)
-        env_cfg = EnvConfig.get_choice_class(env_fields.pop("type", "limt_playtable"))(**env_fields)
+        env_cfg = self.env_config()
         policy = load_policy(checkpoint)
         b = self.exp.budget
         for split in todo:
