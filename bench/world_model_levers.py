@@ -37,6 +37,7 @@ KEYS = (
     "imagined_return_expert",
     "imagined_return_random",
     "true_return_expert",
+    "ranked_windows",
 )
 
 

@@ -159,6 +159,7 @@ def world_model_report(policy, batch: dict, seed: int = 0, png_path: str | Path 
             "imagined_return_expert",
             "true_return_expert",
             "expert_ranked_above_random",
+            "ranked_windows",
         )
         if k in rec
     }
@@ -241,6 +242,7 @@ def _world_model_scores(
             imagined_return_random=ret_rnd.mean().item(),
             true_return_expert=true_exp.mean().item(),
             expert_ranked_above_random=(ret_exp > ret_rnd).float().mean().item(),
+            ranked_windows=int(sel.numel()),
         )
         if png_path is not None:
             save_imagined_png(policy, batch[IMAGE_KEY][sel[:3], : h + 1], im.tokens[:3], png_path)

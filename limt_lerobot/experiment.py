@@ -927,6 +927,76 @@ def _pct(s: dict | None) -> str:
     return f"{100 * s['mean']:.1f} ± {100 * s['std']:.1f}"
 
 
+def _start_of(m: Method) -> str:
+    if m.pretrained is not None:
+        return f"checkpoint `{m.pretrained}`"
+    if m.pretrain is not None:
+        return (
+            f"lerobot-train, {m.pretrain['steps']} updates of batch {m.pretrain.get('batch_size', 8)} on the "
+            f"{m.pretrain.get('dataset', 'offline')} data"
+        )
+    if m.tokenizer_from:
+        return f"fresh, with the frozen pretrained tokenizer of {m.tokenizer_from}"
+    return "fresh (no pretraining)"
+
+
+LEVER_COLUMNS = (
+    "pretraining",
+    "BC term",
+    "instruction front-end",
+    "return normalisation",
+    "online",
+    "privileged state",
+)
+
+
+def method_levers(m: Method, exp: Experiment) -> dict[str, str]:
+    """Which of the shared levers a method got, read from its resolved config (what the run used)."""
+    cfg = _policy_config(m, exp, exp.seeds[0])
+    out = {"pretraining": _start_of(m)}
+    if m.type in ("limt", "mbrl_st"):
+        lang, ac = cfg.language, cfg.actor_critic
+        out["BC term"] = f"weight {ac.bc_weight:g}" if ac.bc_weight else "-"
+        front = [f"world model {lang.encoder}", f"actor-critic {lang.actor_critic_encoder}"]
+        front += ["standardised"] * lang.standardize + [f"snap ({lang.snap_by})"] * lang.snap
+        front += ["task prototype"] * lang.prototype
+        out["instruction front-end"] = ", ".join(front)
+        out["return normalisation"] = ac.return_normalization
+        frozen = list(cfg.online_frozen)
+        out["online"] = f"frozen {'+'.join(frozen)}" if frozen else "all parts train"
+        priv = ["scene probe (true scene_state)"] * cfg.ac_scene_input
+        priv += ["rewards from predicted true state"] * cfg.reward_from_state
+        out["privileged state"] = ", ".join(priv) or "none"
+    elif m.type == "mtsac":
+        out["BC term"] = f"weight {cfg.bc_weight:g}" if cfg.bc_weight else "-"
+        front = [cfg.instruction_encoder] + ["standardised"] * cfg.standardize_instructions
+        out["instruction front-end"] = ", ".join(front)
+        out["return normalisation"] = "- (SAC)"
+        out["online"] = f"online share {cfg.online_ratio}" if cfg.online_ratio is not None else "p_online"
+        out["privileged state"] = "none"
+    else:
+        out["BC term"] = "its objective" if m.type == "lcbc" else "-"
+        enc = getattr(cfg, "instruction_encoder", None)
+        std = getattr(cfg, "standardize_instructions", False)
+        out["instruction front-end"] = "-" if enc is None else ", ".join([enc] + ["standardised"] * std)
+        out["return normalisation"] = "-"
+        out["online"] = "no online data" if not getattr(cfg, "uses_online_data", True) else "-"
+        out["privileged state"] = "none"
+    return out
+
+
+def _lever_lines(exp: Experiment) -> list[str]:
+    lines = [
+        "| method | type | " + " | ".join(LEVER_COLUMNS) + " |",
+        "|" + "---|" * (len(LEVER_COLUMNS) + 2),
+    ]
+    for m in exp.methods:
+        lev = method_levers(m, exp)
+        note = f" ({m.note})" if m.note else ""
+        lines.append(f"| {m.name}{note} | `{m.type}` | " + " | ".join(lev[c] for c in LEVER_COLUMNS) + " |")
+    return lines
+
+
 def _results_markdown(exp: Experiment, doc: dict) -> str:
     b = exp.budget
     short = {
@@ -966,21 +1036,8 @@ def _results_markdown(exp: Experiment, doc: dict) -> str:
         f"- offline data: `{exp.offline}`; D_filtered (mixed with the online buffer): `{exp.filtered}`",
         "",
     ]
-    lines += ["| method | type | start of the online phase |", "|---|---|---|"]
-    for m in exp.methods:
-        if m.pretrained is not None:
-            start = f"checkpoint `{m.pretrained}`"
-        elif m.pretrain is not None:
-            start = (
-                f"lerobot-train, {m.pretrain['steps']} updates of batch {m.pretrain.get('batch_size', 8)} on the "
-                f"{m.pretrain.get('dataset', 'offline')} data"
-            )
-        elif m.tokenizer_from:
-            start = f"fresh, with the frozen pretrained tokenizer of {m.tokenizer_from}"
-        else:
-            start = "fresh (no pretraining)"
-        note = f" ({m.note})" if m.note else ""
-        lines.append(f"| {m.name} | `{m.type}` | {start}{note} |")
+    tier = f" (tier: {exp.tier})" if exp.tier else ""
+    lines += [f"## Methods and the levers each got{tier}", "", *_lever_lines(exp)]
     lines += ["", "## Multi-task success (%), final epoch, mean ± std over seeds", ""]
     head = "| method | " + " | ".join(short.get(t, t) for t in exp.tasks) + " | **multi-task** | seeds |"
     lines += [head, "|" + "---|" * (len(exp.tasks) + 3)]

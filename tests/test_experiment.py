@@ -281,6 +281,33 @@ def test_shipped_experiment_configs_load():
             assert cfg.type == m.type and tuple(cfg.target_tasks) == exp.tasks
 
 
+def test_the_lever_table_reads_what_each_method_got():
+    from limt_lerobot.experiment import LEVER_COLUMNS, _lever_lines, load_experiment, method_levers
+
+    root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
+    cpu, paper = (load_experiment(root / n) for n in ("cpu.json", "paper.json"))
+    lev = {m.name: method_levers(m, cpu) for m in cpu.methods}
+    assert all(set(v) == set(LEVER_COLUMNS) for v in lev.values())
+    # the confound issue 16 names: the cpu experiment's LIMT family reads the true scene state and clones
+    # the play data; its MT-SAC does neither and starts fresh
+    assert "scene probe" in lev["LIMT"]["privileged state"] and lev["LIMT"]["BC term"] == "weight 1"
+    assert lev["LIMT:nl"]["instruction front-end"].startswith("world model task_id, actor-critic task_id")
+    assert lev["MT-SAC:raw"]["privileged state"] == "none" and lev["MT-SAC:raw"]["BC term"] == "-"
+    assert lev["MT-SAC:raw"]["pretraining"] == "fresh (no pretraining)"
+    assert lev["MT-SAC:token"]["pretraining"].endswith("tokenizer of LIMT")
+    # the paper's setting: no departure on any method
+    for m in paper.methods:
+        got = method_levers(m, paper)
+        assert got["privileged state"] == "none", m.name
+        if m.type in ("limt", "mbrl_st"):
+            assert got["BC term"] == "-" and got["return normalisation"] == "none", m.name
+            assert (
+                "standardised" not in got["instruction front-end"]
+                and "snap" not in got["instruction front-end"]
+            )
+    assert len(_lever_lines(paper)) == len(paper.methods) + 2
+
+
 def test_tsne_without_sklearn_separates_clusters(monkeypatch, tmp_path):
     import builtins
 
