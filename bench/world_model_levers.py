@@ -38,6 +38,7 @@ KEYS = (
     "imagined_return_random",
     "true_return_expert",
     "ranked_windows",
+    "ranking_by_task",
 )
 
 

@@ -120,6 +120,7 @@ def world_model_report(policy, batch: dict, seed: int = 0, png_path: str | Path 
         step_valid,
         seed,
         png_path,
+        task_ids,
     )
     out["windows_target_task"] = int(is_target.sum())
     out["by_group"] = {}
@@ -137,6 +138,7 @@ def world_model_report(policy, batch: dict, seed: int = 0, png_path: str | Path 
                 step_valid[mask],
                 seed,
                 None,
+                task_ids[mask],
             )
     rec_rewards, rec_ends, rec_valid = model.step_rewards(mb)
     rec_valid = torch.cumprod(rec_valid.long(), 1).bool()
@@ -151,6 +153,7 @@ def world_model_report(policy, batch: dict, seed: int = 0, png_path: str | Path 
         rec_valid,
         seed,
         None,
+        mb.task_ids,
     )
     out["as_recorded"] = {
         k: rec[k]
@@ -160,6 +163,7 @@ def world_model_report(policy, batch: dict, seed: int = 0, png_path: str | Path 
             "true_return_expert",
             "expert_ranked_above_random",
             "ranked_windows",
+            "ranking_by_task",
         )
         if k in rec
     }
@@ -167,7 +171,7 @@ def world_model_report(policy, batch: dict, seed: int = 0, png_path: str | Path 
 
 
 def _world_model_scores(
-    policy, batch, tokens, proprio_n, lang, rewards, ends, step_valid, seed, png_path
+    policy, batch, tokens, proprio_n, lang, rewards, ends, step_valid, seed, png_path, task_ids=None
 ) -> dict:
     cfg = policy.config
     h = cfg.horizon
@@ -244,8 +248,28 @@ def _world_model_scores(
             expert_ranked_above_random=(ret_exp > ret_rnd).float().mean().item(),
             ranked_windows=int(sel.numel()),
         )
+        if task_ids is not None:
+            out["ranking_by_task"] = _ranking_by_task(task_ids[sel], ret_exp, ret_rnd, true_exp)
         if png_path is not None:
             save_imagined_png(policy, batch[IMAGE_KEY][sel[:3], : h + 1], im.tokens[:3], png_path)
+    return out
+
+
+def _ranking_by_task(task_ids, ret_exp, ret_rnd, true_exp) -> dict:
+    """Per task of the windows (the instruction they are scored with): the expert-vs-random ranking and returns."""
+    from limt_lerobot.tasks import ALL_TASKS
+
+    out = {}
+    for tid in sorted(set(task_ids.tolist())):
+        m = task_ids == tid
+        name = ALL_TASKS[tid] if 0 <= tid < len(ALL_TASKS) else f"task {tid}"
+        out[name] = {
+            "windows": int(m.sum()),
+            "expert_ranked_above_random": (ret_exp[m] > ret_rnd[m]).float().mean().item(),
+            "imagined_return_expert": ret_exp[m].mean().item(),
+            "imagined_return_random": ret_rnd[m].mean().item(),
+            "true_return_expert": true_exp[m].mean().item(),
+        }
     return out
 
 

@@ -85,6 +85,8 @@ BUDGET_KEYS = (
     "envs_per_task",
     "eval_envs_per_task",
     "rollout_sampling",
+    "eval_instructions",
+    "lr_schedule",
 )
 RUN_KEYS = ("torch_threads", "progress", "keep_checkpoints", "log_freq", "use_async_envs")
 TOP_KEYS = {
@@ -102,6 +104,7 @@ TOP_KEYS = {
     "tier",
     "results_dir",
     "eval_sets",
+    "table_set",
 }
 METHOD_KEYS = {
     "name",
@@ -151,6 +154,7 @@ class Experiment:
     tier: str | None = None
     results_dir: Path | None = None  # one small JSON per finished run (committed); default output_dir/results
     eval_sets: tuple[str, ...] = ()  # instruction splits the final checkpoint is also evaluated on
+    table_set: str | None = None  # the split of the main table (one of eval_sets); None: the last epoch's
 
     def __post_init__(self) -> None:
         if self.results_dir is None:
@@ -306,6 +310,9 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
         raise ValueError(
             f"{where}: eval_sets {bad} are not instruction splits ({', '.join(INSTRUCTION_SPLITS)})"
         )
+    table_set = raw.get("table_set")
+    if table_set is not None and table_set not in eval_sets:
+        raise ValueError(f"{where}: table_set {table_set!r} must be one of eval_sets {list(eval_sets)}")
     return Experiment(
         name=str(raw.get("name") or path.stem),
         output_dir=out,
@@ -322,6 +329,7 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
         tier=raw.get("tier"),
         results_dir=_resolve_path(raw.get("results_dir"), base),
         eval_sets=eval_sets,
+        table_set=table_set,
     )
 
 
@@ -437,6 +445,18 @@ def fresh_checkpoint(
         policy.copy_tokenizer_from(limt)
     _save_start(policy, dest, meta.stats)
     return dest
+
+
+def _lr_schedule(name: str | None):
+    """The online phase's learning-rate schedule, the same for every method: None (constant) or "cosine"
+    (from each optimiser's rate to zero over the run's updates)."""
+    if name in (None, "constant"):
+        return None
+    if name == "cosine":
+        from lerobot.optim.schedulers import LRSchedulerConfig
+
+        return LRSchedulerConfig.get_choice_class("cosine_annealing_with_warmup")(num_warmup_steps=0)
+    raise ValueError(f"budget.lr_schedule must be 'constant' or 'cosine', got {name!r}")
 
 
 def _lerobot_train(method: Method, exp: Experiment, seed: int, root: Path) -> Path:
@@ -594,6 +614,8 @@ class Runner:
             envs_per_task=int(b.get("envs_per_task", 2)),
             eval_envs_per_task=b.get("eval_envs_per_task"),
             rollout_sampling=bool(b.get("rollout_sampling", True)),
+            eval_instructions=str(b.get("eval_instructions", "val")),
+            scheduler=_lr_schedule(b.get("lr_schedule")),
             random_baseline=random_baseline,
             torch_threads=int(r.get("torch_threads", 0)),
             progress=bool(r.get("progress", False)),
@@ -786,7 +808,8 @@ class Runner:
         table = {}
         for name, runs in got["methods"].items():
             if runs:
-                table[name] = _summarise([d["final"] for d in runs], exp.tasks)
+                finals = [d["final_by_set"][exp.table_set] if exp.table_set else d["final"] for d in runs]
+                table[name] = _summarise(finals, exp.tasks)
                 table[name]["seeds"] = [d["seed"] for d in runs]
         random_row = _summarise(got["random"], exp.tasks) if got["random"] else None
         by_set = {}  # method -> instruction set -> multi-task summary over seeds
@@ -848,7 +871,8 @@ class Runner:
                     exp.tasks,
                     self.out / CURVES_PNG,
                     baseline=base,
-                    title=f"{exp.name}: success with the validation instructions (mean +- std over seeds)",
+                    title=f"{exp.name}: success with the {exp.budget.get('eval_instructions', 'val')} instructions "
+                    "(mean +- std over seeds)",
                 ).name
             )
         if exp.figures.get("tsne", True):
@@ -958,8 +982,12 @@ def method_levers(m: Method, exp: Experiment) -> dict[str, str]:
         lang, ac = cfg.language, cfg.actor_critic
         out["BC term"] = f"weight {ac.bc_weight:g}" if ac.bc_weight else "-"
         front = [f"world model {lang.encoder}", f"actor-critic {lang.actor_critic_encoder}"]
-        front += ["standardised"] * lang.standardize + [f"snap ({lang.snap_by})"] * lang.snap
-        front += ["task prototype"] * lang.prototype
+        # the front-end's options act on MiniLM instructions only
+        front += [f"snap ({lang.snap_by})"] * (
+            lang.snap and "minilm" in (lang.encoder, lang.actor_critic_encoder)
+        )
+        if lang.actor_critic_encoder == "minilm":
+            front += ["standardised"] * lang.standardize + ["task prototype"] * lang.prototype
         out["instruction front-end"] = ", ".join(front)
         out["return normalisation"] = ac.return_normalization
         frozen = list(cfg.online_frozen)
@@ -1031,14 +1059,20 @@ def _results_markdown(exp: Experiment, doc: dict) -> str:
             else []
         ),
         f"- evaluation after every epoch: {_n(b['eval_episodes'], 'rollout')} per task of "
-        f"{b.get('eval_steps') or b['episode_steps']} steps with the held-out validation instruction, from start "
+        f"{b.get('eval_steps') or b['episode_steps']} steps with the `{b.get('eval_instructions', 'val')}` "
+        "instructions, from start "
         "states fixed per seed (the same for every method); the table is the final epoch",
         f"- offline data: `{exp.offline}`; D_filtered (mixed with the online buffer): `{exp.filtered}`",
         "",
     ]
     tier = f" (tier: {exp.tier})" if exp.tier else ""
     lines += [f"## Methods and the levers each got{tier}", "", *_lever_lines(exp)]
-    lines += ["", "## Multi-task success (%), final epoch, mean ± std over seeds", ""]
+    which = (
+        f"the final checkpoint with the `{exp.table_set}` instructions"
+        if exp.table_set
+        else f"final epoch, `{b.get('eval_instructions', 'val')}` instructions"
+    )
+    lines += ["", f"## Multi-task success (%), {which}, mean ± std over seeds", ""]
     head = "| method | " + " | ".join(short.get(t, t) for t in exp.tasks) + " | **multi-task** | seeds |"
     lines += [head, "|" + "---|" * (len(exp.tasks) + 3)]
     if doc.get("random_policy"):

@@ -202,6 +202,19 @@ def test_results_regenerate_from_the_result_files_alone(finished, tmp_path):
     table = lambda p: json.loads((p / "results.json").read_text())["table"]  # noqa: E731
     assert table(tmp_path / "clone_out") == table(out)
 
+    # the main table on the test instructions: the final checkpoint's test evaluation, as each run recorded it
+    raw.update(output_dir=str(tmp_path / "test_out"), table_set="test")
+    clone.write_text(json.dumps(raw))
+    assert cli.main(["experiment", f"--config={clone}"]) == 0
+    got = table(tmp_path / "test_out")["LIMT"]["multi_task"]
+    runs = [json.loads(p.read_text()) for p in sorted((tmp_path / "committed" / "LIMT").glob("seed*.json"))]
+    want = [r["final_by_set"]["test"]["multi_task"] for r in runs]
+    assert got["n"] == len(runs) and got["mean"] == pytest.approx(float(np.mean(want)))
+    assert (
+        "the final checkpoint with the `test` instructions"
+        in (tmp_path / "test_out" / "results.md").read_text()
+    )
+
 
 def test_a_changed_budget_is_refused(finished, tmp_path):
     from limt_lerobot.experiment import run_experiment
@@ -221,6 +234,8 @@ def test_config_errors_say_what_is_wrong(tmp_path, data_root):
 
     with pytest.raises(KeyError, match="unknown fields"):
         load_experiment(write_config(tmp_path / "a.json", data_root, methods=[{"name": "X", "typo": 1}]))
+    with pytest.raises(ValueError, match="table_set 'test' must be one of eval_sets"):
+        load_experiment(write_config(tmp_path / "t.json", data_root, eval_sets=["dev"], table_set="test"))
     with pytest.raises(KeyError, match="base 'nope'"):
         load_experiment(write_config(tmp_path / "b.json", data_root, methods=[{"name": "X", "base": "nope"}]))
     with pytest.raises(KeyError, match="tokenizer_from"):
@@ -330,3 +345,61 @@ def test_tsne_without_sklearn_separates_clusters(monkeypatch, tmp_path):
     assert (labels[d.argmin(1)] == labels).mean() > 0.95  # nearest neighbours in 2-d share the cluster
     out = viz.plot_instruction_tsne(x, [str(v) for v in labels], tmp_path / "t.png", markers=labels == 0)
     assert out.stat().st_size > 5000
+
+
+def _departure_fields() -> list[str]:
+    """The LIMTConfig options docs/departures.md lists (its first column, before the Baselines section)."""
+    import re
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "departures.md").read_text()
+    text = text.split("## Baselines")[0]
+    names = []
+    for line in text.splitlines():
+        if line.startswith("| `"):
+            names += re.findall(r"`([a-z_]+(?:\.[a-z_]+)?)`", line.split("|")[1])
+    return names
+
+
+def test_tier_a_has_no_departure_and_tier_b_shares_its_levers():
+    """Issue 16's tiers: (a) every departure of docs/departures.md at the paper's value for the LIMT family;
+    (b) the BC term, the instruction standardisation and pretraining given to every method that takes them;
+    neither tier reads the simulator's true scene state; one budget per tier."""
+    import dataclasses
+
+    from limt_lerobot.experiment import _policy_config, load_experiment, method_levers
+
+    root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
+    a, b = (load_experiment(root / f"tier_{t}.json") for t in "ab")
+    assert (a.tier, b.tier) == ("a", "b") and a.table_set == b.table_set == "test"
+    # capacity (network sizes, batch sizes), budget and a speed-only option are what tier (a) may scale
+    scaled = {"cache_dataset", "n_max", "actor_critic.batch_size"}
+    fields = [f for f in _departure_fields() if f not in scaled]
+    assert len(fields) >= 15, fields
+    paper = {m.name: _policy_config(m, a, 0) for m in a.methods if m.type in ("limt", "mbrl_st")}
+    default = type(paper["LIMT"])()
+
+    def get(cfg, name):
+        for part in name.split("."):
+            cfg = getattr(cfg, part)
+        return cfg
+
+    for name, cfg in paper.items():
+        for f in fields:
+            assert get(cfg, f) == get(default, f), f"tier a, {name}: {f} = {get(cfg, f)!r}"
+        assert dataclasses.asdict(cfg.planning) == dataclasses.asdict(default.planning)
+    assert a.budget["n_max"] == 5000 and "lr_schedule" not in a.budget
+    sac = _policy_config(a.method("MT-SAC:raw"), a, 0)
+    assert sac.bc_weight == 0 and not sac.standardize_instructions and a.method("MT-SAC:raw").pretrain is None
+
+    for exp in (a, b):
+        for m in exp.methods:
+            assert method_levers(m, exp)["privileged state"] == "none", (exp.name, m.name)
+        steps = {m.pretrain["steps"] for m in exp.methods if m.pretrain}
+        assert len(steps) == 1, (exp.name, steps)
+    lev = {m.name: method_levers(m, b) for m in b.methods}
+    for name in ("LIMT", "LIMT:nl", "MT-SAC:raw"):
+        assert lev[name]["BC term"] == "weight 1", name
+        assert lev[name]["pretraining"].startswith("lerobot-train, 1405 updates"), name
+    assert "standardised" in lev["LIMT"]["instruction front-end"]
+    assert "standardised" in lev["MT-SAC:raw"]["instruction front-end"]
+    assert b.budget == {**a.budget, "n_max": b.budget["n_max"], "lr_schedule": "cosine"}
