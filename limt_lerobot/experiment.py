@@ -1060,8 +1060,12 @@ def _results_markdown(exp: Experiment, doc: dict) -> str:
         ),
         f"- evaluation after every epoch: {_n(b['eval_episodes'], 'rollout')} per task of "
         f"{b.get('eval_steps') or b['episode_steps']} steps with the `{b.get('eval_instructions', 'val')}` "
-        "instructions, from start "
-        "states fixed per seed (the same for every method); the table is the final epoch",
+        "instructions, from start states fixed per seed (the same for every method); "
+        + (
+            f"the main table is the final checkpoint on the `{exp.table_set}` instructions, from the same start states"
+            if exp.table_set
+            else "the table is the final epoch"
+        ),
         f"- offline data: `{exp.offline}`; D_filtered (mixed with the online buffer): `{exp.filtered}`",
         "",
     ]
