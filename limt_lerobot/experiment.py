@@ -18,11 +18,13 @@ For every seed, then every method (so that a partial experiment already compares
    ``results.md`` is regenerated from those files alone.
 
 After each run ``results.md`` / ``results.json`` are rewritten (methods x tasks + multi-task success of the
-final epoch, mean +- std over the finished seeds, with the budget), with ``success_by_task.png`` (success over
-epochs per task, mean and std over seeds), ``tsne_instructions.png`` (MiniLM embeddings of the training and
-validation instructions) and ``imagined_trajectories.png`` (a LIMT checkpoint's imagination under its actor,
-decoded to images; ``imagined_open_loop.png`` beside it: open loop with recorded actions, from
-``limt_lerobot.diagnostics``).
+final checkpoint on ``table_set``, mean +- std over the finished seeds, with the budget; the paper's table
+beside it, its orderings tested and the LIMT / MT-SAC:raw ratio from ``limt_lerobot.comparison``; success by
+instruction set), with ``success_by_task.png`` (success over env steps per task, bands over seeds),
+``success_per_task.png`` (final per-task bars), ``tsne_instructions.png`` (MiniLM embeddings of the training,
+development and test instructions) and ``imagined_trajectories.png`` (a LIMT checkpoint's imagination under its
+actor, decoded to images; ``imagined_open_loop.png`` beside it: open loop with recorded actions, from
+``limt_lerobot.diagnostics``). A ``results_dir`` outside ``output_dir`` gets a copy of ``results.md``.
 
 The config (JSON; relative paths are relative to the config file) -- see ``configs/experiments/cpu.json``::
 
@@ -59,6 +61,7 @@ from pathlib import Path
 
 import numpy as np
 
+from limt_lerobot.comparison import compare, comparison_markdown
 from limt_lerobot.io import atomic_write_json, atomic_write_text
 from limt_lerobot.phases import Phase, PhaseError, PhaseRunner, fingerprint, lerobot_train, offline_env
 
@@ -70,6 +73,7 @@ RESULTS_MD = "results.md"
 RESULTS_JSON = "results.json"
 CURVES_PNG = "success_by_task.png"
 TSNE_PNG = "tsne_instructions.png"
+BARS_PNG = "success_per_task.png"
 IMAGINED_PNG = "imagined_trajectories.png"
 OPEN_LOOP_PNG = "imagined_open_loop.png"
 BUDGET_KEYS = (
@@ -821,6 +825,7 @@ class Runner:
             if rows:
                 by_set[name] = {k: _summarise(v, exp.tasks)["multi_task"] for k, v in rows.items()}
         curves = {name: _curves(runs, exp.tasks) for name, runs in got["methods"].items() if runs}
+        comparison = compare(got["methods"], exp.tasks, exp.table_set)
         doc = {
             "name": exp.name,
             "tasks": list(exp.tasks),
@@ -833,6 +838,7 @@ class Runner:
             "by_instruction_set": by_set,
             "random_policy": random_row,
             "curves": curves,
+            "comparison": comparison,
             "runs": {
                 n: [
                     {
@@ -846,13 +852,19 @@ class Runner:
         }
         figs = {}
         if figures:
-            figs = self.figures(got, curves, random_row)
+            figs = self.figures(got, curves, random_row, table)
         doc["figures"] = figs or (_read_json(self.out / RESULTS_JSON) or {}).get("figures", {})
         atomic_write_json(self.out / RESULTS_JSON, doc)
         atomic_write_text(self.out / RESULTS_MD, _results_markdown(exp, doc))
+        results = exp.results_dir.resolve()
+        if not results.is_relative_to(self.out.resolve()):
+            # the committed copy beside the result files; its figure links point back into output_dir
+            rel = os.path.relpath(self.out.resolve(), results)
+            linked = {**doc, "figures": {k: f"{rel}/{v}" for k, v in doc["figures"].items()}}
+            atomic_write_text(results / RESULTS_MD, _results_markdown(exp, linked))
         return doc
 
-    def figures(self, got: dict, curves: dict, random_row: dict | None) -> dict:
+    def figures(self, got: dict, curves: dict, random_row: dict | None, table: dict | None = None) -> dict:
         from limt_lerobot import viz
 
         exp, figs = self.exp, {}
@@ -871,8 +883,20 @@ class Runner:
                     exp.tasks,
                     self.out / CURVES_PNG,
                     baseline=base,
+                    x="env_steps",
                     title=f"{exp.name}: success with the {exp.budget.get('eval_instructions', 'val')} instructions "
                     "(mean +- std over seeds)",
+                ).name
+            )
+        if table:
+            figs["bars"] = str(
+                viz.plot_per_task_bars(
+                    table,
+                    exp.tasks,
+                    self.out / BARS_PNG,
+                    baseline=random_row,
+                    title=f"{exp.name}: final success per task, `{exp.table_set or 'final-epoch'}` instructions "
+                    "(mean, bars: std over seeds)",
                 ).name
             )
         if exp.figures.get("tsne", True):
@@ -938,7 +962,11 @@ def _curves(runs: list[dict], tasks) -> dict:
         )
         mean[key] = vals.mean(0).tolist() if len(epochs) else []
         std[key] = (vals.std(0, ddof=1) if len(per_seed) > 1 else np.zeros(len(epochs))).tolist()
-    return {"epochs": epochs, "mean": mean, "std": std, "seeds": len(per_seed)}
+    steps = {c["epoch"]: c.get("env_steps") for d in runs for c in d.get("curve") or []}
+    env_steps = [steps.get(e) for e in epochs]
+    if any(v is None for v in env_steps):
+        env_steps = None
+    return {"epochs": epochs, "env_steps": env_steps, "mean": mean, "std": std, "seeds": len(per_seed)}
 
 
 def _n(k, word: str) -> str:
@@ -1097,6 +1125,8 @@ def _results_markdown(exp: Experiment, doc: dict) -> str:
             + f" | **{_pct(row['multi_task'])}** | {row['multi_task']['n']} |"
         )
     lines += ["", "Std is the sample standard deviation over seeds (0 with one seed).", ""]
+    if doc.get("comparison"):
+        lines += comparison_markdown(doc["comparison"], doc["table"])
     sets = sorted({k for v in (doc.get("by_instruction_set") or {}).values() for k in v})
     if sets:
         lines += [
@@ -1105,11 +1135,16 @@ def _results_markdown(exp: Experiment, doc: dict) -> str:
             "train: the paraphrases the methods learn from; dev: the set every choice was made on; test: written for",
             "the final tables only; val: the one validation instruction per task (the first of dev).",
             "",
-            "| method | " + " | ".join(sets) + " |",
-            "|" + "---|" * (len(sets) + 1),
+            "| method | " + " | ".join(sets) + " | unseen wording costs (train - test, points) |",
+            "|" + "---|" * (len(sets) + 2),
         ]
         for name, row in doc["by_instruction_set"].items():
-            lines.append(f"| {name} | " + " | ".join(_pct(row.get(k)) for k in sets) + " |")
+            cost = (
+                f"{100 * (row['train']['mean'] - row['test']['mean']):+.1f}"
+                if "train" in row and "test" in row
+                else "-"
+            )
+            lines.append(f"| {name} | " + " | ".join(_pct(row.get(k)) for k in sets) + f" | {cost} |")
         lines.append("")
     lines += [
         "## Runs",
@@ -1130,8 +1165,12 @@ def _results_markdown(exp: Experiment, doc: dict) -> str:
     if figs:
         lines += ["", "## Figures", ""]
         for key, title in (
-            ("curves", "success over epochs per task"),
-            ("tsne", "t-SNE of the instruction embeddings (circles: training, triangles: validation)"),
+            ("curves", "success over env steps per task (bands: std over seeds)"),
+            ("bars", "final success per task (error bars: std over seeds)"),
+            (
+                "tsne",
+                "t-SNE of the instruction embeddings (circles: training, triangles: dev, squares: test)",
+            ),
             ("imagined", "imagined trajectories under the actor, decoded to images"),
             ("open_loop", "open-loop imagination with recorded actions"),
         ):
@@ -1142,21 +1181,20 @@ def _results_markdown(exp: Experiment, doc: dict) -> str:
 
 # ------------------------------------------------------------------------------------------------ figures
 def tsne_figure(tasks, out: Path, seed: int = 0) -> Path:
-    """MiniLM embeddings of every training and the validation instruction of ``tasks``, in 2-d."""
+    """MiniLM embeddings of every training, development and test instruction of ``tasks``, in 2-d."""
     from limt_lerobot import viz
     from limt_lerobot.models.instructions import registry_encoder
     from limt_lerobot.tasks import get_task
 
-    texts, labels, held = [], [], []
+    texts, labels, splits = [], [], []
     for t in tasks:
         task = get_task(t)
-        for s in task.train_instructions:
-            texts.append(s), labels.append(t), held.append(False)
-        if task.val_instruction:
-            texts.append(task.val_instruction), labels.append(t), held.append(True)
+        for split in ("train", "dev", "test"):
+            for text in task.instructions_of(split):
+                texts.append(text), labels.append(t), splits.append(split)
     emb = registry_encoder("minilm").encode(texts).numpy()
     return viz.plot_instruction_tsne(
-        emb, labels, out, markers=held, seed=seed, title="all-MiniLM-L6-v2 instruction embeddings (t-SNE)"
+        emb, labels, out, splits=splits, seed=seed, title="all-MiniLM-L6-v2 instruction embeddings (t-SNE)"
     )
 
 

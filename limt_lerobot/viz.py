@@ -126,6 +126,14 @@ def _tsne_numpy(x: np.ndarray, perplexity: float, seed: int = 0, iterations: int
     return y
 
 
+_SPLIT_MARKERS = {  # instruction set -> (marker, size, legend)
+    "train": ("o", 22, "training instruction"),
+    "val": ("^", 90, "validation instruction"),
+    "dev": ("^", 90, "development instruction"),
+    "test": ("s", 70, "test instruction"),
+}
+
+
 def plot_instruction_tsne(
     embeddings: np.ndarray,
     labels: Sequence[str],
@@ -134,9 +142,20 @@ def plot_instruction_tsne(
     perplexity: float = 5.0,
     seed: int = 0,
     title: str = "instruction embeddings (t-SNE)",
+    splits: Sequence[str] | None = None,
 ) -> Path:
-    """t-SNE of instruction embeddings (N, D) coloured by task ``labels``; ``markers`` (N,) True marks a held-out
-    (validation) instruction: circles are training instructions, triangles validation ones (the paper's figure)."""
+    """t-SNE of instruction embeddings (N, D) coloured by task ``labels``. ``splits`` (N,) names each one's
+    instruction set (``train`` circles, ``dev`` / ``val`` triangles, ``test`` squares); ``markers`` (N,) is the
+    older two-set form, True marking a held-out (validation) instruction (the paper's figure)."""
+    if splits is None:
+        splits = [
+            "val" if h else "train" for h in (markers if markers is not None else [False] * len(labels))
+        ]
+    if len(splits) != len(labels):
+        raise ValueError(f"splits has {len(splits)} entries for {len(labels)} labels")
+    unknown = set(splits) - set(_SPLIT_MARKERS)
+    if unknown:
+        raise ValueError(f"unknown instruction sets {sorted(unknown)}; known: {sorted(_SPLIT_MARKERS)}")
     plt = _plt()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -144,15 +163,20 @@ def plot_instruction_tsne(
     fig, ax = plt.subplots(figsize=(6.5, 5), dpi=110)
     names = list(dict.fromkeys(labels))
     cmap = plt.get_cmap("tab10" if len(names) <= 10 else "tab20")
-    held = np.zeros(len(y), bool) if markers is None else np.asarray(markers, bool)
+    split_of = np.asarray(splits)
     for k, name in enumerate(names):
         sel = np.asarray([lab == name for lab in labels])
-        ax.scatter(y[sel & ~held, 0], y[sel & ~held, 1], s=22, marker="o", color=cmap(k), label=name)
-        if (sel & held).any():
-            ax.scatter(y[sel & held, 0], y[sel & held, 1], s=90, marker="^", color=cmap(k), edgecolor="black")
-    if held.any():
-        ax.scatter([], [], s=22, marker="o", color="grey", label="training instruction")
-        ax.scatter([], [], s=90, marker="^", color="grey", edgecolor="black", label="validation instruction")
+        ax.scatter([], [], s=22, marker="o", color=cmap(k), label=name)  # one legend entry per task
+        for split, (marker, size, _) in _SPLIT_MARKERS.items():
+            pick = sel & (split_of == split)
+            if pick.any():
+                edge = None if split == "train" else "black"
+                ax.scatter(y[pick, 0], y[pick, 1], s=size, marker=marker, color=cmap(k), edgecolor=edge)
+    if set(splits) != {"train"}:
+        for split, (marker, size, legend) in _SPLIT_MARKERS.items():
+            if split in set(splits):
+                edge = None if split == "train" else "black"
+                ax.scatter([], [], s=size, marker=marker, color="grey", edgecolor=edge, label=legend)
     ax.set_title(title, fontsize=10)
     ax.set_xticks([])
     ax.set_yticks([])
@@ -169,12 +193,18 @@ def plot_method_curves(
     out: str | Path,
     baseline: dict | None = None,
     title: str = "success with the validation instructions",
+    x: str = "epochs",
 ) -> Path:
-    """Success over epochs per task (one panel each, plus the multi-task mean), one line per method.
+    """Success per task (one panel each, plus the multi-task mean), one line per method, over ``x``: ``epochs``
+    or ``env_steps`` (a curve without env steps falls back to its epochs).
 
-    ``curves[method] = {"epochs": [e...], "mean": {task or "multi_task": [rate...]}, "std": {...}}`` (rates in
-    [0, 1], mean and std over seeds; std drawn as a band); ``baseline``: per-task rates of a random policy.
+    ``curves[method] = {"epochs": [e...], "env_steps": [n...], "mean": {task or "multi_task": [rate...]},
+    "std": {...}}`` (rates in [0, 1], mean and std over seeds; std drawn as a band); ``baseline``: per-task
+    rates of a random policy.
     """
+    if x not in ("epochs", "env_steps"):
+        raise ValueError(f"x must be 'epochs' or 'env_steps', got {x!r}")
+    on_steps = x == "env_steps" and all(c.get("env_steps") for c in curves.values() if c["epochs"])
     plt = _plt()
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -188,11 +218,11 @@ def plot_method_curves(
         for k, (method, c) in enumerate(curves.items()):
             if panel not in c["mean"] or not c["epochs"]:
                 continue
-            x = np.asarray(c["epochs"])
+            xs = np.asarray(c["env_steps"] if on_steps else c["epochs"])
             m = 100 * np.asarray(c["mean"][panel], float)
             sd = 100 * np.asarray(c["std"].get(panel, np.zeros_like(m)), float)
-            ax.plot(x, m, marker="o", ms=2.5, lw=1.4, color=cmap(k % 10), label=method)
-            ax.fill_between(x, m - sd, m + sd, color=cmap(k % 10), alpha=0.15, lw=0)
+            ax.plot(xs, m, marker="o", ms=2.5, lw=1.4, color=cmap(k % 10), label=method)
+            ax.fill_between(xs, m - sd, m + sd, color=cmap(k % 10), alpha=0.15, lw=0)
         if baseline is not None:
             v = (
                 baseline.get("multi_task")
@@ -207,7 +237,7 @@ def plot_method_curves(
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_ylim(-3, 103)
         ax.grid(alpha=0.3)
-        ax.set_xlabel("epoch", fontsize=8)
+        ax.set_xlabel("env steps" if on_steps else "epoch", fontsize=8)
         ax.set_ylabel("success (%)", fontsize=8)
         ax.tick_params(labelsize=7)
     for j in range(len(panels), rows * cols):
@@ -345,4 +375,70 @@ def save_switching_gif(
             img.paste(tile, (0, cap.height))
             images.append(img)
     images[0].save(out, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    return out
+
+
+def plot_per_task_bars(
+    table: dict[str, dict],
+    tasks: Sequence[str],
+    out: str | Path,
+    baseline: dict | None = None,
+    title: str = "final success per task",
+) -> Path:
+    """Grouped bars: per task and for the multi-task mean, one bar per method (mean over seeds, error bar the
+    std). ``table[method] = {"per_task": {task: {"mean", "std"}}, "multi_task": {"mean", "std"}}``;
+    ``baseline``: the random policy's row in the same form, drawn as a grey tick per group."""
+    plt = _plt()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    groups = [*tasks, "multi_task"]
+    methods = list(table)
+    width = 0.8 / max(1, len(methods))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.3 * len(groups)), 3.6), dpi=110)
+    cmap = plt.get_cmap("tab10")
+    pos = np.arange(len(groups))
+
+    def cell(row, g):
+        return (
+            row["multi_task"] if g == "multi_task" else row["per_task"].get(g, {"mean": np.nan, "std": 0.0})
+        )
+
+    for k, name in enumerate(methods):
+        m = [100 * cell(table[name], g)["mean"] for g in groups]
+        sd = [100 * cell(table[name], g)["std"] for g in groups]
+        ax.bar(
+            pos + (k - (len(methods) - 1) / 2) * width,
+            m,
+            width,
+            yerr=sd,
+            capsize=2,
+            color=cmap(k % 10),
+            label=name,
+            error_kw={"lw": 0.8},
+        )
+    if baseline is not None:
+        for i, g in enumerate(groups):
+            ax.hlines(
+                100 * cell(baseline, g)["mean"],
+                i - 0.4,
+                i + 0.4,
+                colors="grey",
+                linestyles="--",
+                lw=1.0,
+                label="random policy" if i == 0 else None,
+            )
+    ax.set_xticks(
+        pos,
+        ["multi-task" if g == "multi_task" else g.replace("_", " ") for g in groups],
+        fontsize=7,
+        rotation=20,
+    )
+    ax.set_ylabel("success (%)", fontsize=8)
+    ax.set_ylim(0, 103)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize=7, ncol=min(5, len(methods) + 1), loc="upper left")
+    ax.set_title(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
     return out

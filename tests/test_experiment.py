@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -201,6 +202,13 @@ def test_results_regenerate_from_the_result_files_alone(finished, tmp_path):
     assert not (tmp_path / "clone_out" / "runs").exists()
     table = lambda p: json.loads((p / "results.json").read_text())["table"]  # noqa: E731
     assert table(tmp_path / "clone_out") == table(out)
+    # the committed folder gets its own results.md: the same tables, figure links that reach into output_dir
+    md = (tmp_path / "clone_out" / "results.md").read_text()
+    copy = (tmp_path / "committed" / "results.md").read_text()
+    assert copy.split("## Figures")[0] == md.split("## Figures")[0]
+    assert "| LIMT > MT-SAC:raw | 2 |" in md and "The paper's table beside ours" in md
+    links = re.findall(r"!\[\w+\]\(([^)]+)\)", copy)
+    assert links and all((tmp_path / "committed" / link).is_file() for link in links), links
 
     # the main table on the test instructions: the final checkpoint's test evaluation, as each run recorded it
     raw.update(output_dir=str(tmp_path / "test_out"), table_set="test")

@@ -373,3 +373,26 @@ def test_ac_instruction_prototype_one_vector_per_task():
     torch.testing.assert_close(
         plain.model.embed_ac_instructions(texts), plain.model.embed_instructions(texts)
     )
+
+
+def test_world_model_report_ranks_per_task_over_the_same_windows(play_dataset):
+    """The diagnostics' expert-versus-random ranking, split per task: the per-task windows add up to the ranked
+    windows and their window-weighted ranking is the pooled one (the breakdown the bench reads per task)."""
+    from limt_lerobot.diagnostics import world_model_report
+
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    policy = LIMTPolicy(cfg).eval()
+    ds = window_dataset(play_dataset, cfg.horizon)
+    batch = collate(ds, list(range(0, min(len(ds), 40), 2)))
+    with torch.no_grad():
+        rep = world_model_report(policy, batch, seed=0)
+    for scores in (rep, rep["as_recorded"], *rep["by_group"].values()):
+        if "ranked_windows" not in scores:
+            continue
+        per_task = scores["ranking_by_task"]
+        assert sum(v["windows"] for v in per_task.values()) == scores["ranked_windows"] > 0
+        pooled = sum(v["windows"] * v["expert_ranked_above_random"] for v in per_task.values())
+        assert pooled / scores["ranked_windows"] == pytest.approx(scores["expert_ranked_above_random"])
+        assert all(0.0 <= v["expert_ranked_above_random"] <= 1.0 for v in per_task.values())
+    assert "ranked_windows" in rep, "no window was long enough to rank"

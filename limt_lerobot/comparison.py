@@ -1,0 +1,185 @@
+"""The paper's claims tested on an experiment's result files: orderings, the LIMT / MT-SAC:raw ratio.
+
+Two paired tests per ordering "A > B", both one-sided, both on the main table's instruction set:
+
+- **over seeds**: the paired t-test on the per-seed multi-task success difference. Seeds pair because a seed
+  fixes the data order, the initialisation and the evaluation start states of every method. This is the test
+  that counts training randomness, and so the one a verdict reads.
+- **over rollouts**: the exact McNemar test on rollouts matched by (seed, task, start state), which every
+  method shares. It conditions on the trained policies, so it says whether the difference is more than
+  evaluation noise for these networks, not whether it would survive retraining.
+
+Pure functions of the result dicts that ``limt experiment`` writes (``results/<tier>/<method>/seed<k>.json``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import stats
+
+# Table 1 of the paper: CALVIN D, multi-task success (%).
+PAPER_TABLE = {
+    "MT-SAC:raw": 22.50,
+    "MT-SAC:token": 22.99,
+    "LIMT:nl": 24.01,
+    "LIMT:nlac": 27.15,
+    "LIMT": 52.12,
+}
+# The paper's ordering, best first.
+PAPER_ORDER = ("LIMT", "LIMT:nlac", "LIMT:nl", "MT-SAC:token", "MT-SAC:raw")
+SIGNIFICANCE = 0.05
+
+
+def paired_t(a: list[float], b: list[float]) -> dict:
+    """One-sided paired t-test of mean(a - b) > 0. ``p`` is None with fewer than two pairs."""
+    d = np.asarray(a, float) - np.asarray(b, float)
+    out = {"n": int(len(d)), "diff": float(d.mean()) if len(d) else float("nan"), "p": None}
+    if len(d) < 2:
+        return out
+    if float(d.std(ddof=1)) == 0.0:  # identical differences: t is infinite (or undefined at 0)
+        out["p"] = 0.0 if out["diff"] > 0 else 1.0
+    else:
+        out["p"] = float(stats.ttest_rel(a, b, alternative="greater").pvalue)
+    return out
+
+
+def mcnemar(a: list[bool], b: list[bool]) -> dict:
+    """Exact one-sided McNemar test that matched outcomes ``a`` succeed more often than ``b``."""
+    if len(a) != len(b):
+        raise ValueError(f"matched rollouts differ in number: {len(a)} and {len(b)}")
+    only_a = sum(1 for x, y in zip(a, b) if x and not y)
+    only_b = sum(1 for x, y in zip(a, b) if y and not x)
+    n = only_a + only_b
+    p = stats.binomtest(only_a, n, alternative="greater").pvalue if n else 1.0
+    return {"pairs": len(a), "only_a": only_a, "only_b": only_b, "p": float(p)}
+
+
+def _final(run: dict, which: str | None) -> dict:
+    return run["final_by_set"][which] if which else run["final"]
+
+
+def _matched_rollouts(ra: dict, rb: dict, tasks) -> tuple[list[bool], list[bool]]:
+    a, b = [], []
+    for t in tasks:
+        sa, sb = ra.get("successes", {}).get(t), rb.get("successes", {}).get(t)
+        if sa is None or sb is None or len(sa) != len(sb):
+            raise ValueError(
+                f"task {t!r}: the two runs' rollouts do not match ({None if sa is None else len(sa)} and "
+                f"{None if sb is None else len(sb)}); a paired test needs the same start states"
+            )
+        a += list(sa)
+        b += list(sb)
+    return a, b
+
+
+def ordering_test(runs_a: list[dict], runs_b: list[dict], tasks, which: str | None) -> dict:
+    """Both paired tests of "A > B" on the seeds both methods finished, and the verdict."""
+    by_a, by_b = {d["seed"]: d for d in runs_a}, {d["seed"]: d for d in runs_b}
+    seeds = sorted(set(by_a) & set(by_b))
+    fa = [_final(by_a[s], which) for s in seeds]
+    fb = [_final(by_b[s], which) for s in seeds]
+    seed_test = paired_t([f["multi_task"] for f in fa], [f["multi_task"] for f in fb])
+    ra, rb = [], []
+    for x, y in zip(fa, fb):
+        u, v = _matched_rollouts(x, y, tasks)
+        ra += u
+        rb += v
+    roll = mcnemar(ra, rb)
+    if seed_test["p"] is None:
+        verdict = f"untested ({_plural(len(seeds), 'paired seed')})"
+    elif seed_test["p"] < SIGNIFICANCE:
+        verdict = "holds"
+    elif seed_test["diff"] > 0:
+        verdict = "same direction, not significant"
+    elif seed_test["diff"] < 0:
+        verdict = "reversed"
+    else:
+        verdict = "tie"
+    return {"seeds": seeds, "over_seeds": seed_test, "over_rollouts": roll, "verdict": verdict}
+
+
+def _plural(k: int, word: str) -> str:
+    return f"{k} {word}{'' if k == 1 else 's'}"
+
+
+def paper_orderings(present) -> list[tuple[str, str]]:
+    """The paper's ordering restricted to the methods present: each adjacent pair, plus LIMT > MT-SAC:raw."""
+    chain = [m for m in PAPER_ORDER if m in set(present)]
+    pairs = list(zip(chain, chain[1:]))
+    if "LIMT" in chain and "MT-SAC:raw" in chain and ("LIMT", "MT-SAC:raw") not in pairs:
+        pairs.append(("LIMT", "MT-SAC:raw"))
+    return pairs
+
+
+def compare(methods: dict[str, list[dict]], tasks, which: str | None) -> dict:
+    """Orderings and the LIMT / MT-SAC:raw ratio from each method's finished runs (``{name: [result, ...]}``)."""
+    present = [m for m, runs in methods.items() if runs]
+    tests = [
+        {"a": a, "b": b, **ordering_test(methods[a], methods[b], tasks, which)}
+        for a, b in paper_orderings(present)
+    ]
+    ratio = None
+    if "LIMT" in present and "MT-SAC:raw" in present:
+        la = np.mean([_final(d, which)["multi_task"] for d in methods["LIMT"]])
+        lb = np.mean([_final(d, which)["multi_task"] for d in methods["MT-SAC:raw"]])
+        ratio = {
+            "limt": float(la),
+            "mtsac_raw": float(lb),
+            "ratio": float(la / lb) if lb > 0 else None,
+            "paper": PAPER_TABLE["LIMT"] / PAPER_TABLE["MT-SAC:raw"],
+        }
+    return {"instructions": which, "orderings": tests, "ratio": ratio}
+
+
+def _p(p: float | None) -> str:
+    return "-" if p is None else ("< 0.001" if p < 1e-3 else f"{p:.3f}")
+
+
+def comparison_markdown(comp: dict, table: dict) -> list[str]:
+    """The paper's table beside ours, the orderings and the ratio, as markdown lines."""
+    which = comp["instructions"] or "final-epoch"
+    lines = [
+        f"## The paper's table beside ours (multi-task success %, ours on the `{which}` instructions)",
+        "",
+        "| method | paper (CALVIN D) | ours (mean ± std) | seeds |",
+        "|---|---|---|---|",
+    ]
+    for name in dict.fromkeys([*PAPER_ORDER[::-1], *table]):
+        row = table.get(name)
+        if name not in PAPER_TABLE and row is None:
+            continue
+        paper = f"{PAPER_TABLE[name]:.2f}" if name in PAPER_TABLE else "-"
+        ours = (
+            "-"
+            if row is None
+            else f"{100 * row['multi_task']['mean']:.1f} ± {100 * row['multi_task']['std']:.1f}"
+        )
+        lines.append(f"| {name} | {paper} | {ours} | {0 if row is None else row['multi_task']['n']} |")
+    lines += [
+        "",
+        f"## The paper's orderings (one-sided paired tests, `{which}` instructions, significance {SIGNIFICANCE})",
+        "",
+        "The verdict reads the test over seeds (it counts training randomness); the test over rollouts matched "
+        "by seed, task and start state conditions on the trained networks.",
+        "",
+        "| ordering | seeds | mean difference (points) | p, over seeds | rollouts A only / B only | "
+        "p, over rollouts | verdict |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for t in comp["orderings"]:
+        s, r = t["over_seeds"], t["over_rollouts"]
+        lines.append(
+            f"| {t['a']} > {t['b']} | {s['n']} | {100 * s['diff']:+.1f} | {_p(s['p'])} | "
+            f"{r['only_a']} / {r['only_b']} | {_p(r['p'])} | {t['verdict']} |"
+        )
+    if not comp["orderings"]:
+        lines.append("| (no two methods of the paper's ordering have finished runs) | | | | | | |")
+    r = comp.get("ratio")
+    if r is not None:
+        ours = "undefined (MT-SAC:raw scores 0)" if r["ratio"] is None else f"{r['ratio']:.1f}x"
+        lines += [
+            "",
+            f"LIMT / MT-SAC:raw: **{ours}** ({100 * r['limt']:.1f} / {100 * r['mtsac_raw']:.1f}); the paper's: "
+            f"{r['paper']:.1f}x.",
+        ]
+    return lines + [""]
