@@ -24,6 +24,7 @@ from pathlib import Path
 from dataset_tools.record_play import (
     DEFAULT_MAX_TASK_STEPS,
     DEFAULT_NOISE,
+    DEFAULT_RANDOM_SEGMENT_STEPS,
     DEFAULT_SEQUENCE_LENGTH,
     DEFAULT_SHARD_EPISODES,
 )
@@ -75,6 +76,10 @@ class RecordPlayConfig(WriteOptions):
     noise: float = DEFAULT_NOISE
     # give up a sub-task after this many steps
     max_task_steps: int = DEFAULT_MAX_TASK_STEPS
+    # probability that a task is preceded by a segment of uniform random actions (stored with limt.imitate false)
+    random_segments: float = 0.0
+    # frames per random-action segment
+    random_segment_steps: int = DEFAULT_RANDOM_SEGMENT_STEPS
     # unsegmented play dataset directory (default: OUT-play)
     play_out: Path | None = None
     # annotated episodes per shard (the unit of parallelism and resuming)
@@ -91,6 +96,10 @@ class RecordPlayConfig(WriteOptions):
         _at_least_one("workers", self.workers)
         _choice("env", self.env, ("playtable", "calvin"))
         _choice("format", self.format, ("lerobot", "calvin"))
+        if self.format == "calvin" and self.random_segments:
+            raise DatasetToolError(
+                "--random_segments needs --format=lerobot: CALVIN's raw layout has no per-frame imitate flag"
+            )
 
 
 @dataclass
@@ -219,6 +228,8 @@ def record_play_command(c: RecordPlayConfig) -> None:
             max_task_steps=c.max_task_steps,
             progress=c.progress,
             env=c.env,
+            random_segments=c.random_segments,
+            random_segment_steps=c.random_segment_steps,
         )
     )
 

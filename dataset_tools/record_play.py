@@ -9,7 +9,10 @@ with scene D's geometry, and rewards computed with it (``reward_geometry: calvin
 Each play sequence starts from a reset and chains random play tasks: whenever the scripted controller
 has finished one (or ``--max_task_steps`` passed), the next task is drawn uniformly from the play tasks
 that are feasible from the current state (``Task.feasible``), excluding the one just done. The
-controller acts with small Gaussian action noise (``--noise``).
+controller acts with small Gaussian action noise (``--noise``). With ``--random_segments P``, each task is
+preceded with probability P by ``--random_segment_steps`` uniform random actions (what the world model's
+expert-versus-random ranking compares against, so that the world model sees their real outcomes); every frame
+then stores ``limt.imitate`` (False on those frames), and behaviour cloning skips them.
 
 Two datasets come out:
 
@@ -61,6 +64,7 @@ DEFAULT_SEQUENCE_LENGTH = 360  # frames per play sequence (CALVIN's episode leng
 DEFAULT_NOISE = 0.1  # action units (x 0.02 m / x 0.05 rad)
 DEFAULT_MAX_TASK_STEPS = 200
 DEFAULT_SHARD_EPISODES = 25
+DEFAULT_RANDOM_SEGMENT_STEPS = 16
 
 
 def default_play_out(out: Path) -> Path:
@@ -81,6 +85,7 @@ class PlaySequence:
     instructions: list[str]
     segment_start: np.ndarray
     attempts: list[tuple[str, int, int, bool]]  # (task, first frame, frames, controller's own success)
+    imitate: np.ndarray | None = None  # (T,) bool: False on random-action frames (None: no random segments)
 
 
 @dataclass(frozen=True)
@@ -164,9 +169,14 @@ def play_sequence(
     max_task_steps: int = DEFAULT_MAX_TASK_STEPS,
     tasks=PLAY_TASKS,
     backend: PlayBackend | None = None,
+    random_segments: float = 0.0,
+    random_segment_steps: int = DEFAULT_RANDOM_SEGMENT_STEPS,
 ) -> PlaySequence:
     """Record ``length`` frames of chained play tasks in ``env`` (a PlayTableEnv, or a CalvinEnv with the
-    calvin ``backend``, whose tasks and instructions are then used)."""
+    calvin ``backend``, whose tasks and instructions are then used). With ``random_segments`` = p, each task
+    (the first included) is preceded with probability p by ``random_segment_steps`` uniform random actions (the
+    diagnostics' random baseline), labeled with that task and flagged in ``imitate``; with p = 0 the random
+    stream, and so the recording, is that of a recorder without the option."""
     if backend is not None:
         tasks = backend.tasks
     geometry = backend.geometry if backend is not None else None
@@ -179,18 +189,34 @@ def play_sequence(
     actions = np.empty((length, 7), np.float32)
     names, texts = [], []
     seg = np.zeros(length, np.int64)
+    imitate = np.ones(length, bool)
     attempts = []
+
+    def random_steps() -> int:
+        return random_segment_steps if random_segments > 0 and rng.random() < random_segments else 0
+
     task, text, start, success = first, _instruction(rng, first, backend), 0, False
     controller.reset(task, seed=int(rng.integers(2**31)))
     env.set_task(task, text)
+    flail = random_steps()
     for t in range(length):
         images[t], robot[t], scene[t] = obs["pixels"], obs["robot_obs"], obs["scene_obs"]
-        a = np.asarray(controller.act(obs), np.float32)
+        if flail:
+            a = rng.uniform(-1.0, 1.0, 7).astype(np.float32)
+            imitate[t] = False
+        else:
+            a = np.asarray(controller.act(obs), np.float32)
         actions[t] = a
         names.append(task)
         texts.append(text)
         seg[t] = start
         obs, _, _, _, info = env.step(a)
+        if flail:
+            flail -= 1
+            if not flail:  # the expert starts the task from wherever the random actions left the scene
+                start, success = t + 1, False
+                controller.reset(task, seed=int(rng.integers(2**31)))
+            continue
         success = success or bool(info.get("is_success"))
         if controller.done or t + 1 - start >= max_task_steps:
             attempts.append((task, start, t + 1 - start, success))
@@ -198,8 +224,11 @@ def play_sequence(
             text, start, success = _instruction(rng, task, backend), t + 1, False
             controller.reset(task, seed=int(rng.integers(2**31)))
             env.set_task(task, text)
+            flail = random_steps()
     attempts.append((task, start, length - start, success))
-    return PlaySequence(images, robot, scene, actions, names, texts, seg, attempts)
+    return PlaySequence(
+        images, robot, scene, actions, names, texts, seg, attempts, imitate if random_segments > 0 else None
+    )
 
 
 @contextlib.contextmanager
@@ -233,6 +262,8 @@ def record_play(
     max_task_steps: int = DEFAULT_MAX_TASK_STEPS,
     progress: bool = True,
     env: str = "playtable",
+    random_segments: float = 0.0,
+    random_segment_steps: int = DEFAULT_RANDOM_SEGMENT_STEPS,
 ) -> Summary:
     """Record ``episodes`` annotated episodes (and the play they come from) in ``env``; see the module docstring."""
     backend = play_backend(env)
@@ -246,6 +277,10 @@ def record_play(
         raise BadInputError(f"--image_size must be at least 8, got {image_size}")
     if play_out == out:
         raise BadInputError("--play_out must differ from --out")
+    if not 0.0 <= random_segments < 1.0:
+        raise BadInputError(f"--random_segments must lie in [0, 1), got {random_segments}")
+    if random_segments > 0 and random_segment_steps < 1:
+        raise BadInputError(f"--random_segment_steps must be positive, got {random_segment_steps}")
     repo_id = repo_id or default_repo_id(out)
     play_repo_id = default_repo_id(play_out) if repo_id == default_repo_id(out) else f"{repo_id}-play"
     n_shards = math.ceil(episodes / max(1, shard_episodes))
@@ -258,6 +293,8 @@ def record_play(
         "video": bool(video),
         "env": backend.name,
     }
+    if random_segments > 0:  # only then: a recording without them keeps its fingerprint
+        params.update(random_segments=float(random_segments), random_segment_steps=int(random_segment_steps))
     specs = [
         {"seed": int(seed), "shard": i, "quota": q, "repo_id": repo_id, **params}
         for i, q in enumerate(quotas)
@@ -354,11 +391,23 @@ def record_shard(spec: dict, dirs: dict[str, Path], progress) -> dict:
     env = backend.make_env(size)
     ctrl = backend.make_controller(spec["noise_std"], int(rng.integers(2**31)))
     geo = backend.geometry
+    p_random = float(spec.get("random_segments", 0.0))
+    flagged = p_random > 0  # then every episode stores limt.imitate
     ann = EpisodeWriter(
-        dirs["annotated"], spec["repo_id"] + "_shard", (size, size), video=spec["video"], geometry=geo
+        dirs["annotated"],
+        spec["repo_id"] + "_shard",
+        (size, size),
+        video=spec["video"],
+        geometry=geo,
+        imitate=flagged,
     )
     play = EpisodeWriter(
-        dirs["play"], spec["repo_id"] + "-play_shard", (size, size), video=spec["video"], geometry=geo
+        dirs["play"],
+        spec["repo_id"] + "-play_shard",
+        (size, size),
+        video=spec["video"],
+        geometry=geo,
+        imitate=flagged,
     )
     got, sequences = 0, 0
     per_task, attempts, succeeded = Counter(), Counter(), Counter()
@@ -371,7 +420,14 @@ def record_shard(spec: dict, dirs: dict[str, Path], progress) -> dict:
                     "the scripted controller is not completing tasks"
                 )
             seq = play_sequence(
-                env, ctrl, rng, spec["sequence_length"], spec["max_task_steps"], backend=backend
+                env,
+                ctrl,
+                rng,
+                spec["sequence_length"],
+                spec["max_task_steps"],
+                backend=backend,
+                random_segments=p_random,
+                random_segment_steps=int(spec.get("random_segment_steps", DEFAULT_RANDOM_SEGMENT_STEPS)),
             )
             sequences += 1
             for task, _, _, ok in seq.attempts:
@@ -387,6 +443,7 @@ def record_shard(spec: dict, dirs: dict[str, Path], progress) -> dict:
                     seq.instructions,
                     seq.segment_start,
                     annotated=False,
+                    imitate=seq.imitate,
                 )
             )
             for w in annotate(seq.scene_obs, rng, tasks=backend.tasks)[: spec["quota"] - got]:
@@ -401,6 +458,7 @@ def record_shard(spec: dict, dirs: dict[str, Path], progress) -> dict:
                         [w.task] * w.length,
                         [text] * w.length,
                         annotated=True,
+                        imitate=None if seq.imitate is None else seq.imitate[sl],
                     )
                 )
                 per_task[w.task] += 1

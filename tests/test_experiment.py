@@ -411,3 +411,21 @@ def test_tier_a_has_no_departure_and_tier_b_shares_its_levers():
     assert "standardised" in lev["LIMT"]["instruction front-end"]
     assert "standardised" in lev["MT-SAC:raw"]["instruction front-end"]
     assert b.budget == {**a.budget, "n_max": b.budget["n_max"], "lr_schedule": "cosine"}
+
+
+def test_tier_b_in_calvin_d_is_tier_b_in_another_world():
+    """Issue 16 item 7: CALVIN D's tier (b) runs tier (b)'s methods with the same levers and budget, in scene D,
+    its table on CALVIN's validation directives (the test set there)."""
+    from limt_lerobot.calvin_language import instructions_of, val_instruction
+    from limt_lerobot.experiment import load_experiment, method_levers
+
+    root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
+    b, c = load_experiment(root / "tier_b.json"), load_experiment(root / "tier_b_calvin.json")
+    assert c.env["type"] == "calvin" and c.tier == "b" and c.table_set == "test"
+    assert [m.name for m in c.methods] == ["LIMT", "LIMT:nl", "MT-SAC:raw"]
+    assert c.budget == b.budget and c.seeds == b.seeds and c.eval_sets == b.eval_sets
+    for m in c.methods:
+        assert method_levers(m, c) == method_levers(b.method(m.name), b), m.name
+    assert c.results_dir != b.results_dir and c.offline != b.offline
+    for t in c.tasks:
+        assert instructions_of(t, "test") == (val_instruction(t),)

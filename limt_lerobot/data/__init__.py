@@ -83,6 +83,7 @@ from limt_lerobot.data.publishing import (
 )
 from limt_lerobot.data.readers import (
     EPISODE_COLUMNS,
+    ImitateFlags,
     LightMeta,
     data_files,
     episode_table,
@@ -135,7 +136,7 @@ __all__ = [
     "ACTION_KEY", "BadInputError", "CHUNKS_SIZE", "CODEBASE_VERSION", "CONTRACT_KEYS", "DATA_FILES_SIZE_MB",
     "DATA_PATH", "DEFAULT_IMAGE_SIZE", "DONE_KEY", "DatasetToolError", "ENV_STATE_KEY", "EPISODES_PATH",
     "EPISODE_COLUMNS", "EpisodeData", "EpisodeWriter", "FORMAT_VERSION", "FPS", "FRAME_ID_KEY",
-    "IMAGES_PREFIX", "IMAGE_KEY", "IMITATE_KEY", "INFO_PATH", "KINDS", "LEROBOT_DEFAULT_FEATURES",
+    "IMAGES_PREFIX", "IMAGE_KEY", "IMITATE_KEY", "ImitateFlags", "INFO_PATH", "KINDS", "LEROBOT_DEFAULT_FEATURES",
     "LEROBOT_NAMES", "LIMT_META", "LeRobotV3Writer", "LightMeta", "OBS_PREFIX", "OutputExistsError",
     "PNG_COMPRESS_LEVEL", "QUANTILES", "REWARD_KEY", "REWARD_RULE", "ROBOT_OBS_KEY", "SCENE_KEY",
     "SCENE_KEYS", "STATE_KEY", "STATS_PATH", "STAT_NAMES", "SUCCESS_KEY", "Summary", "TASKS_PATH",

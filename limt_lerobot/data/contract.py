@@ -44,6 +44,7 @@ from limt_lerobot.data.keys import (
     ACTION_KEY,
     DONE_KEY,
     IMAGE_KEY,
+    IMITATE_KEY,
     REWARD_KEY,
     ROBOT_OBS_KEY,
     SCENE_KEY,
@@ -63,9 +64,11 @@ DEFAULT_IMAGE_SIZE = 64
 REWARD_RULE = "next.reward[t] = R(task, state[t+1], scene[t+1], scene[t]); the last frame uses itself as t+1"
 
 
-def contract_features(image_hw: tuple[int, int], video: bool = False) -> dict[str, dict]:
-    """LeRobot ``features`` of the data contract for images of ``image_hw`` = (H, W)."""
+def contract_features(image_hw: tuple[int, int], video: bool = False, imitate: bool = False) -> dict[str, dict]:
+    """LeRobot ``features`` of the data contract for images of ``image_hw`` = (H, W); ``imitate`` adds the
+    optional per-frame ``limt.imitate`` flag (False: a random action, not to be imitated)."""
     h, w = (int(image_hw[0]), int(image_hw[1]))
+    optional = {IMITATE_KEY: {"dtype": "bool", "shape": (1,), "names": None}} if imitate else {}
     return {
         IMAGE_KEY: {"dtype": "video" if video else "image", "shape": (h, w, 3),
                     "names": ["height", "width", "channels"]},
@@ -79,6 +82,7 @@ def contract_features(image_hw: tuple[int, int], video: bool = False) -> dict[st
         REWARD_KEY: {"dtype": "float32", "shape": (1,), "names": None},
         DONE_KEY: {"dtype": "bool", "shape": (1,), "names": None},
         SUCCESS_KEY: {"dtype": "bool", "shape": (1,), "names": None},
+        **optional,
     }
 
 

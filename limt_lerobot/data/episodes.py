@@ -14,6 +14,7 @@ from limt_lerobot.data.keys import (
     ACTION_KEY,
     DONE_KEY,
     IMAGE_KEY,
+    IMITATE_KEY,
     REWARD_KEY,
     ROBOT_OBS_KEY,
     SCENE_KEY,
@@ -33,7 +34,8 @@ class EpisodeData:
     images (T, H, W, 3) uint8, robot_obs (T, 15), scene_obs (T, 24), actions (T, 7); ``task_names`` and
     ``instructions`` per frame (lists of T strings, constant for annotated windows); ``segment_start``
     (T,) the frame each frame's success rule is measured from (0 for annotated windows);
-    ``annotated`` marks a window whose annotation says the task is completed at its end.
+    ``annotated`` marks a window whose annotation says the task is completed at its end; ``imitate`` (T,) bool,
+    where given, is stored as ``limt.imitate`` (False: a random action that behaviour cloning must not copy).
     """
 
     images: np.ndarray
@@ -44,6 +46,7 @@ class EpisodeData:
     instructions: list[str]
     segment_start: np.ndarray | None = None
     annotated: bool = True
+    imitate: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.robot_obs.shape[0])
@@ -128,6 +131,10 @@ def episode_columns(ep: EpisodeData, geometry: str | None = None) -> tuple[dict[
         ACTION_KEY: binarize_gripper(ep.actions),
         **labels,
     }
+    if ep.imitate is not None:
+        if len(ep.imitate) != T:
+            raise ValueError(f"episode imitate flags have {len(ep.imitate)} rows for {T} frames")
+        columns[IMITATE_KEY] = np.asarray(ep.imitate, bool)
     return columns, list(ep.instructions)
 
 

@@ -24,8 +24,9 @@ SUCCESS_KEY = "next.success"
 TASK_KEY = "task"  # LeRobot's per-frame instruction
 TASK_INDEX_KEY = "task_index"  # LeRobot's per-frame index into the dataset's task table
 
-# Not stored: added to each window by the online sampler. (H + 1,) bool, whether the recorded action of a
-# frame is worth imitating (offline play: always; an online rollout: only before its success).
+# (H + 1,) bool per window, whether the recorded action of a frame is worth imitating: an online rollout's only
+# before its success (the online sampler adds it); offline play's always, unless the dataset stores it per frame
+# (``limt-dataset record-play --random_segments``: False on the random-action frames).
 IMITATE_KEY = "limt.imitate"
 # Not stored: (B, T) int64, the row each window frame was read from (with the owner's offset, unique within a
 # sampler), so that a consumer can cache per-frame work (LIMT's tokens) across batches.

@@ -11,7 +11,7 @@ import numpy as np
 
 from limt_lerobot.data.contract import task_names_of
 from limt_lerobot.data.errors import BadInputError, DatasetToolError
-from limt_lerobot.data.keys import TASK_ID_KEY
+from limt_lerobot.data.keys import IMITATE_KEY, TASK_ID_KEY
 from limt_lerobot.data.libraries import quiet_libraries
 
 
@@ -37,6 +37,33 @@ def read_columns(root: Path, columns: list[str]) -> dict[str, np.ndarray]:
         order = np.argsort(out["index"], kind="stable")
         out = {c: v[order] for c, v in out.items()}
     return out
+
+
+class ImitateFlags:
+    """A dataset's per-frame ``limt.imitate`` (``record-play --random_segments``: False on random actions), looked
+    up by frame index. LeRobot's preprocessor drops batch keys it does not know, so a policy trained by
+    lerobot-train reads the flags of its batch's frames here, by the ``index`` the batch keeps."""
+
+    def __init__(self, root: Path):
+        self.root = Path(root)
+        self._flags: np.ndarray | None = None
+
+    @staticmethod
+    def of(meta) -> "ImitateFlags | None":
+        """The flags of a dataset (LeRobot's metadata, or anything with ``features`` and ``root``) that stores
+        them, else None."""
+        if meta is None or IMITATE_KEY not in (getattr(meta, "features", None) or {}):
+            return None
+        return ImitateFlags(meta.root)
+
+    def frames(self, index) -> np.ndarray:
+        """Frame indices (any shape) -> their flags (same shape); indices past the end read the last frame (they
+        are padding, which every consumer masks apart)."""
+        if self._flags is None:
+            cols = read_columns(self.root, ["index", IMITATE_KEY])
+            self._flags = cols[IMITATE_KEY].reshape(-1).astype(bool)
+        idx = np.asarray(index, np.int64)
+        return self._flags[np.clip(idx, 0, len(self._flags) - 1)]
 
 
 def load_meta(root: Path, repo_id: str | None = None):

@@ -223,13 +223,14 @@ class EpisodeWriter:
     """
 
     def __init__(self, root: Path, repo_id: str, image_hw: tuple[int, int], video: bool = False,
-                 image_writer_threads: int = 0, through_lerobot: bool = False, geometry: str | None = None):
+                 image_writer_threads: int = 0, through_lerobot: bool = False, geometry: str | None = None,
+                 imitate: bool = False):
         self.root = Path(root)
         self.geometry = get_geometry(geometry).name  # whose positions the rewards use
         self.video = bool(video)
         self.episodes = 0
         self.frames = 0
-        features = contract_features(image_hw, video)
+        features = contract_features(image_hw, video, imitate)  # imitate: every episode carries its flags
         self.ds = None
         self.direct = None
         if not (self.video or through_lerobot):

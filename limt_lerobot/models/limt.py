@@ -476,7 +476,9 @@ class LIMTModel(nn.Module):
         k = batch.valid.shape[1]
         sel = batch.valid & batch.action_valid[:, :k]
         if c.bc_online_successes_only and batch.imitate is not None:
-            sel = sel & batch.imitate[:, :k].bool()  # online rollouts: only up to their success
+            sel = (
+                sel & batch.imitate[:, :k].bool()
+            )  # online rollouts up to their success; no recorded random actions
         metrics["bc_frames"] = float(sel.sum())
         if not bool(sel.any()):
             return None

@@ -20,7 +20,8 @@ The batch is what lerobot-train gives a policy: ``observation.images.static`` (B
 ``observation.task_id`` (B, H+1) int64, ``action`` (B, H+1, 7), ``next.reward`` (B, H+1), the ``*_is_pad``
 masks (B, H+1) and ``task`` (list of B instructions), plus LeRobot's index columns, and one key of the sampler's
 own: ``limt.imitate`` (B, H+1) bool, whether a frame's recorded action is worth imitating (offline play: every
-frame; an online rollout: only a successful one, before its ``success_step``). LeRobot's preprocessor drops keys
+frame but those its dataset flags in its own ``limt.imitate``; an online rollout: only a successful one, before
+its ``success_step``). LeRobot's preprocessor drops keys
 it does not know, so the loop puts it back with ``with_sampler_keys``.
 """
 
@@ -35,6 +36,7 @@ import torch
 from torch import Tensor
 
 from limt_lerobot.data.keys import IMITATE_KEY
+from limt_lerobot.data.readers import ImitateFlags
 from limt_lerobot.frame_memory import FRAME_ID_KEY, FrameMemory, concat_batches
 from limt_lerobot.online.buffer import OnlineBuffer
 
@@ -88,6 +90,8 @@ class _Source:
     imitate_until: np.ndarray | None = None
     memory: FrameMemory | None = None  # the dataset's frames in memory (``in_memory``)
     id_offset: int = 0  # added to its rows in FRAME_ID_KEY (unique over the sampler's sources)
+    # where the dataset stores limt.imitate (record-play --random_segments): its flags by frame index
+    stored_imitate: ImitateFlags | None = None
 
 
 def _episode_table(dataset) -> tuple[np.ndarray, np.ndarray]:
@@ -206,14 +210,15 @@ class MixtureSampler:
     def _source(self, key, dataset, starts, lengths, imitate_until=None) -> _Source:
         """The source of ``dataset`` (``key``: "offline" or the chunk's seq); in memory, its frames are decoded on
         its first use only (a chunk's source is rebuilt on every refresh)."""
+        stored = ImitateFlags.of(dataset.meta)
         if not self.in_memory:
-            return _Source(dataset, starts, lengths, imitate_until)
+            return _Source(dataset, starts, lengths, imitate_until, stored_imitate=stored)
         if key not in self._memory:
             memory = FrameMemory(dataset)
             self._memory[key] = (memory, self._next_id)
             self._next_id += len(memory)
         memory, offset = self._memory[key]
-        return _Source(dataset, starts, lengths, imitate_until, memory, offset)
+        return _Source(dataset, starts, lengths, imitate_until, memory, offset, stored)
 
     @property
     def n_online(self) -> int:
@@ -262,9 +267,15 @@ class MixtureSampler:
 
     @staticmethod
     def _imitate(source: _Source, episode: int, start: int, n: int) -> Tensor:
+        steps = torch.arange(start, start + n)
         if source.imitate_until is None:  # offline play: every recorded action (padding is flagged apart)
-            return torch.ones(n, dtype=torch.bool)
-        return torch.arange(start, start + n) < int(source.imitate_until[episode])
+            keep = torch.ones(n, dtype=torch.bool)
+        else:
+            keep = steps < int(source.imitate_until[episode])
+        if source.stored_imitate is not None:  # and never a recorded random action
+            rows = int(source.starts[episode]) + steps.clamp(max=int(source.lengths[episode]) - 1)
+            keep = keep & torch.as_tensor(source.stored_imitate.frames(rows.numpy()))
+        return keep
 
     def _window(self, source: _Source, episode: int) -> dict | tuple[_Source, int, int]:
         """A window starting at a uniform frame of the episode: read from disk, or (source, episode, start)."""

@@ -14,7 +14,8 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from limt_lerobot import scene as S
-from limt_lerobot.data.keys import IMAGE_KEY, REWARD_KEY, SCENE_KEY, STATE_KEY, TASK_ID_KEY
+from limt_lerobot.data.keys import IMAGE_KEY, IMITATE_KEY, REWARD_KEY, SCENE_KEY, STATE_KEY, TASK_ID_KEY
+from limt_lerobot.data.readers import ImitateFlags
 from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import ResidualMLP
 from limt_lerobot.models.instructions import registry_encoder, training_paraphrases
@@ -231,3 +232,14 @@ def acting_task_ids(batch: dict, texts: list[str]) -> Tensor | None:
     if TASK_ID_KEY in batch or "task_index" in batch:
         return batch_tasks({**batch, "task": texts}).ids
     return None
+
+
+def frame_imitate(batch: dict, flags: ImitateFlags | None) -> Tensor | None:
+    """(B,) or (B, T): whether each sample's recorded action is worth imitating. The batch's ``limt.imitate``
+    (the online sampler's), else the training dataset's stored flags of the batch's frames (by ``index``: LeRobot's
+    preprocessor drops the key), else None: every frame."""
+    got = batch.get(IMITATE_KEY)
+    if got is not None or flags is None or "index" not in batch:
+        return got
+    index = batch["index"]
+    return torch.as_tensor(flags.frames(index.reshape(-1).cpu().numpy()), device=index.device)

@@ -154,7 +154,8 @@ class LIMTConfig(PreTrainedConfig):
         episode_steps: T, steps per rollout.
         n_max: online buffer cap (episodes).
         online_frozen: parts kept fixed online ("tokenizer", "world_model"; departure).
-        bc_online_successes_only: behaviour cloning imitates an online rollout only up to its success.
+        bc_online_successes_only: behaviour cloning honours ``limt.imitate``: an online rollout only up to its
+            success, and never the random-action frames a dataset flags (``record-play --random_segments``).
         cache_dataset: keep the training dataset in memory (frames decoded once; tokens cached by frame index
             while the tokenizer is fixed) and read each sample's window from it by the batch's ``index``; the
             dataloader then loads one frame per sample. Same losses as reading windows (tested); no image

@@ -8,7 +8,7 @@ import torch.nn as nn
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
-from limt_lerobot.data import check_training_dataset
+from limt_lerobot.data import ImitateFlags, check_training_dataset
 from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import TanhNormal
 from limt_lerobot.processing import resize_images
@@ -21,6 +21,7 @@ from .baseline_common import (
     ProprioNorm,
     acting_task_ids,
     env_action,
+    frame_imitate,
     observation_inputs,
     random_shift,
 )
@@ -36,6 +37,7 @@ class LCBCPolicy(PreTrainedPolicy):
         config.validate_features()
         if dataset_meta is not None:
             check_training_dataset(dataset_meta, config, "LC-BC")
+        self._imitate_flags = ImitateFlags.of(dataset_meta)  # the training dataset's random-action frames
         self.config = c = config
         self.spec = spec = c.inputs
         self.action_dim = spec.action_dim
@@ -84,11 +86,16 @@ class LCBCPolicy(PreTrainedPolicy):
         images = resize_images(batch[self.spec.image_key].float(), c.image_size)
         state, action = batch[STATE_KEY].float(), batch["action"].float()
         ids = batch_tasks(batch, state.device).ids if c.instruction_encoder == "task_id" else None
+        imitate = frame_imitate(
+            batch, self._imitate_flags
+        )  # False: a recorded random action, a failed rollout
         if images.dim() == 5:  # windows (another policy's delta indices): every valid frame is a sample
             valid = ~batch.get(
                 f"{STATE_KEY}_is_pad", torch.zeros(images.shape[:2], dtype=torch.bool, device=images.device)
             )
             k = images.shape[1]
+            if imitate is not None:
+                valid = valid & imitate.reshape(valid.shape[0], -1)[:, :k].to(valid.device).bool()
             texts = [t for t in batch["task"] for _ in range(k)]
             keep = valid.flatten().tolist()
             texts = [t for t, ok in zip(texts, keep) if ok]
@@ -97,6 +104,19 @@ class LCBCPolicy(PreTrainedPolicy):
             images, state, action = images[valid], state[valid], action[:, :k][valid]
         else:
             texts = list(batch["task"])
+            if imitate is not None:
+                keep = imitate.reshape(images.shape[0], -1)[:, 0].to(images.device).bool()
+                texts = [t for t, ok in zip(texts, keep.tolist()) if ok]
+                ids = None if ids is None else ids[keep]
+                images, state, action = images[keep], state[keep], action[keep]
+        if images.shape[0] == 0:  # nothing worth imitating in this batch: a zero loss, no update
+            zero = images.new_zeros((), requires_grad=True)
+            return zero, {
+                "loss": 0.0,
+                "bc_nll": 0.0,
+                "bc_frames": 0.0,
+                "train_step": float(int(self.train_step)),
+            }
         if self.training:
             images = random_shift(images, c.random_shift)
         d = self.dist(images, self.proprio(state), self.instructions(texts, ids))
@@ -109,6 +129,7 @@ class LCBCPolicy(PreTrainedPolicy):
             "loss": nll.item(),
             "bc_nll": nll.item(),
             "bc_mode_mse": mse.item(),
+            "bc_frames": float(images.shape[0]),
             "train_step": float(int(self.train_step)),
         }
 

@@ -10,12 +10,13 @@ instruction. The stage follows from the update counter ``train_step``, advanced 
 import logging
 from collections import deque
 
+import numpy as np
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from safetensors.torch import load_file
 from torch import Tensor
 
-from limt_lerobot.data import check_training_dataset
+from limt_lerobot.data import ImitateFlags, check_training_dataset
 from limt_lerobot.data.keys import IMITATE_KEY, REWARD_KEY, STATE_KEY, TASK_ID_KEY, TASK_INDEX_KEY
 from limt_lerobot.features import batch_tasks, relabel_unavailable
 from limt_lerobot.models.limt import STAGES, LIMTBatch, LIMTModel
@@ -55,6 +56,7 @@ class LIMTPolicy(PreTrainedPolicy):
         )
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
         self._dataset_meta = dataset_meta
+        self._imitate_flags = ImitateFlags.of(dataset_meta)  # the training dataset's random-action frames
         # why relabeling / D_filtered are off for the training dataset (None: on, or no dataset to judge by)
         self._relabel_reason = _check_dataset(config, spec, dataset_meta)
         self._notices: set[str] = set()
@@ -148,6 +150,14 @@ class LIMTPolicy(PreTrainedPolicy):
         if off:
             self._notice("relabel", f"relabeling, D_filtered and directive relabeling are off: {off}")
         imitate = batch.get(IMITATE_KEY)
+        imitate = None if imitate is None else imitate.reshape(b, -1).bool()
+        if imitate is not None and imitate.shape[1] != t:
+            # a stored flag LeRobot did not window (it windows observation.*, action and next.reward only)
+            imitate = None
+        if imitate is None and self._imitate_flags is not None and "index" in batch:
+            # lerobot-train without cache_dataset (its preprocessor drops the stored flags): the window's frames
+            index = batch["index"].reshape(b, -1)[:, :1].cpu().numpy() + np.arange(t)[None]
+            imitate = torch.as_tensor(self._imitate_flags.frames(index), device=images.device)
         return LIMTBatch(
             state=state.float(),
             actions=actions.float(),
@@ -159,7 +169,7 @@ class LIMTPolicy(PreTrainedPolicy):
             images=images.float(),
             rewards=rewards,
             scene=None if scene is None else scene.float(),
-            imitate=None if imitate is None else imitate.reshape(b, -1).bool(),
+            imitate=imitate,
         )
 
     def _cached_windows(self, batch: dict) -> dict:
@@ -203,6 +213,7 @@ class LIMTPolicy(PreTrainedPolicy):
     def attach_dataset(self, dataset_meta) -> None:
         """The dataset ``cache_dataset`` reads (lerobot-train passes it at construction)."""
         self._dataset_meta, self._cache, self._token_cache = dataset_meta, None, TokenCache()
+        self._imitate_flags = ImitateFlags.of(dataset_meta)
 
     def _check_batch(self, batch: dict, keys: list[str]) -> None:
         missing = [k for k in keys if k not in batch]

@@ -17,8 +17,7 @@ import torch.nn as nn
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
-from limt_lerobot.data import check_training_dataset
-from limt_lerobot.data.keys import IMITATE_KEY
+from limt_lerobot.data import ImitateFlags, check_training_dataset
 from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import TanhNormal
 from limt_lerobot.models.instructions import relabel_goals
@@ -35,6 +34,7 @@ from .baseline_common import (
     ProprioNorm,
     acting_task_ids,
     env_action,
+    frame_imitate,
     observation_inputs,
     random_shift,
     straight_through_gripper,
@@ -51,6 +51,7 @@ class MTSACPolicy(PreTrainedPolicy):
         config.validate_features()
         if dataset_meta is not None:
             check_training_dataset(dataset_meta, config, "MT-SAC")
+        self._imitate_flags = ImitateFlags.of(dataset_meta)  # the training dataset's random-action frames
         self.config = config
         c = config
         self.spec = spec = c.inputs
@@ -244,7 +245,7 @@ class MTSACPolicy(PreTrainedPolicy):
         actor_loss = ((alpha.detach() * logp0 - q_pi) * w).sum() / n
         bc_nll, bc_frac = None, 0.0
         if c.bc_weight > 0:
-            imitate = batch.get(IMITATE_KEY)
+            imitate = frame_imitate(batch, self._imitate_flags)
             keep = (w > 0) & ~swapped
             if imitate is not None:
                 keep = keep & imitate.reshape(b, -1)[:, 0].to(keep.device).bool()
