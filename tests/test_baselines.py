@@ -420,3 +420,59 @@ def test_mbrl_st_trains_only_the_model_of_each_samples_task():
         assert torch.equal(got[i], m.predict_action_chunk(one)[0])
     with pytest.raises(ValueError, match="one model per target task"):
         policy.predict_action_chunk({**obs, "task": [get_task("close_drawer").val_instruction] * 2})
+
+
+def test_mtsac_cached_dataset_gives_lerobots_loss(play_dataset):
+    """MT-SAC's ``cache_dataset`` (the (s_t, s_t+1) pair rebuilt from memory by frame index) gives the loss of
+    LeRobot's own 2-frame batches, on the same samples and random draws, BC term and relabeling included."""
+    import random
+
+    from factories import make_config
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+    from torch.utils.data import default_collate
+
+    meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
+    feats = dataset_to_policy_features(meta.features)
+    policies = []
+    for cache in (False, True):
+        cfg = make_config(
+            "mtsac",
+            device="cpu",
+            push_to_hub=False,
+            cache_dataset=cache,
+            bc_weight=1.0,
+            output_features={k: f for k, f in feats.items() if f.type is FeatureType.ACTION},
+            input_features={k: f for k, f in feats.items() if f.type is not FeatureType.ACTION},
+            **TINY_SAC,
+        )
+        torch.manual_seed(0)
+        policies.append(get_policy_class("mtsac")(cfg, dataset_stats=meta.stats, dataset_meta=meta))
+    plain, cached = policies
+    cached.load_state_dict(plain.state_dict())
+    assert cached.config.observation_delta_indices is None and plain.config.observation_delta_indices == [
+        0,
+        1,
+    ]
+    pre, _ = make_pre_post_processors(plain.config, dataset_stats=meta.stats)
+    batches = []
+    for p in policies:
+        ds = LeRobotDataset(
+            "local/play", root=play_dataset, delta_timestamps=resolve_delta_timestamps(p.config, meta)
+        )
+        ends = torch.as_tensor(ds.hf_dataset["episode_index"]).diff().nonzero().flatten().tolist()
+        indices = [0, 5, ends[0], ends[1], 40, 77]  # the last frame of an episode: s_t+1 is padding
+        batches.append(pre(default_collate([ds[i] for i in indices])))
+    assert bool(batches[0]["observation.state_is_pad"].any())
+    losses = []
+    for p, batch in zip(policies, batches):
+        p.train()
+        torch.manual_seed(3)
+        random.seed(3)
+        loss, metrics = p.forward(batch)
+        losses.append((loss.item(), metrics["bc_frac"], metrics["relabeled_frac"]))
+    assert losses[0] == pytest.approx(losses[1], rel=1e-5, abs=1e-6), losses
+    with pytest.raises(ValueError, match="skips the preprocessor's normalisation"):
+        make_config("mtsac", cache_dataset=True, normalization_mapping={"ACTION": "MIN_MAX"})

@@ -31,6 +31,8 @@ from limt_lerobot.models.tokenizer import TokenizerConfig
 from limt_lerobot.models.world_model import WorldModelConfig
 from limt_lerobot.tasks import TARGET_TASKS, TASK_WEIGHTS
 
+from .config_inputs import check_cache_dataset
+
 __all__ = ["LIMTConfig", "LEGACY_FIELDS", "migrate_flat_config", "STAGES", "SCENE_PROBE_DIMS"]
 
 # The flat fields of configs written before the nested layout -> their nested path (None: dropped / derived).
@@ -219,6 +221,7 @@ class LIMTConfig(PreTrainedConfig):
                 '(on the command line as JSON: --policy.online_frozen=\'["tokenizer","world_model"]\')'
             )
         super().__post_init__()
+        check_cache_dataset(self, "LIMT")
         self.planning.check(self.horizon)
         from limt_lerobot.geometry import get_geometry
 

@@ -47,6 +47,26 @@ class DatasetWindows:
         return {k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()}
 
 
+def cached_windows(
+    cache: DatasetWindows | None, batch: dict, meta, open_cache
+) -> tuple[DatasetWindows, dict]:
+    """``cache_dataset``: the windows of ``batch``'s samples (by their ``index``) from ``cache``, opened with
+    ``open_cache(meta)`` on first use. Returns (cache, windows); errors say what lerobot-train must provide."""
+    if "index" not in batch:
+        raise KeyError(
+            "cache_dataset reads each sample's window by its frame index: the batch has no 'index' "
+            "(LeRobot datasets provide it)"
+        )
+    if cache is None:
+        if meta is None or getattr(meta, "root", None) is None:
+            raise ValueError(
+                "cache_dataset needs the training dataset's metadata (lerobot-train passes it to the "
+                "policy); call policy.attach_dataset(meta) first"
+            )
+        cache = open_cache(meta)
+    return cache, cache.windows(batch["index"], batch["index"].device)
+
+
 class TokenCache:
     """Tokens per frame id under a tokenizer version. A frame is read back only if its id was tokenized under the
     current version from the same pixels and state (a checksum is kept per id, so ids reused for other frames

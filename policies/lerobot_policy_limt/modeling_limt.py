@@ -23,7 +23,7 @@ from limt_lerobot.models.limt import STAGES, LIMTBatch, LIMTModel
 from limt_lerobot.processing import resize_images
 
 from .configuration_limt import LIMTConfig
-from .dataset_cache import FRAME_ID_KEY, TokenCache
+from .dataset_cache import FRAME_ID_KEY, DatasetWindows, TokenCache, cached_windows
 
 log = logging.getLogger(__name__)
 LEGACY_TOP_LEVEL = (
@@ -173,24 +173,11 @@ class LIMTPolicy(PreTrainedPolicy):
         )
 
     def _cached_windows(self, batch: dict) -> dict:
-        if "index" not in batch:
-            raise KeyError(
-                "cache_dataset reads each sample's window by its frame index: the batch has no 'index' "
-                "(LeRobot datasets provide it)"
-            )
-        if self._cache is None:
-            meta = self._dataset_meta
-            if meta is None or getattr(meta, "root", None) is None:
-                raise ValueError(
-                    "cache_dataset needs the training dataset's metadata (lerobot-train passes it to the "
-                    "policy); call policy.attach_dataset(meta) first"
-                )
-            from .dataset_cache import DatasetWindows
-
+        def open_cache(meta):
             keys = [STATE_KEY, "action", REWARD_KEY, TASK_ID_KEY, IMITATE_KEY]
             if self.spec.scene_key:
                 keys.append(self.spec.scene_key)
-            self._cache = DatasetWindows(
+            return DatasetWindows(
                 meta.root,
                 meta.repo_id,
                 self.spec.image_key,
@@ -198,7 +185,12 @@ class LIMTPolicy(PreTrainedPolicy):
                 self.config.image_size,
                 self.config.horizon,
             )
-        return self._cache.windows(batch["index"], self.model.proprio_mean.device)
+
+        self._cache, windows = cached_windows(self._cache, batch, self._dataset_meta, open_cache)
+        return {
+            k: v.to(self.model.proprio_mean.device) if isinstance(v, Tensor) else v
+            for k, v in windows.items()
+        }
 
     @property
     def token_cache(self) -> TokenCache:

@@ -18,6 +18,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
 from limt_lerobot.data import ImitateFlags, check_training_dataset
+from limt_lerobot.data.keys import IMITATE_KEY, TASK_ID_KEY
 from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import TanhNormal
 from limt_lerobot.models.instructions import relabel_goals
@@ -40,6 +41,7 @@ from .baseline_common import (
     straight_through_gripper,
 )
 from .configuration_mtsac import MTSACConfig, tokenizer_spec_of
+from .dataset_cache import DatasetWindows, cached_windows
 
 
 class MTSACPolicy(PreTrainedPolicy):
@@ -52,6 +54,7 @@ class MTSACPolicy(PreTrainedPolicy):
         if dataset_meta is not None:
             check_training_dataset(dataset_meta, config, "MT-SAC")
         self._imitate_flags = ImitateFlags.of(dataset_meta)  # the training dataset's random-action frames
+        self._dataset_meta, self._cache = dataset_meta, None  # cache_dataset: the dataset's frames in memory
         self.config = config
         c = config
         self.spec = spec = c.inputs
@@ -180,8 +183,28 @@ class MTSACPolicy(PreTrainedPolicy):
         return (task_ids[:, None] == self._target_ids.to(task_ids.device)[None]).long().argmax(1)
 
     # ------------------------------------------------------------------ training
+    def attach_dataset(self, dataset_meta) -> None:
+        """The dataset ``cache_dataset`` reads (lerobot-train passes it at construction)."""
+        self._dataset_meta, self._cache = dataset_meta, None
+        self._imitate_flags = ImitateFlags.of(dataset_meta)
+
+    def _cached_windows(self, batch: dict) -> dict:
+        def open_cache(meta):
+            keys = [STATE_KEY, "action", REWARD_KEY, TASK_ID_KEY, IMITATE_KEY]
+            if self.spec.scene_key:
+                keys.append(self.spec.scene_key)
+            # windows of 2 frames for every key: forward reads the first action and reward
+            return DatasetWindows(
+                meta.root, meta.repo_id, self.spec.image_key, keys, self.config.image_size, 1
+            )
+
+        self._cache, windows = cached_windows(self._cache, batch, self._dataset_meta, open_cache)
+        return windows
+
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         c = self.config
+        if c.cache_dataset and self.training:
+            batch = self._cached_windows(batch)
         for k in (self.spec.image_key, STATE_KEY, "action", REWARD_KEY, "task"):
             if k not in batch:
                 raise KeyError(
