@@ -37,8 +37,14 @@ The config (JSON; relative paths are relative to the config file) -- see ``confi
      "figures": {"tsne": true, "imagined": METHOD or null},
      "methods": [{"name", "type", "base", "policy": FILE or {fields}, "overrides": {fields},
                   "pretrain": {"steps", "batch_size", "dataset": "offline"|"filtered", "save_freq"} or null,
-                  "pretrained": CKPT, "tokenizer_from": METHOD}, ...]}    # tokenizer_from: type mtsac, encoder
-                                                                           # "token" with that LIMT's tokenizer
+                  "pretrained": CKPT, "tokenizer_from": METHOD,   # tokenizer_from: type mtsac, encoder
+                                                                 # "token" with that LIMT's tokenizer
+                  "share_from": METHOD, "share": ["tokenizer"] or ["tokenizer", "world_model"]}, ...]}
+                                                  # share_from: two LIMTs of a seed share pretrained parts
+
+``share_from`` starts a LIMT-type method from the named parts of another one's pretrained checkpoint of the same
+seed (``LIMTPolicy.adopt_parts``), its update counter where its own stages begin, and lerobot-train runs the rest
+of its ``pretrain.steps``: the paper's methods share the tokenizer of a seed, and LIMT:nlac LIMT's world model.
 
 ``base`` inherits another method's type, policy, overrides and pretraining; ``policy`` as a file takes its
 ``policy`` block (a lerobot-train config such as ``configs/cpu.json``).
@@ -119,6 +125,8 @@ METHOD_KEYS = {
     "pretrain",
     "pretrained",
     "tokenizer_from",
+    "share_from",
+    "share",
     "note",
 }
 # policy fields that come from the dataset or the run, never from a method's config
@@ -134,6 +142,8 @@ class Method:
     pretrain: dict | None = None
     pretrained: Path | None = None
     tokenizer_from: str | None = None
+    share_from: str | None = None  # a LIMT-type method whose pretrained parts this one starts from
+    share: tuple[str, ...] = ()  # those parts: ("tokenizer",) or ("tokenizer", "world_model")
     note: str | None = None
 
     @property
@@ -260,7 +270,7 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
             out["policy"] = dict(pol)
             out["overrides"] = {}
         out["overrides"] = {**out.get("overrides", {}), **(spec.get("overrides") or {})}
-        for k in ("type", "pretrain", "pretrained", "tokenizer_from", "note"):
+        for k in ("type", "pretrain", "pretrained", "tokenizer_from", "share_from", "share", "note"):
             if k in spec:
                 out[k] = spec[k]
         return out
@@ -290,6 +300,8 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
                 pretrain=pre,
                 pretrained=_resolve_path(r.get("pretrained"), base),
                 tokenizer_from=r.get("tokenizer_from"),
+                share_from=r.get("share_from"),
+                share=tuple(r.get("share") or (("tokenizer",) if r.get("share_from") else ())),
                 note=r.get("note"),
             )
         )
@@ -299,6 +311,23 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
             raise KeyError(f"{where}, method {m.name!r}: tokenizer_from {m.tokenizer_from!r} is not a method")
         if m.tokenizer_from is not None and m.type != "mtsac":
             raise ValueError(f"{where}, method {m.name!r}: tokenizer_from applies to type 'mtsac' only")
+        if m.share_from is not None:
+            src = next((s for s in methods if s.name == m.share_from), None)
+            if src is None:
+                raise KeyError(f"{where}, method {m.name!r}: share_from {m.share_from!r} is not a method")
+            if m.type != "limt" or src.type != "limt" or m.pretrain is None or src.pretrain is None:
+                raise ValueError(
+                    f"{where}, method {m.name!r}: share_from joins two pretrained methods of type 'limt'"
+                )
+            if src.share_from is not None:
+                raise ValueError(
+                    f"{where}, method {m.name!r}: {src.name!r} shares parts itself; name its source"
+                )
+            if set(m.share) - {"tokenizer", "world_model"} or "tokenizer" not in m.share:
+                raise ValueError(
+                    f"{where}, method {m.name!r}: share must be ['tokenizer'] or ['tokenizer', 'world_model'], "
+                    f"got {list(m.share)}"
+                )
     out = (
         _resolve_path(output_dir, Path.cwd())
         if output_dir
@@ -421,6 +450,24 @@ def _save_start(policy, dest: Path, dataset_stats) -> None:
     os.rename(tmp, dest)
 
 
+def shared_start(method: Method, exp: Experiment, seed: int, source: Path, dest: Path) -> tuple[Path, int]:
+    """A fresh policy of ``method`` holding the ``method.share`` parts of the pretrained ``source`` (another method
+    of the same seed), its update counter where its own stages begin (``LIMTPolicy.adopt_parts``). Returns the
+    checkpoint and that count."""
+    import torch
+    from lerobot.policies.factory import make_policy
+
+    from limt_lerobot.evaluation import load_policy
+
+    cfg = _policy_config(method, exp, seed)
+    meta = _dataset_meta(exp.offline)
+    torch.manual_seed(seed)
+    policy = make_policy(cfg, ds_meta=meta)
+    start = policy.adopt_parts(load_policy(source, device="cpu"), method.share)
+    _save_start(policy, dest, meta.stats)
+    return dest, start
+
+
 def fresh_checkpoint(
     method: Method, exp: Experiment, seed: int, dest: Path, tokenizer_ckpt: Path | None = None
 ) -> Path:
@@ -463,13 +510,16 @@ def _lr_schedule(name: str | None):
     raise ValueError(f"budget.lr_schedule must be 'constant' or 'cosine', got {name!r}")
 
 
-def _lerobot_train(method: Method, exp: Experiment, seed: int, root: Path) -> Path:
-    """Pretrain with ``lerobot-train`` into ``root/train`` (resumed after a kill); returns the last checkpoint."""
+def _lerobot_train(
+    method: Method, exp: Experiment, seed: int, root: Path, init: Path | None = None, done_updates: int = 0
+) -> Path:
+    """Pretrain with ``lerobot-train`` into ``root/train`` (resumed after a kill); returns the last checkpoint.
+    ``init``: the start weights (``shared_start``), whose first ``done_updates`` of the budget are done."""
     pre = method.pretrain
     data = exp.offline if pre.get("dataset", "offline") == "offline" else exp.filtered
     out = root / "train"
     last = out / "checkpoints" / "last" / "pretrained_model"
-    steps = int(pre["steps"])
+    steps = int(pre["steps"]) - int(done_updates)
     threads = int(exp.run.get("torch_threads", 0) or 0)
     args = []
     if not (last / "train_config.json").is_file():
@@ -477,6 +527,8 @@ def _lerobot_train(method: Method, exp: Experiment, seed: int, root: Path) -> Pa
         policy_block = {
             k: v for k, v in _encode_policy(cfg).items() if k not in ("input_features", "output_features")
         }
+        if init is not None:
+            policy_block["pretrained_path"] = str(init)
         train_cfg = {
             "dataset": {"repo_id": f"local/{data.name}", "root": str(data)},
             "policy": policy_block,
@@ -559,7 +611,13 @@ class Runner:
             return None
         root.mkdir(parents=True, exist_ok=True)
         t0 = time.time()
-        if method.pretrain is not None:
+        shared = 0
+        if method.share_from is not None:
+            source = self.start_checkpoint(self.exp.method(method.share_from), seed)
+            init, shared = shared_start(method, self.exp, seed, source, root / "init")
+            ckpt = _lerobot_train(method, self.exp, seed, root, init=init, done_updates=shared)
+            kind = f"lerobot-train from the {' and '.join(method.share)} of {method.share_from}"
+        elif method.pretrain is not None:
             ckpt = _lerobot_train(method, self.exp, seed, root)
             kind = "lerobot-train"
         else:
@@ -575,6 +633,7 @@ class Runner:
                 "kind": kind,
                 "seconds": time.time() - t0,
                 "updates": int(method.pretrain["steps"]) if method.pretrain else 0,
+                "shared_updates": shared,
             },
         )
         return ckpt
@@ -631,7 +690,12 @@ class Runner:
 
     def fingerprints(self, method: Method, seed: int, random_baseline: bool) -> tuple[str, str, str]:
         """Fingerprints of the run's pretrain, online and record phases (what each one's result depends on)."""
-        spec = {k: str(v) if isinstance(v, Path) else v for k, v in vars(method).items()}
+        # a field left at its default stays out, so that runs recorded before it existed keep their fingerprints
+        spec = {
+            k: str(v) if isinstance(v, Path) else v
+            for k, v in vars(method).items()
+            if not (k in ("share_from", "share") and not v)
+        }
         fp_pre = fingerprint(
             "pretrain",
             spec,
@@ -639,6 +703,7 @@ class Runner:
             str(self.exp.offline),
             str(self.exp.filtered),
             vars(self.exp.method(method.tokenizer_from)) if method.tokenizer_from else None,
+            *([vars(self.exp.method(method.share_from))] if method.share_from else []),
         )
         fp_online = fingerprint(
             "online", fp_pre, self.exp.budget, list(self.exp.tasks), self.exp.env, random_baseline
@@ -983,9 +1048,10 @@ def _start_of(m: Method) -> str:
     if m.pretrained is not None:
         return f"checkpoint `{m.pretrained}`"
     if m.pretrain is not None:
+        shared = f", starting from the {' and '.join(m.share)} of {m.share_from}" if m.share_from else ""
         return (
             f"lerobot-train, {m.pretrain['steps']} updates of batch {m.pretrain.get('batch_size', 8)} on the "
-            f"{m.pretrain.get('dataset', 'offline')} data"
+            f"{m.pretrain.get('dataset', 'offline')} data{shared}"
         )
     if m.tokenizer_from:
         return f"fresh, with the frozen pretrained tokenizer of {m.tokenizer_from}"

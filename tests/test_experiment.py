@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from factories import tiny_limt_fields
 
 from limt_lerobot.tasks import get_task
@@ -425,7 +426,74 @@ def test_tier_b_in_calvin_d_is_tier_b_in_another_world():
     assert [m.name for m in c.methods] == ["LIMT", "LIMT:nl", "MT-SAC:raw"]
     assert c.budget == b.budget and c.seeds == b.seeds and c.eval_sets == b.eval_sets
     for m in c.methods:
-        assert method_levers(m, c) == method_levers(b.method(m.name), b), m.name
+        mine, theirs = method_levers(m, c), method_levers(b.method(m.name), b)
+        if m.name == "LIMT:nl":  # the issue's sharing: the seed's LIMT tokenizer, the same budget
+            assert "starting from the tokenizer of LIMT" in mine.pop("pretraining")
+            theirs.pop("pretraining")
+        assert mine == theirs, m.name
     assert c.results_dir != b.results_dir and c.offline != b.offline
     for t in c.tasks:
         assert instructions_of(t, "test") == (val_instruction(t),)
+
+
+def test_methods_share_the_pretrained_tokenizer_and_world_model(tmp_path, data_root):
+    """share_from: LIMT:nlac starts from LIMT's tokenizer and world model of the same seed and pretrains only its
+    actor-critic (the rest of the same budget); LIMT:nl takes the tokenizer and trains its own world model."""
+    from safetensors.torch import load_file
+
+    from limt_lerobot.experiment import PRETRAIN_DONE, Runner, load_experiment, method_levers
+
+    tiny = tiny_limt_fields(
+        tokenizer_attn_resolutions=[],
+        tokenizer_steps=2,
+        world_model_steps=2,
+        filtered_steps=1,
+        instruction_encoder="task_id",
+        actor_critic_instruction="task_id",
+    )
+    pre = {"steps": 7, "batch_size": 2}
+    methods = [
+        {"name": "LIMT", "type": "limt", "policy": tiny, "pretrain": pre},
+        {"name": "LIMT:nlac", "base": "LIMT", "share_from": "LIMT", "share": ["tokenizer", "world_model"]},
+        {"name": "LIMT:nl", "base": "LIMT", "share_from": "LIMT", "share": ["tokenizer"]},
+    ]
+    exp = load_experiment(write_config(tmp_path / "share.json", data_root, methods=methods, seeds=[0]))
+    runner = Runner(exp)
+    ckpts = {m.name: runner.start_checkpoint(m, 0) for m in exp.methods}
+    w = {n: load_file(c / "model.safetensors") for n, c in ckpts.items()}
+    tok = [k for k in w["LIMT"] if k.startswith("model.tokenizer.")]
+    wm = [k for k in w["LIMT"] if k.startswith("model.world_model.")]
+    ac = [k for k in w["LIMT"] if k.startswith("model.actor_critic.") and w["LIMT"][k].is_floating_point()]
+    assert tok and wm and ac
+    same = lambda a, b, keys: all(torch.equal(w[a][k], w[b][k]) for k in keys)  # noqa: E731
+    assert same("LIMT", "LIMT:nlac", tok + wm) and not same("LIMT", "LIMT:nlac", ac)
+    assert not same("LIMT", "LIMT:nl", wm)  # its own world model, trained from LIMT's tokenizer
+    for name in ckpts:  # every method ends at the budget's update count
+        assert int(w[name]["train_step"]) == 7, name
+    done = {
+        m.name: json.loads((runner.run_dir(m, 0) / "pretrain" / PRETRAIN_DONE).read_text())
+        for m in exp.methods
+    }
+    assert done["LIMT:nlac"]["shared_updates"] == 5 and done["LIMT:nl"]["shared_updates"] == 2
+    assert "from the tokenizer and world_model of LIMT" in done["LIMT:nlac"]["kind"]
+    assert "starting from the tokenizer of LIMT" in method_levers(exp.method("LIMT:nl"), exp)["pretraining"]
+
+    bad = methods[:1] + [{"name": "X", "base": "LIMT", "share_from": "LIMT", "share": ["world_model"]}]
+    with pytest.raises(ValueError, match="share must be"):
+        load_experiment(write_config(tmp_path / "bad.json", data_root, methods=bad, seeds=[0]))
+
+
+def test_shared_parts_must_have_the_same_config():
+    from factories import make_tiny_policy
+
+    import lerobot_policy_limt  # noqa: F401
+
+    a = make_tiny_policy()
+    a.train_step.fill_(10)
+    b = make_tiny_policy(**{"world_model.embed_dim": 32})
+    with pytest.raises(ValueError, match="world_model.embed_dim"):
+        b.adopt_parts(a, ["tokenizer", "world_model"])
+    assert b.adopt_parts(a, ["tokenizer"]) == b.config.stage_boundaries[0]
+    c = make_tiny_policy(tokenizer_steps=3)
+    with pytest.raises(ValueError, match="stages differ in length"):
+        c.adopt_parts(a, ["tokenizer"])

@@ -172,6 +172,36 @@ class LIMTModel(nn.Module):
         self.register_buffer("scene_mean", mean.clone().to(self.proprio_mean.device))
         self.register_buffer("scene_std", std.clone().to(self.proprio_mean.device))
 
+    def load_parts(self, other: "LIMTModel", parts) -> None:
+        """Take ``parts`` of another model: ``tokenizer`` (with the proprioception statistics it encodes with) and
+        ``world_model`` (which needs the tokenizer it predicts the tokens of). Each part's config, and for the world
+        model the instruction encoder it reads, must be the same: a ValueError names what differs."""
+        parts = set(parts)
+        if (
+            not parts
+            or parts - {"tokenizer", "world_model"}
+            or ("world_model" in parts and "tokenizer" not in parts)
+        ):
+            raise ValueError(
+                f"parts must be ['tokenizer'] or ['tokenizer', 'world_model'], got {sorted(parts)}"
+            )
+        diff = {}
+        for part in sorted(parts):
+            mine, theirs = (
+                dataclasses.asdict(getattr(self.config, part)),
+                dataclasses.asdict(getattr(other.config, part)),
+            )
+            diff.update({f"{part}.{k}": (mine[k], theirs.get(k)) for k in mine if mine[k] != theirs.get(k)})
+        if "world_model" in parts and self.config.language.encoder != other.config.language.encoder:
+            diff["language.encoder"] = (self.config.language.encoder, other.config.language.encoder)
+        if diff:
+            raise ValueError(f"the shared parts' configs differ (this model, the other): {diff}")
+        self.tokenizer.load_state_dict(other.tokenizer.state_dict())
+        self.proprio_mean.copy_(other.proprio_mean)
+        self.proprio_std.copy_(other.proprio_std)
+        if "world_model" in parts:
+            self.world_model.load_state_dict(other.world_model.state_dict())
+
     def reset_actor_critic(self, scene_stats: dict | None = None) -> None:
         """A fresh actor-critic (and scene probe) from the current config."""
         self.actor_critic = ActorCritic(self.config.actor_critic).to(self.proprio_mean.device)

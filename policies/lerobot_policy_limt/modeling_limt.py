@@ -202,6 +202,29 @@ class LIMTPolicy(PreTrainedPolicy):
         """The in-memory training dataset of ``cache_dataset`` (None until the first cached forward)."""
         return self._cache
 
+    def adopt_parts(self, other: "LIMTPolicy", parts) -> int:
+        """Start from ``parts`` of another pretrained LIMT of the same data (``LIMTModel.load_parts``): the update
+        counter moves to where this policy's own training starts (the world-model stage; with the world model, the
+        actor-critic stage), which the other must have passed with the same stage lengths. Returns that count."""
+        parts = set(parts)
+        a, _, c = self.config.stage_boundaries
+        start = c if "world_model" in parts else a
+        if (
+            other.config.stage_boundaries[: 3 if "world_model" in parts else 1]
+            != self.config.stage_boundaries[: 3 if "world_model" in parts else 1]
+        ):
+            raise ValueError(
+                f"the shared stages differ in length: {other.config.stage_boundaries} (the other) and "
+                f"{self.config.stage_boundaries}; share parts between runs of the same stage lengths"
+            )
+        if int(other.train_step) < start:
+            raise ValueError(
+                f"the other policy is at update {int(other.train_step)}, before the {start} shared"
+            )
+        self.model.load_parts(other.model, parts)
+        self.train_step.fill_(start)
+        return start
+
     def attach_dataset(self, dataset_meta) -> None:
         """The dataset ``cache_dataset`` reads (lerobot-train passes it at construction)."""
         self._dataset_meta, self._cache, self._token_cache = dataset_meta, None, TokenCache()
