@@ -135,13 +135,13 @@ def _p(p: float | None) -> str:
     return "-" if p is None else ("< 0.001" if p < 1e-3 else f"{p:.3f}")
 
 
-def comparison_markdown(comp: dict, table: dict) -> list[str]:
-    """The paper's table beside ours, the orderings and the ratio, as markdown lines."""
+def comparison_markdown(comp: dict, table: dict, env: str = "this experiment's env") -> list[str]:
+    """The paper's table beside ours (in ``env``), the orderings and the ratio, as markdown lines."""
     which = comp["instructions"] or "final-epoch"
     lines = [
         f"## The paper's table beside ours (multi-task success %, ours on the `{which}` instructions)",
         "",
-        "| method | paper (CALVIN D) | ours (mean ± std) | seeds |",
+        f"| method | paper (CALVIN D) | ours ({env}, mean ± std) | seeds |",
         "|---|---|---|---|",
     ]
     for name in dict.fromkeys([*PAPER_ORDER[::-1], *table]):

@@ -1192,7 +1192,7 @@ def _results_markdown(exp: Experiment, doc: dict) -> str:
         )
     lines += ["", "Std is the sample standard deviation over seeds (0 with one seed).", ""]
     if doc.get("comparison"):
-        lines += comparison_markdown(doc["comparison"], doc["table"])
+        lines += comparison_markdown(doc["comparison"], doc["table"], exp.env.get("type", "limt_playtable"))
     sets = sorted({k for v in (doc.get("by_instruction_set") or {}).values() for k in v})
     if sets:
         lines += [

@@ -81,7 +81,8 @@ def test_verdicts_read_the_seed_test_and_the_ratio_is_the_means():
     assert r["ratio"] == pytest.approx(0.8 / (0.8 / 3)) and r["paper"] == pytest.approx(52.12 / 22.50)
 
     table = {m: {"multi_task": {"mean": 0.5, "std": 0.1, "n": 3}} for m in methods}
-    md = "\n".join(comparison_markdown(comp, table))
+    md = "\n".join(comparison_markdown(comp, table, "limt_playtable"))
+    assert "| method | paper (CALVIN D) | ours (limt_playtable, mean ± std) | seeds |" in md
     assert "| LIMT | 52.12 | 50.0 ± 10.0 | 3 |" in md
     assert "| LIMT:nlac | 27.15 | - | 0 |" in md  # the paper's rows are kept even where we have no run
     assert "LIMT / MT-SAC:raw: **3.0x**" in md and "holds" in md
