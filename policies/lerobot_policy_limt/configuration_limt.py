@@ -31,6 +31,8 @@ from limt_lerobot.models.tokenizer import TokenizerConfig
 from limt_lerobot.models.world_model import WorldModelConfig
 from limt_lerobot.tasks import TARGET_TASKS, TASK_WEIGHTS
 
+from .config_inputs import check_cache_dataset
+
 __all__ = ["LIMTConfig", "LEGACY_FIELDS", "migrate_flat_config", "STAGES", "SCENE_PROBE_DIMS"]
 
 # The flat fields of configs written before the nested layout -> their nested path (None: dropped / derived).
@@ -154,7 +156,8 @@ class LIMTConfig(PreTrainedConfig):
         episode_steps: T, steps per rollout.
         n_max: online buffer cap (episodes).
         online_frozen: parts kept fixed online ("tokenizer", "world_model"; departure).
-        bc_online_successes_only: behaviour cloning imitates an online rollout only up to its success.
+        bc_online_successes_only: behaviour cloning honours ``limt.imitate``: an online rollout only up to its
+            success, and never the random-action frames a dataset flags (``record-play --random_segments``).
         cache_dataset: keep the training dataset in memory (frames decoded once; tokens cached by frame index
             while the tokenizer is fixed) and read each sample's window from it by the batch's ``index``; the
             dataloader then loads one frame per sample. Same losses as reading windows (tested); no image
@@ -218,6 +221,7 @@ class LIMTConfig(PreTrainedConfig):
                 '(on the command line as JSON: --policy.online_frozen=\'["tokenizer","world_model"]\')'
             )
         super().__post_init__()
+        check_cache_dataset(self, "LIMT")
         self.planning.check(self.horizon)
         from limt_lerobot.geometry import get_geometry
 

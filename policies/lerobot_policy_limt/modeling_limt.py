@@ -10,19 +10,20 @@ instruction. The stage follows from the update counter ``train_step``, advanced 
 import logging
 from collections import deque
 
+import numpy as np
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from safetensors.torch import load_file
 from torch import Tensor
 
-from limt_lerobot.data import check_training_dataset
+from limt_lerobot.data import ImitateFlags, check_training_dataset
 from limt_lerobot.data.keys import IMITATE_KEY, REWARD_KEY, STATE_KEY, TASK_ID_KEY, TASK_INDEX_KEY
 from limt_lerobot.features import batch_tasks, relabel_unavailable
 from limt_lerobot.models.limt import STAGES, LIMTBatch, LIMTModel
 from limt_lerobot.processing import resize_images
 
 from .configuration_limt import LIMTConfig
-from .dataset_cache import FRAME_ID_KEY, TokenCache
+from .dataset_cache import FRAME_ID_KEY, DatasetWindows, TokenCache, cached_windows
 
 log = logging.getLogger(__name__)
 LEGACY_TOP_LEVEL = (
@@ -55,6 +56,7 @@ class LIMTPolicy(PreTrainedPolicy):
         )
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
         self._dataset_meta = dataset_meta
+        self._imitate_flags = ImitateFlags.of(dataset_meta)  # the training dataset's random-action frames
         # why relabeling / D_filtered are off for the training dataset (None: on, or no dataset to judge by)
         self._relabel_reason = _check_dataset(config, spec, dataset_meta)
         self._notices: set[str] = set()
@@ -148,6 +150,14 @@ class LIMTPolicy(PreTrainedPolicy):
         if off:
             self._notice("relabel", f"relabeling, D_filtered and directive relabeling are off: {off}")
         imitate = batch.get(IMITATE_KEY)
+        imitate = None if imitate is None else imitate.reshape(b, -1).bool()
+        if imitate is not None and imitate.shape[1] != t:
+            # a stored flag LeRobot did not window (it windows observation.*, action and next.reward only)
+            imitate = None
+        if imitate is None and self._imitate_flags is not None and "index" in batch:
+            # lerobot-train without cache_dataset (its preprocessor drops the stored flags): the window's frames
+            index = batch["index"].reshape(b, -1)[:, :1].cpu().numpy() + np.arange(t)[None]
+            imitate = torch.as_tensor(self._imitate_flags.frames(index), device=images.device)
         return LIMTBatch(
             state=state.float(),
             actions=actions.float(),
@@ -159,28 +169,15 @@ class LIMTPolicy(PreTrainedPolicy):
             images=images.float(),
             rewards=rewards,
             scene=None if scene is None else scene.float(),
-            imitate=None if imitate is None else imitate.reshape(b, -1).bool(),
+            imitate=imitate,
         )
 
     def _cached_windows(self, batch: dict) -> dict:
-        if "index" not in batch:
-            raise KeyError(
-                "cache_dataset reads each sample's window by its frame index: the batch has no 'index' "
-                "(LeRobot datasets provide it)"
-            )
-        if self._cache is None:
-            meta = self._dataset_meta
-            if meta is None or getattr(meta, "root", None) is None:
-                raise ValueError(
-                    "cache_dataset needs the training dataset's metadata (lerobot-train passes it to the "
-                    "policy); call policy.attach_dataset(meta) first"
-                )
-            from .dataset_cache import DatasetWindows
-
+        def open_cache(meta):
             keys = [STATE_KEY, "action", REWARD_KEY, TASK_ID_KEY, IMITATE_KEY]
             if self.spec.scene_key:
                 keys.append(self.spec.scene_key)
-            self._cache = DatasetWindows(
+            return DatasetWindows(
                 meta.root,
                 meta.repo_id,
                 self.spec.image_key,
@@ -188,7 +185,12 @@ class LIMTPolicy(PreTrainedPolicy):
                 self.config.image_size,
                 self.config.horizon,
             )
-        return self._cache.windows(batch["index"], self.model.proprio_mean.device)
+
+        self._cache, windows = cached_windows(self._cache, batch, self._dataset_meta, open_cache)
+        return {
+            k: v.to(self.model.proprio_mean.device) if isinstance(v, Tensor) else v
+            for k, v in windows.items()
+        }
 
     @property
     def token_cache(self) -> TokenCache:
@@ -200,9 +202,33 @@ class LIMTPolicy(PreTrainedPolicy):
         """The in-memory training dataset of ``cache_dataset`` (None until the first cached forward)."""
         return self._cache
 
+    def adopt_parts(self, other: "LIMTPolicy", parts) -> int:
+        """Start from ``parts`` of another pretrained LIMT of the same data (``LIMTModel.load_parts``): the update
+        counter moves to where this policy's own training starts (the world-model stage; with the world model, the
+        actor-critic stage), which the other must have passed with the same stage lengths. Returns that count."""
+        parts = set(parts)
+        a, _, c = self.config.stage_boundaries
+        start = c if "world_model" in parts else a
+        if (
+            other.config.stage_boundaries[: 3 if "world_model" in parts else 1]
+            != self.config.stage_boundaries[: 3 if "world_model" in parts else 1]
+        ):
+            raise ValueError(
+                f"the shared stages differ in length: {other.config.stage_boundaries} (the other) and "
+                f"{self.config.stage_boundaries}; share parts between runs of the same stage lengths"
+            )
+        if int(other.train_step) < start:
+            raise ValueError(
+                f"the other policy is at update {int(other.train_step)}, before the {start} shared"
+            )
+        self.model.load_parts(other.model, parts)
+        self.train_step.fill_(start)
+        return start
+
     def attach_dataset(self, dataset_meta) -> None:
         """The dataset ``cache_dataset`` reads (lerobot-train passes it at construction)."""
         self._dataset_meta, self._cache, self._token_cache = dataset_meta, None, TokenCache()
+        self._imitate_flags = ImitateFlags.of(dataset_meta)
 
     def _check_batch(self, batch: dict, keys: list[str]) -> None:
         missing = [k for k in keys if k not in batch]
