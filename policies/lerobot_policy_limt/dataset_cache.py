@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from limt_lerobot.data.keys import ACTION_KEY, IMITATE_KEY, REWARD_KEY, STATE_KEY, TASK_ID_KEY
 from limt_lerobot.frame_memory import FRAME_ID_KEY, FrameMemory
 
 
@@ -45,6 +46,15 @@ class DatasetWindows:
         ``FRAME_ID_KEY``) for the samples starting at frame ``index``."""
         batch = self.memory.batch(self.memory.rows_of(index), self.delta)
         return {k: v.to(device) if isinstance(v, Tensor) else v for k, v in batch.items()}
+
+
+def training_windows(meta, spec, image_size: int, horizon: int) -> DatasetWindows:
+    """The keys a training batch carries (camera, state, action, reward, task id, stored imitate flags, the scene
+    state where the policy reads one), in windows of ``horizon`` + 1 frames."""
+    keys = [STATE_KEY, ACTION_KEY, REWARD_KEY, TASK_ID_KEY, IMITATE_KEY] + (
+        [spec.scene_key] if spec.scene_key else []
+    )
+    return DatasetWindows(meta.root, meta.repo_id, spec.image_key, keys, image_size, horizon)
 
 
 def cached_windows(

@@ -23,7 +23,7 @@ from limt_lerobot.models.limt import STAGES, LIMTBatch, LIMTModel
 from limt_lerobot.processing import resize_images
 
 from .configuration_limt import LIMTConfig
-from .dataset_cache import FRAME_ID_KEY, DatasetWindows, TokenCache, cached_windows
+from .dataset_cache import FRAME_ID_KEY, TokenCache, cached_windows, training_windows
 
 log = logging.getLogger(__name__)
 LEGACY_TOP_LEVEL = (
@@ -174,17 +174,7 @@ class LIMTPolicy(PreTrainedPolicy):
 
     def _cached_windows(self, batch: dict) -> dict:
         def open_cache(meta):
-            keys = [STATE_KEY, "action", REWARD_KEY, TASK_ID_KEY, IMITATE_KEY]
-            if self.spec.scene_key:
-                keys.append(self.spec.scene_key)
-            return DatasetWindows(
-                meta.root,
-                meta.repo_id,
-                self.spec.image_key,
-                keys,
-                self.config.image_size,
-                self.config.horizon,
-            )
+            return training_windows(meta, self.spec, self.config.image_size, self.config.horizon)
 
         self._cache, windows = cached_windows(self._cache, batch, self._dataset_meta, open_cache)
         return {

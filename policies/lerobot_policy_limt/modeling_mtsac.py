@@ -18,7 +18,6 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
 from limt_lerobot.data import ImitateFlags, check_training_dataset
-from limt_lerobot.data.keys import IMITATE_KEY, TASK_ID_KEY
 from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import TanhNormal
 from limt_lerobot.models.instructions import relabel_goals
@@ -41,7 +40,7 @@ from .baseline_common import (
     straight_through_gripper,
 )
 from .configuration_mtsac import MTSACConfig, tokenizer_spec_of
-from .dataset_cache import DatasetWindows, cached_windows
+from .dataset_cache import cached_windows, training_windows
 
 
 class MTSACPolicy(PreTrainedPolicy):
@@ -189,14 +188,9 @@ class MTSACPolicy(PreTrainedPolicy):
         self._imitate_flags = ImitateFlags.of(dataset_meta)
 
     def _cached_windows(self, batch: dict) -> dict:
+        # windows of 2 frames for every key: forward reads the first action and reward
         def open_cache(meta):
-            keys = [STATE_KEY, "action", REWARD_KEY, TASK_ID_KEY, IMITATE_KEY]
-            if self.spec.scene_key:
-                keys.append(self.spec.scene_key)
-            # windows of 2 frames for every key: forward reads the first action and reward
-            return DatasetWindows(
-                meta.root, meta.repo_id, self.spec.image_key, keys, self.config.image_size, 1
-            )
+            return training_windows(meta, self.spec, self.config.image_size, 1)
 
         self._cache, windows = cached_windows(self._cache, batch, self._dataset_meta, open_cache)
         return windows
