@@ -32,6 +32,16 @@ BIN = Path(sys.executable).parent
 STAGES = ("tokenizer", "world_model", "filtered", "actor_critic")
 
 
+def timed_run(cmd: list[str]) -> tuple[float, str]:
+    """Run a lerobot-train command offline: (wall seconds, its stdout and stderr)."""
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        raise RuntimeError(f"lerobot-train failed:\n{p.stderr[-3000:]}")
+    return wall, p.stdout + p.stderr
+
+
 def mtsac_flags() -> list[str]:
     """tier (b)'s MT-SAC:raw policy block as lerobot-train flags."""
     cfg = json.loads((ROOT / "configs" / "experiments" / "tier_b.json").read_text())
@@ -64,15 +74,9 @@ def run(
         f"--policy.cache_dataset={str(cache).lower()}",
         *extra,
     ]
-    t0 = time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
-    wall = time.perf_counter() - t0
-    if p.returncode != 0:
-        raise RuntimeError(f"lerobot-train failed:\n{p.stderr[-3000:]}")
+    wall, output = timed_run(cmd)
     rows = {s: {"updt_s": [], "data_s": []} for s in STAGES}
-    for m in re.finditer(
-        r"step:(\d+) .*?updt_s:([\d.]+) data_s:([\d.]+).*?stage:([\d.]+)", p.stdout + p.stderr
-    ):
+    for m in re.finditer(r"step:(\d+) .*?updt_s:([\d.]+) data_s:([\d.]+).*?stage:([\d.]+)", output):
         step, stage = int(m.group(1)), STAGES[int(float(m.group(4)))]
         if (step - 1) % n < 2:  # the first two updates of a stage build caches and warm up
             continue
@@ -109,20 +113,14 @@ def run_single_stage(dataset: Path, out: Path, cache: bool, n: int, batch: int, 
         f"--policy.cache_dataset={str(cache).lower()}",
         *extra,
     ]
-    t0 = time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
-    wall = time.perf_counter() - t0
-    if p.returncode != 0:
-        raise RuntimeError(f"lerobot-train failed:\n{p.stderr[-3000:]}")
+    wall, output = timed_run(cmd)
     updt, data = [], []
-    for m in re.finditer(r"step:(\d+) .*?updt_s:([\d.]+) data_s:([\d.]+)", p.stdout + p.stderr):
+    for m in re.finditer(r"step:(\d+) .*?updt_s:([\d.]+) data_s:([\d.]+)", output):
         if int(m.group(1)) > 2:  # the first two updates build the cache and warm up
             updt.append(float(m.group(2)))
             data.append(float(m.group(3)))
     if not updt:
-        raise RuntimeError(
-            f"no per-step log lines in lerobot-train's output:\n{(p.stdout + p.stderr)[-2000:]}"
-        )
+        raise RuntimeError(f"no per-step log lines in lerobot-train's output:\n{(output)[-2000:]}")
     stage = {
         "update_s": round(statistics.median(updt), 4),
         "data_wait_s": round(statistics.median(data), 4),
