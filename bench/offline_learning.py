@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
 
 
-def record(out: Path, episodes: int, seed: int, workers: int) -> None:
+def record(out: Path, episodes: int, seed: int, workers: int, random_segments: float = 0.0) -> None:
     if (out / "meta" / "info.json").is_file():
         print(f"[offline_learning] reusing {out}")
         return
@@ -42,6 +42,8 @@ def record(out: Path, episodes: int, seed: int, workers: int) -> None:
         "--seed",
         str(seed),
     ]
+    if random_segments:
+        cmd += ["--random_segments", str(random_segments)]
     print("[offline_learning]", " ".join(cmd), flush=True)
     subprocess.run(cmd, check=True)
 
@@ -61,13 +63,20 @@ def main(argv=None) -> int:
         default=[],
         help="one more lerobot-train override per use, e.g. --extra=--policy.actor_critic.bc_weight=0",
     )
+    ap.add_argument(
+        "--random-segments",
+        type=float,
+        default=0.0,
+        help="record the training data with random-action segments before this fraction of tasks",
+    )
     ap.add_argument("--skip-train", action="store_true", help="only evaluate an existing run in --out")
     args = ap.parse_args(argv)
 
     data, out = Path(args.data), Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    train_root, heldout_root = data / "play_train", data / "play_heldout"
-    record(train_root, args.episodes, seed=1, workers=args.workers)
+    train_name = f"play_train_segments{args.random_segments:g}" if args.random_segments else "play_train"
+    train_root, heldout_root = data / train_name, data / "play_heldout"
+    record(train_root, args.episodes, seed=1, workers=args.workers, random_segments=args.random_segments)
     record(heldout_root, args.heldout_episodes, seed=12345, workers=args.workers)
 
     train_dir = out / "train"
@@ -81,7 +90,7 @@ def main(argv=None) -> int:
         cmd = [
             str(VENV_BIN / "lerobot-train"),
             f"--config_path={args.config}",
-            "--dataset.repo_id=local/play_train",
+            f"--dataset.repo_id=local/{train_name}",
             f"--dataset.root={train_root}",
             f"--output_dir={train_dir}",
             f"--steps={steps}",
@@ -117,6 +126,7 @@ def main(argv=None) -> int:
         "config": str(Path(args.config).relative_to(ROOT)),
         "machine_cpus": os.cpu_count(),
         "train_episodes": args.episodes,
+        "train_data": train_name,
         "heldout_episodes": args.heldout_episodes,
         "overrides": args.extra,
     }
