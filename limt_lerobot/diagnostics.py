@@ -196,23 +196,9 @@ def _world_model_scores(
     out["reward_mse_over_variance"] = out["reward_mse"] / max(out["reward_variance"], 1e-9)
 
     # open loop: H imagined steps with the recorded actions, from the window's first frame
-    full = step_valid[:, :h].all(1) & valid[:, h]
-    if full.sum() >= 2:
-        sel = full.nonzero().flatten()
-        start, acts = tokens[sel, 0], actions[sel, :h]
-        gen = torch.Generator().manual_seed(seed)
-        torch.manual_seed(seed)
-        proprio_decoder = None if policy.world_model.config.has_proprio_head else policy.model.decode_proprio
-        im = imagine(
-            policy.world_model,
-            open_loop_policy(acts),
-            start,
-            lang[sel],
-            h,
-            start_proprio=proprio_n[sel, 0],
-            proprio_decoder=proprio_decoder,
-            greedy=True,
-        )
+    ranked = expert_vs_random(policy, batch, tokens, proprio_n, lang, step_valid, seed)
+    if ranked is not None:
+        sel, im = ranked["windows"], ranked["imagined_expert"]
         true_pos = batch[STATE_KEY][sel, h, :3]
         start_pos = batch[STATE_KEY][sel, 0, :3]
         if im.proprio is not None:
@@ -223,23 +209,7 @@ def _world_model_scores(
             out["open_loop_error_ratio"] = out["open_loop_effector_error_m"] / max(
                 out["start_state_effector_error_m"], 1e-9
             )
-        # expert vs random actions from the same starts, same instruction
-        rnd = torch.rand(acts.shape, generator=gen) * 2 - 1
-        rnd = policy.model.act_out(rnd)
-        im_rand = imagine(
-            policy.world_model,
-            open_loop_policy(rnd),
-            start,
-            lang[sel],
-            h,
-            start_proprio=proprio_n[sel, 0],
-            proprio_decoder=proprio_decoder,
-            greedy=True,
-        )
-        ret_exp, ret_rnd = (
-            _discounted(im.rewards, cfg.actor_critic.gamma),
-            _discounted(im_rand.rewards, cfg.actor_critic.gamma),
-        )
+        ret_exp, ret_rnd = ranked["return_expert"], ranked["return_random"]
         true_exp = _discounted(rewards[sel, :h], cfg.actor_critic.gamma)
         out.update(
             imagined_return_expert=ret_exp.mean().item(),
@@ -253,6 +223,49 @@ def _world_model_scores(
         if png_path is not None:
             save_imagined_png(policy, batch[IMAGE_KEY][sel[:3], : h + 1], im.tokens[:3], png_path)
     return out
+
+
+@torch.no_grad()
+def expert_vs_random(policy, batch, tokens, proprio_n, lang, step_valid, seed: int = 0) -> dict | None:
+    """Imagined returns of the recorded actions and of uniform random actions, from the same window starts.
+
+    Windows with H valid steps are kept (``windows``: their indices in ``batch``). The random actions are drawn
+    from ``seed`` and passed through the env boundary (``LIMTModel.act_out``), so stepping them in the simulator
+    gives their true outcome (``bench/ranking_truth.py``). None when fewer than two windows qualify."""
+    h = policy.config.horizon
+    valid = ~batch[f"{STATE_KEY}_is_pad"]
+    full = step_valid[:, :h].all(1) & valid[:, h]
+    if full.sum() < 2:
+        return None
+    sel = full.nonzero().flatten()
+    start, acts = tokens[sel, 0], batch["action"][sel, :h]
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    proprio_decoder = None if policy.world_model.config.has_proprio_head else policy.model.decode_proprio
+
+    def run(actions):
+        return imagine(
+            policy.world_model,
+            open_loop_policy(actions),
+            start,
+            lang[sel],
+            h,
+            start_proprio=proprio_n[sel, 0],
+            proprio_decoder=proprio_decoder,
+            greedy=True,
+        )
+
+    im = run(acts)
+    rnd = policy.model.act_out(torch.rand(acts.shape, generator=gen) * 2 - 1)
+    im_rand = run(rnd)
+    gamma = policy.config.actor_critic.gamma
+    return {
+        "windows": sel,
+        "random_actions": rnd,
+        "imagined_expert": im,
+        "return_expert": _discounted(im.rewards, gamma),
+        "return_random": _discounted(im_rand.rewards, gamma),
+    }
 
 
 def _ranking_by_task(task_ids, ret_exp, ret_rnd, true_exp) -> dict:
@@ -350,6 +363,7 @@ __all__ = [
     "collate",
     "tokenizer_report",
     "world_model_report",
+    "expert_vs_random",
     "action_by_instruction",
     "held_out_batch",
     "full_report",

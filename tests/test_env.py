@@ -337,3 +337,40 @@ def test_dev_and_test_splits_draw_their_own_instructions():
             e.close()
     with pytest.raises(ValueError, match="must be one of train, dev, test, val"):
         PlayTableEnv(task="close_drawer", instruction_split="held_out")
+
+
+def test_reset_to_a_recorded_state_replays_its_future():
+    """``reset(options={"robot_obs", "scene_obs"})`` puts the world in a recorded state (CALVIN's reset): the
+    scene exactly, the arm to within a millimetre, and the same actions then lead to nearly the same future."""
+    rng = np.random.default_rng(0)
+    first, second = PlayTableEnv(task="turn_on_lightbulb"), PlayTableEnv(task="turn_on_lightbulb")
+    try:
+        obs, _ = first.reset(seed=3)
+        drift = np.array([0.8, -0.6, 0.4, 0, 0, 0, 1], np.float32)  # a steady reach, with noise on top
+        actions = np.clip(drift + rng.uniform(-0.3, 0.3, (8, 7)), -1, 1).astype(np.float32)
+        trace = [obs]
+        for a in actions:
+            trace.append(first.step(a)[0])
+        k = 3
+        state = {"robot_obs": trace[k]["robot_obs"], "scene_obs": trace[k]["scene_obs"]}
+        restored, _ = second.reset(options=state)
+        np.testing.assert_allclose(restored["scene_obs"], trace[k]["scene_obs"], atol=1e-6)
+        np.testing.assert_allclose(restored["robot_obs"][:6], trace[k]["robot_obs"][:6], atol=1e-3)
+        assert restored["pixels"].shape == trace[k]["pixels"].shape
+        moved = np.linalg.norm(trace[-1]["robot_obs"][:3] - trace[k]["robot_obs"][:3])
+        for a in actions[k:]:
+            replayed = second.step(a)[0]
+        recorded = trace[-1]
+        assert moved > 0.05  # the arm travelled, so the match below is not a standstill
+        # the controller's target, which leads the arm by up to max_target_lead, is not part of the state: the
+        # replayed arm starts from rest and lags the recording by about that lead
+        lag = np.linalg.norm(replayed["robot_obs"][:3] - recorded["robot_obs"][:3])
+        assert lag < 0.25 * moved, (lag, moved)
+        np.testing.assert_allclose(replayed["scene_obs"][:6], recorded["scene_obs"][:6], atol=1e-3)
+        with pytest.raises(ValueError, match="pass both"):
+            second.reset(options={"robot_obs": trace[0]["robot_obs"]})
+        with pytest.raises(ValueError, match="must hold 15 values"):
+            second.reset(options={"robot_obs": trace[0]["robot_obs"][:7], "scene_obs": trace[0]["scene_obs"]})
+    finally:
+        first.close()
+        second.close()

@@ -487,6 +487,9 @@ class PlayTableEnv(gym.Env):
         max_target_lead: how far (metres, and x 5 in radians) the internal target pose may run ahead of
             the measured TCP pose.
         robot_noise: half-width (rad) of the uniform noise on the neutral arm joints at reset.
+
+    ``reset(options=...)`` takes ``task``, ``instruction``, and ``robot_obs`` with ``scene_obs`` (a recorded
+    state, as CALVIN's ``reset(robot_obs, scene_obs)``: the controller's target starts at the restored pose).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": S.CONTROL_HZ}
@@ -585,11 +588,45 @@ class PlayTableEnv(gym.Env):
         options = dict(options or {})
         # LeRobot's rollout marks a new rollout with this flag; it needs no action here.
         options.pop("lerobot_new_rollout", None)
-        unknown = set(options) - {"task", "instruction"}
+        unknown = set(options) - {"task", "instruction", "robot_obs", "scene_obs"}
         if unknown:
-            raise ValueError(f"unknown reset options {sorted(unknown)}; accepted: 'task', 'instruction'")
+            raise ValueError(
+                f"unknown reset options {sorted(unknown)}; accepted: 'task', 'instruction', 'robot_obs', 'scene_obs'"
+            )
         if options.get("task") is not None:
             self._task = self._play_task(options["task"])
+        if options.get("robot_obs") is not None or options.get("scene_obs") is not None:
+            self._restore(options.get("robot_obs"), options.get("scene_obs"))
+        else:
+            self._sample_start()
+        self._target_pos = self._robot[0:3].astype(np.float64)
+        self._target_euler = self._robot[3:6].astype(np.float64)
+        self.task_description = self._pick_instruction(options.get("instruction"))
+        self._start_scene = self._scene_obs.copy()
+        self._success = False
+        self._pixels = self.scene.render()
+        return self._obs(), self._info()
+
+    def _restore(self, robot_obs, scene_obs) -> None:
+        """Put the world in a recorded state (CALVIN's ``reset(robot_obs, scene_obs)``): arm joints and gripper
+        from ``robot_obs`` (15,), fixtures, LED and block poses from ``scene_obs`` (24,); the lightbulb follows
+        the switch, as it does when the scene steps."""
+        if robot_obs is None or scene_obs is None:
+            raise ValueError("reset options 'robot_obs' and 'scene_obs' restore a state together; pass both")
+        robot = np.asarray(robot_obs, np.float64).reshape(-1)
+        scene = np.asarray(scene_obs, np.float64).reshape(-1)
+        if robot.shape != (S.ROBOT_OBS_DIM,) or scene.shape != (S.SCENE_OBS_DIM,):
+            raise ValueError(
+                f"reset option 'robot_obs' must hold {S.ROBOT_OBS_DIM} values and 'scene_obs' {S.SCENE_OBS_DIM}; "
+                f"got {robot.size} and {scene.size}"
+            )
+        blocks = [(scene[6 + 6 * i : 9 + 6 * i], scene[9 + 6 * i : 12 + 6 * i]) for i in range(3)]
+        self.scene.set_state(
+            robot[7:14], scene[0:4], int(scene[5] > 0.5), blocks, gripper_open=robot[14] >= 0
+        )
+        self._robot, self._scene_obs = self.scene.read()
+
+    def _sample_start(self) -> None:
         rng = self.np_random
         for _ in range(100):
             fixtures, led, blocks = self._sample_scene(self._task.rule, rng)
@@ -602,13 +639,6 @@ class PlayTableEnv(gym.Env):
                 break
         else:  # pragma: no cover - the samplers below are built to be feasible
             raise RuntimeError(f"could not sample a feasible start state for task {self._task.name!r}")
-        self._target_pos = self._robot[0:3].astype(np.float64)
-        self._target_euler = self._robot[3:6].astype(np.float64)
-        self.task_description = self._pick_instruction(options.get("instruction"))
-        self._start_scene = self._scene_obs.copy()
-        self._success = False
-        self._pixels = self.scene.render()
-        return self._obs(), self._info()
 
     def step(self, action):
         a = self._check_action(action)
