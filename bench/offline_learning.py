@@ -69,6 +69,12 @@ def main(argv=None) -> int:
         default=0.0,
         help="record the training data with random-action segments before this fraction of tasks",
     )
+    ap.add_argument(
+        "--windows",
+        type=int,
+        default=512,
+        help="held-out windows scored (96 until the development study showed its noise: docs/results.md)",
+    )
     ap.add_argument("--skip-train", action="store_true", help="only evaluate an existing run in --out")
     args = ap.parse_args(argv)
 
@@ -116,7 +122,7 @@ def main(argv=None) -> int:
 
     torch.manual_seed(0)
     policy = LIMTPolicy.from_pretrained(train_dir / "checkpoints" / "last" / "pretrained_model")
-    report = full_report(policy, heldout_root, n=96, png_path=out / "imagined_trajectory.png")
+    report = full_report(policy, heldout_root, n=args.windows, png_path=out / "imagined_trajectory.png")
     c = policy.config
     report["budget"] = {
         "train_wall_s": round(train_wall, 1),
@@ -128,6 +134,7 @@ def main(argv=None) -> int:
         "train_episodes": args.episodes,
         "train_data": train_name,
         "heldout_episodes": args.heldout_episodes,
+        "heldout_windows": args.windows,
         "overrides": args.extra,
     }
     tok, wm = report["tokenizer"], report["world_model"]
