@@ -84,7 +84,7 @@ def score(checkpoint: Path, dev: Path, n: int, seed: int) -> dict:
     import lerobot_policy_limt  # noqa: F401
     from lerobot_policy_limt import LIMTPolicy
     from limt_lerobot.data.keys import IMAGE_KEY, STATE_KEY
-    from limt_lerobot.diagnostics import expert_vs_random, held_out_batch
+    from limt_lerobot.diagnostics import discounted_return, expert_vs_random, held_out_batch
     from limt_lerobot.envs.playtable import PlayTableEnv
     from limt_lerobot.tasks import ALL_TASKS
 
@@ -104,7 +104,7 @@ def score(checkpoint: Path, dev: Path, n: int, seed: int) -> dict:
         lang = model.embed_instructions([t for t, m in zip(texts, target.tolist()) if m], task_ids[target])
         ranked = expert_vs_random(policy, sub, tokens, proprio_n, lang, step_valid[target], seed)
     sel, h, gamma = ranked["windows"], cfg.horizon, cfg.actor_critic.gamma
-    true_data = (rewards[target][sel, :h] * gamma ** torch.arange(h, dtype=rewards.dtype)).sum(1)
+    true_data = discounted_return(rewards[target][sel, :h], gamma)
     env = PlayTableEnv(terminate_on_success=False)
     rows = []
     try:

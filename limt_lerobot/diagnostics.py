@@ -210,7 +210,7 @@ def _world_model_scores(
                 out["start_state_effector_error_m"], 1e-9
             )
         ret_exp, ret_rnd = ranked["return_expert"], ranked["return_random"]
-        true_exp = _discounted(rewards[sel, :h], cfg.actor_critic.gamma)
+        true_exp = discounted_return(rewards[sel, :h], cfg.actor_critic.gamma)
         out.update(
             imagined_return_expert=ret_exp.mean().item(),
             imagined_return_random=ret_rnd.mean().item(),
@@ -263,8 +263,8 @@ def expert_vs_random(policy, batch, tokens, proprio_n, lang, step_valid, seed: i
         "windows": sel,
         "random_actions": rnd,
         "imagined_expert": im,
-        "return_expert": _discounted(im.rewards, gamma),
-        "return_random": _discounted(im_rand.rewards, gamma),
+        "return_expert": discounted_return(im.rewards, gamma),
+        "return_random": discounted_return(im_rand.rewards, gamma),
     }
 
 
@@ -286,7 +286,8 @@ def _ranking_by_task(task_ids, ret_exp, ret_rnd, true_exp) -> dict:
     return out
 
 
-def _discounted(rewards: torch.Tensor, gamma: float) -> torch.Tensor:
+def discounted_return(rewards: torch.Tensor, gamma: float) -> torch.Tensor:
+    """sum_t gamma^t r_t over the time axis of (B, T) rewards."""
     w = gamma ** torch.arange(rewards.shape[1], dtype=rewards.dtype)
     return (rewards * w).sum(1)
 
@@ -364,6 +365,7 @@ __all__ = [
     "tokenizer_report",
     "world_model_report",
     "expert_vs_random",
+    "discounted_return",
     "action_by_instruction",
     "held_out_batch",
     "full_report",
