@@ -125,6 +125,24 @@ def test_a_training_batch_of_the_wrong_dataset_is_refused(play_dataset):
         p.forward({"task": ["open the drawer"]})
 
 
+def test_cache_dataset_names_a_camera_the_dataset_does_not_store(play_dataset):
+    """A policy whose camera is renamed (lerobot-train --rename_map) reads stored columns under their own names with
+    the cache: a clear error names the key and the dataset's features instead of a KeyError mid-batch."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
+    p = _policy(meta, cache=True)
+    feats = dict(p.config.input_features)
+    feats["observation.images.top"] = feats.pop("observation.images.static")
+    p.config.input_features = feats
+    renamed = LIMTPolicy(p.config, dataset_stats=meta.stats, dataset_meta=meta)
+    with pytest.raises(ValueError) as err:
+        renamed.forward({"index": torch.tensor([0, 1]), "task": ["open the drawer"] * 2})
+    msg = str(err.value)
+    assert "['observation.images.top']" in msg and "observation.images.static" in msg and "rename_map" in msg
+
+
 # ------------------------------------------------------------------------------------------------ config
 # The paper's appendix tables (tokenizer, world model, actor-critic, general).
 PAPER = {

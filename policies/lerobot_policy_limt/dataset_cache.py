@@ -34,6 +34,15 @@ class DatasetWindows:
                 f"cache_dataset reads image frames stored in the dataset; {ds.meta.video_keys} are videos "
                 "(train without --policy.cache_dataset)"
             )
+        required = [image_key, *(k for k in keys if k in (STATE_KEY, ACTION_KEY))]
+        missing = [k for k in required if k not in ds.meta.features]
+        if missing:
+            raise ValueError(
+                f"cache_dataset reads the dataset's own feature names, and {root} has no {missing} "
+                f"(its features: {sorted(ds.meta.features)}). A --rename_map renames the loader's batches, not "
+                "the stored columns: name the dataset's own keys in the policy, or train without "
+                "--policy.cache_dataset"
+            )
         self.image_key = image_key
         self.memory = FrameMemory(ds, [image_key, *keys], image_size=image_size)
         self.delta = {k: list(range(horizon + 1)) for k in self.memory.keys if k == image_key or k in keys}
