@@ -128,7 +128,6 @@ def test_a_training_batch_of_the_wrong_dataset_is_refused(play_dataset):
 def test_cache_dataset_names_a_camera_the_dataset_does_not_store(play_dataset):
     """A policy whose camera is renamed (lerobot-train --rename_map) reads stored columns under their own names with
     the cache: a clear error names the key and the dataset's features instead of a KeyError mid-batch."""
-    from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
