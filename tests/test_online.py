@@ -473,6 +473,8 @@ def test_kill_and_resume(tmp_path, one_epoch_run, tiny_ckpt, offline_root):
     ]
     assert leftovers == []
     assert doc["history"][2]["buffer_episodes"] == 4 and np.isfinite(doc["history"][2]["train"]["loss"])
+    # the env steps of epoch 2 are counted whether its rollouts were kept or collected after the resume
+    assert doc["history"][2]["times"]["rollout_env_steps"] == sum(buf.chunks()[1].lengths) > 0
 
 
 def test_online_imitation_mask_and_frozen_modules(tmp_path, offline_root, rollouts):
