@@ -357,7 +357,7 @@ class OnlineTrainer:
                 self.buffer.chunks()[-1].num_episodes,
             )
             chunk = self.buffer.chunks()[-1]
-            times["rollout_env_steps"] = int(sum(chunk.lengths))  # the kept rollouts' steps count to the budget
+            times["rollout_env_steps"] = int(sum(chunk.lengths))  # kept rollouts count to the budget
             rollout_success = _success_by_task(chunk.tasks, chunk.successes)
         else:
             self.progress(epoch=epoch, phase="collect", step=self.step)
