@@ -422,6 +422,33 @@ def test_mbrl_st_trains_only_the_model_of_each_samples_task():
         policy.predict_action_chunk({**obs, "task": [get_task("close_drawer").val_instruction] * 2})
 
 
+def test_mbrl_st_splits_limts_per_update_sample_counts():
+    """Each count LIMT caps per update (tokenizer frames, world-model windows, imagination starts) is split over
+    the members, so MBRL-ST's update sees as many samples and imagined rollouts as LIMT's, not N times more."""
+    import math
+
+    from limt_lerobot.online.learner import make_learner
+
+    fields = {**tiny_limt_fields(online=True, ac_batch_size=7), "world_model.batch_size": 5}
+    policy = make("mbrl_st", **fields)
+    parent, n = policy.config, len(policy.members)
+    for m in policy.members:
+        assert m.config.tokenizer.batch_size == math.ceil(parent.tokenizer.batch_size / n)
+        assert m.config.world_model.batch_size == math.ceil(5 / n)
+        assert m.config.actor_critic.batch_size == math.ceil(7 / n)
+    starts = []
+    for m in policy.members:
+        real = m.model.imagine
+
+        def counted(tokens, *args, _real=real, **kwargs):
+            starts.append(tokens.shape[0])
+            return _real(tokens, *args, **kwargs)
+
+        m.model.imagine = counted
+    make_learner(policy, policy.config).update(window_batch(8, 3, tasks=list(TASKS) * 4))
+    assert starts == [math.ceil(7 / n)] * n, f"imagination starts per member {starts}, LIMT's total is 7"
+
+
 def test_mtsac_cached_dataset_gives_lerobots_loss(play_dataset):
     """MT-SAC's ``cache_dataset`` (the (s_t, s_t+1) pair rebuilt from memory by frame index) gives the loss of
     LeRobot's own 2-frame batches, on the same samples and random draws, BC term and relabeling included."""

@@ -5,9 +5,11 @@ and ``task_weights=(1,)`` (``member_config``). No sharing: each member has its o
 actor-critic, and a sample trains only the member of its task (a sample of a non-target play task goes to a
 member drawn uniformly, which relabels it to its task: LIMT's relabeling, "a task chosen from T with equal
 probability"). The budget is split evenly: one update of MBRL-ST is one update of every member on its share
-of the batch (about B / N samples, the share of its task that LIMT's multi-task model sees too; each member's
-tokenizer trains on ``ceil(tokenizer_batch_size / N)`` frames), so updates, samples and env steps (the online
-loop spreads rollouts evenly over the tasks) equal LIMT's in total.
+of the batch (about B / N samples, the share of its task that LIMT's multi-task model sees too). Each per-update
+sample count LIMT caps is split the same way: a member's tokenizer trains on ``ceil(tokenizer.batch_size / N)``
+frames, its world model on at most ``ceil(world_model.batch_size / N)`` windows and its actor-critic imagines from
+``ceil(actor_critic.batch_size / N)`` start states. So updates, samples, imagined rollouts and env steps (the
+online loop spreads rollouts evenly over the tasks) equal LIMT's in total.
 
 This config subclasses the LIMT plugin's ``LIMTConfig``, so the baselines package depends on the plugin here
 (and only here and in ``modeling_mbrl_st``).
@@ -38,13 +40,17 @@ class MBRLSTConfig(LIMTConfig):
         """The LIMT config of the member for ``task`` (the same fields, one target task)."""
         kw = {f.name: copy.deepcopy(getattr(self, f.name)) for f in dataclasses.fields(LIMTConfig) if f.init}
         n = len(self.target_tasks)
+
+        def share(count: int) -> int:
+            return max(1, math.ceil(count / n))
+
         kw.update(
             target_tasks=(task,),
             task_weights=(1.0,),
             push_to_hub=False,
             repo_id=None,
-            tokenizer=dataclasses.replace(
-                self.tokenizer, batch_size=max(1, math.ceil(self.tokenizer.batch_size / n))
-            ),
+            tokenizer=dataclasses.replace(self.tokenizer, batch_size=share(self.tokenizer.batch_size)),
+            world_model=dataclasses.replace(self.world_model, batch_size=share(self.world_model.batch_size)),
+            actor_critic=dataclasses.replace(self.actor_critic, batch_size=share(self.actor_critic.batch_size)),
         )
         return LIMTConfig(**kw)
