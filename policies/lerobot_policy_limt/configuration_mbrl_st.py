@@ -51,6 +51,8 @@ class MBRLSTConfig(LIMTConfig):
             repo_id=None,
             tokenizer=dataclasses.replace(self.tokenizer, batch_size=share(self.tokenizer.batch_size)),
             world_model=dataclasses.replace(self.world_model, batch_size=share(self.world_model.batch_size)),
-            actor_critic=dataclasses.replace(self.actor_critic, batch_size=share(self.actor_critic.batch_size)),
+            actor_critic=dataclasses.replace(
+                self.actor_critic, batch_size=share(self.actor_critic.batch_size)
+            ),
         )
         return LIMTConfig(**kw)
