@@ -12,7 +12,7 @@ and ``eval`` go through ``lerobot.configs.parser.wrap`` (LeRobot's third-party p
     limt eval --policy.path=CKPT/pretrained_model --env.type=limt_playtable [--episodes_per_task=20] \\
         [--steps=50] [--random_baseline=true] [--task_switching='[turn_on_lightbulb,move_slider_left,move_slider_right]'] \\
         [--output_dir=outputs/eval]
-    limt experiment --config=CONFIG.json [--output_dir=DIR] [--results_only=true]
+    limt experiment --config=CONFIG.json [--output_dir=DIR] [--results_only=true] [--methods=A,B] [--seeds=0,1]
         (methods x seeds under one budget: pretrain, train online, evaluate; results.md; reruns skip finished runs)
     limt demo [--preset=default|tiny|PATH.json] [--out=outputs/demo] [--<preset field>=VALUE ...]
         (the whole pipeline: record play, pretrain, train online, evaluate, report.md; reruns resume)

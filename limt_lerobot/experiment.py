@@ -843,8 +843,11 @@ class Runner:
         atomic_write_json(self.result_path(method, seed), done)
         return done
 
-    def run(self) -> dict:
+    def run(self, methods: list[str] | None = None, seeds: list[int] | None = None) -> dict:
+        """Run every unfinished (method, seed); ``methods`` / ``seeds`` restrict it to those (the checkpoints they
+        start from, e.g. ``tokenizer_from``'s, are still made as needed)."""
         exp = self.exp
+        chosen = self.selection(methods, seeds)
         for root, what in ((exp.offline, "offline"), (exp.filtered, "filtered")):
             _check_dataset(root, what)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -853,6 +856,8 @@ class Runner:
         first = exp.methods[0]
         for seed in exp.seeds:
             for method in exp.methods:
+                if (method.name, seed) not in chosen:
+                    continue
                 if self.done(method, seed) is not None:
                     log.info("%s seed %d: done, skipped", method.name, seed)
                     continue
@@ -860,6 +865,19 @@ class Runner:
                 self.run_one(method, seed, random_baseline=method is first)
                 self.write_results(figures=False)
         return self.write_results(figures=True)
+
+    def selection(self, methods: list[str] | None, seeds: list[int] | None) -> set[tuple[str, int]]:
+        """The (method, seed) pairs a run covers; unknown names or seeds are an error that lists the known ones."""
+        names = [m.name for m in self.exp.methods]
+        bad = [m for m in methods or [] if m not in names]
+        if bad:
+            raise KeyError(f"--methods: {bad} are not methods of {self.exp.name!r}; its methods: {names}")
+        bad = [s for s in seeds or [] if s not in self.exp.seeds]
+        if bad:
+            raise KeyError(
+                f"--seeds: {bad} are not seeds of {self.exp.name!r}; its seeds: {list(self.exp.seeds)}"
+            )
+        return {(m, s) for m in (methods or names) for s in (seeds or self.exp.seeds)}
 
     # -------------------------------------------------------------------------------------- results
     def collect(self) -> dict:
@@ -1337,14 +1355,19 @@ def imagined_figures(
 
 # ------------------------------------------------------------------------------------------------ entry
 def run_experiment(
-    config: str | Path, output_dir: str | Path | None = None, results_only: bool = False
+    config: str | Path,
+    output_dir: str | Path | None = None,
+    results_only: bool = False,
+    methods: list[str] | None = None,
+    seeds: list[int] | None = None,
 ) -> dict:
-    """Run (or resume) the experiment of ``config``; with ``results_only`` just rewrite results and figures."""
+    """Run (or resume) the experiment of ``config``, or only ``methods`` x ``seeds`` of it; with ``results_only``
+    just rewrite results and figures."""
     exp = load_experiment(config, output_dir)
     runner = Runner(exp)
     if results_only:
         return runner.write_results(figures=True)
-    return runner.run()
+    return runner.run(methods, seeds)
 
 
 @dataclass
@@ -1358,6 +1381,10 @@ class ExperimentCommandConfig:
     output_dir: str | None = None
     # only rewrite results.md and the figures from the finished runs
     results_only: bool = False
+    # run only these methods (comma-separated names, e.g. "MT-SAC:raw,LC-BC"); default: all
+    methods: str | None = None
+    # run only these seeds (comma-separated, e.g. "1,2"); default: all of the config's
+    seeds: str | None = None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -1374,7 +1401,16 @@ def main(argv: list[str] | None = None) -> int:
         from lerobot.utils.utils import init_logging
 
         init_logging()
-    doc = run_experiment(cfg.config, cfg.output_dir, cfg.results_only)
+    methods = [m.strip() for m in cfg.methods.split(",") if m.strip()] if cfg.methods else None
+    try:
+        seeds = [int(k) for k in cfg.seeds.split(",") if k.strip()] if cfg.seeds else None
+    except ValueError:
+        print(
+            f"limt experiment: error: --seeds={cfg.seeds!r} is not a comma-separated list of integers",
+            file=sys.stderr,
+        )
+        return 2
+    doc = run_experiment(cfg.config, cfg.output_dir, cfg.results_only, methods, seeds)
     out = load_experiment(cfg.config, cfg.output_dir).output_dir
     print(f"wrote {out / RESULTS_MD} ({sum(len(v) for v in doc['runs'].values())} runs)")
     return 0

@@ -238,6 +238,25 @@ def test_a_changed_budget_is_refused(finished, tmp_path):
         run_experiment(changed)
 
 
+def test_a_selection_runs_only_the_named_methods_and_seeds(tmp_path, data_root):
+    """``--methods`` / ``--seeds`` run a part of an experiment (one sitting's worth); the rest is left unrun."""
+    from limt_lerobot import cli
+    from limt_lerobot.experiment import run_experiment
+
+    cfg = write_config(tmp_path / "sel.json", data_root)
+    assert cli.main(["experiment", f"--config={cfg}", "--methods=MT-SAC:raw", "--seeds=1"]) == 0
+    made = sorted(
+        p.relative_to(tmp_path / "out").as_posix() for p in tmp_path.glob("out/results/*/seed*.json")
+    )
+    assert made == ["results/MT-SAC_raw/seed1.json"]
+    assert not (tmp_path / "out" / "runs" / "LIMT").exists()
+    with pytest.raises(KeyError, match=r"not methods of 'tiny'; its methods: \['LIMT', 'MT-SAC:raw'\]"):
+        run_experiment(cfg, methods=["MT-SAC"])
+    with pytest.raises(KeyError, match=r"\[7\] are not seeds"):
+        run_experiment(cfg, seeds=[7])
+    assert cli.main(["experiment", f"--config={cfg}", "--seeds=one"]) == 2
+
+
 def test_config_errors_say_what_is_wrong(tmp_path, data_root):
     from limt_lerobot.experiment import load_experiment, run_experiment
 
