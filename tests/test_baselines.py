@@ -449,6 +449,65 @@ def test_mbrl_st_splits_limts_per_update_sample_counts():
     assert starts == [math.ceil(7 / n)] * n, f"imagination starts per member {starts}, LIMT's total is 7"
 
 
+def test_mbrl_st_cached_dataset_gives_lerobots_loss(play_dataset):
+    """MBRL-ST's ``cache_dataset``: one in-memory dataset windows the batch before it is routed to the members, and
+    each member caches its own tokens; the loss is the one of LeRobot's windowed batches in every stage."""
+    import random
+
+    from factories import TINY_LIMT, make_config
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+    from torch.utils.data import default_collate
+
+    meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
+    feats = dataset_to_policy_features(meta.features)
+    policies = []
+    for cache in (False, True):
+        cfg = make_config(
+            "mbrl_st",
+            device="cpu",
+            push_to_hub=False,
+            cache_dataset=cache,
+            output_features={k: f for k, f in feats.items() if f.type is FeatureType.ACTION},
+            input_features={k: f for k, f in feats.items() if f.type is not FeatureType.ACTION},
+            **{**TINY_LIMT, "tokenizer_steps": 1, "world_model_steps": 1, "filtered_steps": 1},
+        )
+        torch.manual_seed(0)
+        policies.append(get_policy_class("mbrl_st")(cfg, dataset_stats=meta.stats, dataset_meta=meta))
+    plain, cached = policies
+    cached.load_state_dict(plain.state_dict())
+    assert cached.config.observation_delta_indices is None and plain.config.observation_delta_indices
+    assert not any(m.config.cache_dataset for m in cached.members)
+    pre, _ = make_pre_post_processors(plain.config, dataset_stats=meta.stats)
+    batches = []
+    for p in policies:
+        ds = LeRobotDataset(
+            "local/play", root=play_dataset, delta_timestamps=resolve_delta_timestamps(p.config, meta)
+        )
+        ends = torch.as_tensor(ds.hf_dataset["episode_index"]).diff().nonzero().flatten().tolist()
+        indices = [0, 5, ends[0], ends[1] - 1, 40, 77, 120, 200]  # windows past an episode's end among them
+        batches.append(pre(default_collate([ds[i] for i in indices])))
+    assert bool(batches[0]["observation.state_is_pad"].any())
+    for step, stage in enumerate(("tokenizer", "world_model", "filtered", "actor_critic", "online")):
+        losses = []
+        for p, batch in ((plain, batches[0]), (cached, batches[1]), (cached, batches[1])):
+            p.train_step.fill_(min(step, 3))
+            for m in p.members:
+                m.train_step.fill_(min(step, 3))
+            p.config.online = stage == "online"
+            p.train()
+            torch.manual_seed(step)
+            random.seed(step)
+            loss, _ = p.forward(batch)
+            losses.append(loss.item())
+        assert losses[0] == pytest.approx(losses[1], rel=1e-5, abs=1e-6), (stage, losses)
+        assert losses[1] == pytest.approx(losses[2], rel=1e-5, abs=1e-6), (stage, losses)  # read back tokens
+    assert cached.dataset_cache is not None and all(m.dataset_cache is None for m in cached.members)
+    assert any(m.token_cache.tokens is not None for m in cached.members)
+
+
 def test_mtsac_cached_dataset_gives_lerobots_loss(play_dataset):
     """MT-SAC's ``cache_dataset`` (the (s_t, s_t+1) pair rebuilt from memory by frame index) gives the loss of
     LeRobot's own 2-frame batches, on the same samples and random draws, BC term and relabeling included."""

@@ -11,6 +11,9 @@ frames, its world model on at most ``ceil(world_model.batch_size / N)`` windows 
 ``ceil(actor_critic.batch_size / N)`` start states. So updates, samples, imagined rollouts and env steps (the
 online loop spreads rollouts evenly over the tasks) equal LIMT's in total.
 
+``cache_dataset`` works as LIMT's: the policy holds the training dataset in memory once and builds each sample's
+window from it before routing; every member caches its own tokenizer's tokens by frame id.
+
 This config subclasses the LIMT plugin's ``LIMTConfig``, so the baselines package depends on the plugin here
 (and only here and in ``modeling_mbrl_st``).
 """
@@ -30,12 +33,6 @@ from .configuration_limt import LIMTConfig
 @PreTrainedConfig.register_subclass("mbrl_st")
 @dataclass
 class MBRLSTConfig(LIMTConfig):
-    def __post_init__(self):
-        # the members are routed per sample: their windows come from LeRobot's loader (a LIMT config's
-        # cache_dataset, e.g. inherited from configs/cpu.json, does not apply)
-        self.cache_dataset = False
-        super().__post_init__()
-
     def member_config(self, task: str) -> LIMTConfig:
         """The LIMT config of the member for ``task`` (the same fields, one target task)."""
         kw = {f.name: copy.deepcopy(getattr(self, f.name)) for f in dataclasses.fields(LIMTConfig) if f.init}
@@ -49,6 +46,7 @@ class MBRLSTConfig(LIMTConfig):
             task_weights=(1.0,),
             push_to_hub=False,
             repo_id=None,
+            cache_dataset=False,  # MBRL-ST windows the batch from its one in-memory dataset before routing it
             tokenizer=dataclasses.replace(self.tokenizer, batch_size=share(self.tokenizer.batch_size)),
             world_model=dataclasses.replace(self.world_model, batch_size=share(self.world_model.batch_size)),
             actor_critic=dataclasses.replace(
