@@ -239,18 +239,35 @@ def test_a_changed_budget_is_refused(finished, tmp_path):
 
 
 def test_a_selection_runs_only_the_named_methods_and_seeds(tmp_path, data_root):
-    """``--methods`` / ``--seeds`` run a part of an experiment (one sitting's worth); the rest is left unrun."""
+    """``--methods`` / ``--seeds`` run a part of an experiment (one sitting's worth); the rest is left unrun. The part
+    run here is MBRL-ST with ``cache_dataset`` end to end (lerobot-train from memory, then the online phase)."""
     from limt_lerobot import cli
     from limt_lerobot.experiment import run_experiment
 
-    cfg = write_config(tmp_path / "sel.json", data_root)
-    assert cli.main(["experiment", f"--config={cfg}", "--methods=MT-SAC:raw", "--seeds=1"]) == 0
+    methods = [
+        {"name": "LIMT", "type": "limt", "policy": TINY_LIMT, "pretrain": {"steps": 2, "batch_size": 2}},
+        {
+            "name": "MBRL-ST",
+            "type": "mbrl_st",
+            "policy": {**TINY_LIMT, "cache_dataset": True},
+            "pretrain": {"steps": 2, "batch_size": 4},
+        },
+        {"name": "MT-SAC:raw", "type": "mtsac", "policy": TINY_SAC},
+    ]
+    cfg = write_config(tmp_path / "sel.json", data_root, methods=methods)
+    assert cli.main(["experiment", f"--config={cfg}", "--methods=MBRL-ST", "--seeds=1"]) == 0
     made = sorted(
         p.relative_to(tmp_path / "out").as_posix() for p in tmp_path.glob("out/results/*/seed*.json")
     )
-    assert made == ["results/MT-SAC_raw/seed1.json"]
-    assert not (tmp_path / "out" / "runs" / "LIMT").exists()
-    with pytest.raises(KeyError, match=r"not methods of 'tiny'; its methods: \['LIMT', 'MT-SAC:raw'\]"):
+    assert made == ["results/MBRL-ST/seed1.json"]
+    assert sorted(p.name for p in (tmp_path / "out" / "runs").iterdir()) == ["MBRL-ST"]
+    ckpt = tmp_path / "out" / "runs" / "MBRL-ST" / "seed1" / "pretrain" / "train" / "checkpoints" / "last"
+    assert json.loads((ckpt / "pretrained_model" / "config.json").read_text())["cache_dataset"] is True
+    result = json.loads((tmp_path / "out" / "results" / "MBRL-ST" / "seed1.json").read_text())
+    assert result["updates"] == 1 and set(result["final"]["per_task"]) == set(TASKS)
+    with pytest.raises(
+        KeyError, match=r"not methods of 'tiny'; its methods: \['LIMT', 'MBRL-ST', 'MT-SAC:raw'\]"
+    ):
         run_experiment(cfg, methods=["MT-SAC"])
     with pytest.raises(KeyError, match=r"\[7\] are not seeds"):
         run_experiment(cfg, seeds=[7])
