@@ -449,35 +449,51 @@ def test_mbrl_st_splits_limts_per_update_sample_counts():
     assert starts == [math.ceil(7 / n)] * n, f"imagination starts per member {starts}, LIMT's total is 7"
 
 
-def test_mbrl_st_cached_dataset_gives_lerobots_loss(play_dataset):
-    """MBRL-ST's ``cache_dataset``: one in-memory dataset windows the batch before it is routed to the members, and
-    each member caches its own tokens; the loss is the one of LeRobot's windowed batches in every stage."""
-    import random
-
-    from factories import TINY_LIMT, make_config
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+def _plain_and_cached(play_dataset, policy_type: str, **fields):
+    """Two policies of ``policy_type`` on the play dataset's features, the same weights, ``cache_dataset`` off and
+    on, and the dataset's metadata."""
+    from factories import make_config
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.factory import get_policy_class
     from lerobot.utils.feature_utils import dataset_to_policy_features
-    from torch.utils.data import default_collate
 
     meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
     feats = dataset_to_policy_features(meta.features)
     policies = []
     for cache in (False, True):
         cfg = make_config(
-            "mbrl_st",
+            policy_type,
             device="cpu",
             push_to_hub=False,
             cache_dataset=cache,
             output_features={k: f for k, f in feats.items() if f.type is FeatureType.ACTION},
             input_features={k: f for k, f in feats.items() if f.type is not FeatureType.ACTION},
-            **{**TINY_LIMT, "tokenizer_steps": 1, "world_model_steps": 1, "filtered_steps": 1},
+            **fields,
         )
         torch.manual_seed(0)
-        policies.append(get_policy_class("mbrl_st")(cfg, dataset_stats=meta.stats, dataset_meta=meta))
+        policies.append(get_policy_class(policy_type)(cfg, dataset_stats=meta.stats, dataset_meta=meta))
     plain, cached = policies
     cached.load_state_dict(plain.state_dict())
+    return plain, cached, meta
+
+
+def test_mbrl_st_cached_dataset_gives_lerobots_loss(play_dataset):
+    """MBRL-ST's ``cache_dataset``: one in-memory dataset windows the batch before it is routed to the members, and
+    each member caches its own tokens; the loss is the one of LeRobot's windowed batches in every stage."""
+    import random
+
+    from factories import TINY_LIMT
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_pre_post_processors
+    from torch.utils.data import default_collate
+
+    plain, cached, meta = _plain_and_cached(
+        play_dataset,
+        "mbrl_st",
+        **{**TINY_LIMT, "tokenizer_steps": 1, "world_model_steps": 1, "filtered_steps": 1},
+    )
+    policies = [plain, cached]
     assert cached.config.observation_delta_indices is None and plain.config.observation_delta_indices
     assert not any(m.config.cache_dataset for m in cached.members)
     pre, _ = make_pre_post_processors(plain.config, dataset_stats=meta.stats)
@@ -515,29 +531,12 @@ def test_mtsac_cached_dataset_gives_lerobots_loss(play_dataset):
 
     from factories import make_config
     from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-    from lerobot.utils.feature_utils import dataset_to_policy_features
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_pre_post_processors
     from torch.utils.data import default_collate
 
-    meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
-    feats = dataset_to_policy_features(meta.features)
-    policies = []
-    for cache in (False, True):
-        cfg = make_config(
-            "mtsac",
-            device="cpu",
-            push_to_hub=False,
-            cache_dataset=cache,
-            bc_weight=1.0,
-            output_features={k: f for k, f in feats.items() if f.type is FeatureType.ACTION},
-            input_features={k: f for k, f in feats.items() if f.type is not FeatureType.ACTION},
-            **TINY_SAC,
-        )
-        torch.manual_seed(0)
-        policies.append(get_policy_class("mtsac")(cfg, dataset_stats=meta.stats, dataset_meta=meta))
-    plain, cached = policies
-    cached.load_state_dict(plain.state_dict())
+    plain, cached, meta = _plain_and_cached(play_dataset, "mtsac", bc_weight=1.0, **TINY_SAC)
+    policies = [plain, cached]
     assert cached.config.observation_delta_indices is None and plain.config.observation_delta_indices == [
         0,
         1,
