@@ -1062,11 +1062,19 @@ def _pct(s: dict | None) -> str:
     return f"{100 * s['mean']:.1f} ± {100 * s['std']:.1f}"
 
 
-def _start_of(m: Method) -> str:
+def _start_of(m: Method, cfg) -> str:
     if m.pretrained is not None:
         return f"checkpoint `{m.pretrained}`"
     if m.pretrain is not None:
-        shared = f", starting from the {' and '.join(m.share)} of {m.share_from}" if m.share_from else ""
+        shared = ""
+        if m.share_from:
+            # the shared stages count in the method's budget but ran in the other method's run
+            a, _, c = cfg.stage_boundaries
+            given = c if "world_model" in m.share else a
+            shared = (
+                f", starting from the {' and '.join(m.share)} of {m.share_from}"
+                f" (its first {given} updates; {int(m.pretrain['steps']) - given} run here)"
+            )
         return (
             f"lerobot-train, {m.pretrain['steps']} updates of batch {m.pretrain.get('batch_size', 8)} on the "
             f"{m.pretrain.get('dataset', 'offline')} data{shared}"
@@ -1089,7 +1097,7 @@ LEVER_COLUMNS = (
 def method_levers(m: Method, exp: Experiment) -> dict[str, str]:
     """Which of the shared levers a method got, read from its resolved config (what the run used)."""
     cfg = _policy_config(m, exp, exp.seeds[0])
-    out = {"pretraining": _start_of(m)}
+    out = {"pretraining": _start_of(m, cfg)}
     if m.type in ("limt", "mbrl_st"):
         lang, ac = cfg.language, cfg.actor_critic
         out["BC term"] = f"weight {ac.bc_weight:g}" if ac.bc_weight else "-"

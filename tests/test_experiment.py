@@ -512,7 +512,8 @@ def test_methods_share_the_pretrained_tokenizer_and_world_model(tmp_path, data_r
     }
     assert done["LIMT:nlac"]["shared_updates"] == 5 and done["LIMT:nl"]["shared_updates"] == 2
     assert "from the tokenizer and world_model of LIMT" in done["LIMT:nlac"]["kind"]
-    assert "starting from the tokenizer of LIMT" in method_levers(exp.method("LIMT:nl"), exp)["pretraining"]
+    start = method_levers(exp.method("LIMT:nl"), exp)["pretraining"]
+    assert "starting from the tokenizer of LIMT (its first 2 updates; 5 run here)" in start, start
 
     bad = methods[:1] + [{"name": "X", "base": "LIMT", "share_from": "LIMT", "share": ["world_model"]}]
     with pytest.raises(ValueError, match="share must be"):
