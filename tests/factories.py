@@ -49,6 +49,27 @@ def make_config(policy_type: str, **fields):
     return cls(**top, **{p: dataclasses.replace(defaults[p], **vals) for p, vals in parts.items()})
 
 
+def policy_on_dataset(policy_type: str, meta, cache: bool, **fields):
+    """A ``policy_type`` policy on a LeRobot dataset's features and statistics (``meta``), ``cache_dataset`` set to
+    ``cache``, its weights drawn after ``torch.manual_seed(0)``."""
+    import torch
+    from lerobot.policies.factory import get_policy_class
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    feats = dataset_to_policy_features(meta.features)
+    cfg = make_config(
+        policy_type,
+        device="cpu",
+        push_to_hub=False,
+        cache_dataset=cache,
+        output_features={k: f for k, f in feats.items() if f.type is FeatureType.ACTION},
+        input_features={k: f for k, f in feats.items() if f.type is not FeatureType.ACTION},
+        **fields,
+    )
+    torch.manual_seed(0)
+    return get_policy_class(policy_type)(cfg, dataset_stats=meta.stats, dataset_meta=meta)
+
+
 # a LIMT small enough for CPU seconds; integer task ids (no MiniLM), no LPIPS
 TINY_LIMT = {
     "horizon": 2,

@@ -452,26 +452,11 @@ def test_mbrl_st_splits_limts_per_update_sample_counts():
 def _plain_and_cached(play_dataset, policy_type: str, **fields):
     """Two policies of ``policy_type`` on the play dataset's features, the same weights, ``cache_dataset`` off and
     on, and the dataset's metadata."""
-    from factories import make_config
+    from factories import policy_on_dataset
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-    from lerobot.policies.factory import get_policy_class
-    from lerobot.utils.feature_utils import dataset_to_policy_features
 
     meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
-    feats = dataset_to_policy_features(meta.features)
-    policies = []
-    for cache in (False, True):
-        cfg = make_config(
-            policy_type,
-            device="cpu",
-            push_to_hub=False,
-            cache_dataset=cache,
-            output_features={k: f for k, f in feats.items() if f.type is FeatureType.ACTION},
-            input_features={k: f for k, f in feats.items() if f.type is not FeatureType.ACTION},
-            **fields,
-        )
-        torch.manual_seed(0)
-        policies.append(get_policy_class(policy_type)(cfg, dataset_stats=meta.stats, dataset_meta=meta))
+    policies = [policy_on_dataset(policy_type, meta, cache, **fields) for cache in (False, True)]
     plain, cached = policies
     cached.load_state_dict(plain.state_dict())
     return plain, cached, meta

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from factories import TINY_LIMT, make_config
+from factories import TINY_LIMT, policy_on_dataset
 
 import lerobot_policy_limt  # noqa: F401  (registers the plugin)
 from lerobot_policy_limt import LIMTConfig, LIMTPolicy
@@ -25,10 +25,6 @@ ARTIFACT = ROOT / "tests" / "artifacts" / "limt_v1_flat"
 
 
 def _policy(meta, cache: bool) -> LIMTPolicy:
-    from lerobot.configs.types import FeatureType
-    from lerobot.utils.feature_utils import dataset_to_policy_features
-
-    feats = dataset_to_policy_features(meta.features)
     fields = {
         **TINY_LIMT,
         "tokenizer_steps": 1,
@@ -41,17 +37,7 @@ def _policy(meta, cache: bool) -> LIMTPolicy:
         "train_tokenizer_with_world_model": False,
         "tokenizer.foreground_weight": 5.0,
     }
-    cfg = make_config(
-        "limt",
-        device="cpu",
-        push_to_hub=False,
-        cache_dataset=cache,
-        output_features={k: f for k, f in feats.items() if f.type is FeatureType.ACTION},
-        input_features={k: f for k, f in feats.items() if f.type is not FeatureType.ACTION},
-        **fields,
-    )
-    torch.manual_seed(0)
-    return LIMTPolicy(cfg, dataset_stats=meta.stats, dataset_meta=meta)
+    return policy_on_dataset("limt", meta, cache, **fields)
 
 
 def _batch(ds, indices, preprocessor) -> dict:
