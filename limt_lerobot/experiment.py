@@ -989,24 +989,28 @@ class Runner:
                 log.warning("t-SNE figure failed (%s: %s)", type(exc).__name__, exc)
         name = exp.figures.get("imagined", next((m.name for m in exp.methods if m.type == "limt"), None))
         if name:
-            runs = got["methods"].get(name) or []
-            if runs:
+            # checkpoints live in outputs/, not results/: the first seed whose final checkpoint is still here
+            seeds = sorted(int(r["seed"]) for r in got["methods"].get(name) or [])
+            ckpts = {
+                s: self.run_dir(exp.method(name), s) / "online" / "checkpoints" / "last" / "pretrained_model"
+                for s in seeds
+            }
+            seed = next((s for s in seeds if (ckpts[s] / "config.json").is_file()), None)
+            if seeds and seed is None:
+                log.warning(
+                    "imagined-trajectory figure skipped: no final checkpoint of %s in %s", name, self.out
+                )
+            elif seed is not None:
                 try:
-                    ckpt = (
-                        self.run_dir(exp.method(name), int(runs[0]["seed"]))
-                        / "online"
-                        / "checkpoints"
-                        / "last"
-                    )
                     figs.update(
                         imagined_figures(
-                            ckpt / "pretrained_model",
+                            ckpts[seed],
                             exp.filtered,
                             exp.tasks,
                             self.out / IMAGINED_PNG,
                             self.out / OPEN_LOOP_PNG,
-                            seed=int(runs[0]["seed"]),
-                            label=f"{name}, seed {runs[0]['seed']}",
+                            seed=seed,
+                            label=f"{name}, seed {seed}",
                         )
                     )
                 except Exception as exc:  # noqa: BLE001

@@ -225,6 +225,33 @@ def test_results_regenerate_from_the_result_files_alone(finished, tmp_path):
     )
 
 
+def test_the_imagined_figure_takes_the_first_seed_whose_checkpoint_is_here(finished, tmp_path):
+    """Checkpoints live in outputs/ and results/ outlives them: with seed 0's checkpoint gone the figure comes from
+    seed 1; with none left it is skipped and the tables are still written."""
+    import shutil
+
+    from limt_lerobot import cli
+
+    cfg, out, *_ = finished
+    raw = json.loads(Path(cfg).read_text())
+    shutil.copytree(out / "results", tmp_path / "committed")
+    shutil.copytree(
+        out / "runs" / "LIMT" / "seed1", tmp_path / "out" / "runs" / "LIMT" / "seed1", symlinks=True
+    )
+    raw.update(output_dir=str(tmp_path / "out"), results_dir=str(tmp_path / "committed"))
+    raw["figures"] = {"tsne": False, "imagined": "LIMT"}
+    clone = tmp_path / "clone.json"
+    clone.write_text(json.dumps(raw))
+    assert cli.main(["experiment", f"--config={clone}"]) == 0
+    assert (tmp_path / "out" / "imagined_trajectories.png").stat().st_size > 5000
+    assert "](imagined_trajectories.png)" in (tmp_path / "out" / "results.md").read_text()
+
+    shutil.rmtree(tmp_path / "out")
+    assert cli.main(["experiment", f"--config={clone}"]) == 0
+    assert not (tmp_path / "out" / "imagined_trajectories.png").exists()
+    assert "imagined_trajectories.png" not in (tmp_path / "out" / "results.md").read_text()
+
+
 def test_a_changed_budget_is_refused(finished, tmp_path):
     from limt_lerobot.experiment import run_experiment
 
