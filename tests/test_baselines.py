@@ -456,8 +456,7 @@ def _plain_and_cached(play_dataset, policy_type: str, **fields):
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
-    policies = [policy_on_dataset(policy_type, meta, cache, **fields) for cache in (False, True)]
-    plain, cached = policies
+    plain, cached = (policy_on_dataset(policy_type, meta, cache, **fields) for cache in (False, True))
     cached.load_state_dict(plain.state_dict())
     return plain, cached, meta
 
