@@ -18,7 +18,7 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -136,10 +136,33 @@ def console_command(script: str, module: str) -> list[str]:
     return [str(exe)] if exe.is_file() else [sys.executable, "-m", module]
 
 
+# glibc malloc settings for training processes. PyTorch's CPU tensors come from malloc, and glibc maps blocks
+# over its mmap threshold (at most 32 MiB, under a LIMT update's largest activations) fresh for each one, so
+# every update faults them in again page by page; backed by transparent huge pages they fault in 2 MiB at a
+# time (bench/malloc_speed.py measures it). glibc reads GLIBC_TUNABLES only when a process starts.
+MALLOC_SETTINGS = "glibc.malloc.hugetlb=1"
+
+
+def _glibc() -> bool:
+    try:
+        return os.confstr("CS_GNU_LIBC_VERSION").startswith("glibc")
+    except (AttributeError, ValueError, OSError):  # not a glibc system
+        return False
+
+
+def with_malloc_settings(env: Mapping[str, str]) -> dict:
+    """``env`` with ``GLIBC_TUNABLES=MALLOC_SETTINGS`` on glibc Linux, unless ``env`` already names
+    ``GLIBC_TUNABLES`` (set it, even empty, to keep glibc's defaults)."""
+    env = dict(env)
+    if _glibc():
+        env.setdefault("GLIBC_TUNABLES", MALLOC_SETTINGS)
+    return env
+
+
 def offline_env(torch_threads: int = 0, **extra: str) -> dict:
     """The environment of a child command: nothing from a hub at run time, unbuffered output, and
-    ``torch_threads`` intra-op threads when > 0."""
-    env = dict(os.environ)
+    ``torch_threads`` intra-op threads when > 0, and :data:`MALLOC_SETTINGS`."""
+    env = with_malloc_settings(os.environ)
     env.setdefault("HF_HUB_OFFLINE", "1")
     env.setdefault("TRANSFORMERS_OFFLINE", "1")
     env.setdefault("PYTHONUNBUFFERED", "1")
