@@ -7,10 +7,10 @@ from importlib.metadata import entry_points
 
 import pytest
 
-from limt_lerobot.phases import MALLOC_SETTINGS, offline_env
+from limt_lerobot.phases import MALLOC_SETTINGS, offline_env, with_malloc_settings
 
 pytestmark = pytest.mark.skipif(
-    not os.confstr("CS_GNU_LIBC_VERSION").startswith("glibc"), reason="glibc tunables only"
+    "GLIBC_TUNABLES" not in with_malloc_settings({}), reason="glibc tunables only"
 )
 
 
