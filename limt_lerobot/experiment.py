@@ -13,9 +13,9 @@ For every seed, then every method (so that a partial experiment already compares
    it resumes from its last epoch checkpoint after a kill;
 3. **record**: ``results_dir/<method>/seed<k>.json`` (default ``output_dir/results``; a committed folder such
    as ``results/<name>`` lets an experiment be finished over several sittings and clones) is written
-   atomically: method, tier, seed, budget, fingerprint, the final evaluation on each instruction set of
-   ``eval_sets``, the curve over env steps, compute; a run that has it is skipped on the next call, and
-   ``results.md`` is regenerated from those files alone.
+   atomically: method, tier, seed, budget, fingerprint, the code's git commit, the final evaluation on each
+   instruction set of ``eval_sets``, the curve over env steps, compute; a run that has it is skipped on the
+   next call, and ``results.md`` is regenerated from those files alone.
 
 After each run ``results.md`` / ``results.json`` are rewritten (methods x tasks + multi-task success of the
 final checkpoint on ``table_set``, mean +- std over the finished seeds, with the budget; the paper's table
@@ -69,7 +69,15 @@ import numpy as np
 
 from limt_lerobot.comparison import compare, comparison_markdown
 from limt_lerobot.io import atomic_write_json, atomic_write_text
-from limt_lerobot.phases import Phase, PhaseError, PhaseRunner, fingerprint, lerobot_train, offline_env
+from limt_lerobot.phases import (
+    Phase,
+    PhaseError,
+    PhaseRunner,
+    code_version,
+    fingerprint,
+    lerobot_train,
+    offline_env,
+)
 
 log = logging.getLogger("limt.experiment")
 
@@ -829,6 +837,7 @@ class Runner:
         done.update(
             tier=self.exp.tier,
             fingerprint=fp,
+            code=code_version(),
             final_by_set=self.final_by_set(Path(done["checkpoint"]), seed, done["final"]),
             curve=[
                 {

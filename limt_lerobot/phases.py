@@ -34,6 +34,33 @@ def fingerprint(*parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+CODE_PATHS = ("limt_lerobot", "policies", "dataset_tools", "configs")  # what a run's numbers depend on
+
+
+def code_version(root: str | Path | None = None) -> str | None:
+    """The git commit of the project checkout at ``root`` (this package's own by default), with ``+dirty`` when
+    tracked files under :data:`CODE_PATHS` differ from it; None outside a git checkout or without git. A result
+    file records it, so that a figure can be traced to the code that made it."""
+    root = Path(root) if root is not None else Path(__file__).resolve().parents[1]
+    if not (root / ".git").exists():
+        return None
+    try:
+        git = ["git", "-C", str(root)]
+        head = subprocess.run(
+            [*git, "rev-parse", "HEAD"], capture_output=True, text=True, check=True, timeout=30
+        )
+        changed = subprocess.run(
+            [*git, "status", "--porcelain", "--untracked-files=no", "--", *CODE_PATHS],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=30,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head.stdout.strip() + ("+dirty" if changed.stdout.strip() else "")
+
+
 def format_seconds(s: float | None) -> str:
     if s is None:
         return "-"

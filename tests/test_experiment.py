@@ -218,11 +218,37 @@ def test_results_regenerate_from_the_result_files_alone(finished, tmp_path):
     got = table(tmp_path / "test_out")["LIMT"]["multi_task"]
     runs = [json.loads(p.read_text()) for p in sorted((tmp_path / "committed" / "LIMT").glob("seed*.json"))]
     want = [r["final_by_set"]["test"]["multi_task"] for r in runs]
+    # each result names the commit of the code that made it (this checkout is a git clone)
+    assert all(re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", r["code"]) for r in runs), [
+        r.get("code") for r in runs
+    ]
     assert got["n"] == len(runs) and got["mean"] == pytest.approx(float(np.mean(want)))
     assert (
         "the final checkpoint with the `test` instructions"
         in (tmp_path / "test_out" / "results.md").read_text()
     )
+
+
+def test_code_version_is_the_commit_and_marks_changed_code(tmp_path):
+    from limt_lerobot.phases import code_version
+
+    assert code_version(tmp_path) is None  # not a git checkout
+    git = ["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t"]
+    subprocess.run([*git, "init", "-q"], check=True)
+    for rel in ("limt_lerobot/a.py", "results/r.json"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text("0\n")
+    subprocess.run([*git, "add", "."], check=True)
+    subprocess.run([*git, "commit", "-qm", "first"], check=True)
+    head = subprocess.run(
+        [*git, "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    assert code_version(tmp_path) == head
+    (tmp_path / "results" / "r.json").write_text("1\n")  # a result or a doc is not the code
+    (tmp_path / "notes.txt").write_text("untracked\n")
+    assert code_version(tmp_path) == head
+    (tmp_path / "limt_lerobot" / "a.py").write_text("1\n")
+    assert code_version(tmp_path) == head + "+dirty"
 
 
 def test_the_imagined_figure_takes_the_first_seed_whose_checkpoint_is_here(finished, tmp_path):
