@@ -44,6 +44,7 @@ from pathlib import Path
 
 from limt_lerobot.io import atomic_write_json
 from limt_lerobot.phases import (
+    REPO_ROOT,
     Phase,
     PhaseError,
     PhaseRunner,
@@ -56,7 +57,6 @@ from limt_lerobot.phases import (
     run_logged,
 )
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = REPO_ROOT / "configs"
 STATE_FILE = "demo_state.json"
 REPORT_FILE = "report.md"

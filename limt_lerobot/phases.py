@@ -34,6 +34,7 @@ def fingerprint(*parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
+REPO_ROOT = Path(__file__).resolve().parents[1]  # the project checkout (configs/, results/ live here)
 CODE_PATHS = ("limt_lerobot", "policies", "dataset_tools", "configs")  # what a run's numbers depend on
 
 
@@ -41,7 +42,7 @@ def code_version(root: str | Path | None = None) -> str | None:
     """The git commit of the project checkout at ``root`` (this package's own by default), with ``+dirty`` when
     tracked files under :data:`CODE_PATHS` differ from it; None outside a git checkout or without git. A result
     file records it, so that a figure can be traced to the code that made it."""
-    root = Path(root) if root is not None else Path(__file__).resolve().parents[1]
+    root = Path(root) if root is not None else REPO_ROOT
     if not (root / ".git").exists():
         return None
     try:
