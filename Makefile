@@ -5,7 +5,7 @@ STAMP := $(VENV)/.limt-setup-done
 
 .PHONY: test test-all lint format demo setup calvin clean-outputs
 
-$(STAMP): pyproject.toml scripts/setup.sh
+$(STAMP): pyproject.toml scripts/setup.sh constraints.txt
 	@bash scripts/setup.sh
 
 setup: $(STAMP)

@@ -74,6 +74,7 @@ from limt_lerobot.phases import (
     PhaseError,
     PhaseRunner,
     code_version,
+    environment,
     fingerprint,
     lerobot_train,
     offline_env,
@@ -838,6 +839,7 @@ class Runner:
             tier=self.exp.tier,
             fingerprint=fp,
             code=code_version(),
+            environment=environment(),
             final_by_set=self.final_by_set(Path(done["checkpoint"]), seed, done["final"]),
             curve=[
                 {
@@ -935,7 +937,17 @@ class Runner:
                 n: [
                     {
                         k: d.get(k)
-                        for k in ("seed", "epochs", "updates", "env_steps", "seconds", "update_s", "pretrain")
+                        for k in (
+                            "seed",
+                            "epochs",
+                            "updates",
+                            "env_steps",
+                            "seconds",
+                            "update_s",
+                            "pretrain",
+                            "code",
+                            "environment",
+                        )
                     }
                     for d in runs
                 ]
@@ -1067,6 +1079,21 @@ def _curves(runs: list[dict], tasks) -> dict:
 
 def _n(k, word: str) -> str:
     return f"{k} {word}{'' if str(k) == '1' else 's'}"
+
+
+def _code_cell(code: str | None) -> str:
+    """A result's commit, short (``+``: the tracked code differed from it)."""
+    if not code:
+        return "-"
+    return code[:7] + ("+" if code.endswith("+dirty") else "")
+
+
+def _environment_cell(env: dict | None) -> str:
+    """A result's torch version and the CPU instruction set its kernels used."""
+    if not env:
+        return "-"
+    torch_version = (env.get("packages") or {}).get("torch") or "?"
+    return f"torch {torch_version}, {env.get('torch_cpu_capability') or '?'}"
 
 
 def _pct(s: dict | None) -> str:
@@ -1254,8 +1281,11 @@ def _results_markdown(exp: Experiment, doc: dict) -> str:
     lines += [
         "## Runs",
         "",
-        "| method | seed | epochs | updates | env steps | s / update | pretraining | wall (min) |",
-        "|---|---|---|---|---|---|---|---|",
+        "Code: the commit a result file records (`+` where tracked code differed); environment: its torch and the CPU",
+        "instruction set torch ran on (`-`: a file written before results recorded them).",
+        "",
+        "| method | seed | epochs | updates | env steps | s / update | pretraining | wall (min) | code | environment |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, runs in doc["runs"].items():
         for d in runs:
@@ -1264,7 +1294,7 @@ def _results_markdown(exp: Experiment, doc: dict) -> str:
             lines.append(
                 f"| {name} | {d['seed']} | {d['epochs']} | {d['updates']} | {d['env_steps']} | "
                 f"{'-' if us is None else f'{us:.3f}'} | {pre.get('kind', '-')}, {pre.get('updates', 0)} updates"
-                f" | {(d.get('seconds') or 0) / 60:.1f} |"
+                f" | {(d.get('seconds') or 0) / 60:.1f} | {_code_cell(d.get('code'))} | {_environment_cell(d.get('environment'))} |"
             )
     figs = doc.get("figures") or {}
     if figs:

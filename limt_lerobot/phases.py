@@ -62,6 +62,55 @@ def code_version(root: str | Path | None = None) -> str | None:
     return head.stdout.strip() + ("+dirty" if changed.stdout.strip() else "")
 
 
+# the installed packages a run's numbers depend on: the same code and seed can train another model under others
+ENVIRONMENT_PACKAGES = (
+    "torch",
+    "numpy",
+    "lerobot",
+    "transformers",
+    "sentence-transformers",
+    "pybullet",
+    "gymnasium",
+    "datasets",
+)
+
+
+def environment() -> dict:
+    """What a run ran on besides the code: Python, the versions of :data:`ENVIRONMENT_PACKAGES` (None where one is
+    not installed), the CPU model and the instruction set torch's kernels use. A result file records it beside
+    :func:`code_version`."""
+    import importlib.metadata as md
+    import platform
+
+    versions = {}
+    for name in ENVIRONMENT_PACKAGES:
+        try:
+            versions[name] = md.version(name)
+        except md.PackageNotFoundError:
+            versions[name] = None
+    cpu = platform.processor() or None
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        import torch
+
+        capability = torch.backends.cpu.get_cpu_capability()
+    except Exception:  # torch absent or too old to say
+        capability = None
+    return {
+        "python": platform.python_version(),
+        "packages": versions,
+        "cpu": cpu,
+        "cpu_count": os.cpu_count(),
+        "torch_cpu_capability": capability,
+    }
+
+
 def format_seconds(s: float | None) -> str:
     if s is None:
         return "-"

@@ -68,7 +68,8 @@ fi
 
 echo "calvin: installing calvin_env's requirements from PyPI (gym 0.26, hydra-core, hydra-colorlog, numba, ...)"
 # numpy stays below 2.3 for pybullet 3.2.7; the headless OpenCV replaces the opencv-python calvin_env declares.
-"$PY" -m pip install -q "numpy<2.3" "gym==0.26.2" "hydra-core>=1.1" omegaconf hydra-colorlog numpy-quaternion numba \
+PIN=(-c constraints.txt); [ "${LIMT_UNPINNED:-0}" = 1 ] && PIN=()
+"$PY" -m pip install -q "${PIN[@]}" "numpy<2.3" "gym==0.26.2" "hydra-core>=1.1" omegaconf hydra-colorlog numpy-quaternion numba \
   scipy opencv-python-headless cloudpickle gitpython matplotlib pandas 2>&1 | grep -v "is ignored" || true
 echo "calvin: installing calvin_env (editable) from $DIR"
 "$PY" -m pip install -q --no-deps -e "$DIR" 2>&1 | grep -v "is ignored" || true

@@ -222,6 +222,16 @@ def test_results_regenerate_from_the_result_files_alone(finished, tmp_path):
     assert all(re.fullmatch(r"[0-9a-f]{40}(\+dirty)?", r["code"]) for r in runs), [
         r.get("code") for r in runs
     ]
+    # and the environment it ran in: package versions as installed here, the CPU torch's kernels were chosen for
+    import torch
+
+    for r in runs:
+        env = r["environment"]
+        assert env["packages"]["torch"] == torch.__version__.split("+")[0] and env["packages"]["lerobot"]
+        assert env["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability() and env["cpu"]
+    runs_table = (tmp_path / "test_out" / "results.md").read_text().split("## Runs")[1]
+    torch_cell = f"torch {torch.__version__.split('+')[0]}, {torch.backends.cpu.get_cpu_capability()}"
+    assert f"| {runs[0]['code'][:7]}" in runs_table and torch_cell in runs_table, runs_table
     assert got["n"] == len(runs) and got["mean"] == pytest.approx(float(np.mean(want)))
     assert (
         "the final checkpoint with the `test` instructions"
@@ -249,6 +259,34 @@ def test_code_version_is_the_commit_and_marks_changed_code(tmp_path):
     assert code_version(tmp_path) == head
     (tmp_path / "limt_lerobot" / "a.py").write_text("1\n")
     assert code_version(tmp_path) == head + "+dirty"
+
+
+def test_constraints_pin_the_packages_a_result_records():
+    """constraints.txt (what make setup installs under) pins every package a result's ``environment`` names, at the
+    version installed here: a run on this .venv is a run on the pinned environment."""
+    import importlib.metadata as md
+
+    from limt_lerobot.phases import ENVIRONMENT_PACKAGES, REPO_ROOT, environment
+
+    def norm(name):
+        return name.lower().replace("_", "-")
+
+    pins = {}
+    for line in (REPO_ROOT / "constraints.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            name, sep, version = line.partition("==")
+            assert sep and version, f"constraints.txt: {line!r} is not NAME==VERSION"
+            pins[norm(name)] = version.strip()
+    assert {norm(n) for n in ENVIRONMENT_PACKAGES} <= set(pins), sorted(
+        set(map(norm, ENVIRONMENT_PACKAGES)) - set(pins)
+    )
+    differ = {
+        n: (md.version(n), pins[norm(n)]) for n in ENVIRONMENT_PACKAGES if md.version(n) != pins[norm(n)]
+    }
+    assert not differ, (
+        f"installed and pinned versions differ (an upgrade or LIMT_UNPINNED=1: refresh constraints.txt): {differ}"
+    )
+    assert environment()["packages"] == {n: pins[norm(n)] for n in ENVIRONMENT_PACKAGES}
 
 
 def test_the_imagined_figure_takes_the_first_seed_whose_checkpoint_is_here(finished, tmp_path):
