@@ -24,12 +24,11 @@ import sys
 import time
 from pathlib import Path
 
+from limt_lerobot.online.trainer import EVAL_SEED_OFFSET  # the experiments' evaluation start states
+
 ROOT = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
 PROBE = ROOT / "outputs" / "experiments" / "tier_b_probe_epochs4" / "runs" / "LIMT" / "seed0"
-EVAL_SEED_OFFSET = (
-    1_000_000_000  # limt_lerobot.online.trainer.EVAL_SEED_OFFSET: the experiments' start states
-)
 
 
 def step_of(ckpt: Path) -> int:
