@@ -541,6 +541,40 @@ def test_tier_a_has_no_departure_and_tier_b_shares_its_levers():
     assert b.budget == {**a.budget, "n_max": b.budget["n_max"], "lr_schedule": "cosine"}
 
 
+def test_tier_b2_is_tier_b_with_a_longer_pretraining():
+    """Tier (b)'s rerun in the pinned environment: the same methods, levers and online budget as tier (b), every
+    method's pretraining grown to the same 2,405 updates (LIMT's extra ones in the actor-critic stage), and its
+    dev-only probe changing one stage of LIMT alone."""
+    from limt_lerobot.experiment import _policy_config, load_experiment, method_levers
+
+    root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
+    b, b2 = load_experiment(root / "tier_b.json"), load_experiment(root / "tier_b2.json")
+    assert [m.name for m in b2.methods] == [m.name for m in b.methods]
+    assert (b2.budget, b2.seeds, b2.eval_sets, b2.table_set, b2.tier) == (
+        b.budget,
+        b.seeds,
+        b.eval_sets,
+        b.table_set,
+        b.tier,
+    )
+    assert {m.pretrain["steps"] for m in b2.methods} == {2405}
+    for m in b2.methods:
+        mine, theirs = method_levers(m, b2), method_levers(b.method(m.name), b)
+        assert mine.pop("pretraining").startswith("lerobot-train, 2405 updates"), m.name
+        theirs.pop("pretraining")
+        assert mine == theirs, m.name
+    limt, limt_old = _policy_config(b2.method("LIMT"), b2, 0), _policy_config(b.method("LIMT"), b, 0)
+    assert limt.stage_boundaries == limt_old.stage_boundaries  # the first stages as they were
+    assert _policy_config(b2.method("MT-SAC:raw"), b2, 0).cache_dataset
+
+    probe = load_experiment(root / "tier_b2_probe_wm800.json")
+    assert tuple(probe.eval_sets) == ("dev",) and probe.table_set == "dev" and probe.budget == b2.budget
+    wm = _policy_config(probe.method("LIMT"), probe, 0)
+    t, w, f = limt.stage_boundaries
+    assert wm.stage_boundaries == (t, w + 400, f + 400)
+    assert probe.method("LIMT").pretrain["steps"] - f - 400 == b2.method("LIMT").pretrain["steps"] - f
+
+
 def test_tier_b_in_calvin_d_is_tier_b_in_another_world():
     """Issue 16 item 7: CALVIN D's tier (b) runs tier (b)'s methods with the same levers and budget, in scene D,
     its table on CALVIN's validation directives (the test set there)."""
