@@ -575,6 +575,42 @@ def test_tier_b2_is_tier_b_with_a_longer_pretraining():
     assert probe.method("LIMT").pretrain["steps"] - f - 400 == b2.method("LIMT").pretrain["steps"] - f
 
 
+def test_tier_b3_is_tier_b2_with_the_probed_world_model_stage():
+    """Tier (b) at the budget its dev-only probe tries: tier_b2 with LIMT's world-model stage doubled and every
+    method's pretraining grown to the same 2,805 updates; the probe's LIMT runs are this tier's (the same phases,
+    so adopting the budget evaluates them on test without training them again)."""
+    from limt_lerobot.experiment import Runner, _policy_config, load_experiment, method_levers
+
+    root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
+    b2, b3 = load_experiment(root / "tier_b2.json"), load_experiment(root / "tier_b3.json")
+    probe = load_experiment(root / "tier_b2_probe_wm800.json")
+    assert [m.name for m in b3.methods] == [m.name for m in b2.methods]
+    assert (b3.budget, b3.seeds, b3.eval_sets, b3.table_set, b3.tier) == (
+        b2.budget,
+        b2.seeds,
+        b2.eval_sets,
+        b2.table_set,
+        b2.tier,
+    )
+    assert {m.pretrain["steps"] for m in b3.methods} == {2805}
+    assert b3.results_dir != b2.results_dir and b3.output_dir != b2.output_dir
+    for m in b3.methods:
+        mine, theirs = method_levers(m, b3), method_levers(b2.method(m.name), b2)
+        assert mine.pop("pretraining").startswith("lerobot-train, 2805 updates"), m.name
+        theirs.pop("pretraining")
+        assert mine == theirs, m.name
+    for name in ("LIMT", "LIMT:nl"):
+        t, w, f = _policy_config(b2.method(name), b2, 0).stage_boundaries
+        assert _policy_config(b3.method(name), b3, 0).stage_boundaries == (t, w + 400, f + 400), name
+
+    assert probe.output_dir == b3.output_dir and probe.results_dir != b3.results_dir
+    assert tuple(probe.eval_sets) == ("dev",)
+    for seed in probe.seeds:
+        pre, online, done = Runner(probe).fingerprints(probe.method("LIMT"), seed, True)
+        pre3, online3, done3 = Runner(b3).fingerprints(b3.method("LIMT"), seed, True)
+        assert (pre, online) == (pre3, online3) and done != done3  # only the final evaluation differs
+
+
 def test_tier_b_in_calvin_d_is_tier_b_in_another_world():
     """Issue 16 item 7: CALVIN D's tier (b) runs tier (b)'s methods with the same levers and budget, in scene D,
     its table on CALVIN's validation directives (the test set there)."""
