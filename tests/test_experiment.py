@@ -610,6 +610,12 @@ def test_tier_b3_is_tier_b2_with_the_probed_world_model_stage():
         pre3, online3, done3 = Runner(b3).fingerprints(b3.method("LIMT"), seed, True)
         assert (pre, online) == (pre3, online3) and done != done3  # only the final evaluation differs
 
+    control = load_experiment(
+        root / "tier_b2_probe_control.json"
+    )  # tier_b2's LIMT in the probe's environment
+    assert vars(control.method("LIMT")) == vars(b2.method("LIMT")) and control.budget == b2.budget
+    assert tuple(control.eval_sets) == ("dev",) and control.output_dir != b2.output_dir
+
 
 def test_tier_b_in_calvin_d_is_tier_b_in_another_world():
     """Issue 16 item 7: CALVIN D's tier (b) runs tier (b)'s methods with the same levers and budget, in scene D,
