@@ -541,6 +541,11 @@ def test_tier_a_has_no_departure_and_tier_b_shares_its_levers():
     assert b.budget == {**a.budget, "n_max": b.budget["n_max"], "lr_schedule": "cosine"}
 
 
+def _protocol(exp) -> tuple:
+    """What two tiers of one comparison must share: the online budget, seeds, instruction sets and tier."""
+    return (exp.budget, exp.seeds, exp.eval_sets, exp.table_set, exp.tier)
+
+
 def test_tier_b2_is_tier_b_with_a_longer_pretraining():
     """Tier (b)'s rerun in the pinned environment: the same methods, levers and online budget as tier (b), every
     method's pretraining grown to the same 2,405 updates (LIMT's extra ones in the actor-critic stage), and its
@@ -550,13 +555,7 @@ def test_tier_b2_is_tier_b_with_a_longer_pretraining():
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     b, b2 = load_experiment(root / "tier_b.json"), load_experiment(root / "tier_b2.json")
     assert [m.name for m in b2.methods] == [m.name for m in b.methods]
-    assert (b2.budget, b2.seeds, b2.eval_sets, b2.table_set, b2.tier) == (
-        b.budget,
-        b.seeds,
-        b.eval_sets,
-        b.table_set,
-        b.tier,
-    )
+    assert _protocol(b2) == _protocol(b)
     assert {m.pretrain["steps"] for m in b2.methods} == {2405}
     for m in b2.methods:
         mine, theirs = method_levers(m, b2), method_levers(b.method(m.name), b)
@@ -585,13 +584,7 @@ def test_tier_b3_is_tier_b2_with_the_probed_world_model_stage():
     b2, b3 = load_experiment(root / "tier_b2.json"), load_experiment(root / "tier_b3.json")
     probe = load_experiment(root / "tier_b2_probe_wm800.json")
     assert [m.name for m in b3.methods] == [m.name for m in b2.methods]
-    assert (b3.budget, b3.seeds, b3.eval_sets, b3.table_set, b3.tier) == (
-        b2.budget,
-        b2.seeds,
-        b2.eval_sets,
-        b2.table_set,
-        b2.tier,
-    )
+    assert _protocol(b3) == _protocol(b2)
     assert {m.pretrain["steps"] for m in b3.methods} == {2805}
     assert b3.results_dir != b2.results_dir and b3.output_dir != b2.output_dir
     for m in b3.methods:
@@ -610,9 +603,8 @@ def test_tier_b3_is_tier_b2_with_the_probed_world_model_stage():
         pre3, online3, done3 = Runner(b3).fingerprints(b3.method("LIMT"), seed, True)
         assert (pre, online) == (pre3, online3) and done != done3  # only the final evaluation differs
 
-    control = load_experiment(
-        root / "tier_b2_probe_control.json"
-    )  # tier_b2's LIMT in the probe's environment
+    # the probe's baseline: tier_b2's LIMT, run in the probe's environment
+    control = load_experiment(root / "tier_b2_probe_control.json")
     assert vars(control.method("LIMT")) == vars(b2.method("LIMT")) and control.budget == b2.budget
     assert tuple(control.eval_sets) == ("dev",) and control.output_dir != b2.output_dir
 
