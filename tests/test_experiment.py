@@ -631,6 +631,20 @@ def test_tier_b_in_calvin_d_is_tier_b_in_another_world():
         assert instructions_of(t, "test") == (val_instruction(t),)
 
 
+def test_calvin_d_rerun_in_the_pinned_environment_changes_only_its_folders():
+    """The pinned-environment rerun of CALVIN D's tier (b) is that tier under another name and folders: every run
+    has the fingerprints of tier_b_calvin's, so the two tables differ by the environment alone."""
+    from limt_lerobot.experiment import Runner, load_experiment
+
+    root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
+    c, p = load_experiment(root / "tier_b_calvin.json"), load_experiment(root / "tier_b_calvin_pinned.json")
+    assert p.results_dir != c.results_dir and p.output_dir != c.output_dir
+    assert _protocol(p) == _protocol(c) and p.env == c.env and p.offline == c.offline
+    assert [vars(m) for m in p.methods] == [vars(m) for m in c.methods]
+    for m in c.methods:
+        assert Runner(p).fingerprints(p.method(m.name), 0, True) == Runner(c).fingerprints(m, 0, True), m.name
+
+
 def test_methods_share_the_pretrained_tokenizer_and_world_model(tmp_path, data_root):
     """share_from: LIMT:nlac starts from LIMT's tokenizer and world model of the same seed and pretrains only its
     actor-critic (the rest of the same budget); LIMT:nl takes the tokenizer and trains its own world model."""
