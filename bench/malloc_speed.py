@@ -9,7 +9,7 @@ seconds, minor page faults and peak resident memory from ``wait4``.
 
     .venv/bin/python bench/malloc_speed.py --dataset data/play_d [--config configs/cpu.json] [--steps-per-stage 8]
 
-The settings: glibc's defaults, :data:`limt_lerobot.phases.MALLOC_SETTINGS` (what ``limt`` and its
+The settings: glibc's defaults, :data:`limt_lerobot.runs.phases.MALLOC_SETTINGS` (what ``limt`` and its
 lerobot-train children run with), a fixed mmap threshold with no heap trimming, and both.
 Writes outputs/bench/malloc_speed.json.
 """
@@ -31,7 +31,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from limt_lerobot.phases import MALLOC_SETTINGS  # noqa: E402
+from limt_lerobot.runs.phases import MALLOC_SETTINGS  # noqa: E402
 
 BIN = Path(sys.executable).parent
 STAGES = ("tokenizer", "world_model", "filtered", "actor_critic")

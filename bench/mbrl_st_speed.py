@@ -33,7 +33,7 @@ FILTERED_STEPS = 2
 
 def train_config(method_name: str, dataset: Path, out: Path, n: int, cache: bool) -> dict:
     """tier (a)'s lerobot-train config of ``method_name`` with every stage cut to ``n`` updates."""
-    from limt_lerobot.experiment import _encode_policy, _policy_config, load_experiment
+    from limt_lerobot.runs.experiment import _encode_policy, _policy_config, load_experiment
 
     exp = load_experiment(ROOT / "configs" / "experiments" / "tier_a.json")
     method = exp.method(method_name)

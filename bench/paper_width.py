@@ -53,7 +53,7 @@ def measure(width: str, stage: str, updates: int, batch: int) -> dict:
 
     from lerobot_policy_limt import LIMTPolicy
     from limt_lerobot.models.limt import LIMTBatch
-    from limt_lerobot.tasks import TARGET_TASKS, get_task, task_index
+    from limt_lerobot.tasks.registry import TARGET_TASKS, get_task, task_index
 
     torch.manual_seed(0)
     cfg = config(width)

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from limt_lerobot.data import has_state_rule
-from limt_lerobot.tasks import PLAY_TASKS, get_task
+from limt_lerobot.tasks.registry import PLAY_TASKS, get_task
 
 MAX_WINDOW = 64
 HALF = 32

@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from limt_lerobot import scene as S
 from limt_lerobot.data import BadInputError
 from limt_lerobot.safe_pickle import UnsafePickleError, restricted_load_npy
-from limt_lerobot.tasks import ALL_TASKS
+from limt_lerobot.tasks import scene as S
+from limt_lerobot.tasks.registry import ALL_TASKS
 
 ANN_FILE = "lang_annotations/auto_lang_ann.npy"
 EP_IDS_FILE = "ep_start_end_ids.npy"

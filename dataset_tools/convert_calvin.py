@@ -34,7 +34,7 @@ from limt_lerobot.data import (
     write_limt_meta,
 )
 
-# Rewards of converted CALVIN data use scene D's positions (limt_lerobot.geometry.CALVIN_D); CALVIN's scenes
+# Rewards of converted CALVIN data use scene D's positions (limt_lerobot.tasks.geometry.CALVIN_D); CALVIN's scenes
 # A-C place the fixtures elsewhere, so their rewards' distance terms are approximate.
 CALVIN_GEOMETRY = "calvin_d"
 

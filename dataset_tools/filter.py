@@ -26,7 +26,7 @@ from limt_lerobot.data import (
     validate_dataset,
     write_limt_meta,
 )
-from limt_lerobot.tasks import TARGET_TASKS, get_task
+from limt_lerobot.tasks.registry import TARGET_TASKS, get_task
 
 
 def filter_dataset(

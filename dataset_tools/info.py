@@ -15,7 +15,7 @@ from limt_lerobot.data import (
     read_limt_meta,
     task_names_of,
 )
-from limt_lerobot.tasks import TARGET_TASKS
+from limt_lerobot.tasks.registry import TARGET_TASKS
 
 
 def dataset_info(root: str | Path) -> dict:

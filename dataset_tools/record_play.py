@@ -56,7 +56,7 @@ from limt_lerobot.data import (
     default_repo_id,
     write_limt_meta,
 )
-from limt_lerobot.tasks import PLAY_TASKS, get_task
+from limt_lerobot.tasks.registry import PLAY_TASKS, get_task
 
 ENVS = ("playtable", "calvin")
 
@@ -118,14 +118,14 @@ class PlayBackend:
 
     def train_instructions(self, task: str) -> tuple[str, ...]:
         if self.name == "calvin":
-            from limt_lerobot import calvin_language
+            from limt_lerobot.tasks import calvin_language
 
             return calvin_language.train_instructions(task)
         return get_task(task).train_instructions
 
     def val_instruction(self, task: str) -> str:
         if self.name == "calvin":
-            from limt_lerobot import calvin_language
+            from limt_lerobot.tasks import calvin_language
 
             return calvin_language.val_instruction(task)
         return get_task(task).val_instruction

@@ -41,7 +41,7 @@ from limt_lerobot.data import (
     write_stats,
     write_tasks,
 )
-from limt_lerobot.tasks import ALL_TASKS, TARGET_TASKS, get_task
+from limt_lerobot.tasks.registry import ALL_TASKS, TARGET_TASKS, get_task
 
 CHANGED = (TASK_ID_KEY, "next.reward", "next.success")
 

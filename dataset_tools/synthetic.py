@@ -15,8 +15,8 @@ import numpy as np
 
 from dataset_tools.annotate import annotate
 from dataset_tools.calvin_format import write_frame, write_split_meta
-from limt_lerobot import scene as S
-from limt_lerobot.tasks import get_task
+from limt_lerobot.tasks import scene as S
+from limt_lerobot.tasks.registry import get_task
 
 # task -> (scene index, from, to); lights also move their switch/button joint
 _MOVES = {

@@ -43,7 +43,7 @@ except ImportError:  # pragma: no cover
 class EvalCommandConfig:
     """``limt eval``: success with an instruction set; without ``--policy.path`` a random policy.
 
-    ``instructions``: ``train``, ``dev``, ``test`` (limt_lerobot.tasks: the development set is for every choice
+    ``instructions``: ``train``, ``dev``, ``test`` (limt_lerobot.tasks.registry: the development set is for every choice
     of recipe, lever and checkpoint, the test set for final tables only), ``val`` (the one validation
     instruction per task, the default as before), or a JSON file ``{task: [instruction, ...]}``. A set other than
     ``train`` that shares an instruction with the policy's training instructions is refused, naming them, unless
@@ -90,7 +90,7 @@ def run_eval(cfg: EvalCommandConfig) -> dict:
     """``limt eval``: writes ``OUTPUT/eval.json`` (and the task-switching figure); returns its content."""
     from lerobot.utils.random_utils import set_seed
 
-    from limt_lerobot.evaluation import (
+    from limt_lerobot.evaluation.rollouts import (
         PolicyActor,
         RandomActor,
         evaluate_policy,
@@ -98,7 +98,7 @@ def run_eval(cfg: EvalCommandConfig) -> dict:
         load_policy,
         task_switching,
     )
-    from limt_lerobot.tasks import INSTRUCTION_SPLITS, TARGET_TASKS
+    from limt_lerobot.tasks.registry import INSTRUCTION_SPLITS, TARGET_TASKS
 
     if cfg.env is None:
         raise ValueError("limt eval needs an env: --env.type=limt_playtable")
@@ -199,7 +199,7 @@ def _argv(prog: str, args: list[str]):
 def _draccus(fn, config_cls, prog: str, args: list[str]):
     from lerobot.utils.utils import init_logging
 
-    from limt_lerobot.evaluation import ensure_plugins
+    from limt_lerobot.evaluation.rollouts import ensure_plugins
 
     init_logging()
     ensure_plugins()  # registers --policy.type=limt and --env.type=limt_playtable
@@ -243,11 +243,11 @@ def _main(argv: list[str] | None = None) -> int:
         _draccus(run_eval, EvalCommandConfig, "limt eval", rest)
         return 0
     if cmd == "experiment":
-        from limt_lerobot import experiment
+        from limt_lerobot.runs import experiment
 
         return experiment.main(rest)
     if cmd == "demo":
-        from limt_lerobot import demo
+        from limt_lerobot.runs import demo
 
         return demo.main(rest)
     if cmd == "scripted-demo":

@@ -1,5 +1,5 @@
 """The ``limt`` console script: :func:`limt_lerobot.cli.main` in a process started with the malloc settings
-of :data:`limt_lerobot.phases.MALLOC_SETTINGS`.
+of :data:`limt_lerobot.runs.phases.MALLOC_SETTINGS`.
 
 glibc reads them only at start, and ``limt experiment`` / ``limt train-online`` run their online phases in
 this process, so the script restarts itself once (before anything heavy is imported) when they are missing.
@@ -12,7 +12,7 @@ import os
 import sys
 from pathlib import Path
 
-from limt_lerobot.phases import with_malloc_settings
+from limt_lerobot.runs.phases import with_malloc_settings
 
 
 def main() -> int:

@@ -3,7 +3,7 @@
 From one pretrained checkpoint (tokenizer and world model frozen; default: the one
 studies/offline_learning.py leaves), a fresh actor-critic is trained on the training play data through the
 policy's own loss (``forward`` in the actor-critic stage with ``cache_dataset``: imagination from start states
-of the batch, directive relabeling, behaviour cloning; ``limt_lerobot.training.update_step``) with each
+of the batch, directive relabeling, behaviour cloning; ``limt_lerobot.online.update_step.update_step``) with each
 variant's options, then evaluated
 with the held-out validation instructions (and, for reference, the training ones) on the six target tasks:
 
@@ -45,9 +45,9 @@ VARIANTS = {
 def evaluate(policy, episodes: int, split: str, seed: int = 10_000) -> dict:
     from lerobot.envs.configs import EnvConfig
 
-    from limt_lerobot.evaluation import PolicyActor, TaskEnvs
-    from limt_lerobot.evaluation import evaluate as run_eval
-    from limt_lerobot.tasks import TARGET_TASKS
+    from limt_lerobot.evaluation.rollouts import PolicyActor, TaskEnvs
+    from limt_lerobot.evaluation.rollouts import evaluate as run_eval
+    from limt_lerobot.tasks.registry import TARGET_TASKS
 
     env_cfg = EnvConfig.get_choice_class("limt_playtable")()
     actor = PolicyActor(policy, env_cfg)
@@ -73,7 +73,7 @@ def set_option(config, key: str, value) -> None:
 
 def train_actor_critic(policy, meta, steps: int, batch_size: int, seed: int = 0) -> list[dict]:
     """``steps`` actor-critic updates on random windows of ``meta``'s dataset, through ``policy.forward``."""
-    from limt_lerobot.training import update_step
+    from limt_lerobot.online.update_step import update_step
 
     c = policy.config
     c.cache_dataset = True
@@ -125,7 +125,7 @@ def main(argv=None) -> int:
 
     import lerobot_policy_limt  # noqa: F401
     from lerobot_policy_limt import LIMTPolicy
-    from limt_lerobot.evaluation import ensure_plugins
+    from limt_lerobot.evaluation.rollouts import ensure_plugins
 
     ensure_plugins()
     out = Path(args.out)

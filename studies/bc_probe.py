@@ -50,9 +50,9 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     torch.manual_seed(0)
 
-    from limt_lerobot import scene as S
     from limt_lerobot.envs.playtable import make_playtable_env
-    from limt_lerobot.tasks import ALL_TASKS, TARGET_TASKS, task_index
+    from limt_lerobot.tasks import scene as S
+    from limt_lerobot.tasks.registry import ALL_TASKS, TARGET_TASKS, task_index
 
     x, tid, a = load(Path(args.train))
     xh, tidh, ah = load(Path(args.heldout))

@@ -52,8 +52,8 @@ DEV_SEED, DEV_EPISODES = 777, 10
 def dev_success(path: Path) -> dict:
     from lerobot.envs.configs import EnvConfig
 
-    from limt_lerobot.evaluation import PolicyActor, TaskEnvs, ensure_plugins, evaluate, load_policy
-    from limt_lerobot.tasks import TARGET_TASKS
+    from limt_lerobot.evaluation.rollouts import PolicyActor, TaskEnvs, ensure_plugins, evaluate, load_policy
+    from limt_lerobot.tasks.registry import TARGET_TASKS
 
     ensure_plugins()
     env_cfg = EnvConfig.get_choice_class("limt_playtable")()
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     ap.add_argument("--demo", type=Path, required=True, help="a finished `limt demo --out` folder")
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench" / "demo_online_recipe")
     args = ap.parse_args(argv)
-    from limt_lerobot.tasks import TARGET_TASKS
+    from limt_lerobot.tasks.registry import TARGET_TASKS
 
     pre = args.demo / "pretrain" / "checkpoints" / "last" / "pretrained_model"
     args.out.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,7 @@
 2. pretrains with LeRobot's own trainer: ``lerobot-train --config_path=configs/cpu.json`` (tokenizer ->
    world model with relabeling -> filtered -> actor-critic with behaviour cloning);
 3. measures every stage on the held-out episodes against its baseline
-   (``limt_lerobot.diagnostics``) and writes JSON and a PNG of a decoded imagined trajectory.
+   (``limt_lerobot.evaluation.diagnostics``) and writes JSON and a PNG of a decoded imagined trajectory.
 
     .venv/bin/python studies/offline_learning.py [--episodes 300] [--steps N] [--out outputs/studies/offline_learning]
 
@@ -118,7 +118,7 @@ def main(argv=None) -> int:
 
     import lerobot_policy_limt  # noqa: F401
     from lerobot_policy_limt import LIMTPolicy
-    from limt_lerobot.diagnostics import full_report
+    from limt_lerobot.evaluation.diagnostics import full_report
 
     torch.manual_seed(0)
     policy = LIMTPolicy.from_pretrained(train_dir / "checkpoints" / "last" / "pretrained_model")

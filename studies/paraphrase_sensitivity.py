@@ -55,8 +55,8 @@ def main(argv=None) -> int:
 
     from lerobot.envs.configs import EnvConfig
 
-    from limt_lerobot.evaluation import PolicyActor, TaskEnvs, ensure_plugins, evaluate, load_policy
-    from limt_lerobot.tasks import TARGET_TASKS, get_task
+    from limt_lerobot.evaluation.rollouts import PolicyActor, TaskEnvs, ensure_plugins, evaluate, load_policy
+    from limt_lerobot.tasks.registry import TARGET_TASKS, get_task
 
     ensure_plugins()
     policy = load_policy(args.policy_path, [f"--{kv}" for kv in args.set])

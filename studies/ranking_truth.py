@@ -1,6 +1,6 @@
 """Does the world model rank the recorded actions above random ones where the simulator does?
 
-``expert_ranked_above_random`` (``limt_lerobot.diagnostics``) compares two imagined returns; it assumes the
+``expert_ranked_above_random`` (``limt_lerobot.evaluation.diagnostics``) compares two imagined returns; it assumes the
 recorded actions truly beat uniform random ones. This bench steps both action sequences in the play table from
 each window's recorded start state (``reset(options={"robot_obs", "scene_obs"})``) and scores them with the
 registry's reward, so every window gets a true ranking beside the imagined one. It reads the target-task windows
@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def true_return(env, task: str, robot_obs, scene_obs, actions, gamma: float) -> float:
     """Discounted registry reward of ``actions`` stepped from a recorded state (the reward of the data: r_t from
     state t+1 against state t)."""
-    from limt_lerobot.rewards import reward_np, task_ids
+    from limt_lerobot.tasks.rewards import reward_np, task_ids
 
     obs, _ = env.reset(options={"task": task, "robot_obs": robot_obs, "scene_obs": scene_obs})
     tid = task_ids([task])[0]
@@ -84,9 +84,9 @@ def score(checkpoint: Path, dev: Path, n: int, seed: int) -> dict:
     import lerobot_policy_limt  # noqa: F401
     from lerobot_policy_limt import LIMTPolicy
     from limt_lerobot.data.keys import IMAGE_KEY, STATE_KEY
-    from limt_lerobot.diagnostics import discounted_return, expert_vs_random, held_out_batch
     from limt_lerobot.envs.playtable import PlayTableEnv
-    from limt_lerobot.tasks import ALL_TASKS
+    from limt_lerobot.evaluation.diagnostics import discounted_return, expert_vs_random, held_out_batch
+    from limt_lerobot.tasks.registry import ALL_TASKS
 
     torch.manual_seed(seed)
     policy = LIMTPolicy.from_pretrained(checkpoint / "pretrained_model")

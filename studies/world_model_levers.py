@@ -2,7 +2,7 @@
 
 Each variant resumes ``lerobot-train`` from the same checkpoint taken at the end of the tokenizer stage (a
 copy, so the source run is untouched), trains ``--wm-steps`` world-model updates with its overrides, and is
-scored by ``limt_lerobot.diagnostics.world_model_report`` on episodes recorded with another seed (``--dev``,
+scored by ``limt_lerobot.evaluation.diagnostics.world_model_report`` on episodes recorded with another seed (``--dev``,
 seed 777 by default). The control variant has no overrides; a checkpoint of the source run at the same update
 count can stand in for it (``--control-checkpoint``).
 
@@ -64,7 +64,7 @@ def score(checkpoint: Path, dev: Path, n: int) -> dict:
 
     import lerobot_policy_limt  # noqa: F401
     from lerobot_policy_limt import LIMTPolicy
-    from limt_lerobot.diagnostics import held_out_batch, world_model_report
+    from limt_lerobot.evaluation.diagnostics import held_out_batch, world_model_report
 
     torch.manual_seed(0)
     policy = LIMTPolicy.from_pretrained(checkpoint / "pretrained_model")

@@ -16,7 +16,7 @@ import torch
 from factories import tiny_limt_fields
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from limt_lerobot.tasks import get_task, task_index
+from limt_lerobot.tasks.registry import get_task, task_index
 
 TASKS = ("open_drawer", "turn_on_led")
 IMG, STATE, SCENE, TID = (
@@ -60,7 +60,7 @@ def make(policy_type: str, size: int = 64, **kw):
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class
 
-    from limt_lerobot.evaluation import ensure_plugins
+    from limt_lerobot.evaluation.rollouts import ensure_plugins
 
     ensure_plugins()
     cls = PreTrainedConfig.get_choice_class(policy_type)
@@ -145,7 +145,7 @@ CASES = {
 # ------------------------------------------------------------------------------------------------ contract
 @pytest.mark.parametrize("case", list(CASES))
 def test_each_baseline_updates_acts_and_reloads(case, tmp_path):
-    from limt_lerobot.evaluation import load_policy, make_policy_processors
+    from limt_lerobot.evaluation.rollouts import load_policy, make_policy_processors
     from limt_lerobot.online.learner import make_learner
 
     policy, t = CASES[case]()
@@ -324,7 +324,7 @@ def test_mtsac_bc_term_clones_the_recorded_actions_it_may_imitate():
 
 def test_mtsac_relabels_goals_with_rewards_from_the_state():
     """A swapped goal gets the registry's reward of the new task, computed from the stored states."""
-    from limt_lerobot.rewards import reward_torch
+    from limt_lerobot.tasks.rewards import reward_torch
 
     policy = make(
         "mtsac", **TINY_SAC, task_weights=(1.0, 0.0), relabel_probability=1.0

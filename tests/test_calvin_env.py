@@ -11,7 +11,7 @@ from lerobot.envs.configs import EnvConfig
 import lerobot_policy_limt  # noqa: F401  (registers the env configs)
 from limt_lerobot.envs import calvin as calvin_mod
 from limt_lerobot.envs.calvin import CALVIN_TASKS, CalvinEnv, CalvinNotInstalledError
-from limt_lerobot.tasks import TARGET_TASKS, get_task
+from limt_lerobot.tasks.registry import TARGET_TASKS, get_task
 
 INSTALL_PHRASES = (
     "git clone --recursive https://github.com/mees/calvin_env.git",
@@ -128,8 +128,8 @@ def test_a_wrong_assets_path_is_named(tmp_path):
 
 
 def test_calvin_instructions_are_calvins_and_held_out():
-    from limt_lerobot import calvin_language as C
-    from limt_lerobot.tasks import task_of_instruction
+    from limt_lerobot.tasks import calvin_language as C
+    from limt_lerobot.tasks.registry import task_of_instruction
 
     for task in CALVIN_TASKS:
         train, val = C.train_instructions(task), C.val_instruction(task)

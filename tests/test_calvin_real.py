@@ -17,11 +17,11 @@ pytestmark = pytest.mark.skipif(
     not calvin_mod.calvin_available(), reason="calvin_env is not installed (make calvin installs it)"
 )
 
-from limt_lerobot import calvin_language  # noqa: E402
-from limt_lerobot import scene as S  # noqa: E402
-from limt_lerobot.geometry import CALVIN_D, PLAYTABLE  # noqa: E402
-from limt_lerobot.rewards import reward_np  # noqa: E402
-from limt_lerobot.tasks import TARGET_TASKS, calvin_instructions_of, get_task, task_index  # noqa: E402
+from limt_lerobot.tasks import calvin_language  # noqa: E402
+from limt_lerobot.tasks import scene as S  # noqa: E402
+from limt_lerobot.tasks.geometry import CALVIN_D, PLAYTABLE  # noqa: E402
+from limt_lerobot.tasks.registry import TARGET_TASKS, calvin_instructions_of, get_task, task_index  # noqa: E402
+from limt_lerobot.tasks.rewards import reward_np  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -261,7 +261,7 @@ def test_limt_eval_lerobot_eval_and_train_online_run_in_calvin_d(tiny_ckpt, tmp_
     from dataset_tools.record_play import record_play
     from limt_lerobot import cli
     from limt_lerobot.data import read_limt_meta
-    from limt_lerobot.evaluation import load_policy_config
+    from limt_lerobot.evaluation.rollouts import load_policy_config
 
     out = tmp_path / "eval"
     assert (
@@ -370,7 +370,7 @@ def test_any_lerobot_policy_trains_on_calvin_d_and_evaluates_there(tmp_path, mon
     from lerobot.scripts.lerobot_eval import eval_main
 
     from dataset_tools.record_play import record_play
-    from limt_lerobot.evaluation import load_policy_config
+    from limt_lerobot.evaluation.rollouts import load_policy_config
 
     data = tmp_path / "calvin_act"
     record_play(data, episodes=2, seed=4, sequence_length=80, progress=False, env="calvin")

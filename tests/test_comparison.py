@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from limt_lerobot.comparison import (
+from limt_lerobot.evaluation.comparison import (
     PAPER_TABLE,
     compare,
     comparison_markdown,

@@ -12,9 +12,9 @@ import sys
 import numpy as np
 import torch
 
-from limt_lerobot import scene as S
 from limt_lerobot.data import keys, schema
 from limt_lerobot.io import atomic_write_json, atomic_write_text
+from limt_lerobot.tasks import scene as S
 
 
 def test_keys_are_lerobots_names():

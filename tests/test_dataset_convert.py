@@ -23,10 +23,10 @@ from dataset_helpers import data_columns, hidden_siblings, load_dataset, source_
 from dataset_tools import convert_calvin as cc
 from dataset_tools.calvin_format import ANN_FILE, frame_path, write_frame, write_split_meta
 from dataset_tools.synthetic import make_synthetic_split
-from limt_lerobot import scene as S
 from limt_lerobot.data import BadInputError, OutputExistsError, resize_image, validate_dataset
-from limt_lerobot.rewards import episode_rewards
-from limt_lerobot.tasks import ALL_TASKS, get_task, task_index
+from limt_lerobot.tasks import scene as S
+from limt_lerobot.tasks.registry import ALL_TASKS, get_task, task_index
+from limt_lerobot.tasks.rewards import episode_rewards
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -12,8 +12,8 @@ from dataset_tools import cli
 from dataset_tools.annotate import annotate
 from dataset_tools.synthetic import scripted_states
 from limt_lerobot.data import episode_table, validate_dataset
-from limt_lerobot.rewards import reward_np
-from limt_lerobot.tasks import ALL_TASKS, PLAY_TASKS, get_task
+from limt_lerobot.tasks.registry import ALL_TASKS, PLAY_TASKS, get_task
+from limt_lerobot.tasks.rewards import reward_np
 
 COLS = [
     "episode_index",

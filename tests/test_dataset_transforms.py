@@ -18,8 +18,8 @@ from dataset_tools.push import PushError, push_dataset
 from dataset_tools.relabel import relabel_dataset
 from dataset_tools.synthetic import make_synthetic_split
 from limt_lerobot.data import BadInputError, episode_table, read_limt_meta, validate_dataset
-from limt_lerobot.rewards import reward_np
-from limt_lerobot.tasks import TARGET_TASKS, get_task, task_index
+from limt_lerobot.tasks.registry import TARGET_TASKS, get_task, task_index
+from limt_lerobot.tasks.rewards import reward_np
 
 COLS = [
     "episode_index",

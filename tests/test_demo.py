@@ -13,8 +13,8 @@ import time
 
 import pytest
 
-from limt_lerobot import demo
-from limt_lerobot.demo import PHASES, POLICIES, DemoError, load_preset, run_demo
+from limt_lerobot.runs import demo
+from limt_lerobot.runs.demo import PHASES, POLICIES, DemoError, load_preset, run_demo
 
 
 @pytest.fixture(scope="module")

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from limt_lerobot import scene as S
 from limt_lerobot.envs import PLAYTABLE_GYM_ID
 from limt_lerobot.envs.playtable import PlayTableEnv
-from limt_lerobot.task_rules import ContactRule
-from limt_lerobot.tasks import PLAY_TASKS, TARGET_TASKS, get_task
+from limt_lerobot.tasks import scene as S
+from limt_lerobot.tasks.registry import PLAY_TASKS, TARGET_TASKS, get_task
+from limt_lerobot.tasks.rules import ContactRule
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from factories import make_tiny_policy
 
-from limt_lerobot.tasks import get_task, task_of_instruction
+from limt_lerobot.tasks.registry import get_task, task_of_instruction
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -46,14 +46,14 @@ class ScriptedActor:
 def env_cfg():
     from lerobot.envs.configs import EnvConfig
 
-    from limt_lerobot.evaluation import ensure_plugins
+    from limt_lerobot.evaluation.rollouts import ensure_plugins
 
     ensure_plugins()
     return EnvConfig.get_choice_class("limt_playtable")()
 
 
 def test_success_detected_within_T_with_validation_instructions(env_cfg):
-    from limt_lerobot.evaluation import RandomActor, TaskEnvs, evaluate
+    from limt_lerobot.evaluation.rollouts import RandomActor, TaskEnvs, evaluate
 
     with TaskEnvs(env_cfg, ("turn_on_led",), 2, split="val", max_steps=15) as envs:
         assert envs.n_envs == 2
@@ -69,7 +69,7 @@ def test_success_detected_within_T_with_validation_instructions(env_cfg):
 
 
 def test_policy_and_random_baseline_per_task(env_cfg):
-    from limt_lerobot.evaluation import PolicyActor, RandomActor, TaskEnvs, evaluate
+    from limt_lerobot.evaluation.rollouts import PolicyActor, RandomActor, TaskEnvs, evaluate
 
     policy = make_tiny_policy()
     tasks = ("open_drawer", "turn_on_led")
@@ -92,7 +92,7 @@ def test_policy_and_random_baseline_per_task(env_cfg):
 
 
 def test_given_instructions_are_cycled_and_scored_per_wording(env_cfg, tmp_path):
-    from limt_lerobot.evaluation import TaskEnvs, evaluate, load_instructions
+    from limt_lerobot.evaluation.rollouts import TaskEnvs, evaluate, load_instructions
 
     led = get_task("turn_on_led")
     texts = [
@@ -124,7 +124,7 @@ def test_given_instructions_are_cycled_and_scored_per_wording(env_cfg, tmp_path)
 
 
 def test_task_switching_writes_strip_and_gif(env_cfg, tmp_path):
-    from limt_lerobot.evaluation import task_switching
+    from limt_lerobot.evaluation.rollouts import task_switching
 
     res = task_switching(
         ScriptedActor(),
@@ -187,7 +187,7 @@ def test_lerobot_eval_runs_a_limt_checkpoint(tiny_ckpt, tmp_path):
     from lerobot.envs.configs import EnvConfig
     from lerobot.scripts.lerobot_eval import eval_main
 
-    from limt_lerobot.evaluation import load_policy_config
+    from limt_lerobot.evaluation.rollouts import load_policy_config
 
     env = EnvConfig.get_choice_class("limt_playtable")(task="turn_on_led", episode_length=3)
     cfg = EvalPipelineConfig(
@@ -202,7 +202,7 @@ def test_lerobot_eval_runs_a_limt_checkpoint(tiny_ckpt, tmp_path):
 
 
 def test_success_curves_and_tsne(tmp_path):
-    from limt_lerobot.viz import plot_instruction_tsne, plot_success_curves
+    from limt_lerobot.evaluation.viz import plot_instruction_tsne, plot_success_curves
 
     hist = [
         {

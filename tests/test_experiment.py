@@ -20,7 +20,7 @@ import pytest
 import torch
 from factories import tiny_limt_fields
 
-from limt_lerobot.tasks import get_task
+from limt_lerobot.tasks.registry import get_task
 
 TASKS = ["open_drawer", "turn_on_led"]
 TINY_LIMT = tiny_limt_fields(
@@ -241,7 +241,7 @@ def test_results_regenerate_from_the_result_files_alone(finished, tmp_path):
 
 
 def test_code_version_is_the_commit_and_marks_changed_code(tmp_path):
-    from limt_lerobot.phases import code_version
+    from limt_lerobot.runs.phases import code_version
 
     assert code_version(tmp_path) is None  # not a git checkout
     git = ["git", "-C", str(tmp_path), "-c", "user.name=t", "-c", "user.email=t@t"]
@@ -267,7 +267,7 @@ def test_constraints_pin_the_packages_a_result_records():
     version installed here: a run on this .venv is a run on the pinned environment."""
     import importlib.metadata as md
 
-    from limt_lerobot.phases import ENVIRONMENT_PACKAGES, REPO_ROOT, environment
+    from limt_lerobot.runs.phases import ENVIRONMENT_PACKAGES, REPO_ROOT, environment
 
     def norm(name):
         return name.lower().replace("_", "-")
@@ -318,7 +318,7 @@ def test_the_imagined_figure_takes_the_first_seed_whose_checkpoint_is_here(finis
 
 
 def test_a_changed_budget_is_refused(finished, tmp_path):
-    from limt_lerobot.experiment import run_experiment
+    from limt_lerobot.runs.experiment import run_experiment
 
     cfg, out, *_ = finished
     raw = json.loads(Path(cfg).read_text())
@@ -334,7 +334,7 @@ def test_a_selection_runs_only_the_named_methods_and_seeds(tmp_path, data_root):
     """``--methods`` / ``--seeds`` run a part of an experiment (one sitting's worth); the rest is left unrun. The part
     run here is MBRL-ST with ``cache_dataset`` end to end (lerobot-train from memory, then the online phase)."""
     from limt_lerobot import cli
-    from limt_lerobot.experiment import run_experiment
+    from limt_lerobot.runs.experiment import run_experiment
 
     methods = [
         {"name": "LIMT", "type": "limt", "policy": TINY_LIMT, "pretrain": {"steps": 2, "batch_size": 2}},
@@ -396,7 +396,7 @@ def test_experiment_logs_each_run_to_wandb(tmp_path, data_root, monkeypatch):
 
 
 def test_config_errors_say_what_is_wrong(tmp_path, data_root):
-    from limt_lerobot.experiment import load_experiment, run_experiment
+    from limt_lerobot.runs.experiment import load_experiment, run_experiment
 
     with pytest.raises(KeyError, match="unknown fields"):
         load_experiment(write_config(tmp_path / "a.json", data_root, methods=[{"name": "X", "typo": 1}]))
@@ -442,7 +442,7 @@ def test_config_errors_say_what_is_wrong(tmp_path, data_root):
 
 
 def test_shipped_experiment_configs_load():
-    from limt_lerobot.experiment import _policy_config, load_experiment
+    from limt_lerobot.runs.experiment import _policy_config, load_experiment
 
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     for name in ("cpu.json", "paper.json"):
@@ -463,7 +463,7 @@ def test_shipped_experiment_configs_load():
 
 
 def test_the_lever_table_reads_what_each_method_got():
-    from limt_lerobot.experiment import LEVER_COLUMNS, _lever_lines, load_experiment, method_levers
+    from limt_lerobot.runs.experiment import LEVER_COLUMNS, _lever_lines, load_experiment, method_levers
 
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     cpu, paper = (load_experiment(root / n) for n in ("cpu.json", "paper.json"))
@@ -492,7 +492,7 @@ def test_the_lever_table_reads_what_each_method_got():
 def test_tsne_without_sklearn_separates_clusters(monkeypatch, tmp_path):
     import builtins
 
-    from limt_lerobot import viz
+    from limt_lerobot.evaluation import viz
 
     real_import = builtins.__import__
 
@@ -532,7 +532,7 @@ def test_tier_a_has_no_departure_and_tier_b_shares_its_levers():
     neither tier reads the simulator's true scene state; one budget per tier."""
     import dataclasses
 
-    from limt_lerobot.experiment import _policy_config, load_experiment, method_levers
+    from limt_lerobot.runs.experiment import _policy_config, load_experiment, method_levers
 
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     a, b = (load_experiment(root / f"tier_{t}.json") for t in "ab")
@@ -580,7 +580,7 @@ def test_tier_b2_is_tier_b_with_a_longer_pretraining():
     """Tier (b)'s rerun in the pinned environment: the same methods, levers and online budget as tier (b), every
     method's pretraining grown to the same 2,405 updates (LIMT's extra ones in the actor-critic stage), and its
     dev-only probe changing one stage of LIMT alone."""
-    from limt_lerobot.experiment import _policy_config, load_experiment, method_levers
+    from limt_lerobot.runs.experiment import _policy_config, load_experiment, method_levers
 
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     b, b2 = load_experiment(root / "tier_b.json"), load_experiment(root / "tier_b2.json")
@@ -608,7 +608,7 @@ def test_tier_b3_is_tier_b2_with_the_probed_world_model_stage():
     """Tier (b) at the budget its dev-only probe tries: tier_b2 with LIMT's world-model stage doubled and every
     method's pretraining grown to the same 2,805 updates; the probe's LIMT runs are this tier's (the same phases,
     so adopting the budget evaluates them on test without training them again)."""
-    from limt_lerobot.experiment import Runner, _policy_config, load_experiment, method_levers
+    from limt_lerobot.runs.experiment import Runner, _policy_config, load_experiment, method_levers
 
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     b2, b3 = load_experiment(root / "tier_b2.json"), load_experiment(root / "tier_b3.json")
@@ -642,9 +642,9 @@ def test_tier_b3_is_tier_b2_with_the_probed_world_model_stage():
 def test_tier_b_in_calvin_d_is_tier_b_in_another_world():
     """Issue 16 item 7: CALVIN D's tier (b) runs tier (b)'s methods with the same levers and budget, in scene D,
     its table on CALVIN's validation directives (the test set there)."""
-    from limt_lerobot.calvin_language import val_instruction
-    from limt_lerobot.experiment import load_experiment, method_levers
-    from limt_lerobot.tasks import calvin_instructions_of as instructions_of
+    from limt_lerobot.runs.experiment import load_experiment, method_levers
+    from limt_lerobot.tasks.calvin_language import val_instruction
+    from limt_lerobot.tasks.registry import calvin_instructions_of as instructions_of
 
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     b, c = load_experiment(root / "tier_b.json"), load_experiment(root / "tier_b_calvin.json")
@@ -665,7 +665,7 @@ def test_tier_b_in_calvin_d_is_tier_b_in_another_world():
 def test_calvin_d_rerun_in_the_pinned_environment_changes_only_its_folders():
     """The pinned-environment rerun of CALVIN D's tier (b) is that tier under another name and folders: every run
     has the fingerprints of tier_b_calvin's, so the two tables differ by the environment alone."""
-    from limt_lerobot.experiment import Runner, load_experiment
+    from limt_lerobot.runs.experiment import Runner, load_experiment
 
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     c, p = load_experiment(root / "tier_b_calvin.json"), load_experiment(root / "tier_b_calvin_pinned.json")
@@ -681,7 +681,7 @@ def test_methods_share_the_pretrained_tokenizer_and_world_model(tmp_path, data_r
     actor-critic (the rest of the same budget); LIMT:nl takes the tokenizer and trains its own world model."""
     from safetensors.torch import load_file
 
-    from limt_lerobot.experiment import PRETRAIN_DONE, Runner, load_experiment, method_levers
+    from limt_lerobot.runs.experiment import PRETRAIN_DONE, Runner, load_experiment, method_levers
 
     tiny = tiny_limt_fields(
         tokenizer_attn_resolutions=[],
@@ -744,9 +744,9 @@ def test_the_claim_tier_has_every_row_and_gives_every_method_its_levers():
     """Issue 37's CALVIN D tier: the paper's rows plus the controls, the front-end to every method that can take
     it (MT-SAC, LC-BC, the BC control), the BC term to all, nothing privileged, the table on the test set
     (CALVIN's validation directives, in no training list)."""
-    from limt_lerobot.calvin_language import CALVIN_TRAIN
-    from limt_lerobot.experiment import load_experiment, method_levers
-    from limt_lerobot.tasks import calvin_instructions_of as instructions_of
+    from limt_lerobot.runs.experiment import load_experiment, method_levers
+    from limt_lerobot.tasks.calvin_language import CALVIN_TRAIN
+    from limt_lerobot.tasks.registry import calvin_instructions_of as instructions_of
 
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     c = load_experiment(root / "claim_calvin.json")

@@ -332,7 +332,7 @@ def test_task_id_encoders_on_instructions_the_registry_does_not_know(play_datase
     observation.task_id: a world-model update (relabeling on) and an actor-critic update. The checkpoint (its
     camera is observation.images.top) then runs in lerobot-eval on the play table, whose env processor names
     its camera observation.images.static, through LeRobot's --rename_map."""
-    from limt_lerobot.tasks import ALL_TASKS, task_of_instruction
+    from limt_lerobot.tasks.registry import ALL_TASKS, task_of_instruction
 
     assert all(task_of_instruction(t) is None for t in CALVIN_TEXT.values())
     feats = {
@@ -434,7 +434,7 @@ def test_a_dataset_without_an_image_or_actions_is_named(drop, named):
 def _calvin_directive(task: str) -> str:
     """CALVIN's own training directive for ``task`` (its annotation files' wording; the registry knows those of the
     CALVIN backend's tasks, not the others': e.g. "go push the red block to the right")."""
-    from limt_lerobot import calvin_language
+    from limt_lerobot.tasks import calvin_language
 
     if task in calvin_language.CALVIN_TRAIN:
         return calvin_language.CALVIN_TRAIN[task][0]
@@ -455,7 +455,7 @@ def test_limt_nl_on_a_converted_calvin_split_with_calvins_strings(tmp_path):
     from dataset_tools.calvin_format import ANN_FILE, write_split_meta
     from dataset_tools.convert_calvin import convert_calvin
     from dataset_tools.synthetic import make_synthetic_split
-    from limt_lerobot.tasks import task_of_instruction
+    from limt_lerobot.tasks.registry import task_of_instruction
 
     split = tmp_path / "training"
     info = make_synthetic_split(split, n_recordings=2, frames_per_recording=200, seed=6, compressed=False)

@@ -9,14 +9,14 @@ import json
 import pytest
 from factories import TINY_LIMT, make_config, policy_on_dataset
 
-from limt_lerobot import calvin_language as C
 from limt_lerobot.data.instructions import (
     check_unseen,
     dataset_instructions,
     normalize_instruction,
     seen_overlap,
 )
-from limt_lerobot.tasks import ALL_TASKS, TARGET_TASKS, calvin_instructions_of, get_task
+from limt_lerobot.tasks import calvin_language as C
+from limt_lerobot.tasks.registry import ALL_TASKS, TARGET_TASKS, calvin_instructions_of, get_task
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

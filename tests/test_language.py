@@ -7,7 +7,7 @@ import os
 import pytest
 import torch
 
-from limt_lerobot.language import (
+from limt_lerobot.models.language import (
     MINILM_DIM,
     InstructionEncoder,
     TaskIdEncoder,
@@ -85,9 +85,9 @@ def test_task_id_encoder_maps_paraphrases_to_one_vector():
 
 
 def test_task_id_encoder_with_task_registry():
-    tasks_mod = pytest.importorskip("limt_lerobot.tasks")
+    tasks_mod = pytest.importorskip("limt_lerobot.tasks.registry")
     names = list(tasks_mod.TARGET_TASKS)
-    enc = TaskIdEncoder(names)  # default mapping: limt_lerobot.tasks.task_of_instruction
+    enc = TaskIdEncoder(names)  # default mapping: limt_lerobot.tasks.registry.task_of_instruction
     task = tasks_mod.get_task(names[0])
     val = getattr(task, "val_instruction", None) or getattr(task, "validation_instruction", None)
     instructions = list(task.train_instructions)[:2] + ([val] if val else [])
@@ -109,8 +109,8 @@ def test_instruction_protocol_sets_are_disjoint_and_unseen():
     """Issue 16's protocol: per target task >= 2 development instructions (the validation one first) and >= 2
     test instructions, none of them a training paraphrase of any task or one of CALVIN's directives; in
     CALVIN D the test instruction is CALVIN's validation directive."""
-    from limt_lerobot import calvin_language
-    from limt_lerobot.tasks import (
+    from limt_lerobot.tasks import calvin_language
+    from limt_lerobot.tasks.registry import (
         ALL_TASKS,
         TARGET_TASKS,
         calvin_instructions_of,

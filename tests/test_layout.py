@@ -149,3 +149,58 @@ def test_no_import_cycle_inside_the_method_not_even_through_a_function():
 def test_the_cycle_finder_finds_a_loop_through_a_function():
     graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
     assert import_cycles(graph) == [["a", "b", "c"]]
+
+
+# The method's packages, bottom up: each imports only the ones below it (leaf utilities at the bottom, the
+# commands at the top). A new package gets a place here, or this test names it.
+LAYERS = (
+    ("io", "safe_pickle"),
+    ("tasks",),
+    ("data",),
+    ("models",),
+    ("envs",),
+    ("evaluation",),
+    ("online",),
+    ("runs",),
+    ("cli", "console"),
+)
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    rank = {name: i for i, layer in enumerate(LAYERS) for name in layer}
+
+    def part(module: str) -> str | None:
+        parts = module.split(".")
+        return parts[1] if len(parts) > 1 else None
+
+    bad = []
+    for mod, targets in sorted(graph.items()):
+        src = part(mod)
+        if src is None:
+            continue
+        if src not in rank:
+            bad.append(f"{mod}: package {src!r} has no place in LAYERS")
+            continue
+        for t in sorted(targets):
+            dst = part(t)
+            if dst is not None and dst != src and rank.get(dst, -1) > rank[src]:
+                bad.append(f"{mod} imports {t}, a layer above it")
+    return bad
+
+
+def test_the_method_is_layered_bottom_up():
+    """tasks (the domain) < data < models < envs < evaluation < online < runs < the commands, counting the
+    imports inside functions."""
+    assert not upward_imports(module_graph("limt_lerobot")), "\n".join(
+        upward_imports(module_graph("limt_lerobot"))
+    )
+
+
+def test_the_layer_check_sees_an_upward_import():
+    graph = {
+        "limt_lerobot.tasks.registry": {"limt_lerobot.online.trainer"},
+        "limt_lerobot.online.trainer": set(),
+    }
+    assert upward_imports(graph) == [
+        "limt_lerobot.tasks.registry imports limt_lerobot.online.trainer, a layer above it"
+    ]

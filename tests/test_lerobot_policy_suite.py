@@ -25,7 +25,7 @@ from lerobot.policies.factory import get_policy_class, make_policy_config, make_
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
 import lerobot_policy_limt  # noqa: F401  (registers limt and the baselines)
-from limt_lerobot.tasks import get_task
+from limt_lerobot.tasks.registry import get_task
 
 POLICIES = ["limt", "mtsac", "mbrl_st", "lcbc"]
 CAMERA = "observation.images.laptop"

@@ -7,7 +7,7 @@ from importlib.metadata import entry_points
 
 import pytest
 
-from limt_lerobot.phases import MALLOC_SETTINGS, offline_env, with_malloc_settings
+from limt_lerobot.runs.phases import MALLOC_SETTINGS, offline_env, with_malloc_settings
 
 pytestmark = pytest.mark.skipif(
     "GLIBC_TUNABLES" not in with_malloc_settings({}), reason="glibc tunables only"

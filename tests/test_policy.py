@@ -19,7 +19,12 @@ from safetensors.torch import load_file
 import lerobot_policy_limt  # noqa: F401  (registers the plugin)
 from lerobot_policy_limt import LIMTPolicy
 from lerobot_policy_limt.hub import HubUnreachableError, push_checkpoint
-from limt_lerobot.diagnostics import action_by_instruction, collate, tokenizer_report, window_dataset
+from limt_lerobot.evaluation.diagnostics import (
+    action_by_instruction,
+    collate,
+    tokenizer_report,
+    window_dataset,
+)
 
 BIN = Path(sys.executable).parent
 
@@ -328,7 +333,7 @@ def test_instruction_snap_maps_to_training_paraphrases(snap_by, need):
     """instruction_snap: training paraphrases map to themselves; held-out instructions map to some training
     paraphrase, of the right task for at least 5 of the 6 target tasks by mean cosine (measured: all but
     close_drawer) and for all 6 with the classifier."""
-    from limt_lerobot.tasks import PLAY_TASKS, TARGET_TASKS, get_task, task_of_instruction
+    from limt_lerobot.tasks.registry import PLAY_TASKS, TARGET_TASKS, get_task, task_of_instruction
 
     policy = LIMTPolicy(tiny_config(instruction_snap=True, instruction_snap_by=snap_by))
     plain = LIMTPolicy(tiny_config())
@@ -352,7 +357,7 @@ def test_ac_instruction_prototype_one_vector_per_task():
     """ac_instruction_prototype: every training paraphrase of a task, and its held-out instruction (through the
     classifier), give the actor-critic the same vector, the mean of the task's paraphrase embeddings; tasks
     get different vectors; the world model's embedding is untouched; off, the actor-critic reads MiniLM."""
-    from limt_lerobot.tasks import TARGET_TASKS, get_task
+    from limt_lerobot.tasks.registry import TARGET_TASKS, get_task
 
     policy = LIMTPolicy(tiny_config(ac_instruction_prototype=True, instruction_snap_by="classifier"))
     plain = LIMTPolicy(tiny_config())
@@ -378,7 +383,7 @@ def test_ac_instruction_prototype_one_vector_per_task():
 def test_world_model_report_ranks_per_task_over_the_same_windows(play_dataset):
     """The diagnostics' expert-versus-random ranking, split per task: the per-task windows add up to the ranked
     windows and their window-weighted ranking is the pooled one (the breakdown the bench reads per task)."""
-    from limt_lerobot.diagnostics import world_model_report
+    from limt_lerobot.evaluation.diagnostics import world_model_report
 
     torch.manual_seed(0)
     cfg = tiny_config()

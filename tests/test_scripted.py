@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from limt_lerobot import scene as S
 from limt_lerobot.envs.playtable import PlayTableEnv
 from limt_lerobot.envs.scripted import ScriptedController
-from limt_lerobot.tasks import TARGET_TASKS
+from limt_lerobot.tasks import scene as S
+from limt_lerobot.tasks.registry import TARGET_TASKS
 
 MAX_STEPS = 120  # generous: the controller needs about 10-45 steps per target task
 

@@ -6,10 +6,19 @@ import numpy as np
 import pytest
 import torch
 
-from limt_lerobot import scene as S
-from limt_lerobot.geometry import GEOMETRIES
-from limt_lerobot.rewards import BETA_B, BETA_C, F_S, reward_np, reward_torch, task_ids
-from limt_lerobot.task_rules import (
+from limt_lerobot.tasks import scene as S
+from limt_lerobot.tasks.geometry import GEOMETRIES
+from limt_lerobot.tasks.registry import (
+    ALL_TASKS,
+    CALVIN_ONLY_TASKS,
+    PLAY_TASKS,
+    TARGET_TASKS,
+    get_task,
+    task_index,
+    task_of_instruction,
+)
+from limt_lerobot.tasks.rewards import BETA_B, BETA_C, F_S, reward_np, reward_torch, task_ids
+from limt_lerobot.tasks.rules import (
     LIFT_HEIGHT,
     PUSH_DISTANCE,
     ROTATE_DEGREES,
@@ -19,15 +28,6 @@ from limt_lerobot.task_rules import (
     LightRule,
     PushRule,
     RotateRule,
-)
-from limt_lerobot.tasks import (
-    ALL_TASKS,
-    CALVIN_ONLY_TASKS,
-    PLAY_TASKS,
-    TARGET_TASKS,
-    get_task,
-    task_index,
-    task_of_instruction,
 )
 
 

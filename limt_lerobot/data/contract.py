@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from limt_lerobot import scene as S
+from limt_lerobot.tasks import scene as S
 from limt_lerobot.data.errors import BadInputError
 from limt_lerobot.data.keys import (
     ACTION_KEY,
@@ -54,9 +54,9 @@ from limt_lerobot.data.keys import (
     SUCCESS_KEY,
     TASK_ID_KEY,
 )
-from limt_lerobot.geometry import get_geometry
+from limt_lerobot.tasks.geometry import get_geometry
 from limt_lerobot.io import json_default
-from limt_lerobot.tasks import ALL_TASKS
+from limt_lerobot.tasks.registry import ALL_TASKS
 
 FPS = S.CONTROL_HZ  # 30
 LIMT_META = "meta/limt.json"

@@ -9,7 +9,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from limt_lerobot import scene as S
+from limt_lerobot.tasks import scene as S
 from limt_lerobot.data.keys import (
     ACTION_KEY,
     DONE_KEY,
@@ -23,8 +23,8 @@ from limt_lerobot.data.keys import (
     TASK_ID_KEY,
     TASK_KEY,
 )
-from limt_lerobot.rewards import reward_np
-from limt_lerobot.tasks import ALL_TASKS, get_task
+from limt_lerobot.tasks.rewards import reward_np
+from limt_lerobot.tasks.registry import ALL_TASKS, get_task
 
 
 @dataclass

@@ -16,8 +16,8 @@ from pathlib import Path
 from limt_lerobot.data.contract import task_names_of
 from limt_lerobot.data.keys import TASK_ID_KEY
 from limt_lerobot.data.readers import data_files, read_columns
-from limt_lerobot.instruction_text import normalize_instruction
-from limt_lerobot.tasks import task_of_instruction
+from limt_lerobot.tasks.instruction_text import normalize_instruction
+from limt_lerobot.tasks.registry import task_of_instruction
 
 __all__ = [
     "SeenInstructionsError",

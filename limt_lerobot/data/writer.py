@@ -28,7 +28,7 @@ from limt_lerobot.data.schema import (
     write_tasks,
 )
 from limt_lerobot.data.stats import aggregate_stats, image_stats, numeric_stats, write_stats
-from limt_lerobot.geometry import get_geometry
+from limt_lerobot.tasks.geometry import get_geometry
 
 PNG_COMPRESS_LEVEL = 1  # lossless either way; LeRobot's 6 is slower for somewhat smaller files
 # Changes when the direct writer's output changes (it is part of sharded jobs' fingerprints).

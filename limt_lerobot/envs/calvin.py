@@ -13,7 +13,7 @@ evaluation and the online loop treat both alike:
 * ``reset(options={"task": ...})`` draws a start state in which the task is feasible by the task
   registry's ``Task.feasible`` in scene D's geometry (rejection sampling over the fixture joints, lights
   consistent with the switch, blocks on scene D's surfaces, robot at CALVIN's neutral evaluation pose);
-* instructions are CALVIN's own (``limt_lerobot.calvin_language``): a training directive per episode, or the
+* instructions are CALVIN's own (``limt_lerobot.tasks.calvin_language``): a training directive per episode, or the
   validation directive with ``instruction_split="test"`` (the paper's evaluation); ``"dev"`` draws this
   project's development instructions of the task and ``"val"`` is the first of them (never the test set);
 * ``info["is_success"]`` and the reward (1.0 on successful steps) come from the registry's success rule
@@ -38,9 +38,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from limt_lerobot import scene as S
-from limt_lerobot import tasks as task_registry
-from limt_lerobot.geometry import CALVIN_D
+from limt_lerobot.tasks import registry as task_registry
+from limt_lerobot.tasks import scene as S
+from limt_lerobot.tasks.geometry import CALVIN_D
 
 GYM_ID = "limt/Calvin-v0"
 DEFAULT_MAX_EPISODE_STEPS = 360  # CALVIN's EP_LEN
@@ -243,7 +243,7 @@ class CalvinEnv(gym.Env):
     calvin_env checkout's ``data/`` or ``$CALVIN_ENV_DATA``), ``use_egl``, ``render_size`` (the static
     camera's resolution; default ``image_size``, 200 renders CALVIN's native view and box-resizes it) and
     ``sim`` (an already built ``PlayTableSimEnv``-like object). Instructions are CALVIN's own directives
-    (``limt_lerobot.calvin_language``).
+    (``limt_lerobot.tasks.calvin_language``).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": S.CONTROL_HZ}

@@ -15,17 +15,17 @@ a workspace box and to ``max_target_lead`` (metres / radians) around the measure
 arm pushing against a fixture cannot wind the target up far out of sight of the observation.
 
 Observations: ``pixels`` (H, W, 3) uint8, ``agent_pos`` (7,) = ``robot_obs[:7]``, ``robot_obs`` (15,)
-and ``scene_obs`` (24,) in CALVIN's layouts (``limt_lerobot.scene``). ``info`` carries
+and ``scene_obs`` (24,) in CALVIN's layouts (``limt_lerobot.tasks.scene``). ``info`` carries
 ``is_success`` (the task registry's predicate on the state at the episode start or the last
 ``set_task`` and the current state) and ``task`` (the canonical task name).
 
 The reward is 1.0 on steps where the task has succeeded (the paper's rewards live in
-``limt_lerobot.rewards``); the episode terminates at the first success unless
+``limt_lerobot.tasks.rewards``); the episode terminates at the first success unless
 ``terminate_on_success=False`` (play recording). The arm's IK is PyBullet's null-space IK towards
 CALVIN's neutral joints; at those joints this Panda's TCP is 3.5 cm higher than CALVIN's
 longer-finger one, so ``robot_obs[7:14]`` and the TCP pose relate as for this robot, not CALVIN's.
 
-The world geometry is built from the numbers in ``limt_lerobot.scene``; the contact points there are
+The world geometry is built from the numbers in ``limt_lerobot.tasks.scene``; the contact points there are
 where the scripted controller and the rewards put the TCP. Generated URDFs (the low-poly Panda, the
 desk) are cached in ``$LIMT_CACHE_DIR/playtable`` or a per-user temp folder, never in the tree.
 """
@@ -45,10 +45,10 @@ import pybullet_data
 from gymnasium import spaces
 from pybullet_utils.bullet_client import BulletClient
 
-from limt_lerobot import scene as S
-from limt_lerobot import tasks as task_registry
 from limt_lerobot.io import atomic_write_text
-from limt_lerobot.task_rules import Rule, StartDraw
+from limt_lerobot.tasks import registry as task_registry
+from limt_lerobot.tasks import scene as S
+from limt_lerobot.tasks.rules import Rule, StartDraw
 
 GYM_ID = "limt/PlayTable-v0"
 DEFAULT_MAX_EPISODE_STEPS = 360  # CALVIN's EP_LEN
@@ -477,10 +477,10 @@ class PlayTableEnv(gym.Env):
     """Gymnasium env of the play table; see the module docstring.
 
     Args:
-        task: canonical task name from ``limt_lerobot.tasks.PLAY_TASKS`` (default ``open_drawer``).
+        task: canonical task name from ``limt_lerobot.tasks.registry.PLAY_TASKS`` (default ``open_drawer``).
         image_size: side of the square static-camera image (64 = the paper's input; 200 = CALVIN's).
         render_mode: only ``"rgb_array"`` (``render()`` returns the last camera frame).
-        instruction_split: which instructions an episode draws from (``limt_lerobot.tasks``): ``"train"``
+        instruction_split: which instructions an episode draws from (``limt_lerobot.tasks.registry``): ``"train"``
             (a random training paraphrase per episode), ``"dev"`` / ``"test"`` (a random development / test
             instruction per episode) or ``"val"`` (the one validation instruction, the first of ``dev``).
         terminate_on_success: end the episode (``terminated=True``) at the first successful step.

@@ -1,7 +1,7 @@
 """Scripted controller of the play table: performs every play task from any state.
 
 ``ScriptedController`` is a waypoint state machine on privileged state (``robot_obs`` and
-``scene_obs`` from the observation): from the task's rule (``limt_lerobot.task_rules``: which door
+``scene_obs`` from the observation): from the task's rule (``limt_lerobot.tasks.rules``: which door
 and which way, which light, which block to push) it plans phases (prepare the gripper, clear
 upwards, approach above the contact point, make contact, push / pull / lift / press until the scene
 shows the effect, release, retreat). Waypoints follow the scene (a drawer handle moves with the
@@ -32,11 +32,11 @@ from typing import Callable
 
 import numpy as np
 
-from limt_lerobot import scene as S
-from limt_lerobot import tasks as task_registry
 from limt_lerobot.envs.playtable import DEFAULT_MAX_TARGET_LEAD, WORKSPACE_HIGH, WORKSPACE_LOW
-from limt_lerobot.geometry import Geometry, get_geometry
-from limt_lerobot.task_rules import DoorRule, LightRule, PushRule
+from limt_lerobot.tasks import registry as task_registry
+from limt_lerobot.tasks import scene as S
+from limt_lerobot.tasks.geometry import Geometry, get_geometry
+from limt_lerobot.tasks.rules import DoorRule, LightRule, PushRule
 
 OPEN, CLOSE = 1.0, -1.0
 FINGER_HALF_X = 0.026  # closed finger pair, half extent along the closing direction (world x)
@@ -79,7 +79,7 @@ def _block_half_x(name: str, yaw: float) -> float:
 
 
 class ScriptedController:
-    """Waypoint expert for the play tasks (``limt_lerobot.tasks.PLAY_TASKS``); see the module docstring.
+    """Waypoint expert for the play tasks (``limt_lerobot.tasks.registry.PLAY_TASKS``); see the module docstring.
 
     Args:
         noise_std: standard deviation of Gaussian noise added to the 6 motion dimensions (in action
@@ -87,7 +87,7 @@ class ScriptedController:
         seed: seed of the noise generator.
         gain: proportional gain (1 = cover the whole error in one step when not saturated).
         max_attempts: how many times a plan is run before ``done`` is set without success.
-        geometry: the environment's positions (``limt_lerobot.geometry``; default the play table's).
+        geometry: the environment's positions (``limt_lerobot.tasks.geometry``; default the play table's).
         max_target_lead / workspace: the env's rule for its internal target pose (the play table clips the
             target to ``workspace`` and to ``max_target_lead`` around the TCP; CALVIN's robot does neither:
             pass ``None`` for both).

@@ -24,7 +24,7 @@ from tqdm.auto import tqdm
 
 from limt_lerobot.envs.playtable import DEFAULT_MAX_EPISODE_STEPS, PlayTableEnv
 from limt_lerobot.envs.scripted import ScriptedController
-from limt_lerobot.tasks import TARGET_TASKS
+from limt_lerobot.tasks.registry import TARGET_TASKS
 
 STRIP_FRAMES = 8
 STRIP_SIZE = 200

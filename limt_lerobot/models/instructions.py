@@ -21,8 +21,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
-from limt_lerobot.language import MINILM_DIM, InstructionEncoder, TaskIdEncoder
-from limt_lerobot.tasks import ALL_TASKS, PLAY_TASKS, get_task, task_index, task_of_instruction
+from limt_lerobot.models.language import MINILM_DIM, InstructionEncoder, TaskIdEncoder
+from limt_lerobot.tasks.registry import ALL_TASKS, PLAY_TASKS, get_task, task_index, task_of_instruction
 
 ENCODERS = ("minilm", "task_id")
 SNAP_RULES = ("mean_cosine", "classifier")

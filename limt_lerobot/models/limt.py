@@ -24,7 +24,6 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from limt_lerobot import scene as S
 from limt_lerobot.models.actor_critic import ActorCritic, BCBatch, ImaginedBatch
 from limt_lerobot.models.imagination import ImagineOutput, imagine, open_loop_policy
 from limt_lerobot.models.instructions import (
@@ -35,8 +34,9 @@ from limt_lerobot.models.instructions import (
 )
 from limt_lerobot.models.tokenizer import Tokenizer
 from limt_lerobot.models.world_model import WorldModel
-from limt_lerobot.rewards import reward_torch
-from limt_lerobot.tasks import task_index
+from limt_lerobot.tasks import scene as S
+from limt_lerobot.tasks.registry import task_index
+from limt_lerobot.tasks.rewards import reward_torch
 
 STAGES = ("tokenizer", "world_model", "filtered", "actor_critic", "online")
 SCENE_PROBE_DIMS = 6  # the articulated part of scene_state: drawer, slider, button, switch, lightbulb, LED

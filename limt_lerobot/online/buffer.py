@@ -26,7 +26,7 @@ rewriting the whole dataset. Each chunk is a plain LeRobot dataset (``LeRobotDat
 it), and ``export()`` merges the live episodes into one with LeRobot's ``aggregate_datasets``.
 
 Episodes follow the data contract: ``limt_lerobot.data.episode_frames`` computes ``next.reward`` with
-``limt_lerobot.rewards`` (the paper's R_b / R_c of the episode's task), ``next.success`` with the task
+``limt_lerobot.tasks.rewards`` (the paper's R_b / R_c of the episode's task), ``next.success`` with the task
 registry's rule from the episode's first frame, ``observation.task_id`` and the instruction as LeRobot's
 ``task`` (the contract's only implementation, shared with ``dataset_tools``).
 """
@@ -47,7 +47,7 @@ import numpy as np
 
 from limt_lerobot.data import pid_alive
 from limt_lerobot.io import atomic_write_json
-from limt_lerobot.tasks import get_task, task_index
+from limt_lerobot.tasks.registry import get_task, task_index
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +79,7 @@ class OnlineEpisode:
 
     @classmethod
     def from_rollout(cls, r, **info) -> "OnlineEpisode":
-        """A recorded rollout (``limt_lerobot.evaluation.Rollout``) as an episode; ``info`` after its seed."""
+        """A recorded rollout (``limt_lerobot.evaluation.rollouts.Rollout``) as an episode; ``info`` after its seed."""
         return cls(
             r.images,
             r.robot_obs,
@@ -144,7 +144,7 @@ class OnlineBuffer:
         image_size: side of the stored square images (64, the paper's input).
         repo_id: LeRobot repo id prefix of the chunks (default ``local/<root name>``).
         video: store images as video (LeRobot ``video`` features) instead of PNG images.
-        geometry: the env's geometry (``limt_lerobot.geometry``), whose positions the rewards use.
+        geometry: the env's geometry (``limt_lerobot.tasks.geometry``), whose positions the rewards use.
     """
 
     def __init__(
@@ -163,7 +163,7 @@ class OnlineBuffer:
         self.image_size = int(image_size)
         self.repo_id = repo_id or f"local/{self.root.name}"
         self.video = bool(video)
-        from limt_lerobot.geometry import get_geometry
+        from limt_lerobot.tasks.geometry import get_geometry
 
         self.geometry = get_geometry(geometry).name
         (self.root / CHUNKS_DIR).mkdir(parents=True, exist_ok=True)
@@ -508,7 +508,7 @@ def _write_chunk_meta(
     """``meta/limt.json`` of a chunk: the common fields of every project dataset plus the episodes' tasks."""
     from limt_lerobot.data import FORMAT_VERSION as LIMT_FORMAT
     from limt_lerobot.data import FPS, IMAGE_KEY, LIMT_META, REWARD_RULE, TASK_ID_KEY
-    from limt_lerobot.tasks import ALL_TASKS
+    from limt_lerobot.tasks.registry import ALL_TASKS
 
     per_task: dict[str, int] = {}
     for ep in episodes:

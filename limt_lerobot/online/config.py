@@ -116,7 +116,7 @@ def resolve(cfg: TrainOnlineConfig, policy_cfg) -> Resolved:
             v = getattr(policy_cfg, name, None)
         return PAPER_DEFAULTS[name] if v is None else v
 
-    from limt_lerobot.tasks import TARGET_TASKS, get_task
+    from limt_lerobot.tasks.registry import TARGET_TASKS, get_task
 
     tasks = tuple(cfg.tasks or getattr(policy_cfg, "target_tasks", None) or TARGET_TASKS)
     for t in tasks:
@@ -136,7 +136,7 @@ def resolve(cfg: TrainOnlineConfig, policy_cfg) -> Resolved:
     for name in ("n_rollout", "episode_steps", "steps_per_epoch", "batch_size", "n_max", "eval_steps"):
         if getattr(r, name) < 1:
             raise ValueError(f"{name} must be >= 1, got {getattr(r, name)}")
-    from limt_lerobot.tasks import INSTRUCTION_SPLITS
+    from limt_lerobot.tasks.registry import INSTRUCTION_SPLITS
 
     if cfg.eval_instructions not in INSTRUCTION_SPLITS:
         raise ValueError(

@@ -46,7 +46,7 @@ class Learner:
         return None if v is None else float(v)
 
     def update(self, batch: dict) -> dict:
-        from limt_lerobot.training import update_step
+        from limt_lerobot.online.update_step import update_step
 
         return update_step(self.policy, self.optimizer, batch, self.clip, self.scheduler)
 
@@ -68,7 +68,7 @@ class Learner:
 
     def actor(self, env_cfg, preprocessor=None, postprocessor=None, sample: bool = False):
         """An ``act(raw_obs, instructions) -> (N, 7)`` actor on the policy (``sample``: draw actions)."""
-        from limt_lerobot.evaluation import PolicyActor
+        from limt_lerobot.evaluation.rollouts import PolicyActor
 
         return PolicyActor(self.policy, env_cfg, preprocessor, postprocessor, sample=sample)
 

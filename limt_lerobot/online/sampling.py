@@ -35,9 +35,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from limt_lerobot.data.frame_memory import FRAME_ID_KEY, FrameMemory, concat_batches
 from limt_lerobot.data.keys import IMITATE_KEY
 from limt_lerobot.data.readers import ImitateFlags
-from limt_lerobot.frame_memory import FRAME_ID_KEY, FrameMemory, concat_batches
 from limt_lerobot.online.buffer import OnlineBuffer
 
 log = logging.getLogger(__name__)
@@ -169,7 +169,7 @@ class MixtureSampler:
         policy_config: the policy's ``PreTrainedConfig`` (its delta indices give the online windows).
         p_max: maximum online share; ``n_max`` comes from the buffer.
         seed: seed of the sampler's own generator (episode, start and mixture draws).
-        in_memory: hold every source's frames in memory (decoded once; ``limt_lerobot.frame_memory``) and name each
+        in_memory: hold every source's frames in memory (decoded once; ``limt_lerobot.data.frame_memory``) and name each
             window frame in ``FRAME_ID_KEY``; the same batches as reading them from disk, for the same draws.
     """
 

@@ -125,7 +125,7 @@ class OnlineTrainer:
         its processors and learner, reopen the buffer and build the sampler."""
         from lerobot.utils.random_utils import set_seed
 
-        from limt_lerobot.evaluation import (
+        from limt_lerobot.evaluation.rollouts import (
             ensure_plugins,
             load_policy,
             load_policy_config,
@@ -234,7 +234,7 @@ class OnlineTrainer:
     def open_envs(self) -> None:
         """The collection envs (training instructions) and, with ``eval_episodes``, the evaluation envs
         (held-out instructions), with the actors that drive them."""
-        from limt_lerobot.evaluation import TaskEnvs, split_counts
+        from limt_lerobot.evaluation.rollouts import TaskEnvs, split_counts
 
         cfg, res = self.cfg, self.res
         per_task_max = max(split_counts(res.n_rollout, len(res.tasks)))
@@ -306,7 +306,7 @@ class OnlineTrainer:
 
     def start(self) -> None:
         """Epoch 0 of a fresh run: the pretrained policy (and the random baseline) evaluated, checkpoint 0."""
-        from limt_lerobot.evaluation import RandomActor
+        from limt_lerobot.evaluation.rollouts import RandomActor
 
         cfg = self.cfg
         self.progress(epoch=0, phase="eval", step=self.step)
@@ -369,7 +369,7 @@ class OnlineTrainer:
     def collect(self, epoch: int, times: dict) -> dict | None:
         """``n_rollout`` rollouts with the training instructions into the buffer; per-task rollout success. An
         epoch whose rollouts reached the buffer before an interruption keeps them."""
-        from limt_lerobot.evaluation import run_rollouts, split_counts
+        from limt_lerobot.evaluation.rollouts import run_rollouts, split_counts
 
         res = self.res
         t0 = time.perf_counter()
@@ -445,7 +445,7 @@ class OnlineTrainer:
     def evaluate(self, actor, desc: str) -> dict | None:
         """``eval_episodes`` rollouts per task with the held-out instructions from the run's fixed start states
         (None without evaluation envs)."""
-        from limt_lerobot.evaluation import evaluate
+        from limt_lerobot.evaluation.rollouts import evaluate
 
         if self.eval_envs is None:
             return None
@@ -484,7 +484,7 @@ class OnlineTrainer:
         return {"config": self.doc_config, "random_baseline": self.baseline, "history": self.history}
 
     def write_metrics(self) -> dict:
-        from limt_lerobot.viz import plot_success_curves
+        from limt_lerobot.evaluation.viz import plot_success_curves
 
         doc = self.metrics_doc()
         atomic_write_json(self.out / METRICS_FILE, doc)

@@ -13,13 +13,13 @@ import torch.nn as nn
 import torch.nn.functional as F
 from torch import Tensor
 
-from limt_lerobot import scene as S
+from limt_lerobot.data.features import batch_tasks
 from limt_lerobot.data.keys import IMAGE_KEY, IMITATE_KEY, REWARD_KEY, SCENE_KEY, STATE_KEY, TASK_ID_KEY
+from limt_lerobot.data.processing import resize_images
 from limt_lerobot.data.readers import ImitateFlags
-from limt_lerobot.features import batch_tasks
 from limt_lerobot.models.actor_critic import ResidualMLP
 from limt_lerobot.models.instructions import InstructionFrontEnd, LanguageConfig
-from limt_lerobot.processing import resize_images
+from limt_lerobot.tasks import scene as S
 
 __all__ = [
     "ConvEncoder",
@@ -43,7 +43,7 @@ __all__ = [
 # ------------------------------------------------------------------------------------------------ instructions
 def batch_task_ids(batch: dict, device=None) -> Tensor:
     """(B,) task ids: registry ids from ``observation.task_id`` or the instructions, else LeRobot's task_index
-    (``limt_lerobot.features.batch_tasks``, which also says which of the two they are)."""
+    (``limt_lerobot.data.features.batch_tasks``, which also says which of the two they are)."""
     return batch_tasks(batch, device).ids
 
 

@@ -16,9 +16,9 @@ class FeatureInputs:
 
     @property
     def inputs(self):
-        """Camera key, state / action sizes read from the features (``limt_lerobot.features.resolve_inputs``): one
+        """Camera key, state / action sizes read from the features (``limt_lerobot.data.features.resolve_inputs``): one
         camera (``image_key`` or the first visual feature), the state and the action, any sizes."""
-        from limt_lerobot.features import resolve_inputs
+        from limt_lerobot.data.features import resolve_inputs
 
         return resolve_inputs(self, self.method_name, self.image_key)
 

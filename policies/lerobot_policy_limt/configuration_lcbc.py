@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 
-from limt_lerobot.tasks import TARGET_TASKS
+from limt_lerobot.tasks.registry import TARGET_TASKS
 
 from .config_inputs import FeatureInputs, front_end_lever
 

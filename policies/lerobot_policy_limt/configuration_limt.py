@@ -22,14 +22,14 @@ from draccus.parsers import decoding as _draccus_decoding
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 
+from limt_lerobot.data.features import InputSpec, resolve_inputs
 from limt_lerobot.data.keys import STATE_KEY
-from limt_lerobot.features import InputSpec, resolve_inputs
 from limt_lerobot.models.actor_critic import ActorCriticConfig
 from limt_lerobot.models.instructions import LanguageConfig
 from limt_lerobot.models.limt import SCENE_PROBE_DIMS, STAGES, PlanningConfig
 from limt_lerobot.models.tokenizer import TokenizerConfig
 from limt_lerobot.models.world_model import WorldModelConfig
-from limt_lerobot.tasks import TARGET_TASKS, TASK_WEIGHTS
+from limt_lerobot.tasks.registry import TARGET_TASKS, TASK_WEIGHTS
 
 from .config_inputs import check_cache_dataset
 
@@ -223,7 +223,7 @@ class LIMTConfig(PreTrainedConfig):
         super().__post_init__()
         check_cache_dataset(self, "LIMT")
         self.planning.check(self.horizon)
-        from limt_lerobot.geometry import get_geometry
+        from limt_lerobot.tasks.geometry import get_geometry
 
         get_geometry(self.reward_geometry)  # a ValueError names the known geometries
         if len(self.task_weights) != len(self.target_tasks):

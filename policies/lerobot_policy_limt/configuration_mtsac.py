@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 
-from limt_lerobot.tasks import TARGET_TASKS, TASK_WEIGHTS
+from limt_lerobot.tasks.registry import TARGET_TASKS, TASK_WEIGHTS
 
 from .config_inputs import FeatureInputs, check_cache_dataset, front_end_lever
 

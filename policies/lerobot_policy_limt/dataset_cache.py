@@ -3,7 +3,7 @@
 ``lerobot-train`` decodes H + 1 PNG frames of every windowed key per sample and the policy re-tokenizes
 them on every update; on 2 CPU cores that costs more than the update. With the cache, LeRobot's loader
 reads one frame per sample (the config's delta indices are None) and the policy rebuilds each sample's
-window from memory by its ``index`` (``limt_lerobot.frame_memory``: padded at episode ends exactly as LeRobot
+window from memory by its ``index`` (``limt_lerobot.data.frame_memory``: padded at episode ends exactly as LeRobot
 pads). Batches that name their frames (``FRAME_ID_KEY``: these windows, and the online sampler's) get their
 tokens from a per-frame cache, reused while the tokenizer does not change.
 """
@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from limt_lerobot.data.frame_memory import FRAME_ID_KEY, FrameMemory
 from limt_lerobot.data.keys import ACTION_KEY, IMITATE_KEY, REWARD_KEY, STATE_KEY, TASK_ID_KEY
-from limt_lerobot.frame_memory import FRAME_ID_KEY, FrameMemory
 
 
 class DatasetWindows:

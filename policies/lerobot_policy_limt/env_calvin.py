@@ -30,7 +30,7 @@ from limt_lerobot.envs.calvin import (
     require_calvin_env,
     resolve_data_path,
 )
-from limt_lerobot.tasks import ALL_TASKS, TARGET_TASKS
+from limt_lerobot.tasks.registry import ALL_TASKS, TARGET_TASKS
 
 from .env_playtable import PlayTableEnvConfig
 

@@ -33,7 +33,7 @@ from limt_lerobot.envs.playtable import GYM_ID, make_playtable_env
 
 
 def _target_tasks() -> tuple[str, ...]:
-    from limt_lerobot.tasks import TARGET_TASKS
+    from limt_lerobot.tasks.registry import TARGET_TASKS
 
     return TARGET_TASKS
 
@@ -76,12 +76,12 @@ class PlayTableEnvConfig(EnvConfig):
 
     @property
     def reward_geometry(self) -> str:
-        """Whose positions the rewards of this env's transitions use (``limt_lerobot.geometry``)."""
+        """Whose positions the rewards of this env's transitions use (``limt_lerobot.tasks.geometry``)."""
         return "playtable"
 
     def task_names(self) -> tuple[str, ...]:
         """The canonical task names this config evaluates (one vector env each)."""
-        from limt_lerobot.tasks import PLAY_TASKS
+        from limt_lerobot.tasks.registry import PLAY_TASKS
 
         if self.task in (None, "", "multi"):
             names = _target_tasks() if self.task == "multi" else ("open_drawer",)

@@ -9,9 +9,9 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
 from limt_lerobot.data import ImitateFlags, check_training_dataset
-from limt_lerobot.features import batch_tasks
+from limt_lerobot.data.features import batch_tasks
+from limt_lerobot.data.processing import resize_images
 from limt_lerobot.models.actor_critic import TanhNormal
-from limt_lerobot.processing import resize_images
 
 from .baseline_common import (
     STATE_KEY,

@@ -17,10 +17,10 @@ from safetensors.torch import load_file
 from torch import Tensor
 
 from limt_lerobot.data import ImitateFlags, check_training_dataset
+from limt_lerobot.data.features import batch_tasks, relabel_unavailable
 from limt_lerobot.data.keys import IMITATE_KEY, REWARD_KEY, STATE_KEY, TASK_ID_KEY, TASK_INDEX_KEY
-from limt_lerobot.features import batch_tasks, relabel_unavailable
+from limt_lerobot.data.processing import resize_images
 from limt_lerobot.models.limt import STAGES, LIMTBatch, LIMTModel
-from limt_lerobot.processing import resize_images
 
 from .config_inputs import adopt_dataset_instructions
 from .configuration_limt import LIMTConfig

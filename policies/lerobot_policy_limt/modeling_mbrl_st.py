@@ -6,8 +6,8 @@ import torch.nn as nn
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
-from limt_lerobot.features import batch_tasks
-from limt_lerobot.tasks import task_index, task_of_instruction
+from limt_lerobot.data.features import batch_tasks
+from limt_lerobot.tasks.registry import task_index, task_of_instruction
 
 from .baseline_common import observation_inputs
 from .config_inputs import adopt_dataset_instructions

@@ -18,12 +18,12 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
 from limt_lerobot.data import ImitateFlags, check_training_dataset
-from limt_lerobot.features import batch_tasks
+from limt_lerobot.data.features import batch_tasks
+from limt_lerobot.data.processing import resize_images
 from limt_lerobot.models.actor_critic import TanhNormal
 from limt_lerobot.models.instructions import relabel_goals, relabel_targets
-from limt_lerobot.processing import resize_images
-from limt_lerobot.rewards import reward_torch
-from limt_lerobot.tasks import task_index
+from limt_lerobot.tasks.registry import task_index
+from limt_lerobot.tasks.rewards import reward_torch
 
 from .baseline_common import (
     REWARD_KEY,

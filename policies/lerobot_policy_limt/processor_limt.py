@@ -13,7 +13,7 @@ from typing import Any
 import torch
 from lerobot.processor import PolicyAction, PolicyProcessorPipeline
 
-from limt_lerobot.processing import make_pre_post_processors
+from limt_lerobot.data.processing import make_pre_post_processors
 
 from .configuration_limt import LIMTConfig
 

@@ -1,5 +1,5 @@
 """Pre/post-processors for MBRL-ST: LeRobot's default pipeline (rename, batch, device, normalise) with the
-camera resized to the policy's input resolution (``limt_lerobot.processing``).
+camera resized to the policy's input resolution (``limt_lerobot.data.processing``).
 
 The normalisation mapping is IDENTITY throughout (as LIMT's): actions are already in [-1, 1] and the policy
 standardises proprioception itself with the dataset statistics it keeps as buffers.
@@ -7,7 +7,7 @@ standardises proprioception itself with the dataset statistics it keeps as buffe
 
 from __future__ import annotations
 
-from limt_lerobot.processing import make_pre_post_processors
+from limt_lerobot.data.processing import make_pre_post_processors
 
 from .configuration_mbrl_st import MBRLSTConfig
 

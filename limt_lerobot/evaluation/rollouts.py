@@ -29,7 +29,7 @@ from typing import Protocol
 
 import numpy as np
 
-from limt_lerobot.tasks import TARGET_TASKS, get_task
+from limt_lerobot.tasks.registry import TARGET_TASKS, get_task
 
 log = logging.getLogger(__name__)
 
@@ -559,7 +559,7 @@ def load_instructions(path) -> dict[str, list[str]]:
     """A JSON file of ``{task: [instruction, ...]}`` -> that dict; a clear error names what is wrong where."""
     import json
 
-    from limt_lerobot.tasks import ALL_TASKS
+    from limt_lerobot.tasks.registry import ALL_TASKS
 
     path = Path(path)
     try:
@@ -685,7 +685,7 @@ def task_switching(
         ],
     }
     if out is not None:
-        from limt_lerobot import viz
+        from limt_lerobot.evaluation import viz
 
         out = Path(out)
         segs = [(g.task, g.instruction, g.success, g.frames) for g in episodes[0]]

@@ -20,8 +20,8 @@ from typing import ClassVar, Literal
 
 import numpy as np
 
-from limt_lerobot import scene as S
-from limt_lerobot.geometry import Geometry
+from limt_lerobot.tasks import scene as S
+from limt_lerobot.tasks.geometry import Geometry
 
 # CALVIN's thresholds
 DOOR_THRESHOLDS = {"drawer": 0.12, "slider": 0.15}

@@ -7,14 +7,14 @@ and the paper use). The validation file is the one of f924b49 / c7051d2 ("valida
 different from training annotations"): no validation directive is a training directive, so the training lists
 are kept whole and the validation directives are the CALVIN test set.
 
-Splits in CALVIN D (``limt_lerobot.tasks.calvin_instructions_of``): ``train`` CALVIN's training directives, ``test`` its validation
+Splits in CALVIN D (``limt_lerobot.tasks.registry.calvin_instructions_of``): ``train`` CALVIN's training directives, ``test`` its validation
 directive, ``dev`` this project's development wordings (in none of CALVIN's lists), ``val`` the first of them,
 as in the play table.
 """
 
 from __future__ import annotations
 
-from limt_lerobot.instruction_text import normalize_instruction
+from limt_lerobot.tasks.instruction_text import normalize_instruction
 
 CALVIN_TRAIN: dict[str, tuple[str, ...]] = {
     "open_drawer": (

@@ -34,7 +34,7 @@ def fingerprint(*parts) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-REPO_ROOT = Path(__file__).resolve().parents[1]  # the project checkout (configs/, results/ live here)
+REPO_ROOT = Path(__file__).resolve().parents[2]  # the project checkout (configs/, results/ live here)
 CODE_PATHS = ("limt_lerobot", "policies", "dataset_tools", "configs")  # what a run's numbers depend on
 
 

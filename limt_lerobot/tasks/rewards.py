@@ -12,7 +12,7 @@ other state, so it equals CALVIN's "toggled since the start" rule.
 
 Both backends evaluate the same table of per-task coefficients (``RewardTable``), so a batch may mix
 tasks (relabeling) and numpy and torch give the same values. The goal poses g are an environment's
-(``geometry``: ``"playtable"`` by default, ``"calvin_d"`` for CALVIN's scene D; ``limt_lerobot.geometry``).
+(``geometry``: ``"playtable"`` by default, ``"calvin_d"`` for CALVIN's scene D; ``limt_lerobot.tasks.geometry``).
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from limt_lerobot import scene as S
-from limt_lerobot.geometry import get_geometry
-from limt_lerobot.tasks import ALL_TASKS, get_task
+from limt_lerobot.tasks import scene as S
+from limt_lerobot.tasks.geometry import get_geometry
+from limt_lerobot.tasks.registry import ALL_TASKS, get_task
 
 F_S = (1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.0)
 BETA_B = 10.0

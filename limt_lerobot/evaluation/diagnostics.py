@@ -27,7 +27,7 @@ import torch
 
 from limt_lerobot.data.keys import IMAGE_KEY, REWARD_KEY, STATE_KEY
 from limt_lerobot.models.imagination import imagine, open_loop_policy
-from limt_lerobot.tasks import TARGET_TASKS, get_task
+from limt_lerobot.tasks.registry import TARGET_TASKS, get_task
 
 
 def window_dataset(root, horizon: int, repo_id: str | None = None, episodes=None):
@@ -270,7 +270,7 @@ def expert_vs_random(policy, batch, tokens, proprio_n, lang, step_valid, seed: i
 
 def _ranking_by_task(task_ids, ret_exp, ret_rnd, true_exp) -> dict:
     """Per task of the windows (the instruction they are scored with): the expert-vs-random ranking and returns."""
-    from limt_lerobot.tasks import ALL_TASKS
+    from limt_lerobot.tasks.registry import ALL_TASKS
 
     out = {}
     for tid in sorted(set(task_ids.tolist())):

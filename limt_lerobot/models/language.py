@@ -218,10 +218,10 @@ class InstructionEncoder:
 
 def _default_instruction_to_task() -> Callable[[str], str]:
     try:
-        from limt_lerobot.tasks import task_of_instruction
+        from limt_lerobot.tasks.registry import task_of_instruction
     except ImportError as exc:
         raise RuntimeError(
-            "TaskIdEncoder needs instruction_to_task, or limt_lerobot.tasks.task_of_instruction "
+            "TaskIdEncoder needs instruction_to_task, or limt_lerobot.tasks.registry.task_of_instruction "
             f"(could not import it: {exc})"
         ) from exc
     return task_of_instruction
@@ -232,7 +232,7 @@ class TaskIdEncoder:
 
     ``task_names`` fixes the ids: task ``task_names[i]`` encodes as ``i + first_id`` repeated ``dim``
     times. ``instruction_to_task`` maps an instruction to its task name (default: the task registry's
-    ``limt_lerobot.tasks.task_of_instruction``, imported on first use). A text that is itself a task name
+    ``limt_lerobot.tasks.registry.task_of_instruction``, imported on first use). A text that is itself a task name
     maps to that task, so all paraphrases of one task encode to the same vector.
     """
 

@@ -4,7 +4,7 @@ LeRobot fills ``config.input_features`` / ``output_features`` from the dataset; 
 their inputs from there, as LeRobot's own policies do:
 
 * one camera: ``image_key`` when the config names one, else the first visual feature (any size: images are
-  resized to the tokenizer's resolution by the preprocessor, ``limt_lerobot.processing``);
+  resized to the tokenizer's resolution by the preprocessor, ``limt_lerobot.data.processing``);
 * ``observation.state`` of any size: the proprio token input (LeRobot's ``robot_state_feature``);
 * ``action`` of any size.
 
@@ -26,9 +26,9 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from limt_lerobot import scene as S
+from limt_lerobot.tasks import scene as S
 from limt_lerobot.data.keys import REWARD_KEY, SCENE_KEYS, STATE_KEY, TASK_ID_KEY, TASK_INDEX_KEY
-from limt_lerobot.tasks import ALL_TASKS, task_index, task_of_instruction
+from limt_lerobot.tasks.registry import ALL_TASKS, task_index, task_of_instruction
 
 REGISTRY_STATE_DIM = S.PROPRIO_DIM  # 7: what the registry's rewards read from the state
 SCENE_DIM = S.SCENE_OBS_DIM  # 24

@@ -14,7 +14,7 @@ batch) and the evaluation (validation instructions).
   decide them; their rewards have a distance term and, where one scene value measures progress, a
   progress term.
 
-Each task holds its rule object (``limt_lerobot.task_rules``: door, light, push, rotate, lift or
+Each task holds its rule object (``limt_lerobot.tasks.rules``: door, light, push, rotate, lift or
 contact), which decides success (CALVIN's semantics, relative to the state at the start of the episode
 or at the last task switch), feasibility from a start state and the play table's start-state draw; the
 env and the scripted controller read the rule, not the task's name.
@@ -27,11 +27,11 @@ from typing import Literal
 
 import numpy as np
 
-from limt_lerobot import calvin_language
-from limt_lerobot import scene as S
-from limt_lerobot.geometry import GEOMETRIES, Geometry, get_geometry
-from limt_lerobot.instruction_text import normalize_instruction
-from limt_lerobot.task_rules import (
+from limt_lerobot.tasks import calvin_language
+from limt_lerobot.tasks import scene as S
+from limt_lerobot.tasks.geometry import GEOMETRIES, Geometry, get_geometry
+from limt_lerobot.tasks.instruction_text import normalize_instruction
+from limt_lerobot.tasks.rules import (
     DOOR_THRESHOLDS,
     NO_STATE_RULE,
     ContactRule,
@@ -90,7 +90,7 @@ class Task:
         return self.rewards["playtable"]
 
     def reward_in(self, geometry: str | Geometry | None = None) -> RewardSpec:
-        """The reward with goal poses in ``geometry``'s positions (``limt_lerobot.geometry``)."""
+        """The reward with goal poses in ``geometry``'s positions (``limt_lerobot.tasks.geometry``)."""
         return self.rewards[get_geometry(geometry).name]
 
     def success(self, start_scene_obs: np.ndarray, scene_obs: np.ndarray) -> bool:
@@ -513,7 +513,7 @@ def task_index(name: str) -> int:
 
 def task_of_instruction(text: str) -> str | None:
     """Task name of one of this registry's instructions (training or held-out) or of one of CALVIN's own
-    directives for the CALVIN backend's tasks (``limt_lerobot.calvin_language``), else None; compared after
+    directives for the CALVIN backend's tasks (``limt_lerobot.tasks.calvin_language``), else None; compared after
     ``normalize_instruction``."""
     return _BY_INSTRUCTION.get(normalize_instruction(text)) or calvin_language.task_of(text)
 

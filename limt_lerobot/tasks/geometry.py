@@ -7,7 +7,7 @@ and its longer-finger Panda put them elsewhere. A :class:`Geometry` holds one en
 ``GEOMETRIES`` names each one, and a dataset records the name its rewards were computed with
 (``meta/limt.json`` ``reward_geometry``).
 
-* ``playtable``: the play table's own numbers (``limt_lerobot.scene``, which ``envs/playtable.py`` builds).
+* ``playtable``: the play table's own numbers (``limt_lerobot.tasks.scene``, which ``envs/playtable.py`` builds).
 * ``calvin_d``: CALVIN's scene D, measured once from calvin_env's simulator (commit 797142c) by ray casts against
   the collision geometry of the table's drawer, slide, button and switch links and the robot's finger links;
   ``tests/test_calvin_real.py::test_calvin_geometry_matches_the_sim_and_zeroes_the_distance_term`` casts the
@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from limt_lerobot import scene as S
+from limt_lerobot.tasks import scene as S
 
 
 @dataclass(frozen=True)
@@ -81,7 +81,7 @@ PLAYTABLE = Geometry(
     switch_press_offset=(0.0, 0.0, 0.017),
     block_areas=dict(S.BLOCK_AREAS),
     push_start_areas=dict(S.PUSH_START_AREAS),
-    source="limt_lerobot/scene.py (the play table is built from these numbers)",
+    source="limt_lerobot/tasks/scene.py (the play table is built from these numbers)",
 )
 
 # CALVIN's scene D (calvin_env 797142c, global_scaling 0.8), measured from the sim's collision geometry (ray casts

@@ -76,7 +76,7 @@ class FrameMemory:
                     if img.max() > 1.5:
                         img = img / 255.0
                     if image_size is not None and img.shape[-1] != image_size:
-                        from limt_lerobot.processing import resize_images
+                        from limt_lerobot.data.processing import resize_images
 
                         img = resize_images(img, image_size).clamp(0, 1)
                     parts[k].append((img * 255).round().to(torch.uint8))

@@ -14,10 +14,10 @@ Phases (each a command a user can run by hand; the report lists them as run):
    offline policy;
 4. ``online``: ``limt train-online`` from the offline policy into ``OUT/online``;
 5. ``evaluate``: the random policy, the pretrained and the final checkpoint, each with the held-out
-   validation instructions from the same start states (``limt_lerobot.evaluation.evaluate_policy``):
+   validation instructions from the same start states (``limt_lerobot.evaluation.rollouts.evaluate_policy``):
    ``OUT/eval/{random,pretrained,final}.json``;
 6. ``report``: ``OUT/report.md`` (success per task and multi-task, wall time per phase, the commands) and
-   ``OUT/success_curves.png`` (``limt_lerobot.viz``).
+   ``OUT/success_curves.png`` (``limt_lerobot.evaluation.viz``).
 
 The budget knobs (episodes, steps, epochs, rollouts) are one ``DemoPreset``: ``configs/demo.json`` (the
 default, sized for about 30 minutes on 2 cores) or ``configs/demo_<name>.json`` (``tiny``: the test's).
@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from limt_lerobot.io import atomic_write_json
-from limt_lerobot.phases import (
+from limt_lerobot.runs.phases import (
     REPO_ROOT,
     Phase,
     PhaseError,
@@ -115,7 +115,7 @@ class DemoPreset:
     description: str = ""
 
     def __post_init__(self):
-        from limt_lerobot.tasks import get_task
+        from limt_lerobot.tasks.registry import get_task
 
         for name in (
             "episodes",
@@ -150,7 +150,7 @@ class DemoPreset:
 
     @property
     def task_list(self) -> tuple[str, ...]:
-        from limt_lerobot.tasks import TARGET_TASKS
+        from limt_lerobot.tasks.registry import TARGET_TASKS
 
         return tuple(self.tasks or TARGET_TASKS)
 
@@ -477,7 +477,7 @@ class Demo:
         import torch
         from lerobot.envs.configs import EnvConfig
 
-        from limt_lerobot.evaluation import (
+        from limt_lerobot.evaluation.rollouts import (
             PolicyActor,
             RandomActor,
             ensure_plugins,
@@ -532,7 +532,7 @@ class Demo:
 
     # ------------------------------------------------------------ 6. report
     def _report(self) -> Path:
-        from limt_lerobot.viz import plot_success_curves
+        from limt_lerobot.evaluation.viz import plot_success_curves
 
         p = self.preset
         evals = {n: json.loads(self._eval_file(n).read_text()) for n in POLICIES}

@@ -19,12 +19,12 @@ For every seed, then every method (so that a partial experiment already compares
 
 After each run ``results.md`` / ``results.json`` are rewritten (methods x tasks + multi-task success of the
 final checkpoint on ``table_set``, mean +- std over the finished seeds, with the budget; the paper's table
-beside it, its orderings tested and the LIMT / MT-SAC:raw ratio from ``limt_lerobot.comparison``; success by
+beside it, its orderings tested and the LIMT / MT-SAC:raw ratio from ``limt_lerobot.evaluation.comparison``; success by
 instruction set), with ``success_by_task.png`` (success over env steps per task, bands over seeds),
 ``success_per_task.png`` (final per-task bars), ``tsne_instructions.png`` (MiniLM embeddings of the training,
 development and test instructions) and ``imagined_trajectories.png`` (a LIMT checkpoint's imagination under its
 actor, decoded to images; ``imagined_open_loop.png`` beside it: open loop with recorded actions, from
-``limt_lerobot.diagnostics``). A ``results_dir`` outside ``output_dir`` gets a copy of ``results.md``.
+``limt_lerobot.evaluation.diagnostics``). A ``results_dir`` outside ``output_dir`` gets a copy of ``results.md``.
 
 The config (JSON; relative paths are relative to the config file) -- see ``configs/experiments/cpu.json``::
 
@@ -68,9 +68,9 @@ from pathlib import Path
 import numpy as np
 from lerobot.configs.default import WandBConfig
 
-from limt_lerobot.comparison import compare, comparison_markdown
+from limt_lerobot.evaluation.comparison import compare, comparison_markdown
 from limt_lerobot.io import atomic_write_json, atomic_write_text
-from limt_lerobot.phases import (
+from limt_lerobot.runs.phases import (
     Phase,
     PhaseError,
     PhaseRunner,
@@ -208,7 +208,7 @@ def _resolve_path(value: str | None, base: Path) -> Path | None:
 
 def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> Experiment:
     """Read and check an experiment config; errors name the field and what to write instead."""
-    from limt_lerobot.tasks import TARGET_TASKS, get_task
+    from limt_lerobot.tasks.registry import TARGET_TASKS, get_task
 
     path = Path(path).absolute()
     try:
@@ -345,7 +345,7 @@ def load_experiment(path: str | Path, output_dir: str | Path | None = None) -> E
             raw.get("output_dir") or f"outputs/experiments/{raw.get('name') or path.stem}", base
         )
     )
-    from limt_lerobot.tasks import INSTRUCTION_SPLITS
+    from limt_lerobot.tasks.registry import INSTRUCTION_SPLITS
 
     eval_sets = tuple(raw.get("eval_sets") or ())
     bad = [x for x in eval_sets if x not in INSTRUCTION_SPLITS]
@@ -398,7 +398,7 @@ def _check_dataset(root: Path, what: str) -> None:
 def _config_class(policy_type: str):
     from lerobot.configs.policies import PreTrainedConfig
 
-    from limt_lerobot.evaluation import ensure_plugins
+    from limt_lerobot.evaluation.rollouts import ensure_plugins
 
     ensure_plugins()
     return PreTrainedConfig.get_choice_class(policy_type)
@@ -420,8 +420,8 @@ def _policy_config(method: Method, exp: Experiment, seed: int, **extra):
     import draccus
     from lerobot.configs.policies import PreTrainedConfig
 
-    from limt_lerobot.evaluation import ensure_plugins
-    from limt_lerobot.tasks import TARGET_TASKS, TASK_WEIGHTS
+    from limt_lerobot.evaluation.rollouts import ensure_plugins
+    from limt_lerobot.tasks.registry import TARGET_TASKS, TASK_WEIGHTS
 
     ensure_plugins()
     cls = PreTrainedConfig.get_choice_class(method.type)
@@ -448,7 +448,7 @@ def _dataset_meta(root: Path):
 
 def _save_start(policy, dest: Path, dataset_stats) -> None:
     """Weights, config and processors of a start checkpoint, written to ``dest`` atomically."""
-    from limt_lerobot.evaluation import make_policy_processors
+    from limt_lerobot.evaluation.rollouts import make_policy_processors
 
     tmp = dest.with_name(f".{dest.name}.{os.getpid()}.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
@@ -467,7 +467,7 @@ def shared_start(method: Method, exp: Experiment, seed: int, source: Path, dest:
     import torch
     from lerobot.policies.factory import make_policy
 
-    from limt_lerobot.evaluation import load_policy
+    from limt_lerobot.evaluation.rollouts import load_policy
 
     cfg = _policy_config(method, exp, seed)
     meta = _dataset_meta(exp.offline)
@@ -486,7 +486,7 @@ def fresh_checkpoint(
     import torch
     from lerobot.policies.factory import make_policy
 
-    from limt_lerobot.evaluation import load_policy
+    from limt_lerobot.evaluation.rollouts import load_policy
 
     limt = None
     extra = {}
@@ -653,14 +653,14 @@ class Runner:
         """The experiment's env as a LeRobot ``EnvConfig`` (its registries loaded)."""
         from lerobot.envs.configs import EnvConfig
 
-        from limt_lerobot.evaluation import ensure_plugins
+        from limt_lerobot.evaluation.rollouts import ensure_plugins
 
         ensure_plugins()  # the env and policy registries (limt_playtable, limt, the baselines)
         fields = dict(self.exp.env)
         return EnvConfig.get_choice_class(fields.pop("type", "limt_playtable"))(**fields)
 
     def online(self, method: Method, seed: int, start: Path, random_baseline: bool) -> dict:
-        from limt_lerobot.evaluation import load_policy_config
+        from limt_lerobot.evaluation.rollouts import load_policy_config
         from limt_lerobot.online.config import OfflineDatasetConfig, TrainOnlineConfig
         from limt_lerobot.online.trainer import train_online
 
@@ -777,7 +777,7 @@ class Runner:
     def final_by_set(self, checkpoint: Path, seed: int, online_final: dict | None) -> dict:
         """The final checkpoint's evaluation on each of ``eval_sets`` (the online phase's own final evaluation
         stands for its split), from the run's fixed start states."""
-        from limt_lerobot.evaluation import PolicyActor, evaluate_policy, load_policy
+        from limt_lerobot.evaluation.rollouts import PolicyActor, evaluate_policy, load_policy
         from limt_lerobot.online.trainer import EVAL_SEED_OFFSET
 
         out = {online_final["split"]: online_final} if online_final else {}
@@ -989,7 +989,7 @@ class Runner:
         return doc
 
     def figures(self, got: dict, curves: dict, random_row: dict | None, table: dict | None = None) -> dict:
-        from limt_lerobot import viz
+        from limt_lerobot.evaluation import viz
 
         exp, figs = self.exp, {}
         if curves:
@@ -1308,9 +1308,9 @@ def _results_markdown(exp: Experiment, doc: dict) -> str:
 # ------------------------------------------------------------------------------------------------ figures
 def tsne_figure(tasks, out: Path, seed: int = 0) -> Path:
     """MiniLM embeddings of every training, development and test instruction of ``tasks``, in 2-d."""
-    from limt_lerobot import viz
+    from limt_lerobot.evaluation import viz
     from limt_lerobot.models.instructions import registry_encoder
-    from limt_lerobot.tasks import get_task
+    from limt_lerobot.tasks.registry import get_task
 
     texts, labels, splits = [], [], []
     for t in tasks:
@@ -1339,12 +1339,12 @@ def imagined_figures(
     With ``open_loop_out`` also the diagnostics' open-loop figure (recorded actions, recorded frames beside)."""
     import torch
 
-    from limt_lerobot import viz
+    from limt_lerobot.data.features import batch_tasks
     from limt_lerobot.data.keys import IMAGE_KEY, STATE_KEY
-    from limt_lerobot.diagnostics import held_out_batch, world_model_report
-    from limt_lerobot.evaluation import load_policy
-    from limt_lerobot.features import batch_tasks
-    from limt_lerobot.tasks import get_task, task_index
+    from limt_lerobot.evaluation import viz
+    from limt_lerobot.evaluation.diagnostics import held_out_batch, world_model_report
+    from limt_lerobot.evaluation.rollouts import load_policy
+    from limt_lerobot.tasks.registry import get_task, task_index
 
     policy = load_policy(ckpt, device="cpu")
     policy.eval()

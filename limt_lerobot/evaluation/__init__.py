@@ -1,0 +1,1 @@
+"""Measuring policies: rollouts and success, learning diagnostics, the paper's comparisons, figures."""

@@ -1,0 +1,1 @@
+"""The domain: tasks, their instructions and success rules, the scene's facts, the paper's rewards."""
