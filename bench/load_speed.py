@@ -150,7 +150,7 @@ def cpu_policy(config_path: Path, dataset_stats: dict | None):
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.factory import get_policy_class
 
-    from limt_lerobot.evaluation.rollouts import ensure_plugins
+    from limt_lerobot.factory import ensure_plugins
 
     ensure_plugins()
     top = json.loads(Path(config_path).read_text())
@@ -189,7 +189,7 @@ def measure_train_step(
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         import lerobot_policy_limt  # noqa: F401
-        from limt_lerobot.evaluation.rollouts import make_policy_processors
+        from limt_lerobot.factory import make_policy_processors
     except ImportError as exc:
         return None, {"why": f"the LIMT policy does not import ({exc})"}
     if not config_path.is_file():

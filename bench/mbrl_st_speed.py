@@ -33,11 +33,12 @@ FILTERED_STEPS = 2
 
 def train_config(method_name: str, dataset: Path, out: Path, n: int, cache: bool) -> dict:
     """tier (a)'s lerobot-train config of ``method_name`` with every stage cut to ``n`` updates."""
-    from limt_lerobot.runs.experiment import _encode_policy, _policy_config, load_experiment
+    from limt_lerobot.runs.experiment.resolve import load_experiment
+    from limt_lerobot.runs.experiment.starts import encode_policy, policy_config
 
     exp = load_experiment(ROOT / "configs" / "experiments" / "tier_a.json")
     method = exp.method(method_name)
-    cfg = _policy_config(
+    cfg = policy_config(
         method,
         exp,
         0,
@@ -46,7 +47,7 @@ def train_config(method_name: str, dataset: Path, out: Path, n: int, cache: bool
         filtered_steps=FILTERED_STEPS,
         cache_dataset=cache,
     )
-    policy = {k: v for k, v in _encode_policy(cfg).items() if k not in ("input_features", "output_features")}
+    policy = {k: v for k, v in encode_policy(cfg).items() if k not in ("input_features", "output_features")}
     return {
         "dataset": {"repo_id": f"local/{dataset.name}", "root": str(dataset)},
         "policy": policy,

@@ -36,7 +36,7 @@ def run_mode(
     import torch
     from lerobot.configs.policies import PreTrainedConfig
 
-    from limt_lerobot.evaluation.rollouts import ensure_plugins, load_policy, make_policy_processors
+    from limt_lerobot.factory import ensure_plugins, load_policy, make_policy_processors
     from limt_lerobot.online.buffer import OnlineBuffer
     from limt_lerobot.online.learner import make_learner, make_sampler
     from limt_lerobot.online.sampling import open_offline_dataset, with_sampler_keys

@@ -22,13 +22,8 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from dataset_tools.record_play import (
-    DEFAULT_MAX_TASK_STEPS,
-    DEFAULT_NOISE,
-    DEFAULT_RANDOM_SEGMENT_STEPS,
-    DEFAULT_SEQUENCE_LENGTH,
-    DEFAULT_SHARD_EPISODES,
-)
+from dataset_tools.record_play import DEFAULT_NOISE, DEFAULT_SEQUENCE_LENGTH, DEFAULT_SHARD_EPISODES
+from dataset_tools.scripted_play import DEFAULT_MAX_TASK_STEPS, DEFAULT_RANDOM_SEGMENT_STEPS
 from limt_lerobot.data import DEFAULT_IMAGE_SIZE, DatasetToolError
 
 

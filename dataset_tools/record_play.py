@@ -6,10 +6,10 @@ with scene D's geometry, and rewards computed with it (``reward_geometry: calvin
 ``--format calvin`` writes CALVIN's raw layout instead (``episode_XXXXXXX.npz`` frames, ``ep_start_end_ids.npy``,
 ``scene_info.npy``, ``lang_annotations/auto_lang_ann.npy``), which ``limt-dataset convert-calvin`` reads.
 
-Each play sequence starts from a reset and chains random play tasks: whenever the scripted controller
-has finished one (or ``--max_task_steps`` passed), the next task is drawn uniformly from the play tasks
-that are feasible from the current state (``Task.feasible``), excluding the one just done. The
-controller acts with small Gaussian action noise (``--noise``). With ``--random_segments P``, each task is
+Each play sequence (``dataset_tools.scripted_play``) starts from a reset and chains random play tasks:
+whenever the scripted controller has finished one (or ``--max_task_steps`` passed), the next task is drawn
+uniformly from the play tasks that are feasible from the current state (``Task.feasible``), excluding the one
+just done. The controller acts with small Gaussian action noise (``--noise``). With ``--random_segments P``, each task is
 preceded with probability P by ``--random_segment_steps`` uniform random actions (what the world model's
 expert-versus-random ranking compares against, so that the world model sees their real outcomes); every frame
 then stores ``limt.imitate`` (False on those frames), and behaviour cloning skips them.
@@ -33,17 +33,20 @@ parallel over processes, resumable and atomic; the play dataset is published fir
 
 from __future__ import annotations
 
-import contextlib
 import math
-import os
-import sys
 from collections import Counter
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from dataset_tools.annotate import annotate
+from dataset_tools.scripted_play import (
+    DEFAULT_MAX_TASK_STEPS,
+    DEFAULT_RANDOM_SEGMENT_STEPS,
+    play_backend,
+    play_sequence,
+    random_instruction,
+)
 from dataset_tools.sharding import ShardJob, run_sharded
 from limt_lerobot.data import (
     DEFAULT_IMAGE_SIZE,
@@ -56,193 +59,15 @@ from limt_lerobot.data import (
     default_repo_id,
     write_limt_meta,
 )
-from limt_lerobot.tasks.registry import PLAY_TASKS, get_task
-
-ENVS = ("playtable", "calvin")
 
 DEFAULT_SEQUENCE_LENGTH = 360  # frames per play sequence (CALVIN's episode length)
 DEFAULT_NOISE = 0.1  # action units (x 0.02 m / x 0.05 rad)
-DEFAULT_MAX_TASK_STEPS = 200
 DEFAULT_SHARD_EPISODES = 25
-DEFAULT_RANDOM_SEGMENT_STEPS = 16
 
 
 def default_play_out(out: Path) -> Path:
     out = Path(out).absolute()
     return out.parent / f"{out.name}-play"
-
-
-@dataclass
-class PlaySequence:
-    """One recorded sequence: images (T, H, W, 3), robot_obs (T, 15), scene_obs (T, 24), actions (T, 7),
-    per-frame task names and instructions, and the frame each sub-task began."""
-
-    images: np.ndarray
-    robot_obs: np.ndarray
-    scene_obs: np.ndarray
-    actions: np.ndarray
-    task_names: list[str]
-    instructions: list[str]
-    segment_start: np.ndarray
-    attempts: list[tuple[str, int, int, bool]]  # (task, first frame, frames, controller's own success)
-    imitate: np.ndarray | None = None  # (T,) bool: False on random-action frames (None: no random segments)
-
-
-@dataclass(frozen=True)
-class PlayBackend:
-    """Where play is recorded: the env, the tasks its scripted expert performs there, their instructions and
-    the geometry its rewards use."""
-
-    name: str
-    tasks: tuple[str, ...]
-    geometry: str
-
-    def make_env(self, image_size: int):
-        with _quiet_stdout():
-            if self.name == "calvin":
-                from limt_lerobot.envs.calvin import CalvinEnv
-
-                return CalvinEnv(task=self.tasks[0], image_size=image_size, terminate_on_success=False)
-            from limt_lerobot.envs.playtable import PlayTableEnv
-
-            return PlayTableEnv(task=self.tasks[0], image_size=image_size, terminate_on_success=False)
-
-    def make_controller(self, noise_std: float, seed: int):
-        from limt_lerobot.envs.scripted import ScriptedController
-
-        if self.name == "calvin":  # CALVIN's robot neither bounds its target pose nor lets it lead
-            return ScriptedController(
-                noise_std=noise_std, seed=seed, geometry=self.geometry, max_target_lead=None, workspace=None
-            )
-        return ScriptedController(noise_std=noise_std, seed=seed)
-
-    def train_instructions(self, task: str) -> tuple[str, ...]:
-        if self.name == "calvin":
-            from limt_lerobot.tasks import calvin_language
-
-            return calvin_language.train_instructions(task)
-        return get_task(task).train_instructions
-
-    def val_instruction(self, task: str) -> str:
-        if self.name == "calvin":
-            from limt_lerobot.tasks import calvin_language
-
-            return calvin_language.val_instruction(task)
-        return get_task(task).val_instruction
-
-
-def play_backend(env: str) -> PlayBackend:
-    """The recorder's backend for ``--env`` (``playtable`` or ``calvin``)."""
-    if env == "playtable":
-        return PlayBackend("playtable", PLAY_TASKS, "playtable")
-    if env == "calvin":
-        from limt_lerobot.envs.calvin import CALVIN_PLAY_TASKS, GEOMETRY, require_calvin_env
-
-        require_calvin_env()
-        return PlayBackend("calvin", CALVIN_PLAY_TASKS, GEOMETRY)
-    raise BadInputError(f"--env must be one of {', '.join(ENVS)}, got {env!r}")
-
-
-def _pick(
-    rng: np.random.Generator,
-    scene_obs: np.ndarray,
-    exclude: str | None,
-    tasks=PLAY_TASKS,
-    geometry: str | None = None,
-) -> str:
-    feasible = [t for t in tasks if t != exclude and get_task(t).feasible(scene_obs, geometry)]
-    if not feasible:
-        feasible = [t for t in tasks if t != exclude]
-    return feasible[int(rng.integers(len(feasible)))]
-
-
-def _instruction(rng: np.random.Generator, task: str, backend: PlayBackend | None = None) -> str:
-    train = (backend or play_backend("playtable")).train_instructions(task)
-    return train[int(rng.integers(len(train)))]
-
-
-def play_sequence(
-    env,
-    controller,
-    rng: np.random.Generator,
-    length: int,
-    max_task_steps: int = DEFAULT_MAX_TASK_STEPS,
-    tasks=PLAY_TASKS,
-    backend: PlayBackend | None = None,
-    random_segments: float = 0.0,
-    random_segment_steps: int = DEFAULT_RANDOM_SEGMENT_STEPS,
-) -> PlaySequence:
-    """Record ``length`` frames of chained play tasks in ``env`` (a PlayTableEnv, or a CalvinEnv with the
-    calvin ``backend``, whose tasks and instructions are then used). With ``random_segments`` = p, each task
-    (the first included) is preceded with probability p by ``random_segment_steps`` uniform random actions (the
-    diagnostics' random baseline), labeled with that task and flagged in ``imitate``; with p = 0 the random
-    stream, and so the recording, is that of a recorder without the option."""
-    if backend is not None:
-        tasks = backend.tasks
-    geometry = backend.geometry if backend is not None else None
-    first = tasks[int(rng.integers(len(tasks)))]
-    obs, _ = env.reset(seed=int(rng.integers(2**31)), options={"task": first})
-    h, w = obs["pixels"].shape[:2]
-    images = np.empty((length, h, w, 3), np.uint8)
-    robot = np.empty((length, 15), np.float32)
-    scene = np.empty((length, 24), np.float32)
-    actions = np.empty((length, 7), np.float32)
-    names, texts = [], []
-    seg = np.zeros(length, np.int64)
-    imitate = np.ones(length, bool)
-    attempts = []
-
-    def random_steps() -> int:
-        return random_segment_steps if random_segments > 0 and rng.random() < random_segments else 0
-
-    task, text, start, success = first, _instruction(rng, first, backend), 0, False
-    controller.reset(task, seed=int(rng.integers(2**31)))
-    env.set_task(task, text)
-    flail = random_steps()
-    for t in range(length):
-        images[t], robot[t], scene[t] = obs["pixels"], obs["robot_obs"], obs["scene_obs"]
-        if flail:
-            a = rng.uniform(-1.0, 1.0, 7).astype(np.float32)
-            imitate[t] = False
-        else:
-            a = np.asarray(controller.act(obs), np.float32)
-        actions[t] = a
-        names.append(task)
-        texts.append(text)
-        seg[t] = start
-        obs, _, _, _, info = env.step(a)
-        if flail:
-            flail -= 1
-            if not flail:  # the expert starts the task from wherever the random actions left the scene
-                start, success = t + 1, False
-                controller.reset(task, seed=int(rng.integers(2**31)))
-            continue
-        success = success or bool(info.get("is_success"))
-        if controller.done or t + 1 - start >= max_task_steps:
-            attempts.append((task, start, t + 1 - start, success))
-            task = _pick(rng, obs["scene_obs"], task, tasks, geometry)
-            text, start, success = _instruction(rng, task, backend), t + 1, False
-            controller.reset(task, seed=int(rng.integers(2**31)))
-            env.set_task(task, text)
-            flail = random_steps()
-    attempts.append((task, start, length - start, success))
-    return PlaySequence(
-        images, robot, scene, actions, names, texts, seg, attempts, imitate if random_segments > 0 else None
-    )
-
-
-@contextlib.contextmanager
-def _quiet_stdout():
-    """Hide what PyBullet's C code prints on import and connect ("pybullet build time", "argv[0]=")."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    try:
-        with open(os.devnull, "w") as devnull:
-            os.dup2(devnull.fileno(), 1)
-            yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
 
 
 # ------------------------------------------------------------------------------------------------ the command
@@ -448,7 +273,7 @@ def record_shard(spec: dict, dirs: dict[str, Path], progress) -> dict:
             )
             for w in annotate(seq.scene_obs, rng, tasks=backend.tasks)[: spec["quota"] - got]:
                 sl = slice(w.start, w.end + 1)
-                text = _instruction(rng, w.task, backend)
+                text = random_instruction(rng, w.task, backend)
                 ann.add_episode(
                     EpisodeData(
                         seq.images[sl],
@@ -540,7 +365,7 @@ def export_calvin_split(
                 text = (
                     backend.val_instruction(w.task)
                     if instruction_set == "val"
-                    else _instruction(rng, w.task, backend)
+                    else random_instruction(rng, w.task, backend)
                 )
                 windows.append((start + w.start, start + w.end, text, w.task))
             bar.update(1)

@@ -125,7 +125,7 @@ def main(argv=None) -> int:
 
     import lerobot_policy_limt  # noqa: F401
     from lerobot_policy_limt import LIMTPolicy
-    from limt_lerobot.evaluation.rollouts import ensure_plugins
+    from limt_lerobot.factory import ensure_plugins
 
     ensure_plugins()
     out = Path(args.out)

@@ -19,7 +19,7 @@ import numpy as np
 
 
 def run(tasks, trials: int, noise: float, seed: int, max_steps: int = 360) -> dict:
-    from dataset_tools.record_play import play_backend
+    from dataset_tools.scripted_play import play_backend
 
     backend = play_backend("calvin")
     env = backend.make_env(64)

@@ -20,7 +20,7 @@ import numpy as np
 
 
 def compare(episodes_per_task: int, seed: int, expert_steps: int = 150, random_steps: int = 30) -> dict:
-    from dataset_tools.record_play import play_backend
+    from dataset_tools.scripted_play import play_backend
     from limt_lerobot.envs.calvin import CALVIN_TASKS, calvin_oracle
     from limt_lerobot.tasks.registry import get_task
 

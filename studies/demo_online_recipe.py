@@ -52,7 +52,8 @@ DEV_SEED, DEV_EPISODES = 777, 10
 def dev_success(path: Path) -> dict:
     from lerobot.envs.configs import EnvConfig
 
-    from limt_lerobot.evaluation.rollouts import PolicyActor, TaskEnvs, ensure_plugins, evaluate, load_policy
+    from limt_lerobot.evaluation.rollouts import PolicyActor, TaskEnvs, evaluate
+    from limt_lerobot.factory import ensure_plugins, load_policy
     from limt_lerobot.tasks.registry import TARGET_TASKS
 
     ensure_plugins()

@@ -55,7 +55,8 @@ def main(argv=None) -> int:
 
     from lerobot.envs.configs import EnvConfig
 
-    from limt_lerobot.evaluation.rollouts import PolicyActor, TaskEnvs, ensure_plugins, evaluate, load_policy
+    from limt_lerobot.evaluation.rollouts import PolicyActor, TaskEnvs, evaluate
+    from limt_lerobot.factory import ensure_plugins, load_policy
     from limt_lerobot.tasks.registry import TARGET_TASKS, get_task
 
     ensure_plugins()

@@ -37,7 +37,7 @@ def tiny_ckpt(tmp_path_factory):
     """A saved tiny LIMT checkpoint (weights, config, processors) for the online and evaluation tests."""
     from factories import make_tiny_policy
 
-    from limt_lerobot.evaluation.rollouts import make_policy_processors
+    from limt_lerobot.factory import make_policy_processors
 
     policy = make_tiny_policy()
     path = tmp_path_factory.mktemp("ckpt") / "pretrained_model"

@@ -27,7 +27,7 @@ ACTION_FEATURES = {"action": PolicyFeature(FeatureType.ACTION, (7,))}
 def make_config(policy_type: str, **fields):
     """``policy_type``'s config with ``fields``; for LIMT-style configs, flat legacy names and dotted names are put
     into their nested part (``vocab_size`` / ``tokenizer.vocab_size`` -> ``tokenizer=TokenizerConfig(vocab_size=..)``)."""
-    from limt_lerobot.evaluation.rollouts import ensure_plugins
+    from limt_lerobot.factory import ensure_plugins
 
     ensure_plugins()
     cls = PreTrainedConfig.get_choice_class(policy_type)
@@ -130,7 +130,7 @@ def make_tiny_policy(horizon: int = ONLINE_HORIZON, **overrides):
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.factory import get_policy_class
 
-    from limt_lerobot.evaluation.rollouts import ensure_plugins
+    from limt_lerobot.factory import ensure_plugins
 
     ensure_plugins()
     feats = {
@@ -157,7 +157,8 @@ def make_tiny_policy(horizon: int = ONLINE_HORIZON, **overrides):
 def random_rollouts(counts=(2, 2), steps=ONLINE_T, seed=0, split="train", tasks=ONLINE_TASKS):
     from lerobot.envs.configs import EnvConfig
 
-    from limt_lerobot.evaluation.rollouts import RandomActor, TaskEnvs, ensure_plugins, run_rollouts
+    from limt_lerobot.evaluation.rollouts import RandomActor, TaskEnvs, run_rollouts
+    from limt_lerobot.factory import ensure_plugins
 
     ensure_plugins()
     env_cfg = EnvConfig.get_choice_class("limt_playtable")()
@@ -167,7 +168,7 @@ def random_rollouts(counts=(2, 2), steps=ONLINE_T, seed=0, split="train", tasks=
 
 def as_episodes(rollouts, **info):
     """Rollouts as online-buffer episodes."""
-    from limt_lerobot.online.buffer import OnlineEpisode
+    from limt_lerobot.online.buffer_chunk import OnlineEpisode
 
     return [OnlineEpisode.from_rollout(r, **info) for r in rollouts]
 

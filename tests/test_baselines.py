@@ -60,7 +60,7 @@ def make(policy_type: str, size: int = 64, **kw):
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class
 
-    from limt_lerobot.evaluation.rollouts import ensure_plugins
+    from limt_lerobot.factory import ensure_plugins
 
     ensure_plugins()
     cls = PreTrainedConfig.get_choice_class(policy_type)
@@ -145,7 +145,7 @@ CASES = {
 # ------------------------------------------------------------------------------------------------ contract
 @pytest.mark.parametrize("case", list(CASES))
 def test_each_baseline_updates_acts_and_reloads(case, tmp_path):
-    from limt_lerobot.evaluation.rollouts import load_policy, make_policy_processors
+    from limt_lerobot.factory import load_policy, make_policy_processors
     from limt_lerobot.online.learner import make_learner
 
     policy, t = CASES[case]()

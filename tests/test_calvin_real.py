@@ -34,7 +34,7 @@ def env():
 
 
 def _expert(task: str, noise: float = 0.0, seed: int = 0):
-    from dataset_tools.record_play import play_backend
+    from dataset_tools.scripted_play import play_backend
 
     ctrl = play_backend("calvin").make_controller(noise, seed)
     ctrl.reset(task)
@@ -261,7 +261,7 @@ def test_limt_eval_lerobot_eval_and_train_online_run_in_calvin_d(tiny_ckpt, tmp_
     from dataset_tools.record_play import record_play
     from limt_lerobot import cli
     from limt_lerobot.data import read_limt_meta
-    from limt_lerobot.evaluation.rollouts import load_policy_config
+    from limt_lerobot.factory import load_policy_config
 
     out = tmp_path / "eval"
     assert (
@@ -370,7 +370,7 @@ def test_any_lerobot_policy_trains_on_calvin_d_and_evaluates_there(tmp_path, mon
     from lerobot.scripts.lerobot_eval import eval_main
 
     from dataset_tools.record_play import record_play
-    from limt_lerobot.evaluation.rollouts import load_policy_config
+    from limt_lerobot.factory import load_policy_config
 
     data = tmp_path / "calvin_act"
     record_play(data, episodes=2, seed=4, sequence_length=80, progress=False, env="calvin")

@@ -394,7 +394,7 @@ def test_fast_merge_matches_lerobot_aggregate(tiny_split, tmp_path):
     from lerobot.datasets.aggregate import aggregate_datasets
 
     from dataset_tools.calvin_format import CalvinSplit
-    from dataset_tools.sharding import concat_image_shards
+    from dataset_tools.shard_merge import concat_image_shards
     from limt_lerobot.data import scratch_hf_cache
 
     split = CalvinSplit(tiny_split[0])

@@ -284,3 +284,11 @@ def test_fast_reader_crc_mismatch_falls_back_to_a_clear_error(tmp_path):
     assert read_npz_fast(p, ("robot_obs",)) is None
     with pytest.raises(dc.BadInputError, match="episode_0000003.npz"):
         read_frame(split, 3)
+
+
+def test_lerobots_writer_has_its_own_embedding_back_after_each_episode(both):
+    """``EpisodeWriter`` uses the batched image embedding only around its ``save_episode`` calls."""
+    import lerobot.datasets.dataset_writer as dw
+    from lerobot.datasets import io_utils
+
+    assert dw.embed_images is io_utils.embed_images

@@ -46,7 +46,7 @@ class ScriptedActor:
 def env_cfg():
     from lerobot.envs.configs import EnvConfig
 
-    from limt_lerobot.evaluation.rollouts import ensure_plugins
+    from limt_lerobot.factory import ensure_plugins
 
     ensure_plugins()
     return EnvConfig.get_choice_class("limt_playtable")()
@@ -92,7 +92,8 @@ def test_policy_and_random_baseline_per_task(env_cfg):
 
 
 def test_given_instructions_are_cycled_and_scored_per_wording(env_cfg, tmp_path):
-    from limt_lerobot.evaluation.rollouts import TaskEnvs, evaluate, load_instructions
+    from limt_lerobot.evaluation.instruction_sets import load_instructions
+    from limt_lerobot.evaluation.rollouts import TaskEnvs, evaluate
 
     led = get_task("turn_on_led")
     texts = [
@@ -124,7 +125,7 @@ def test_given_instructions_are_cycled_and_scored_per_wording(env_cfg, tmp_path)
 
 
 def test_task_switching_writes_strip_and_gif(env_cfg, tmp_path):
-    from limt_lerobot.evaluation.rollouts import task_switching
+    from limt_lerobot.evaluation.switching import task_switching
 
     res = task_switching(
         ScriptedActor(),
@@ -187,7 +188,7 @@ def test_lerobot_eval_runs_a_limt_checkpoint(tiny_ckpt, tmp_path):
     from lerobot.envs.configs import EnvConfig
     from lerobot.scripts.lerobot_eval import eval_main
 
-    from limt_lerobot.evaluation.rollouts import load_policy_config
+    from limt_lerobot.factory import load_policy_config
 
     env = EnvConfig.get_choice_class("limt_playtable")(task="turn_on_led", episode_length=3)
     cfg = EvalPipelineConfig(

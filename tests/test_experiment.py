@@ -87,7 +87,7 @@ def finished(tmp_path_factory, data_root):
     t0 = time.perf_counter()
     env = {**os.environ, "TQDM_DISABLE": "1", "HF_HUB_OFFLINE": "1"}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "limt_lerobot.cli", "experiment", f"--config={cfg}"],
+        [sys.executable, "-m", "limt_lerobot.cli", "experiment", f"--config_path={cfg}"],
         cwd=root,
         env=env,
         stdout=subprocess.PIPE,
@@ -108,7 +108,7 @@ def finished(tmp_path_factory, data_root):
         proc.wait()
     killed_first = _stamp(first)
     others_at_kill = sorted(p.relative_to(out).as_posix() for p in out.glob("results/*/seed*.json"))
-    assert cli.main(["experiment", f"--config={cfg}"]) == 0
+    assert cli.main(["experiment", f"--config_path={cfg}"]) == 0
     return cfg, out, killed_first, others_at_kill, time.perf_counter() - t0
 
 
@@ -180,7 +180,7 @@ def test_finished_runs_are_skipped(finished):
     cfg, out, *_ = finished
     stamps = {p: _stamp(p) for p in out.glob("runs/**/*") if p.is_file()}
     t0 = time.perf_counter()
-    assert cli.main(["experiment", f"--config={cfg}"]) == 0
+    assert cli.main(["experiment", f"--config_path={cfg}"]) == 0
     assert time.perf_counter() - t0 < 60
     assert {p: _stamp(p) for p in stamps} == stamps  # nothing under runs/ was touched: no run was redone
     assert "4 of 4 runs finished" in (out / "results.md").read_text()
@@ -199,7 +199,7 @@ def test_results_regenerate_from_the_result_files_alone(finished, tmp_path):
     raw["figures"] = {"tsne": False, "imagined": None}
     clone = tmp_path / "clone.json"
     clone.write_text(json.dumps(raw))
-    assert cli.main(["experiment", f"--config={clone}"]) == 0
+    assert cli.main(["experiment", f"--config_path={clone}"]) == 0
     assert not (tmp_path / "clone_out" / "runs").exists()
     table = lambda p: json.loads((p / "results.json").read_text())["table"]  # noqa: E731
     assert table(tmp_path / "clone_out") == table(out)
@@ -214,7 +214,7 @@ def test_results_regenerate_from_the_result_files_alone(finished, tmp_path):
     # the main table on the test instructions: the final checkpoint's test evaluation, as each run recorded it
     raw.update(output_dir=str(tmp_path / "test_out"), table_set="test")
     clone.write_text(json.dumps(raw))
-    assert cli.main(["experiment", f"--config={clone}"]) == 0
+    assert cli.main(["experiment", f"--config_path={clone}"]) == 0
     got = table(tmp_path / "test_out")["LIMT"]["multi_task"]
     runs = [json.loads(p.read_text()) for p in sorted((tmp_path / "committed" / "LIMT").glob("seed*.json"))]
     want = [r["final_by_set"]["test"]["multi_task"] for r in runs]
@@ -307,18 +307,18 @@ def test_the_imagined_figure_takes_the_first_seed_whose_checkpoint_is_here(finis
     raw["figures"] = {"tsne": False, "imagined": "LIMT"}
     clone = tmp_path / "clone.json"
     clone.write_text(json.dumps(raw))
-    assert cli.main(["experiment", f"--config={clone}"]) == 0
+    assert cli.main(["experiment", f"--config_path={clone}"]) == 0
     assert (tmp_path / "out" / "imagined_trajectories.png").stat().st_size > 5000
     assert "](imagined_trajectories.png)" in (tmp_path / "out" / "results.md").read_text()
 
     shutil.rmtree(tmp_path / "out")
-    assert cli.main(["experiment", f"--config={clone}"]) == 0
+    assert cli.main(["experiment", f"--config_path={clone}"]) == 0
     assert not (tmp_path / "out" / "imagined_trajectories.png").exists()
     assert "imagined_trajectories.png" not in (tmp_path / "out" / "results.md").read_text()
 
 
 def test_a_changed_budget_is_refused(finished, tmp_path):
-    from limt_lerobot.runs.experiment import run_experiment
+    from limt_lerobot.runs.experiment.command import run_experiment
 
     cfg, out, *_ = finished
     raw = json.loads(Path(cfg).read_text())
@@ -334,7 +334,7 @@ def test_a_selection_runs_only_the_named_methods_and_seeds(tmp_path, data_root):
     """``--methods`` / ``--seeds`` run a part of an experiment (one sitting's worth); the rest is left unrun. The part
     run here is MBRL-ST with ``cache_dataset`` end to end (lerobot-train from memory, then the online phase)."""
     from limt_lerobot import cli
-    from limt_lerobot.runs.experiment import run_experiment
+    from limt_lerobot.runs.experiment.command import run_experiment
 
     methods = [
         {"name": "LIMT", "type": "limt", "policy": TINY_LIMT, "pretrain": {"steps": 2, "batch_size": 2}},
@@ -347,7 +347,7 @@ def test_a_selection_runs_only_the_named_methods_and_seeds(tmp_path, data_root):
         {"name": "MT-SAC:raw", "type": "mtsac", "policy": TINY_SAC},
     ]
     cfg = write_config(tmp_path / "sel.json", data_root, methods=methods)
-    assert cli.main(["experiment", f"--config={cfg}", "--methods=MBRL-ST", "--seeds=1"]) == 0
+    assert cli.main(["experiment", f"--config_path={cfg}", "--only_methods=MBRL-ST", "--only_seeds=1"]) == 0
     made = sorted(
         p.relative_to(tmp_path / "out").as_posix() for p in tmp_path.glob("out/results/*/seed*.json")
     )
@@ -363,7 +363,7 @@ def test_a_selection_runs_only_the_named_methods_and_seeds(tmp_path, data_root):
         run_experiment(cfg, methods=["MT-SAC"])
     with pytest.raises(KeyError, match=r"\[7\] are not seeds"):
         run_experiment(cfg, seeds=[7])
-    assert cli.main(["experiment", f"--config={cfg}", "--seeds=one"]) == 2
+    assert cli.main(["experiment", f"--config_path={cfg}", "--only_seeds=one"]) == 2
 
 
 def test_experiment_logs_each_run_to_wandb(tmp_path, data_root, monkeypatch):
@@ -378,7 +378,13 @@ def test_experiment_logs_each_run_to_wandb(tmp_path, data_root, monkeypatch):
     cfg = write_config(
         tmp_path / "w.json", data_root, methods=[{"name": "MT-SAC:raw", "type": "mtsac", "policy": TINY_SAC}]
     )
-    args = ["experiment", f"--config={cfg}", "--seeds=0", "--wandb.enable=true", "--wandb.mode=offline"]
+    args = [
+        "experiment",
+        f"--config_path={cfg}",
+        "--only_seeds=0",
+        "--wandb.enable=true",
+        "--wandb.mode=offline",
+    ]
     assert cli.main(args) == 0
     online = tmp_path / "out" / "runs" / "MT-SAC_raw" / "seed0" / "online"
     runs = sorted((online / "wandb").glob("offline-run-*"))
@@ -396,9 +402,10 @@ def test_experiment_logs_each_run_to_wandb(tmp_path, data_root, monkeypatch):
 
 
 def test_config_errors_say_what_is_wrong(tmp_path, data_root):
-    from limt_lerobot.runs.experiment import load_experiment, run_experiment
+    from limt_lerobot.runs.experiment.command import run_experiment
+    from limt_lerobot.runs.experiment.resolve import load_experiment
 
-    with pytest.raises(KeyError, match="unknown fields"):
+    with pytest.raises(KeyError, match="not valid for MethodConfig"):
         load_experiment(write_config(tmp_path / "a.json", data_root, methods=[{"name": "X", "typo": 1}]))
     with pytest.raises(ValueError, match="table_set 'test' must be one of eval_sets"):
         load_experiment(write_config(tmp_path / "t.json", data_root, eval_sets=["dev"], table_set="test"))
@@ -442,7 +449,8 @@ def test_config_errors_say_what_is_wrong(tmp_path, data_root):
 
 
 def test_shipped_experiment_configs_load():
-    from limt_lerobot.runs.experiment import _policy_config, load_experiment
+    from limt_lerobot.runs.experiment.resolve import load_experiment
+    from limt_lerobot.runs.experiment.starts import policy_config
 
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     for name in ("cpu.json", "paper.json"):
@@ -458,12 +466,13 @@ def test_shipped_experiment_configs_load():
         }, name
         assert len(exp.seeds) >= 3
         for m in exp.methods:
-            cfg = _policy_config(m, exp, exp.seeds[0])
+            cfg = policy_config(m, exp, exp.seeds[0])
             assert cfg.type == m.type and tuple(cfg.target_tasks) == exp.tasks
 
 
 def test_the_lever_table_reads_what_each_method_got():
-    from limt_lerobot.runs.experiment import LEVER_COLUMNS, _lever_lines, load_experiment, method_levers
+    from limt_lerobot.runs.experiment.markdown import LEVER_COLUMNS, lever_lines, method_levers
+    from limt_lerobot.runs.experiment.resolve import load_experiment
 
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     cpu, paper = (load_experiment(root / n) for n in ("cpu.json", "paper.json"))
@@ -486,7 +495,7 @@ def test_the_lever_table_reads_what_each_method_got():
                 "standardised" not in got["instruction front-end"]
                 and "snap" not in got["instruction front-end"]
             )
-    assert len(_lever_lines(paper)) == len(paper.methods) + 2
+    assert len(lever_lines(paper)) == len(paper.methods) + 2
 
 
 def test_tsne_without_sklearn_separates_clusters(monkeypatch, tmp_path):
@@ -532,7 +541,9 @@ def test_tier_a_has_no_departure_and_tier_b_shares_its_levers():
     neither tier reads the simulator's true scene state; one budget per tier."""
     import dataclasses
 
-    from limt_lerobot.runs.experiment import _policy_config, load_experiment, method_levers
+    from limt_lerobot.runs.experiment.markdown import method_levers
+    from limt_lerobot.runs.experiment.resolve import load_experiment
+    from limt_lerobot.runs.experiment.starts import policy_config
 
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     a, b = (load_experiment(root / f"tier_{t}.json") for t in "ab")
@@ -541,7 +552,7 @@ def test_tier_a_has_no_departure_and_tier_b_shares_its_levers():
     scaled = {"cache_dataset", "n_max", "actor_critic.batch_size"}
     fields = [f for f in _departure_fields() if f not in scaled]
     assert len(fields) >= 15, fields
-    paper = {m.name: _policy_config(m, a, 0) for m in a.methods if m.type in ("limt", "mbrl_st")}
+    paper = {m.name: policy_config(m, a, 0) for m in a.methods if m.type in ("limt", "mbrl_st")}
     default = type(paper["LIMT"])()
 
     def get(cfg, name):
@@ -554,7 +565,7 @@ def test_tier_a_has_no_departure_and_tier_b_shares_its_levers():
             assert get(cfg, f) == get(default, f), f"tier a, {name}: {f} = {get(cfg, f)!r}"
         assert dataclasses.asdict(cfg.planning) == dataclasses.asdict(default.planning)
     assert a.budget["n_max"] == 5000 and "lr_schedule" not in a.budget
-    sac = _policy_config(a.method("MT-SAC:raw"), a, 0)
+    sac = policy_config(a.method("MT-SAC:raw"), a, 0)
     assert sac.bc_weight == 0 and not sac.standardize_instructions and a.method("MT-SAC:raw").pretrain is None
 
     for exp in (a, b):
@@ -580,7 +591,9 @@ def test_tier_b2_is_tier_b_with_a_longer_pretraining():
     """Tier (b)'s rerun in the pinned environment: the same methods, levers and online budget as tier (b), every
     method's pretraining grown to the same 2,405 updates (LIMT's extra ones in the actor-critic stage), and its
     dev-only probe changing one stage of LIMT alone."""
-    from limt_lerobot.runs.experiment import _policy_config, load_experiment, method_levers
+    from limt_lerobot.runs.experiment.markdown import method_levers
+    from limt_lerobot.runs.experiment.resolve import load_experiment
+    from limt_lerobot.runs.experiment.starts import policy_config
 
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     b, b2 = load_experiment(root / "tier_b.json"), load_experiment(root / "tier_b2.json")
@@ -592,13 +605,13 @@ def test_tier_b2_is_tier_b_with_a_longer_pretraining():
         assert mine.pop("pretraining").startswith("lerobot-train, 2405 updates"), m.name
         theirs.pop("pretraining")
         assert mine == theirs, m.name
-    limt, limt_old = _policy_config(b2.method("LIMT"), b2, 0), _policy_config(b.method("LIMT"), b, 0)
+    limt, limt_old = policy_config(b2.method("LIMT"), b2, 0), policy_config(b.method("LIMT"), b, 0)
     assert limt.stage_boundaries == limt_old.stage_boundaries  # the first stages as they were
-    assert _policy_config(b2.method("MT-SAC:raw"), b2, 0).cache_dataset
+    assert policy_config(b2.method("MT-SAC:raw"), b2, 0).cache_dataset
 
     probe = load_experiment(root / "tier_b2_probe_wm800.json")
     assert tuple(probe.eval_sets) == ("dev",) and probe.table_set == "dev" and probe.budget == b2.budget
-    wm = _policy_config(probe.method("LIMT"), probe, 0)
+    wm = policy_config(probe.method("LIMT"), probe, 0)
     t, w, f = limt.stage_boundaries
     assert wm.stage_boundaries == (t, w + 400, f + 400)
     assert probe.method("LIMT").pretrain["steps"] - f - 400 == b2.method("LIMT").pretrain["steps"] - f
@@ -608,7 +621,10 @@ def test_tier_b3_is_tier_b2_with_the_probed_world_model_stage():
     """Tier (b) at the budget its dev-only probe tries: tier_b2 with LIMT's world-model stage doubled and every
     method's pretraining grown to the same 2,805 updates; the probe's LIMT runs are this tier's (the same phases,
     so adopting the budget evaluates them on test without training them again)."""
-    from limt_lerobot.runs.experiment import Runner, _policy_config, load_experiment, method_levers
+    from limt_lerobot.runs.experiment.markdown import method_levers
+    from limt_lerobot.runs.experiment.resolve import load_experiment
+    from limt_lerobot.runs.experiment.runner import Runner
+    from limt_lerobot.runs.experiment.starts import policy_config
 
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     b2, b3 = load_experiment(root / "tier_b2.json"), load_experiment(root / "tier_b3.json")
@@ -623,8 +639,8 @@ def test_tier_b3_is_tier_b2_with_the_probed_world_model_stage():
         theirs.pop("pretraining")
         assert mine == theirs, m.name
     for name in ("LIMT", "LIMT:nl"):
-        t, w, f = _policy_config(b2.method(name), b2, 0).stage_boundaries
-        assert _policy_config(b3.method(name), b3, 0).stage_boundaries == (t, w + 400, f + 400), name
+        t, w, f = policy_config(b2.method(name), b2, 0).stage_boundaries
+        assert policy_config(b3.method(name), b3, 0).stage_boundaries == (t, w + 400, f + 400), name
 
     assert probe.output_dir == b3.output_dir and probe.results_dir != b3.results_dir
     assert tuple(probe.eval_sets) == ("dev",)
@@ -642,7 +658,8 @@ def test_tier_b3_is_tier_b2_with_the_probed_world_model_stage():
 def test_tier_b_in_calvin_d_is_tier_b_in_another_world():
     """Issue 16 item 7: CALVIN D's tier (b) runs tier (b)'s methods with the same levers and budget, in scene D,
     its table on CALVIN's validation directives (the test set there)."""
-    from limt_lerobot.runs.experiment import load_experiment, method_levers
+    from limt_lerobot.runs.experiment.markdown import method_levers
+    from limt_lerobot.runs.experiment.resolve import load_experiment
     from limt_lerobot.tasks.calvin_language import val_instruction
     from limt_lerobot.tasks.registry import calvin_instructions_of as instructions_of
 
@@ -665,7 +682,8 @@ def test_tier_b_in_calvin_d_is_tier_b_in_another_world():
 def test_calvin_d_rerun_in_the_pinned_environment_changes_only_its_folders():
     """The pinned-environment rerun of CALVIN D's tier (b) is that tier under another name and folders: every run
     has the fingerprints of tier_b_calvin's, so the two tables differ by the environment alone."""
-    from limt_lerobot.runs.experiment import Runner, load_experiment
+    from limt_lerobot.runs.experiment.resolve import load_experiment
+    from limt_lerobot.runs.experiment.runner import Runner
 
     root = Path(__file__).resolve().parents[1] / "configs" / "experiments"
     c, p = load_experiment(root / "tier_b_calvin.json"), load_experiment(root / "tier_b_calvin_pinned.json")
@@ -681,7 +699,9 @@ def test_methods_share_the_pretrained_tokenizer_and_world_model(tmp_path, data_r
     actor-critic (the rest of the same budget); LIMT:nl takes the tokenizer and trains its own world model."""
     from safetensors.torch import load_file
 
-    from limt_lerobot.runs.experiment import PRETRAIN_DONE, Runner, load_experiment, method_levers
+    from limt_lerobot.runs.experiment.markdown import method_levers
+    from limt_lerobot.runs.experiment.resolve import load_experiment
+    from limt_lerobot.runs.experiment.starts import PRETRAIN_DONE, start_checkpoint
 
     tiny = tiny_limt_fields(
         tokenizer_attn_resolutions=[],
@@ -698,8 +718,7 @@ def test_methods_share_the_pretrained_tokenizer_and_world_model(tmp_path, data_r
         {"name": "LIMT:nl", "base": "LIMT", "share_from": "LIMT", "share": ["tokenizer"]},
     ]
     exp = load_experiment(write_config(tmp_path / "share.json", data_root, methods=methods, seeds=[0]))
-    runner = Runner(exp)
-    ckpts = {m.name: runner.start_checkpoint(m, 0) for m in exp.methods}
+    ckpts = {m.name: start_checkpoint(exp, m, 0) for m in exp.methods}
     w = {n: load_file(c / "model.safetensors") for n, c in ckpts.items()}
     tok = [k for k in w["LIMT"] if k.startswith("model.tokenizer.")]
     wm = [k for k in w["LIMT"] if k.startswith("model.world_model.")]
@@ -711,8 +730,7 @@ def test_methods_share_the_pretrained_tokenizer_and_world_model(tmp_path, data_r
     for name in ckpts:  # every method ends at the budget's update count
         assert int(w[name]["train_step"]) == 7, name
     done = {
-        m.name: json.loads((runner.run_dir(m, 0) / "pretrain" / PRETRAIN_DONE).read_text())
-        for m in exp.methods
+        m.name: json.loads((exp.run_dir(m, 0) / "pretrain" / PRETRAIN_DONE).read_text()) for m in exp.methods
     }
     assert done["LIMT:nlac"]["shared_updates"] == 5 and done["LIMT:nl"]["shared_updates"] == 2
     assert "from the tokenizer and world_model of LIMT" in done["LIMT:nlac"]["kind"]
@@ -744,7 +762,8 @@ def test_the_claim_tier_has_every_row_and_gives_every_method_its_levers():
     """Issue 37's CALVIN D tier: the paper's rows plus the controls, the front-end to every method that can take
     it (MT-SAC, LC-BC, the BC control), the BC term to all, nothing privileged, the table on the test set
     (CALVIN's validation directives, in no training list)."""
-    from limt_lerobot.runs.experiment import load_experiment, method_levers
+    from limt_lerobot.runs.experiment.markdown import method_levers
+    from limt_lerobot.runs.experiment.resolve import load_experiment
     from limt_lerobot.tasks.calvin_language import CALVIN_TRAIN
     from limt_lerobot.tasks.registry import calvin_instructions_of as instructions_of
 

@@ -159,6 +159,7 @@ LAYERS = (
     ("data",),
     ("models",),
     ("envs",),
+    ("factory",),
     ("evaluation",),
     ("online",),
     ("runs",),
@@ -189,8 +190,8 @@ def upward_imports(graph: dict[str, set[str]]) -> list[str]:
 
 
 def test_the_method_is_layered_bottom_up():
-    """tasks (the domain) < data < models < envs < evaluation < online < runs < the commands, counting the
-    imports inside functions."""
+    """tasks (the domain) < data < models < envs < factory < evaluation < online < runs < the commands, counting
+    the imports inside functions."""
     assert not upward_imports(module_graph("limt_lerobot")), "\n".join(
         upward_imports(module_graph("limt_lerobot"))
     )

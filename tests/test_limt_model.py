@@ -3,14 +3,17 @@
 * ``cache_dataset`` (windows rebuilt from memory by frame index, tokens cached) gives the loss LeRobot's own
   windowed batches give, in every stage (the four offline ones and the online one), on the same samples and random draws;
 * ``configs/paper.json`` is the defaults, and the defaults are the paper's appendix tables;
-* a checkpoint written by the flat-config policy (``tests/artifacts/limt_v1_flat``) loads, config and
-  weights, and gives the tokens and actions it gave when it was written.
+* a checkpoint written by the flat-config policy (``tests/artifacts/limt_v1_flat``) refuses to load as is,
+  naming the file, its old fields and ``limt migrate-checkpoint``; once migrated by that command (in place,
+  or as a copy with ``--out``) it loads with plain ``from_pretrained``, config and weights, and gives the
+  tokens and actions it gave when it was written.
 """
 
 from __future__ import annotations
 
 import json
 import random
+import shutil
 from pathlib import Path
 
 import pytest
@@ -238,17 +241,34 @@ def test_paper_json_is_the_defaults_and_cpu_json_only_what_differs():
 
 
 # ------------------------------------------------------------------------------------------------ migration
-def test_a_checkpoint_of_the_flat_config_loads_and_acts_as_before():
+def _old_checkpoint(tmp_path) -> Path:
+    ckpt = tmp_path / "pretrained_model"
+    shutil.copytree(ARTIFACT, ckpt)
+    return ckpt
+
+
+def test_a_checkpoint_of_the_flat_config_loads_and_acts_as_before_once_migrated(tmp_path, capsys):
     from lerobot.configs.policies import PreTrainedConfig
 
-    flat = json.loads((ARTIFACT / "config.json").read_text())
+    from limt_lerobot.cli import main
+
+    ckpt = _old_checkpoint(tmp_path)
+    original = (ckpt / "config.json").read_text()
+    flat = json.loads(original)
     assert "vocab_size" in flat and "tokenizer" not in flat  # written by the old layout
-    cfg = PreTrainedConfig.from_pretrained(ARTIFACT)  # the --policy.path route
+    assert main(["migrate-checkpoint", str(ckpt)]) == 0
+    assert "migrated" in capsys.readouterr().out
+    assert (ckpt / "config.json.orig").read_text() == original  # the backup
+    migrated = json.loads((ckpt / "config.json").read_text())
+    assert not LIMTConfig.flat_fields(migrated)
+    assert migrated["tokenizer"]["vocab_size"] == flat["vocab_size"]
+    assert not list(ckpt.glob(".*.tmp"))  # the atomic write left no temporary file
+    cfg = PreTrainedConfig.from_pretrained(ckpt)  # the --policy.path route, no migration on load
     assert cfg.tokenizer.vocab_size == flat["vocab_size"] and cfg.world_model.num_layers == flat["wm_layers"]
     assert cfg.language.snap == flat["instruction_snap"] and cfg.actor_critic.hidden_dim == flat["ac_width"]
-    policy = LIMTPolicy.from_pretrained(ARTIFACT)
+    policy = LIMTPolicy.from_pretrained(ckpt)
     policy.eval()
-    expected = json.loads((ARTIFACT / "expected.json").read_text())
+    expected = json.loads((ckpt / "expected.json").read_text())
     g = torch.Generator().manual_seed(0)
     images, state = torch.rand(2, 3, 64, 64, generator=g), torch.rand(2, 7, generator=g)
     tokens = policy.model.tokenize(images, policy.model.normalize_proprio(state))
@@ -257,3 +277,57 @@ def test_a_checkpoint_of_the_flat_config_loads_and_acts_as_before():
         {"observation.images.static": images, "observation.state": state, "task": expected["tasks"]}
     )[:, 0]
     assert torch.allclose(action, torch.tensor(expected["action"]), atol=1e-5)
+    # a second run finds nothing to do and keeps the first original
+    assert main(["migrate-checkpoint", str(ckpt)]) == 0
+    assert "nothing to migrate" in capsys.readouterr().out
+    assert (ckpt / "config.json.orig").read_text() == original
+
+
+def test_an_unmigrated_flat_checkpoint_names_the_file_the_fields_and_the_command(tmp_path):
+    from draccus.utils import DecodingError
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from lerobot_policy_limt.configuration_limt import FlatConfigError
+
+    ckpt = _old_checkpoint(tmp_path)
+    with pytest.raises(FlatConfigError) as err:
+        LIMTConfig.from_pretrained(ckpt)
+    msg = str(err.value)
+    assert str(ckpt / "config.json") in msg
+    assert "vocab_size" in msg and "tokenizer_embed_dim" in msg
+    assert f"limt migrate-checkpoint {ckpt}" in msg
+    assert err.value.file == ckpt / "config.json" and "wm_layers" in err.value.fields
+    # LeRobot's own route (PreTrainedConfig / LIMTPolicy.from_pretrained) migrates nothing either: draccus
+    # refuses the old fields, naming them
+    with pytest.raises(DecodingError, match="vocab_size"):
+        PreTrainedConfig.from_pretrained(ckpt)
+    assert "tokenizer" not in json.loads((ckpt / "config.json").read_text())  # loading rewrote nothing
+
+
+def test_migrate_checkpoint_with_out_writes_a_migrated_copy_and_its_train_config(tmp_path, capsys):
+    from lerobot.configs.policies import PreTrainedConfig
+
+    from limt_lerobot.cli import main
+
+    run = tmp_path / "checkpoints" / "last"
+    ckpt = _old_checkpoint(run)
+    flat = json.loads((ckpt / "config.json").read_text())
+    (ckpt / "train_config.json").write_text(json.dumps({"policy": flat, "steps": 3}))
+    (run / "training_state").mkdir()
+    (run / "training_state" / "training_step.json").write_text('{"step": 3}')
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    out = tmp_path / "migrated"
+    assert main(["migrate-checkpoint", str(run), "--out", str(out)]) == 0
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before  # the original is untouched
+    assert (out / "training_state" / "training_step.json").is_file()
+    assert not list(out.rglob("*.orig"))
+    train = json.loads((out / "pretrained_model" / "train_config.json").read_text())
+    assert train["steps"] == 3 and train["policy"]["tokenizer"]["vocab_size"] == flat["vocab_size"]
+    assert "vocab_size" not in train["policy"]
+    cfg = PreTrainedConfig.from_pretrained(out / "pretrained_model")
+    assert cfg.world_model.num_layers == flat["wm_layers"]
+    capsys.readouterr()
+    assert main(["migrate-checkpoint", str(run), "--out", str(out)]) == 2  # --out must be a new directory
+    assert "exists" in capsys.readouterr().err
+    assert main(["migrate-checkpoint", str(tmp_path / "nowhere")]) == 2
+    assert "no config.json" in capsys.readouterr().err

@@ -185,7 +185,7 @@ def test_buffer_episodes_follow_the_data_contract(offline_root, rollouts):
 
 # ------------------------------------------------------------------------------------------------ batches
 def test_mixture_batches_train_limt_online(tmp_path, offline_root, rollouts):
-    from limt_lerobot.evaluation.rollouts import make_policy_processors
+    from limt_lerobot.factory import make_policy_processors
 
     policy = make_tiny_policy(critic_update_interval=1)
     cfg = policy.config
@@ -256,7 +256,7 @@ def test_in_memory_mixture_gives_the_disk_batches_and_the_same_online_loss(tmp_p
     """``in_memory`` (the online phase with ``cache_dataset``): the same windows as reading them from disk, for the
     same draws, online chunks included; the frames are named, and the policy's loss with cached tokens is the same."""
     from limt_lerobot.data.frame_memory import FRAME_ID_KEY
-    from limt_lerobot.evaluation.rollouts import make_policy_processors
+    from limt_lerobot.factory import make_policy_processors
     from limt_lerobot.online.sampling import with_sampler_keys
 
     policy = make_tiny_policy(bc_weight=1.0, online_frozen=("tokenizer", "world_model"))
@@ -351,7 +351,7 @@ def one_epoch_run(tmp_path_factory, tiny_ckpt, offline_root):
 
 
 def test_train_online_one_epoch_end_to_end(one_epoch_run):
-    from limt_lerobot.evaluation.rollouts import load_policy
+    from limt_lerobot.factory import load_policy
 
     out, seconds = one_epoch_run
     doc = json.loads((out / "metrics.json").read_text())
@@ -480,7 +480,7 @@ def test_kill_and_resume(tmp_path, one_epoch_run, tiny_ckpt, offline_root):
 def test_online_imitation_mask_and_frozen_modules(tmp_path, offline_root, rollouts):
     """Online rollouts are imitated only before their success; online_frozen keeps tokenizer and world model fixed."""
     from limt_lerobot.data.keys import IMITATE_KEY
-    from limt_lerobot.evaluation.rollouts import make_policy_processors
+    from limt_lerobot.factory import make_policy_processors
 
     policy = make_tiny_policy(bc_weight=1.0, online_frozen=("tokenizer", "world_model"))
     cfg = policy.config

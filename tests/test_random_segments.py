@@ -10,7 +10,8 @@ import torch
 from dataset_helpers import data_columns
 from factories import tiny_config
 
-from dataset_tools.record_play import play_backend, play_sequence, record_play
+from dataset_tools.record_play import record_play
+from dataset_tools.scripted_play import play_backend, play_sequence
 from limt_lerobot.data import IMITATE_KEY, ImitateFlags, read_columns, validate_dataset
 from limt_lerobot.evaluation.diagnostics import collate, window_dataset
 
@@ -150,7 +151,7 @@ def test_the_baselines_clone_no_random_frame_under_lerobot_train(flagged, policy
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import get_policy_class
 
-    from limt_lerobot.evaluation.rollouts import ensure_plugins
+    from limt_lerobot.factory import ensure_plugins
     from limt_lerobot.tasks.registry import PLAY_TASKS
 
     ensure_plugins()

@@ -11,7 +11,8 @@ works for each of them:
 * ``writer``: writing episodes (``LeRobotV3Writer`` directly, ``EpisodeWriter`` for the contract);
 * ``readers``, ``validation``: reading and checking a written dataset;
 * ``publishing``: atomic publishing (a temporary sibling renamed into place once complete);
-* ``libraries``: running ``datasets``/LeRobot quietly; ``lerobot_patch``: the monkeypatch of LeRobot's writer;
+* ``libraries``: running ``datasets``/LeRobot quietly; ``lerobot_patch``: a faster image embedding for
+  LeRobot's writer, in place only around the project's own ``save_episode`` calls;
 * ``errors``: the errors the dataset tools report.
 """
 
@@ -65,7 +66,7 @@ from limt_lerobot.data.keys import (
     TASK_KEY,
 )
 from limt_lerobot.data.lerobot_patch import (
-    use_batched_image_embedding,
+    batched_image_embedding,
 )
 from limt_lerobot.data.libraries import (
     VIDEO_BACKEND,
@@ -141,12 +142,13 @@ __all__ = [
     "PNG_COMPRESS_LEVEL", "QUANTILES", "REWARD_KEY", "REWARD_RULE", "ROBOT_OBS_KEY", "SCENE_KEY",
     "SCENE_KEYS", "STATE_KEY", "STATS_PATH", "STAT_NAMES", "SUCCESS_KEY", "Summary", "TASKS_PATH",
     "TASK_ID_KEY", "TASK_INDEX_KEY", "TASK_KEY", "VIDEO_BACKEND", "VIDEO_FILES_SIZE_MB", "WRITER_FORMAT",
-    "aggregate_stats", "atomic_dataset", "binarize_gripper", "check_output", "check_training_dataset",
-    "compute_labels", "contract_features", "data_files", "data_schema", "default_repo_id", "encode_png",
+    "aggregate_stats", "atomic_dataset", "batched_image_embedding", "binarize_gripper", "check_output",
+    "check_training_dataset", "compute_labels", "contract_features", "data_files", "data_schema",
+    "default_repo_id", "encode_png",
     "episode_columns", "episode_frames", "episode_table", "episodes_schema", "has_state_rule", "image_stats",
     "info_dict", "lerobot_features", "load_meta", "next_chunk_file", "numeric_stats", "pid_alive", "publish",
     "quiet_libraries", "read_columns", "read_light_meta", "read_limt_meta", "read_stats", "read_tasks",
     "resize_image", "reward_geometry_of", "scratch_hf_cache", "stats_to_json", "task_names_of",
-    "temp_sibling", "use_batched_image_embedding", "validate_dataset", "write_json", "write_limt_meta",
+    "temp_sibling", "validate_dataset", "write_json", "write_limt_meta",
     "write_stats", "write_tasks",
 ]

@@ -11,7 +11,7 @@ import numpy as np
 from limt_lerobot.data import schema
 from limt_lerobot.data.contract import FPS, contract_features
 from limt_lerobot.data.episodes import EpisodeData, episode_columns, episode_frames
-from limt_lerobot.data.lerobot_patch import use_batched_image_embedding
+from limt_lerobot.data.lerobot_patch import batched_image_embedding
 from limt_lerobot.data.libraries import VIDEO_BACKEND, quiet_libraries
 from limt_lerobot.data.schema import (
     DATA_PATH,
@@ -239,7 +239,6 @@ class EpisodeWriter:
         from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
         quiet_libraries()
-        use_batched_image_embedding()
         self.ds = LeRobotDataset.create(
             repo_id, fps=FPS, features=features, root=self.root, robot_type="franka_panda",
             use_videos=self.video, image_writer_threads=image_writer_threads, video_backend=VIDEO_BACKEND,
@@ -252,7 +251,8 @@ class EpisodeWriter:
         else:
             for frame in episode_frames(ep, self.geometry):
                 self.ds.add_frame(frame)
-            self.ds.save_episode()
+            with batched_image_embedding():  # LeRobot's own embedding is back after the call
+                self.ds.save_episode()
         self.episodes += 1
         self.frames += len(ep)
         return len(ep)

@@ -1,5 +1,6 @@
-"""Evaluation: vectorised rollouts with the validation instructions, per-task and multi-task success, task
-switching, and a random-policy baseline measured the same way.
+"""Evaluation: vectorised rollouts with the validation instructions, per-task and multi-task success, and a
+random-policy baseline measured the same way (task switching: ``switching``; instruction sets:
+``instruction_sets``).
 
 The rule (DESIGN.md, "Evaluation"): a rollout succeeds if the task's success predicate holds at any step
 within T steps from a feasible start state; multi-task success is the mean over the target tasks of the
@@ -7,9 +8,9 @@ per-task success rates (the paper: 20 rollouts per task, T = 50, the validation 
 
 Everything runs on an env built from a LeRobot ``EnvConfig`` through its ``create_envs`` (LeRobot's
 multi-task layout: one vector env per task), so ``--env.type=limt_playtable`` and, later, CALVIN go
-through the same code. The config is copied with the fields the play table's config has (``task`` = the
-tasks, ``instruction_split``, ``terminate_on_success=False``, ``episode_length`` = T + 1: the loop counts
-the T steps itself, so no auto-reset happens inside a rollout).
+through the same code. The config is copied (``limt_lerobot.factory.derive_env_config``) with the fields
+the play table's config has (``task`` = the tasks, ``instruction_split``, ``terminate_on_success=False``,
+``episode_length`` = T + 1: the loop counts the T steps itself, so no auto-reset happens inside a rollout).
 
 Actors have ``reset()`` and ``act(raw_obs, instructions) -> (N, 7)`` on the vector env's raw
 observations. ``PolicyActor`` turns them into a policy batch exactly as ``lerobot-eval`` does
@@ -20,20 +21,17 @@ instructions, ``select_action`` under inference mode); ``RandomActor`` samples u
 from __future__ import annotations
 
 import dataclasses
-import logging
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
-from limt_lerobot.tasks.registry import TARGET_TASKS, get_task
+from limt_lerobot.evaluation.instruction_sets import check_held_out
+from limt_lerobot.factory import derive_env_config, make_policy_processors, no_split_note
+from limt_lerobot.tasks.registry import TARGET_TASKS
 
-log = logging.getLogger(__name__)
-
-DEFAULT_SWITCH_SEQUENCE = ("turn_on_lightbulb", "move_slider_left", "move_slider_right")
 RECORD_KEYS = ("pixels", "robot_obs", "scene_obs")
 
 
@@ -108,90 +106,7 @@ class PolicyActor:
         return action.to("cpu").numpy()
 
 
-def make_policy_processors(policy, dataset_stats: dict | None = None):
-    """The policy's pre/post-processors: the checkpoint's (``policy_preprocessor.json``) when it has them,
-    else fresh ones from the policy's registered factory."""
-    from lerobot.policies.factory import make_pre_post_processors
-
-    cfg = policy.config
-    path = getattr(cfg, "pretrained_path", None)
-    device = {"device_processor": {"device": str(cfg.device)}}
-    if path and (Path(path) / "policy_preprocessor.json").is_file():
-        return make_pre_post_processors(cfg, pretrained_path=str(path), preprocessor_overrides=device)
-    return make_pre_post_processors(cfg, dataset_stats=dataset_stats)
-
-
-_PLUGINS_LOADED = False
-
-
-def ensure_plugins() -> None:
-    """Import LeRobot's third-party plugins once (``lerobot_policy_*``, ``lerobot_env_*``: LIMT, the play table)."""
-    global _PLUGINS_LOADED
-    if not _PLUGINS_LOADED:
-        from lerobot.utils.import_utils import register_third_party_plugins
-
-        register_third_party_plugins()
-        _PLUGINS_LOADED = True
-
-
-def load_policy_config(path: str | Path, cli_overrides: Sequence[str] | None = None):
-    """A pretrained policy's ``PreTrainedConfig`` (any registered type) with ``--field=value`` overrides."""
-    from lerobot.configs.policies import PreTrainedConfig
-
-    ensure_plugins()
-    path = Path(path)
-    if not (path / "config.json").is_file():
-        raise FileNotFoundError(
-            f"{path} is not a pretrained policy directory (no config.json); pass a "
-            "checkpoint's pretrained_model/ folder, e.g. outputs/train/.../checkpoints/last/pretrained_model"
-        )
-    cfg = PreTrainedConfig.from_pretrained(path, cli_overrides=list(cli_overrides or []))
-    cfg.pretrained_path = path
-    return cfg
-
-
-def load_policy(
-    path: str | Path, cli_overrides: Sequence[str] | None = None, config=None, device: str | None = None
-):
-    """A pretrained policy through LeRobot's registry (third-party plugins imported first), any type."""
-    from lerobot.policies.factory import get_policy_class
-
-    path = Path(path)
-    cfg = config if config is not None else load_policy_config(path, cli_overrides)
-    ensure_plugins()
-    cfg.pretrained_path = path
-    if device:
-        cfg.device = device
-    policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg)
-    return policy
-
-
 # ------------------------------------------------------------------------------------------------ envs
-def no_split_note(env_cfg, split: str) -> str:
-    return (
-        f"env config {type(env_cfg).__name__} has no instruction_split: rollouts use the env's own instructions, "
-        f"not the {split!r} (held-out) ones"
-    )
-
-
-def derive_env_config(
-    env_cfg, tasks: Sequence[str], split: str, max_steps: int, terminate_on_success: bool = False
-):
-    """A copy of ``env_cfg`` for ``tasks`` (one vector env each) with ``split`` instructions and room for
-    ``max_steps`` steps, setting only the fields the config has."""
-    names = {f.name for f in dataclasses.fields(env_cfg)}
-    changes = {"task": ",".join(tasks)} if "task" in names else {}
-    if "instruction_split" in names:
-        changes["instruction_split"] = split
-    else:  # said, not silently ignored: the evaluation is not the held-out-instruction one it was asked for
-        log.warning("%s", no_split_note(env_cfg, split))
-    if "terminate_on_success" in names:
-        changes["terminate_on_success"] = bool(terminate_on_success)
-    if "episode_length" in names:
-        changes["episode_length"] = int(max_steps) + 1
-    return dataclasses.replace(env_cfg, **changes)
-
-
 class TaskEnvs:
     """One vector env of ``n_envs`` sub-envs per task, made by ``env_cfg.create_envs`` (close() when done)."""
 
@@ -254,7 +169,7 @@ class _suppress_missing:
         return typ is not None and issubclass(typ, (AttributeError, NotImplementedError))
 
 
-def _instructions(vec) -> list[str]:
+def env_instructions(vec) -> list[str]:
     try:
         return list(vec.call("task_description"))
     except (AttributeError, NotImplementedError):
@@ -332,7 +247,7 @@ def run_rollouts(
             for j in active:
                 obs[j], _ = envs.vecs[j].reset(seed=seeds[j])
             if instructions is None:
-                texts = {j: _instructions(envs.vecs[j]) for j in active}
+                texts = {j: env_instructions(envs.vecs[j]) for j in active}
             else:
                 texts = {
                     j: [
@@ -361,7 +276,7 @@ def run_rollouts(
                             rec[j][k].append(np.asarray(obs[j][k]).copy())
                         rec[j]["actions"].append(act_j.copy())
                     obs[j], _, term, trunc, info = envs.vecs[j].step(act_j)
-                    ok = _step_success(info, term | trunc, n_env)
+                    ok = step_success(info, term | trunc, n_env)
                     live = ~ended[j]
                     length[j][live] += 1
                     newly = ok & live & ~success[j]
@@ -398,7 +313,7 @@ def run_rollouts(
     return out
 
 
-def _step_success(info: dict, done: np.ndarray, n: int) -> np.ndarray:
+def step_success(info: dict, done: np.ndarray, n: int) -> np.ndarray:
     """Per-env success of one vector step (the final info of envs that just ended, else ``is_success``)."""
     ok = np.zeros(n, bool)
     if "is_success" in info:
@@ -492,37 +407,6 @@ def evaluate(
     )
 
 
-def split_instructions(envs: TaskEnvs) -> dict[str, list[str]] | None:
-    """``{task: [instruction, ...]}`` of the envs' instruction split (None: an env without splits)."""
-    out = {}
-    for task, vec in zip(envs.tasks, envs.vecs):
-        try:
-            out[task] = list(vec.call("split_instructions")[0])
-        except (AttributeError, NotImplementedError):
-            return None
-    return out
-
-
-def check_held_out(
-    actor, envs: TaskEnvs, instructions: Mapping[str, Sequence[str]] | None, allow_seen: bool
-) -> list[str]:
-    """The instructions of a held-out evaluation that the actor's policy was trained on (``check_unseen``: a
-    ValueError unless ``allow_seen``). The ``train`` split, an env without splits and an actor without a policy
-    are not checked."""
-    from limt_lerobot.data.instructions import check_unseen
-    from limt_lerobot.models.instructions import config_bank
-
-    policy = getattr(actor, "policy", None)
-    split = envs.split if instructions is None else "given"
-    if policy is None or split in ("train", "env"):
-        return []
-    texts = instructions if instructions is not None else split_instructions(envs)
-    if not texts:
-        return []
-    what = f"the {split!r} instructions of {', '.join(envs.tasks)}"
-    return check_unseen(texts, config_bank(policy.config), what, allow_seen)
-
-
 def evaluate_policy(
     actor: Actor,
     env_cfg,
@@ -553,145 +437,3 @@ def evaluate_policy(
             instructions=instructions,
             allow_seen=allow_seen,
         )
-
-
-def load_instructions(path) -> dict[str, list[str]]:
-    """A JSON file of ``{task: [instruction, ...]}`` -> that dict; a clear error names what is wrong where."""
-    import json
-
-    from limt_lerobot.tasks.registry import ALL_TASKS
-
-    path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"instructions file {path}: {exc}") from None
-    if not isinstance(doc, dict) or not doc:
-        raise ValueError(f"instructions file {path}: expected an object {{task: [instruction, ...]}}")
-    for task, texts in doc.items():
-        if task not in ALL_TASKS:
-            raise ValueError(
-                f"instructions file {path}: unknown task {task!r}; known: {', '.join(ALL_TASKS)}"
-            )
-        if isinstance(texts, str):
-            texts = doc[task] = [texts]
-        if (
-            not isinstance(texts, list)
-            or not texts
-            or not all(isinstance(t, str) and t.strip() for t in texts)
-        ):
-            raise ValueError(
-                f"instructions file {path}: {task!r} needs a non-empty list of non-empty strings"
-            )
-    return doc
-
-
-# ------------------------------------------------------------------------------------------------ task switching
-@dataclass
-class SwitchSegment:
-    task: str
-    instruction: str
-    feasible: bool  # the task's start condition held when it was given
-    success: bool
-    success_step: int | None
-    frames: list[np.ndarray] = field(default_factory=list, repr=False)
-
-
-def _start_ok(scene: np.ndarray, sequence: Sequence[str], geometry: str | None = None) -> bool:
-    """Whether a start state suits a task sequence: every task whose scene element no earlier task of the
-    sequence moves must be feasible from the start (e.g. lightbulb -> slider left -> slider right needs a
-    slider that can move left; moving it right again then follows from the second task)."""
-    used = set()
-    for name in sequence:
-        task = get_task(name)
-        elem = task.reward.scene_index
-        if elem not in used and not task.feasible(scene, geometry):
-            return False
-        used.add(elem)
-    return True
-
-
-def task_switching(
-    actor: Actor,
-    env_cfg,
-    sequence: Sequence[str] = DEFAULT_SWITCH_SEQUENCE,
-    steps_per_task: int = 50,
-    repeats: int = 1,
-    seed: int = 20_000,
-    out: str | Path | None = None,
-    progress: bool = False,
-) -> dict:
-    """Change the instruction mid-episode (the paper's task-switching figure): each task of ``sequence`` gets
-    ``steps_per_task`` steps with its validation instruction, then the env switches task (``set_task``; its
-    success is measured from the state at the switch). ``repeats`` episodes; the first is drawn (``out``:
-    a ``.png`` strip of frames per segment, or a ``.gif``). Returns per-segment success rates and the
-    segments of every repeat."""
-    sequence = tuple(sequence)
-    if len(sequence) < 2:
-        raise ValueError(f"task switching needs at least two tasks, got {sequence}")
-    for t in sequence:
-        get_task(t)
-    total = steps_per_task * len(sequence)
-    geometry = getattr(env_cfg, "reward_geometry", None)  # the env's positions (feasibility)
-    episodes: list[list[SwitchSegment]] = []
-    with TaskEnvs(env_cfg, sequence[:1], 1, split="val", max_steps=total) as envs:
-        vec = envs.vecs[0]
-        s = seed
-        for rep in range(repeats):
-            for _ in range(100):  # a start state that suits the whole sequence
-                obs, _ = vec.reset(seed=[s])
-                s += 1
-                if _start_ok(obs["scene_obs"][0], sequence, geometry):
-                    break
-            actor.reset()
-            segments = []
-            for k, task in enumerate(sequence):
-                if k > 0:  # the env's own validation instruction of the task (the play table's, or CALVIN's)
-                    vec.call("set_task", task)
-                text = _instructions(vec)[0]
-                seg = SwitchSegment(
-                    task, text, bool(get_task(task).feasible(obs["scene_obs"][0], geometry)), False, None
-                )
-                if rep == 0:
-                    seg.frames.append(np.asarray(obs["pixels"][0]).copy())
-                for t in range(steps_per_task):
-                    a = np.asarray(actor.act(obs, [text]), np.float32)
-                    obs, _, term, trunc, info = vec.step(a)
-                    ok = bool(_step_success(info, term | trunc, 1)[0])
-                    if ok and not seg.success:
-                        seg.success, seg.success_step = True, t + 1
-                    if rep == 0:
-                        seg.frames.append(np.asarray(obs["pixels"][0]).copy())
-                segments.append(seg)
-            episodes.append(segments)
-    rates = {f"{k}:{t}": float(np.mean([ep[k].success for ep in episodes])) for k, t in enumerate(sequence)}
-    result = {
-        "sequence": list(sequence),
-        "steps_per_task": steps_per_task,
-        "repeats": repeats,
-        "segment_success": rates,
-        "episodes": [
-            [
-                {
-                    "task": g.task,
-                    "instruction": g.instruction,
-                    "feasible": g.feasible,
-                    "success": g.success,
-                    "success_step": g.success_step,
-                }
-                for g in ep
-            ]
-            for ep in episodes
-        ],
-    }
-    if out is not None:
-        from limt_lerobot.evaluation import viz
-
-        out = Path(out)
-        segs = [(g.task, g.instruction, g.success, g.frames) for g in episodes[0]]
-        if out.suffix.lower() == ".gif":
-            viz.save_switching_gif(segs, out)
-        else:
-            viz.save_switching_strip(segs, out)
-        result["figure"] = str(out)
-    return result

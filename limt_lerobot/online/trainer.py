@@ -55,10 +55,9 @@ import numpy as np
 
 from limt_lerobot.data.keys import IMAGE_KEY
 from limt_lerobot.io import atomic_write_json
-from limt_lerobot.online.buffer import OnlineBuffer, OnlineEpisode
+from limt_lerobot.online.buffer import OnlineBuffer
+from limt_lerobot.online.buffer_chunk import OnlineEpisode
 from limt_lerobot.online.checkpoints import (
-    CONFIG_FILE,
-    find_last_checkpoint,
     prune_checkpoints,
     read_loop_state,
     save_checkpoint,
@@ -66,20 +65,17 @@ from limt_lerobot.online.checkpoints import (
 from limt_lerobot.online.config import (
     Resolved,
     TrainOnlineConfig,
-    dump_config,
     log,
-    parser,
     require_one_process,
-    resolve,
 )
 from limt_lerobot.online.learner import Learner, make_learner, make_sampler
+from limt_lerobot.online.run_start import BUFFER_DIR, find_run_start
 from limt_lerobot.online.sampling import open_offline_dataset, with_sampler_keys
 from limt_lerobot.online.tracking import RunTracker, epoch_values, eval_values
 
 METRICS_FILE = "metrics.json"
 CURVES_FILE = "success_curves.png"
 PROGRESS_FILE = "progress.json"
-BUFFER_DIR = "online_buffer"
 EVAL_SEED_OFFSET = 1_000_000_000
 ROLLOUT_SEED_STRIDE = 1_000_000
 
@@ -125,67 +121,14 @@ class OnlineTrainer:
         its processors and learner, reopen the buffer and build the sampler."""
         from lerobot.utils.random_utils import set_seed
 
-        from limt_lerobot.evaluation.rollouts import (
-            ensure_plugins,
-            load_policy,
-            load_policy_config,
-            make_policy_processors,
-        )
+        from limt_lerobot.factory import load_policy, make_policy_processors
 
-        ensure_plugins()
-        if cfg.env is None:
-            raise ValueError(
-                "train-online needs an env: --env.type=limt_playtable (or another registered EnvConfig)"
-            )
-        if not cfg.dataset.root:
-            raise ValueError(
-                "train-online needs the offline (filtered) dataset: --dataset.root=DIR "
-                "(make it with `limt-dataset filter`)"
-            )
-        if cfg.output_dir is None:
-            cfg.output_dir = Path("outputs/train_online") / time.strftime("%Y-%m-%d/%H-%M-%S")
-        out = Path(cfg.output_dir).absolute()
-
-        ckpt = find_last_checkpoint(out)
-        if ckpt is not None and not cfg.resume:
-            raise FileExistsError(
-                f"{out} already holds a train-online run (checkpoint {ckpt.name}); pass --resume "
-                "true to continue it or choose another --output_dir"
-            )
-        if ckpt is None and any((out / BUFFER_DIR / "chunks").glob("[0-9]*")):
-            raise FileExistsError(
-                f"{out / BUFFER_DIR} holds rollouts but {out}/checkpoints no complete checkpoint: "
-                "they belong to another run; choose another --output_dir (or remove that folder)"
-            )
-        if ckpt is None and cfg.resume:
-            log.warning("--resume: no complete checkpoint in %s; starting from --policy.path", out)
-        if ckpt is not None:
-            overrides = (parser.get_cli_overrides("policy") or []) if parser is not None else []
-            policy_path = ckpt / "pretrained_model"
-            policy_cfg = load_policy_config(policy_path, overrides)
-        else:
-            if cfg.policy is None or not getattr(cfg.policy, "pretrained_path", None):
-                raise ValueError(
-                    "train-online fine-tunes a pretrained policy: pass "
-                    "--policy.path=CHECKPOINT/pretrained_model"
-                )
-            policy_cfg, policy_path = cfg.policy, Path(cfg.policy.pretrained_path)
-        res = resolve(cfg, policy_cfg)
-        if hasattr(policy_cfg, "online"):
-            policy_cfg.online = True
-        in_memory = bool(getattr(policy_cfg, "cache_dataset", False))
-        if in_memory:
-            # the sampler holds the offline data and the buffer's chunks in memory and builds the windows itself
-            policy_cfg.cache_dataset = False
-        for name in ("n_rollout", "episode_steps", "steps_per_epoch", "n_max", "p_max"):
-            if hasattr(policy_cfg, name):
-                setattr(policy_cfg, name, getattr(res, name))
-        out.mkdir(parents=True, exist_ok=True)
-        dump_config(cfg, out / CONFIG_FILE)
+        start = find_run_start(cfg)
+        out, ckpt, policy_cfg, res = start.out, start.checkpoint, start.policy_cfg, start.res
 
         state = read_loop_state(ckpt) if ckpt is not None else None
         set_seed(cfg.seed)
-        policy = load_policy(policy_path, config=policy_cfg)
+        policy = load_policy(start.policy_path, config=policy_cfg)
         preprocessor, postprocessor = make_policy_processors(policy)
         learner = make_learner(policy, policy_cfg)
         if cfg.scheduler is not None:
@@ -214,13 +157,13 @@ class OnlineTrainer:
             res.p_max,
             cfg.seed + 7 + step,
             learner.online_ratio,
-            in_memory=in_memory,
+            in_memory=start.in_memory,
         )
         doc_config = {
             "resolved": dataclasses.asdict(res),
             "policy_path": str(cfg.policy.pretrained_path)
             if cfg.policy is not None and cfg.policy.pretrained_path
-            else str(policy_path),
+            else str(start.policy_path),
             "policy_type": policy_cfg.type,
             "dataset": str(cfg.dataset.root),
             "seed": cfg.seed,

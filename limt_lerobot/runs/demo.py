@@ -477,13 +477,8 @@ class Demo:
         import torch
         from lerobot.envs.configs import EnvConfig
 
-        from limt_lerobot.evaluation.rollouts import (
-            PolicyActor,
-            RandomActor,
-            ensure_plugins,
-            evaluate_policy,
-            load_policy,
-        )
+        from limt_lerobot.evaluation.rollouts import PolicyActor, RandomActor, evaluate_policy
+        from limt_lerobot.factory import ensure_plugins, load_policy
 
         p = self.preset
         ensure_plugins()

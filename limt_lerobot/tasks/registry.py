@@ -7,7 +7,7 @@ batch) and the evaluation (validation instructions).
 * ``TARGET_TASKS``: the six tasks of the paper, in the order of its task weights w.
 * ``PLAY_TASKS``: targets plus the other tasks the play table and its scripted controller perform;
   each has this project's own training paraphrases (at least ten) and one held-out validation
-  instruction that appears in no training list.
+  instruction that appears in no training list (``limt_lerobot.tasks.paraphrases``).
 * ``CALVIN_ONLY_TASKS``: the rest of CALVIN's 34 task names, so that converted CALVIN data keeps
   its canonical names (its instructions come from CALVIN's own annotation files). Their success
   rules need contact information that ``scene_obs`` alone does not carry, so CALVIN's annotations
@@ -31,6 +31,11 @@ from limt_lerobot.tasks import calvin_language
 from limt_lerobot.tasks import scene as S
 from limt_lerobot.tasks.geometry import GEOMETRIES, Geometry, get_geometry
 from limt_lerobot.tasks.instruction_text import normalize_instruction
+from limt_lerobot.tasks.paraphrases import (
+    EVALUATION_INSTRUCTIONS,
+    FIXTURE_INSTRUCTIONS,
+    block_push_instructions,
+)
 from limt_lerobot.tasks.rules import (
     DOOR_THRESHOLDS,
     NO_STATE_RULE,
@@ -176,197 +181,10 @@ def _spec(kind, goal, scene_index=None, desired=0.0) -> RewardSpec:
 
 
 # ------------------------------------------------------------------------------ instructions
-# This project's own paraphrases (not CALVIN's strings). The validation instruction of each task
-# appears in no training list. Instruction splits (issue 16's protocol): ``train`` the paraphrases the methods
-# learn from, ``dev`` the validation instruction and the others of ``_EVALUATION_INSTRUCTIONS`` (every choice of
-# recipe, lever and checkpoint is made on them), ``test`` instructions written for the final tables only.
+# Instruction splits (issue 16's protocol): ``train`` the paraphrases the methods learn from, ``dev`` the
+# validation instruction and the others of ``paraphrases.EVALUATION_INSTRUCTIONS`` (every choice of recipe,
+# lever and checkpoint is made on them), ``test`` instructions written for the final tables only.
 INSTRUCTION_SPLITS: tuple[str, ...] = ("train", "dev", "test", "val")
-_INSTRUCTIONS: dict[str, tuple[tuple[str, ...], str]] = {
-    "open_drawer": (
-        (
-            "open the drawer",
-            "pull the drawer out",
-            "slide the drawer open",
-            "grab the drawer handle and pull",
-            "pull open the drawer under the desk",
-            "get the drawer open",
-            "draw the drawer towards you",
-            "pull on the handle of the drawer",
-            "make the drawer open",
-            "extend the drawer",
-            "tug the drawer open",
-            "open up the drawer below the table top",
-        ),
-        "pull the lower drawer out until it is open",
-    ),
-    "close_drawer": (
-        (
-            "close the drawer",
-            "push the drawer in",
-            "slide the drawer shut",
-            "shut the drawer",
-            "push the drawer back closed",
-            "get the drawer closed",
-            "press the drawer into the desk",
-            "push on the drawer handle to close it",
-            "make the drawer close",
-            "retract the drawer",
-            "shove the drawer shut",
-            "close up the drawer below the table top",
-        ),
-        "push the open drawer back into the desk",
-    ),
-    "move_slider_left": (
-        (
-            "move the slider to the left",
-            "slide the door to the left",
-            "push the sliding door left",
-            "shift the sliding panel to the left",
-            "move the sliding door leftwards",
-            "drag the slider over to the left",
-            "slide the cabinet door to the left side",
-            "push the slider towards the left",
-            "open the sliding door by moving it left",
-            "move the door of the cabinet left",
-            "shove the slider left",
-            "take the sliding door to the left end",
-        ),
-        "nudge the cupboard's sliding panel over to the left",
-    ),
-    "move_slider_right": (
-        (
-            "move the slider to the right",
-            "slide the door to the right",
-            "push the sliding door right",
-            "shift the sliding panel to the right",
-            "move the sliding door rightwards",
-            "drag the slider over to the right",
-            "slide the cabinet door to the right side",
-            "push the slider towards the right",
-            "move the sliding door by pushing it right",
-            "move the door of the cabinet right",
-            "shove the slider right",
-            "take the sliding door to the right end",
-        ),
-        "nudge the cupboard's sliding panel over to the right",
-    ),
-    "turn_on_lightbulb": (
-        (
-            "turn on the lightbulb",
-            "switch the lightbulb on",
-            "flip the switch up to light the bulb",
-            "make the lightbulb glow",
-            "push the switch up",
-            "light up the yellow bulb",
-            "turn the lamp on with the switch",
-            "raise the switch so the bulb turns on",
-            "switch on the yellow light",
-            "move the lever up to turn on the light",
-            "get the lightbulb to shine",
-            "use the lever to light the lamp",
-        ),
-        "lift the little lever so that the yellow lamp comes on",
-    ),
-    "turn_off_lightbulb": (
-        (
-            "turn off the lightbulb",
-            "switch the lightbulb off",
-            "flip the switch down to darken the bulb",
-            "make the lightbulb go dark",
-            "push the switch down",
-            "put out the yellow bulb",
-            "turn the lamp off with the switch",
-            "lower the switch so the bulb turns off",
-            "switch off the yellow light",
-            "move the lever down to turn off the light",
-            "stop the lightbulb from shining",
-            "use the lever to put the lamp out",
-        ),
-        "drop the little lever so that the yellow lamp goes out",
-    ),
-    "turn_on_led": (
-        (
-            "turn on the led",
-            "press the button to switch the green light on",
-            "push the button",
-            "light up the green led",
-            "make the green light come on",
-            "press down on the button",
-            "switch on the green lamp",
-            "hit the button to turn on the led",
-            "turn the green light on",
-            "activate the led with the button",
-            "tap the button so the green light glows",
-            "push the button down to light the led",
-        ),
-        "give the round push-button a press so the green diode lights up",
-    ),
-    "turn_off_led": (
-        (
-            "turn off the led",
-            "press the button to switch the green light off",
-            "push the button again",
-            "darken the green led",
-            "make the green light go out",
-            "press down on the button to turn the light off",
-            "switch off the green lamp",
-            "hit the button to turn off the led",
-            "turn the green light off",
-            "deactivate the led with the button",
-            "tap the button so the green light stops glowing",
-            "push the button down to put out the led",
-        ),
-        "give the round push-button a press so the green diode goes dark",
-    ),
-}
-
-
-def _push_instructions(color: str, side: str) -> tuple[tuple[str, ...], str]:
-    train = (
-        f"push the {color} block to the {side}",
-        f"slide the {color} block {side}",
-        f"move the {color} block to the {side}",
-        f"nudge the {color} block towards the {side}",
-        f"shove the {color} block {side}wards",
-        f"push the {color} cube to the {side}",
-        f"slide the {color} cube over to the {side}",
-        f"move the {color} brick {side}",
-        f"push the {color} object to the {side} side",
-        f"sweep the {color} block to the {side}",
-        f"drag the {color} block {side} along the table",
-        f"shift the {color} block a bit to the {side}",
-    )
-    return train, f"give the {color} box a shove in the {side} direction without lifting it"
-
-
-# Per target task: (more development instructions, test instructions). The test instructions were written
-# on 2026-12-18, before any method was evaluated on them; nothing may be tuned on them.
-_EVALUATION_INSTRUCTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
-    "open_drawer": (
-        ("draw the drawer out towards you",),
-        ("haul the drawer out of the desk", "get the drawer open by pulling its handle"),
-    ),
-    "close_drawer": (
-        ("slide the drawer back until it is closed",),
-        ("tuck the drawer back under the table top", "press the drawer shut against the desk"),
-    ),
-    "move_slider_left": (
-        ("glide the sliding door towards the left side",),
-        ("drag the cabinet's sliding door leftwards", "send the sliding panel all the way left"),
-    ),
-    "move_slider_right": (
-        ("glide the sliding door towards the right side",),
-        ("drag the cabinet's sliding door rightwards", "send the sliding panel all the way right"),
-    ),
-    "turn_on_lightbulb": (
-        ("flick the switch upwards to light the lamp",),
-        ("raise the toggle to make the yellow bulb shine", "get the yellow lamp burning"),
-    ),
-    "turn_on_led": (
-        ("press the push-button to make the green light shine",),
-        ("push down the round button to light the green lamp", "make the little green light turn on"),
-    ),
-}
 
 
 # ------------------------------------------------------------------------------ the registry
@@ -388,7 +206,7 @@ def _build() -> dict[str, Task]:
         """``reward``: geometry -> RewardSpec (built for every known geometry)."""
         train, val = instructions if instructions else ((), None)
         rewards = {g.name: reward(g) for g in GEOMETRIES.values()}
-        dev, test = _EVALUATION_INSTRUCTIONS.get(name, ((), ()))
+        dev, test = EVALUATION_INSTRUCTIONS.get(name, ((), ()))
         t[name] = Task(name, tuple(train), val, rewards, name in TARGET_TASKS, in_playtable, rule, dev, test)
 
     def fixture(kind, goal, scene_index, desired):
@@ -402,49 +220,49 @@ def _build() -> dict[str, Task]:
         "open_drawer",
         fixture("continuous", "drawer", S.DRAWER, drawer_hi),
         DoorRule("drawer", drawer_th, (0.0, 0.05)),
-        _INSTRUCTIONS["open_drawer"],
+        FIXTURE_INSTRUCTIONS["open_drawer"],
     )
     add(
         "close_drawer",
         fixture("continuous", "drawer", S.DRAWER, 0.0),
         DoorRule("drawer", -drawer_th, (0.17, drawer_hi)),
-        _INSTRUCTIONS["close_drawer"],
+        FIXTURE_INSTRUCTIONS["close_drawer"],
     )
     add(
         "move_slider_left",
         fixture("continuous", "slider_left", S.SLIDER, slider_hi),
         DoorRule("slider", slider_th, (0.0, 0.07)),
-        _INSTRUCTIONS["move_slider_left"],
+        FIXTURE_INSTRUCTIONS["move_slider_left"],
     )
     add(
         "move_slider_right",
         fixture("continuous", "slider_right", S.SLIDER, 0.0),
         DoorRule("slider", -slider_th, (0.21, slider_hi)),
-        _INSTRUCTIONS["move_slider_right"],
+        FIXTURE_INSTRUCTIONS["move_slider_right"],
     )
     add(
         "turn_on_lightbulb",
         fixture("boolean", "switch", S.LIGHTBULB, 1.0),
         LightRule("lightbulb", 0, 1, (0.0, 0.025)),
-        _INSTRUCTIONS["turn_on_lightbulb"],
+        FIXTURE_INSTRUCTIONS["turn_on_lightbulb"],
     )
     add(
         "turn_on_led",
         fixture("boolean", "button", S.LED, 1.0),
         LightRule("led", 0, 1),
-        _INSTRUCTIONS["turn_on_led"],
+        FIXTURE_INSTRUCTIONS["turn_on_led"],
     )
     add(
         "turn_off_lightbulb",
         fixture("boolean", "switch_down", S.LIGHTBULB, 0.0),
         LightRule("lightbulb", 1, 0, (0.065, switch_hi)),
-        _INSTRUCTIONS["turn_off_lightbulb"],
+        FIXTURE_INSTRUCTIONS["turn_off_lightbulb"],
     )
     add(
         "turn_off_led",
         fixture("boolean", "button", S.LED, 0.0),
         LightRule("led", 1, 0),
-        _INSTRUCTIONS["turn_off_led"],
+        FIXTURE_INSTRUCTIONS["turn_off_led"],
     )
     for color in S.BLOCKS:
         sl = S.BLOCK_SLICES[color]
@@ -456,7 +274,7 @@ def _build() -> dict[str, Task]:
                     "continuous", _block_goal(geo, c, -d * 0.04, 0.01), i, d * 10.0
                 ),
                 PushRule(color, direction),
-                _push_instructions(color, side),
+                block_push_instructions(color, side),
             )
     # CALVIN-only names (no play-table instructions)
     for color in S.BLOCKS:

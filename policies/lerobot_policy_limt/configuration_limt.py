@@ -16,9 +16,11 @@ policy ``select_action`` uses before fine-tuning).
 from __future__ import annotations
 
 import dataclasses
+import json
+import shlex
 from dataclasses import dataclass, field
+from pathlib import Path
 
-from draccus.parsers import decoding as _draccus_decoding
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.optim import AdamConfig
 
@@ -33,7 +35,15 @@ from limt_lerobot.tasks.registry import TARGET_TASKS, TASK_WEIGHTS
 
 from .config_inputs import check_cache_dataset
 
-__all__ = ["LIMTConfig", "LEGACY_FIELDS", "migrate_flat_config", "STAGES", "SCENE_PROBE_DIMS"]
+__all__ = [
+    "LIMTConfig",
+    "LEGACY_FIELDS",
+    "FlatConfigError",
+    "flat_fields",
+    "migrate_flat_config",
+    "STAGES",
+    "SCENE_PROBE_DIMS",
+]
 
 # The flat fields of configs written before the nested layout -> their nested path (None: dropped / derived).
 LEGACY_FIELDS: dict[str, str | None] = {
@@ -92,6 +102,29 @@ LEGACY_FIELDS: dict[str, str | None] = {
     "proprio_tokens": None,
     "wm_batch_size": None,
 }
+
+
+def flat_fields(d: dict) -> list[str]:
+    """The flat (pre-nesting) field names a config dict still uses, in its order."""
+    return [k for k in d if k in LEGACY_FIELDS]
+
+
+class FlatConfigError(ValueError):
+    """A LIMT config.json in the flat layout of checkpoints written before the nested one: it no longer loads
+    as is; ``limt migrate-checkpoint`` rewrites it once."""
+
+    def __init__(self, file: str | Path, fields: list[str]):
+        self.file, self.fields = Path(file), list(fields)
+        shown = ", ".join(self.fields[:8]) + (
+            f" and {len(self.fields) - 8} more" if len(self.fields) > 8 else ""
+        )
+        super().__init__(
+            f"{self.file} is a LIMT config in the flat layout of checkpoints written before the nested one "
+            f"(old fields: {shown}), which no longer loads as is. Migrate the checkpoint once with\n"
+            f"    limt migrate-checkpoint {shlex.quote(str(self.file.parent))}\n"
+            f"(it rewrites {self.file.name} in place and keeps the original as {self.file.name}.orig; "
+            "--out=DIR writes a migrated copy instead)"
+        )
 
 
 def migrate_flat_config(d: dict) -> dict:
@@ -268,8 +301,26 @@ class LIMTConfig(PreTrainedConfig):
 
     @staticmethod
     def migrate_fields(fields: dict) -> dict:
-        """A field dict that may use the flat pre-nesting names -> the nested layout."""
+        """A field dict that may use the flat pre-nesting names -> the nested layout (``limt migrate-checkpoint``
+        rewrites a checkpoint's config.json with it)."""
         return migrate_flat_config(dict(fields))
+
+    @staticmethod
+    def flat_fields(fields: dict) -> list[str]:
+        """The flat pre-nesting names ``fields`` still uses (what ``migrate_fields`` moves)."""
+        return flat_fields(fields)
+
+    @classmethod
+    def from_pretrained(cls, pretrained_name_or_path, **kwargs):
+        """LeRobot's ``from_pretrained``; a local config.json in the flat pre-nesting layout raises
+        ``FlatConfigError`` (the file, its old fields, the ``limt migrate-checkpoint`` command to run)."""
+        config_file = Path(pretrained_name_or_path) / "config.json"
+        if config_file.is_file():
+            with open(config_file) as f:
+                old = flat_fields(json.load(f))
+            if old:
+                raise FlatConfigError(config_file, old)
+        return super().from_pretrained(pretrained_name_or_path, **kwargs)
 
     def sync_parts(self) -> None:
         """Set the shapes the parts share from this config and the features (what a user gives for them is
@@ -388,20 +439,3 @@ class LIMTConfig(PreTrainedConfig):
                 f"LIMT: reward_from_state needs {STATE_KEY} to begin with CALVIN's 7 values (TCP position, "
                 f"euler, gripper width); it has {spec.state_dim}"
             )
-
-
-_decode_dataclass = _draccus_decoding.decode_dataclass
-
-
-def _decode_dataclass_migrating(cls, d, path=()):
-    """draccus's dataclass decoding, which first moves a LIMT config's flat (pre-nesting) fields to their nested
-    place, so checkpoints written before the nesting load everywhere (``from_pretrained``, ``--policy.path``).
-    draccus refuses custom decoders for choice classes such as policy configs, hence the wrapper."""
-    if isinstance(d, dict) and isinstance(cls, type) and issubclass(cls, LIMTConfig):
-        d = migrate_flat_config(d)
-    return _decode_dataclass(cls, d, path)
-
-
-if getattr(_draccus_decoding.decode_dataclass, "__name__", "") != "_decode_dataclass_migrating":
-    _draccus_decoding.decode_dataclass = _decode_dataclass_migrating
-    _draccus_decoding.get_decoding_fn.cache_clear()
