@@ -30,7 +30,7 @@ format: $(STAMP)
 	$(VENV)/bin/ruff format limt_lerobot policies dataset_tools tests bench studies
 	$(VENV)/bin/ruff check --fix limt_lerobot policies dataset_tools tests bench studies
 
-# The whole pipeline (record play, pretrain, train online, evaluate) -> outputs/demo/report.md; a rerun
+# The whole pipeline (record play, pretrain, train online, evaluate) -> outputs/demo/results.md; a rerun
 # resumes. `make demo DEMO_PRESET=tiny DEMO_OUT=outputs/demo_tiny`: the test's seconds-sized preset.
 DEMO_PRESET ?= default
 DEMO_OUT ?= outputs/demo

@@ -18,20 +18,18 @@ baseline loads the same four arrays of every frame in one process.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
 import shutil
-import subprocess
 import sys
 import tempfile
-import time
+from argparse import BooleanOptionalAction
 from pathlib import Path
 
 import numpy as np
+from timing import ROOT, arguments, clock, run_command, write_figures
 
-ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
@@ -78,10 +76,10 @@ def make_split(root: Path, n_frames: int, distinct: int, seed: int = 0) -> dict:
 def read_only(root: Path, n_frames: int) -> dict:
     from dataset_tools.calvin_format import read_frame
 
-    t0, c0 = time.perf_counter(), time.process_time()
-    for i in range(n_frames):
-        read_frame(root, i)
-    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    with clock() as c:
+        for i in range(n_frames):
+            read_frame(root, i)
+    dt, cpu = c["s"], c["cpu_s"]
     return {"seconds": round(dt, 3), "cpu_seconds": round(cpu, 3), "frames_per_s": round(n_frames / dt, 1)}
 
 
@@ -99,15 +97,13 @@ def run_conversion(src: Path, out: Path, workers: int) -> dict:
     """Convert in a child process while sampling its process tree's memory."""
     import psutil
 
-    cmd = [sys.executable, __file__, "--_child", str(src), str(out), str(workers)]
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    peak_rss = peak_pss = hwm = 0
+    peak = {"rss": 0, "pss": 0, "hwm": 0}
     cpu_seen: dict[int, float] = {}  # last CPU time (user + system) seen per process of the tree
     roles: dict[int, str] = {}
-    while proc.poll() is None:
+
+    def sample(pid: int) -> None:
         rss = pss = 0
-        for p in _tree(proc.pid):
+        for p in _tree(pid):
             try:
                 ct = p.cpu_times()
                 cpu_seen[p.pid] = ct.user + ct.system
@@ -115,9 +111,9 @@ def run_conversion(src: Path, out: Path, workers: int) -> dict:
                     cmd = " ".join(p.cmdline())
                     roles[p.pid] = (
                         "main"
-                        if p.pid == proc.pid
+                        if p.pid == pid
                         else "worker"
-                        if p.ppid() != proc.pid
+                        if p.ppid() != pid
                         else "forkserver"
                         if "forkserver" in cmd
                         else "helper"
@@ -128,16 +124,13 @@ def run_conversion(src: Path, out: Path, workers: int) -> dict:
                 with open(f"/proc/{p.pid}/status") as fh:
                     for line in fh:
                         if line.startswith("VmHWM:"):
-                            hwm = max(hwm, int(line.split()[1]) * 1024)
+                            peak["hwm"] = max(peak["hwm"], int(line.split()[1]) * 1024)
             except (psutil.NoSuchProcess, psutil.AccessDenied, FileNotFoundError, ProcessLookupError):
                 pass
-        peak_rss, peak_pss = max(peak_rss, rss), max(peak_pss, pss)
-        time.sleep(0.1)
-    stdout, stderr = proc.communicate()
-    e2e = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise RuntimeError(f"conversion failed ({proc.returncode}):\n{stderr[-3000:]}")
-    child = json.loads(stdout.strip().splitlines()[-1])
+        peak["rss"], peak["pss"] = max(peak["rss"], rss), max(peak["pss"], pss)
+
+    done = run_command([sys.executable, __file__, "--one", str(src), str(out), str(workers)], sample=sample)
+    child = done.last_json()
     mb = 1024 * 1024
     cpu_tree = sum(cpu_seen.values())
     child["cpu_tree_s"] = round(cpu_tree, 2)  # sampled every 0.1 s: slightly under the true total
@@ -149,21 +142,22 @@ def run_conversion(src: Path, out: Path, workers: int) -> dict:
     child["capacity_fps_2_idle_cores"] = round(child["frames"] / (cpu_tree / min(2, max(1, workers))), 1)
     return {
         **child,
-        "end_to_end_s": round(e2e, 2),
-        "peak_rss_sum_mb": round(peak_rss / mb, 1),
-        "peak_pss_sum_mb": round(peak_pss / mb, 1),
-        "peak_process_hwm_mb": round(hwm / mb, 1),
+        "end_to_end_s": round(done.wall_s, 2),
+        "peak_rss_sum_mb": round(peak["rss"] / mb, 1),
+        "peak_pss_sum_mb": round(peak["pss"] / mb, 1),
+        "peak_process_hwm_mb": round(peak["hwm"] / mb, 1),
     }
 
 
-def _child(src: str, out: str, workers: int) -> None:
+def convert_once(src: str, out: str, workers: int) -> None:
+    """One conversion in this process (``--one``): its figures as JSON on the last line of stdout."""
     import resource
 
     from dataset_tools.convert_calvin import convert_calvin
 
-    t0, c0 = time.perf_counter(), time.process_time()
-    s = convert_calvin(src, out, workers=workers, progress=False)
-    dt = time.perf_counter() - t0
+    with clock() as c:
+        s = convert_calvin(src, out, workers=workers, progress=False)
+    dt = c["s"]
     ch = resource.getrusage(resource.RUSAGE_CHILDREN)
     timing = s.extra.get("timing", {})
     steady = s.frames / timing["shards_s"] if timing.get("shards_s") else None
@@ -177,7 +171,7 @@ def _child(src: str, out: str, workers: int) -> None:
                 "phase_s": timing,
                 "shard_phase_fps": round(steady, 1) if steady else None,
                 "convert_fps": round(s.frames / dt, 1),
-                "cpu_self_s": round(time.process_time() - c0, 2),
+                "cpu_self_s": round(c["cpu_s"], 2),
                 "cpu_waited_children_s": round(ch.ru_utime + ch.ru_stime, 2),
             }
         )
@@ -185,22 +179,22 @@ def _child(src: str, out: str, workers: int) -> None:
 
 
 def main() -> None:
-    if len(sys.argv) > 1 and sys.argv[1] == "--_child":
-        _child(sys.argv[2], sys.argv[3], int(sys.argv[4]))
-        return
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = arguments(__doc__, "convert_speed")
     ap.add_argument("--sizes", type=int, nargs="+", default=[5000, 20000])
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument(
         "--also-one-worker",
-        action=argparse.BooleanOptionalAction,
+        action=BooleanOptionalAction,
         default=True,
         help="also convert the smallest size with 1 worker",
     )
     ap.add_argument("--distinct", type=int, default=300, help="distinct frames generated (then hard-linked)")
-    ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "convert_speed.json"))
     ap.add_argument("--workdir", default=None, help="where to generate (default: a temp dir, removed)")
+    ap.add_argument("--one", nargs=3, metavar=("SRC", "OUT", "WORKERS"), help="convert once here (a child)")
     args = ap.parse_args()
+    if args.one:
+        convert_once(args.one[0], args.one[1], int(args.one[2]))
+        return
 
     work = Path(args.workdir or tempfile.mkdtemp(prefix="limt_convert_bench_"))
     results = {
@@ -214,9 +208,9 @@ def main() -> None:
     try:
         for n in args.sizes:
             split = work / f"split_{n}"
-            t0 = time.perf_counter()
-            gen = make_split(split, n, args.distinct)
-            gen["generate_s"] = round(time.perf_counter() - t0, 2)
+            with clock() as c:
+                gen = make_split(split, n, args.distinct)
+            gen["generate_s"] = round(c["s"], 2)
             ro = read_only(split, n)
             plan = [args.workers] + (
                 [1] if args.also_one_worker and n == min(args.sizes) and args.workers != 1 else []
@@ -256,9 +250,8 @@ def main() -> None:
             "what two idle cores would give with perfect overlap"
         ),
     }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(results, indent=2) + "\n")
     print(json.dumps(results["summary"], indent=2))
+    write_figures("convert_speed", results, args.out)
 
 
 if __name__ == "__main__":

@@ -26,15 +26,13 @@ Usage: ``python bench/env_speed.py [--steps 300] [--repeats 3] [--sizes 64 200] 
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import platform
 import sys
-import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from timing import ROOT, arguments, peak_rss_gb, timed, write_figures
+
+sys.path.insert(0, str(ROOT))
 
 import pybullet  # noqa: E402
 
@@ -42,10 +40,9 @@ from limt_lerobot.envs.playtable import PlayTableEnv  # noqa: E402
 
 
 def _timed(fn, steps: int) -> tuple[float, float]:
-    w0, c0 = time.perf_counter(), time.process_time()
-    for _ in range(steps):
-        fn()
-    return steps / (time.perf_counter() - w0), steps / max(time.process_time() - c0, 1e-9)
+    """Steps per wall and per CPU second of one round of ``steps`` calls of ``fn``."""
+    row = timed(lambda: [fn() for _ in range(steps)], repeats=1, warmup=0)
+    return steps / row["best"], steps / max(row["cpu_best"], 1e-9)
 
 
 def bench_size(size: int, steps: int, repeats: int, seed: int = 0) -> dict:
@@ -133,11 +130,10 @@ def bench_calvin(steps: int, repeats: int, size: int = 64, seed: int = 0) -> dic
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = arguments(__doc__, "env_speed")
     parser.add_argument("--steps", type=int, default=300, help="steps per measured round")
     parser.add_argument("--repeats", type=int, default=3, help="rounds per loop (best kept)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[64, 200])
-    parser.add_argument("--out", type=Path, default=Path("outputs/bench/env_speed.json"))
     parser.add_argument(
         "--no-calvin", action="store_true", help="skip CALVIN (also skipped without calvin_env)"
     )
@@ -157,9 +153,8 @@ def main(argv=None) -> dict:
         "pybullet_numpy": bool(pybullet.isNumpyEnabled()),
         "python": platform.python_version(),
         "renderer": "ER_TINY_RENDERER, DIRECT, low-poly Panda",
+        "peak_rss_gb": round(peak_rss_gb(), 2),
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2) + "\n")
     for r in results:
         print(
             f"{r['image_size']}x{r['image_size']}: env {r['env_steps_per_s']:.0f} steps/s "
@@ -174,8 +169,10 @@ def main(argv=None) -> dict:
             "of CPU time"
         )
     print(
-        f"pybullet numpy: {report['pybullet_numpy']}, load average {report['load_average_1m']}; wrote {args.out}"
+        f"pybullet numpy: {report['pybullet_numpy']}, load average {report['load_average_1m']}, "
+        f"peak {report['peak_rss_gb']:.2f} GB"
     )
+    write_figures("env_speed", report, args.out)
     return report
 
 

@@ -18,17 +18,17 @@ best loader setting falls short.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import platform
 import shutil
 import sys
 import tempfile
-import time
+from argparse import BooleanOptionalAction
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from timing import ROOT, arguments, peak_rss_gb, timed, write_figures
+
 sys.path.insert(0, str(ROOT))
 
 H = 8
@@ -72,21 +72,20 @@ def measure_loader(ds, batch_size: int, batches: int, workers: int, warmup: int 
         persistent_workers=workers > 0,
         generator=torch.Generator().manual_seed(0),
     )
-    it = iter(loader)
-    for _ in range(warmup):
-        next(it)
-    t0 = time.perf_counter()
-    n = 0
-    for _ in range(batches):
+    state = {"loader": loader, "it": iter(loader)}
+    del loader  # held by ``state`` only, so that clearing it ends the workers
+
+    def next_batch() -> None:
         try:
-            b = next(it)
+            b = next(state["it"])
         except StopIteration:
-            it = iter(loader)
-            b = next(it)
-        n += b["action"].shape[0]
-    dt = time.perf_counter() - t0
-    shape = tuple(b["observation.images.static"].shape)
-    del it, loader
+            state["it"] = iter(state["loader"])
+            b = next(state["it"])
+        state["shape"] = tuple(b["observation.images.static"].shape)
+
+    dt = sum(timed(next_batch, batches, warmup)["times"])
+    n, shape = batches * batch_size, state["shape"]  # drop_last: every batch is full
+    state.clear()
     return {
         "num_workers": workers,
         "batch_size": batch_size,
@@ -144,7 +143,8 @@ POLICY_FEATURES = {
 def cpu_policy(config_path: Path, dataset_stats: dict | None):
     """The LIMT policy of ``config_path`` (``configs/cpu.json``) through LeRobot's registry, as lerobot-train
     builds it: the config's policy fields (draccus-decoded), the dataset's image, state, scene-state and
-    task-id inputs, the dataset statistics. Returns (policy, config, top-level config dict)."""
+    task-id inputs, the dataset statistics; ``cache_dataset`` off, so that the policy reads LeRobot's windows,
+    the loader this benchmark measures. Returns (policy, config, top-level config dict)."""
     import draccus
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.configs.types import FeatureType, PolicyFeature
@@ -155,7 +155,8 @@ def cpu_policy(config_path: Path, dataset_stats: dict | None):
     ensure_plugins()
     top = json.loads(Path(config_path).read_text())
     fields = {k: v for k, v in top["policy"].items() if k != "type"}
-    cfg = draccus.decode(PreTrainedConfig, {"type": top["policy"]["type"], **fields, "device": "cpu"})
+    fields.update(device="cpu", cache_dataset=False)
+    cfg = draccus.decode(PreTrainedConfig, {"type": top["policy"]["type"], **fields})
     cfg.input_features = {
         k: PolicyFeature(FeatureType[t], shape) for k, (t, shape) in POLICY_FEATURES.items()
     }
@@ -220,19 +221,19 @@ def measure_train_step(
     opt = cfg.get_optimizer_preset().build(policy.get_optim_params())
     policy.train_step.fill_(cfg.tokenizer_steps)  # the world-model stage
     policy.train()
-    times, stages = [], set()
-    for i, batch in enumerate(batches):
-        t0 = time.perf_counter()
-        loss, metrics = policy.forward(pre(batch))
+    stages, queue = set(), iter(batches)
+
+    def train_step() -> None:
+        loss, metrics = policy.forward(pre(next(queue)))
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.max_grad_norm)
         opt.step()
         policy.update()
-        if i >= warmup:
-            times.append(time.perf_counter() - t0)
-            stages.add(int(metrics["stage"]))
-    step = sum(times) / len(times)
+        stages.add(int(metrics["stage"]))
+
+    times = timed(train_step, steps, warmup)["times"]
+    step = sum(times) / len(times)  # the mean: it covers the perceptual loss's period
     frames = len(delta[next(iter(delta))]) if delta else 1
     return step, {
         "source": f"measured: {config_path.relative_to(ROOT) if config_path.is_relative_to(ROOT) else config_path}, "
@@ -250,7 +251,7 @@ def measure_train_step(
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = arguments(__doc__, "load_speed")
     ap.add_argument("--dataset", default=None, help="a converted dataset (default: generate ~2,400 frames)")
     ap.add_argument("--frames", type=int, default=2400, help="frames of the generated dataset")
     ap.add_argument("--batch-size", type=int, default=32)
@@ -271,11 +272,10 @@ def main() -> None:
     ap.add_argument("--train-batch-size", type=int, default=None, help="default: the config's batch_size")
     ap.add_argument(
         "--grouped-query",
-        action=argparse.BooleanOptionalAction,
+        action=BooleanOptionalAction,
         default=True,
         help="also measure a reader that fetches each window's rows once (see grouped_query_patch)",
     )
-    ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "load_speed.json"))
     args = ap.parse_args()
 
     from limt_lerobot.data import quiet_libraries
@@ -338,10 +338,9 @@ def main() -> None:
             for row in result["comparison"]["rows"]:
                 print(json.dumps(row))
         result["machine"]["loadavg_end"] = list(os.getloadavg())
+        result["peak_rss_gb"] = round(peak_rss_gb(), 2)
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
     print(
         json.dumps(
             {
@@ -351,10 +350,12 @@ def main() -> None:
                     r["num_workers"]: r["windows_per_s"] for r in result.get("loader_grouped_query", [])
                 },
                 "comparison": result.get("comparison", {}).get("summary"),
+                "peak_rss_gb": result["peak_rss_gb"],
             },
             indent=2,
         )
     )
+    write_figures("load_speed", result, args.out)
 
 
 def compare(root: Path, result: dict, args) -> dict:

@@ -11,30 +11,23 @@ seconds, minor page faults and peak resident memory from ``wait4``.
 
 The settings: glibc's defaults, :data:`limt_lerobot.runs.phases.MALLOC_SETTINGS` (what ``limt`` and its
 lerobot-train children run with), a fixed mmap threshold with no heap trimming, and both.
-Writes outputs/bench/malloc_speed.json.
+Writes outputs/bench/malloc_speed.json (the runs under ``--workdir``, default outputs/bench/malloc_speed/).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import re
 import shutil
-import statistics
-import subprocess
 import sys
-import tempfile
-import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from timing import LEROBOT_TRAIN, OUT_DIR, ROOT, arguments, run_command, stage_medians, write_figures
+
 sys.path.insert(0, str(ROOT))
 
 from limt_lerobot.runs.phases import MALLOC_SETTINGS  # noqa: E402
 
-BIN = Path(sys.executable).parent
-STAGES = ("tokenizer", "world_model", "filtered", "actor_critic")
 # freed blocks kept for reuse: a fixed mmap threshold at glibc's 32 MiB ceiling and no trimming of the heap
 KEEP_MEMORY = "glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=1073741824"
 VARIANTS = {
@@ -47,7 +40,7 @@ VARIANTS = {
 
 def run(config: Path, dataset: Path, out: Path, n: int, tunables: str | None) -> dict:
     cmd = [
-        str(BIN / "lerobot-train"),
+        LEROBOT_TRAIN,
         f"--config_path={config}",
         f"--dataset.repo_id=local/{dataset.name}",
         f"--dataset.root={dataset}",
@@ -61,48 +54,31 @@ def run(config: Path, dataset: Path, out: Path, n: int, tunables: str | None) ->
         f"--policy.world_model_steps={n}",
         f"--policy.filtered_steps={n}",
     ]
-    env = {**os.environ, "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1"}
-    env.pop("GLIBC_TUNABLES", None)
-    if tunables:
-        env["GLIBC_TUNABLES"] = tunables
-    with tempfile.TemporaryFile("w+") as log:
-        t0 = time.perf_counter()
-        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, text=True, env=env)
-        _, status, usage = os.wait4(p.pid, 0)
-        wall = time.perf_counter() - t0
-        log.seek(0)
-        output = log.read()
-    if os.waitstatus_to_exitcode(status) != 0:
-        raise RuntimeError(f"lerobot-train failed ({tunables}):\n{output[-3000:]}")
-    rows = {s: [] for s in STAGES}
-    for m in re.finditer(r"step:(\d+) .*?updt_s:([\d.]+) .*?stage:([\d.]+)", output):
-        step, stage = int(m.group(1)), STAGES[int(float(m.group(3)))]
-        if (step - 1) % n >= 2:  # the first two updates of a stage build caches and warm up
-            rows[stage].append(float(m.group(2)))
-    if not any(rows.values()):
-        raise RuntimeError(f"no per-step log lines in lerobot-train's output:\n{output[-2000:]}")
+    done = run_command(cmd, env={"GLIBC_TUNABLES": tunables})  # None: glibc's defaults
+    per = stage_medians(done.output)
+    usage = done.usage
     return {
         "glibc_tunables": tunables,
-        "wall_s": round(wall, 1),
+        "wall_s": round(done.wall_s, 1),
         "user_cpu_s": round(usage.ru_utime, 1),
         "system_cpu_s": round(usage.ru_stime, 1),
         "minor_page_faults": usage.ru_minflt,
         "peak_rss_mib": round(usage.ru_maxrss / 1024),
-        "update_s": {s: round(statistics.median(r), 4) for s, r in rows.items() if r},
-        "updates_timed": {s: len(r) for s, r in rows.items() if r},
+        "update_s": {s: r["update_s"] for s, r in per.items()},
+        "updates_timed": {s: r["updates_timed"] for s, r in per.items()},
     }
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = arguments(__doc__, "malloc_speed")
     ap.add_argument("--dataset", required=True, help="an annotated play dataset (limt-dataset record-play)")
     ap.add_argument("--config", default=str(ROOT / "configs" / "cpu.json"), help="a lerobot-train config")
     ap.add_argument("--steps-per-stage", type=int, default=8)
-    ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "malloc_speed"))
+    ap.add_argument("--workdir", default=str(OUT_DIR / "malloc_speed"), help="where the runs go")
     a = ap.parse_args(argv)
     res = {}
     for name, tunables in VARIANTS.items():
-        d = Path(a.out) / name
+        d = Path(a.workdir) / name
         shutil.rmtree(d, ignore_errors=True)
         res[name] = run(Path(a.config).absolute(), Path(a.dataset).absolute(), d, a.steps_per_stage, tunables)
         print(name, json.dumps(res[name]), flush=True)
@@ -118,10 +94,8 @@ def main(argv=None) -> int:
         "steps_per_stage": a.steps_per_stage,
         "cpus": os.cpu_count(),
     }
-    path = ROOT / "outputs" / "bench" / "malloc_speed.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(res, indent=2))
-    print(json.dumps(res["speedup_vs_default"]), f"\nwrote {path}")
+    print(json.dumps(res["speedup_vs_default"]))
+    write_figures("malloc_speed", res, a.out)
     return 0
 
 

@@ -9,26 +9,19 @@ cut to ``--steps-per-stage`` updates; the medians skip each stage's first two up
 
     .venv/bin/python bench/mbrl_st_speed.py --dataset data/play_d [--steps-per-stage 12]
 
-Writes outputs/bench/mbrl_st_speed.json.
+Writes outputs/bench/mbrl_st_speed.json (the runs under ``--workdir``, default outputs/bench/mbrl_st_speed/).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import re
 import shutil
-import statistics
-import subprocess
-import sys
-import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-BIN = Path(sys.executable).parent
-STAGES = ("tokenizer", "world_model", "filtered", "actor_critic")
-FILTERED_STEPS = 2
+from timing import LEROBOT_TRAIN, OUT_DIR, ROOT, arguments, run_command, stage_medians, write_figures
+
+FILTERED_STEPS = 2  # too few to time: the filtered stage's two updates are its warm-up
 
 
 def train_config(method_name: str, dataset: Path, out: Path, n: int, cache: bool) -> dict:
@@ -70,54 +63,22 @@ def run(method_name: str, dataset: Path, out: Path, n: int, cache: bool) -> dict
     out.parent.mkdir(parents=True, exist_ok=True)
     cfg_path = out.parent / f"{out.name}.json"
     cfg_path.write_text(json.dumps(train_config(method_name, dataset, out, n, cache), indent=1))
-    t0 = time.perf_counter()
-    p = subprocess.run(
-        [str(BIN / "lerobot-train"), f"--config_path={cfg_path}"],
-        capture_output=True,
-        text=True,
-        env={**os.environ, "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1"},
-    )
-    wall = time.perf_counter() - t0
-    output = p.stdout + p.stderr
-    if p.returncode != 0:
-        raise RuntimeError(f"lerobot-train ({method_name}, cache {cache}) failed:\n{output[-3000:]}")
-    rows = {s: {"updt_s": [], "data_s": []} for s in STAGES}
-    starts = {
-        "tokenizer": 1,
-        "world_model": n + 1,
-        "filtered": 2 * n + 1,
-        "actor_critic": 2 * n + FILTERED_STEPS + 1,
-    }
-    for m in re.finditer(r"step:(\d+) .*?updt_s:([\d.]+) data_s:([\d.]+).*?stage:([\d.]+)", output):
-        step, stage = int(m.group(1)), STAGES[int(round(float(m.group(4))))]
-        if step - starts[stage] < 2:
-            continue
-        rows[stage]["updt_s"].append(float(m.group(2)))
-        rows[stage]["data_s"].append(float(m.group(3)))
-    per = {
-        s: {
-            "update_s": round(statistics.median(r["updt_s"]), 3),
-            "data_wait_s": round(statistics.median(r["data_s"]), 3),
-            "seconds_per_update": round(statistics.median(r["updt_s"]) + statistics.median(r["data_s"]), 3),
-            "updates_timed": len(r["updt_s"]),
-        }
-        for s, r in rows.items()
-        if r["updt_s"]
-    }
+    done = run_command([LEROBOT_TRAIN, f"--config_path={cfg_path}"])
+    per = stage_medians(done.output)
     if "tokenizer" not in per or "actor_critic" not in per:
         raise RuntimeError(
-            f"no per-step log lines for every stage in lerobot-train's output:\n{output[-2000:]}"
+            f"no per-step log lines for every stage in lerobot-train's output:\n{done.output[-2000:]}"
         )
-    return {"method": method_name, "cache_dataset": cache, "wall_s": round(wall, 1), "per_stage": per}
+    return {"method": method_name, "cache_dataset": cache, "wall_s": round(done.wall_s, 1), "per_stage": per}
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = arguments(__doc__, "mbrl_st_speed")
     ap.add_argument("--dataset", required=True, help="tier (a)'s play dataset (data/play_d)")
     ap.add_argument("--steps-per-stage", type=int, default=12)
-    ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "mbrl_st_speed"))
+    ap.add_argument("--workdir", default=str(OUT_DIR / "mbrl_st_speed"), help="where the runs go")
     a = ap.parse_args(argv)
-    dataset, out, n = Path(a.dataset).absolute(), Path(a.out), a.steps_per_stage
+    dataset, out, n = Path(a.dataset).absolute(), Path(a.workdir), a.steps_per_stage
     if n < 4:
         raise SystemExit(
             "--steps-per-stage must be at least 4 (the first two updates of a stage are not timed)"
@@ -144,13 +105,8 @@ def main(argv=None) -> int:
         "config": "configs/experiments/tier_a.json (MBRL-ST, LIMT), stages cut",
         "cpus": os.cpu_count(),
     }
-    path = ROOT / "outputs" / "bench" / "mbrl_st_speed.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(res, indent=2))
-    print(
-        json.dumps({k: res[k] for k in ("speedup_of_the_cache", "mbrl_st_cached_over_limt")}),
-        f"\nwrote {path}",
-    )
+    print(json.dumps({k: res[k] for k in ("speedup_of_the_cache", "mbrl_st_cached_over_limt")}))
+    write_figures("mbrl_st_speed", res, a.out)
     return 0
 
 

@@ -13,15 +13,13 @@ Writes outputs/bench/online_update_speed.json.
 
 from __future__ import annotations
 
-import argparse
 import json
-import resource
 import statistics
 import sys
-import time
+import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from timing import arguments, clock, peak_rss_gb, write_figures
 
 
 def run_mode(
@@ -49,26 +47,24 @@ def run_mode(
     pre, _ = make_policy_processors(policy)
     learner = make_learner(policy, cfg)
     buffer = OnlineBuffer(buffer_root, 150)
-    t0 = time.perf_counter()
-    sampler = make_sampler(
-        open_offline_dataset(dataset, cfg), buffer, cfg, 0.5, seed, None, in_memory=in_memory
-    )
-    setup_s = time.perf_counter() - t0
+    with clock() as setup:
+        sampler = make_sampler(
+            open_offline_dataset(dataset, cfg), buffer, cfg, 0.5, seed, None, in_memory=in_memory
+        )
     data, upd = [], []
     policy.train()
     for i in range(updates):
-        t0 = time.perf_counter()
-        raw = sampler.sample(batch_size)
-        batch = with_sampler_keys(pre(raw), raw)
-        t1 = time.perf_counter()
-        learner.update(batch)
-        t2 = time.perf_counter()
+        with clock() as d:
+            raw = sampler.sample(batch_size)
+            batch = with_sampler_keys(pre(raw), raw)
+        with clock() as u:
+            learner.update(batch)
         if i >= 2:  # the first updates fill the token cache
-            data.append(t1 - t0)
-            upd.append(t2 - t1)
+            data.append(d["s"])
+            upd.append(u["s"])
     return {
         "in_memory": in_memory,
-        "setup_s": round(setup_s, 2),
+        "setup_s": round(setup["s"], 2),
         "data_s": round(statistics.median(data), 4),
         "update_s": round(statistics.median(upd), 4),
         "seconds_per_update": round(statistics.median(data) + statistics.median(upd), 4),
@@ -77,15 +73,12 @@ def run_mode(
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = arguments(__doc__, "online_update_speed")
     ap.add_argument("--policy-path", required=True, type=Path)
     ap.add_argument("--dataset", required=True, type=Path, help="D_filtered (limt-dataset filter)")
     ap.add_argument("--updates", type=int, default=30)
     ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench" / "online_update_speed.json")
     args = ap.parse_args(argv)
-    import tempfile
-
     rows = []
     for in_memory in (False, True):
         with tempfile.TemporaryDirectory() as tmp:
@@ -102,15 +95,14 @@ def main(argv=None) -> int:
         "updates": args.updates,
         "modes": rows,
         "speedup": round(disk["seconds_per_update"] / mem["seconds_per_update"], 2),
-        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "peak_rss_mb": round(peak_rss_gb() * 1024, 1),
         "note": "offline windows only (an empty buffer): the cost per window is the same for the buffer's chunks",
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(doc, indent=2))
     print(
         f"online update: {disk['seconds_per_update']:.3f} s from disk, {mem['seconds_per_update']:.3f} s in memory "
-        f"({doc['speedup']}x); {args.out}"
+        f"({doc['speedup']}x), peak {doc['peak_rss_mb']:.0f} MB"
     )
+    write_figures("online_update_speed", doc, args.out)
     return 0
 
 

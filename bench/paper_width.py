@@ -14,12 +14,10 @@ Writes outputs/bench/paper_width.json.
 
 from __future__ import annotations
 
-import argparse
 import json
-import subprocess
 import sys
 
-from timing import ROOT, peak_rss_gb, timed, write_figures
+from timing import ROOT, arguments, peak_rss_gb, run_command, timed, write_figures
 
 STAGES = ("tokenizer", "world_model", "actor_critic")
 
@@ -86,27 +84,26 @@ def measure(width: str, stage: str, updates: int, batch: int) -> dict:
         loss.backward()
         opt.step()
 
-    times = timed(update, updates, warmup=1)["times"]  # warm-up: lazy MiniLM / VGG16 loads, allocator
+    row = timed(update, updates, warmup=1)  # warm-up: lazy MiniLM / VGG16 loads, allocator
     return {
         "width": width,
         "stage": stage,
         "parameters": params,
         "batch_windows": batch,
         "frames_per_window": t,
-        "update_s": times,
-        "median_update_s": sorted(times)[len(times) // 2],
+        "update_s": row["times"],
+        "median_update_s": row["median"],
         "peak_rss_gb": peak_rss_gb(),
         "torch_threads": torch.get_num_threads(),
     }
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = arguments(__doc__, "paper_width")
     ap.add_argument("--updates", type=int, default=2)
     ap.add_argument("--batch", type=int, default=128)
     ap.add_argument("--widths", default="paper,cpu")
-    ap.add_argument("--one", nargs=2, metavar=("WIDTH", "STAGE"), help=argparse.SUPPRESS)
-    ap.add_argument("--out", default=None, help="default outputs/bench/paper_width.json")
+    ap.add_argument("--one", nargs=2, metavar=("WIDTH", "STAGE"), help="measure one (width, stage) here")
     args = ap.parse_args()
     if args.one:
         print(json.dumps(measure(args.one[0], args.one[1], args.updates, args.batch)))
@@ -115,12 +112,7 @@ def main() -> None:
     for width in args.widths.split(","):
         for stage in STAGES:
             cmd = [sys.executable, __file__, "--one", width, stage, "--updates", str(args.updates)]
-            p = subprocess.run(
-                [*cmd, "--batch", str(args.batch)], capture_output=True, text=True, check=False
-            )
-            if p.returncode != 0:
-                raise SystemExit(f"{width} {stage} failed:\n{p.stderr[-3000:]}")
-            row = json.loads(p.stdout.strip().splitlines()[-1])
+            row = run_command([*cmd, "--batch", str(args.batch)]).last_json()
             rows.append(row)
             print(
                 f"{width:>5} {stage:<12} {row['parameters'] / 1e6:7.1f} M params  "

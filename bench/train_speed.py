@@ -6,37 +6,44 @@
 * Imagination of H = 8 steps with the preallocated KV cache against recomputing the context for every
   token, greedy, same outputs (checked), both timed.
 
-    .venv/bin/python bench/train_speed.py [--paper-batch 8] [--cpu-batch 16]
+    .venv/bin/python bench/train_speed.py [--paper-batch 8] [--cpu-batch 16] [--steps 3]
+
+The cpu width is what lerobot-train builds from configs/cpu.json's policy (its tokenizer's vocabulary and
+tokens per frame, its world model's embed_dim / num_layers / num_heads, the horizon); both widths leave the
+world model's other options at their defaults, so only the width differs.
 
 Writes outputs/bench/train_speed.json.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
-import time
-from pathlib import Path
 
 import torch
+from timing import ROOT, arguments, peak_rss_gb, timed, write_figures
 from torch.utils.flop_counter import FlopCounterMode
 
 from limt_lerobot.models.imagination import imagine, imagine_without_cache, open_loop_policy
 from limt_lerobot.models.world_model import WorldModel, WorldModelConfig, make_optimizer
 
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def matmul_peak(n: int = 2048, reps: int = 8) -> float:
     a, b = torch.randn(n, n), torch.randn(n, n)
-    torch.mm(a, b)
-    best = float("inf")
-    for _ in range(reps):
-        t = time.perf_counter()
-        torch.mm(a, b)
-        best = min(best, time.perf_counter() - t)
-    return 2 * n**3 / best
+    return 2 * n**3 / timed(lambda: torch.mm(a, b), reps, warmup=1)["best"]
+
+
+def cpu_width(common: dict) -> WorldModelConfig:
+    """configs/cpu.json's world-model width, read from the LIMT config lerobot-train decodes from it."""
+    import draccus
+
+    from lerobot_policy_limt import LIMTConfig
+
+    fields = json.loads((ROOT / "configs" / "cpu.json").read_text())["policy"]
+    fields = {k: v for k, v in fields.items() if k not in ("type", "push_to_hub")}
+    wm = draccus.decode(LIMTConfig, fields).world_model_config  # the options with the shapes the parts set
+    width = ("vocab_size", "image_tokens", "horizon", "embed_dim", "num_layers", "num_heads")
+    return WorldModelConfig(**{**common, **{k: getattr(wm, k) for k in width}})
 
 
 def wm_batch(cfg: WorldModelConfig, b: int, g: torch.Generator):
@@ -67,13 +74,8 @@ def train_throughput(cfg: WorldModelConfig, batch: int, steps: int, peak: float)
     with FlopCounterMode(display=False) as fc:
         step()
     flops = fc.get_total_flops()
-    step()  # warm-up
-    times = []
-    for _ in range(steps):
-        t = time.perf_counter()
-        step()
-        times.append(time.perf_counter() - t)
-    best, med = min(times), sorted(times)[len(times) // 2]
+    row = timed(step, steps, warmup=1)
+    best, med = row["best"], row["median"]
     tokens = batch * (cfg.horizon + 1) * cfg.block_size
     return {
         "embed_dim": cfg.embed_dim,
@@ -102,17 +104,13 @@ def imagination_speed(cfg: WorldModelConfig, batch: int, reps: int) -> dict:
     acts = torch.rand(batch, h, cfg.action_dim, generator=g) * 2 - 1
     pol = open_loop_policy(acts)
 
-    def timed(fn):
-        best, out = float("inf"), None
-        for _ in range(reps):
-            t = time.perf_counter()
-            with torch.no_grad():
-                out = fn(wm, pol, start, lang, h, greedy=True)
-            best = min(best, time.perf_counter() - t)
-        return best, out
+    @torch.no_grad()
+    def run(fn):
+        return fn(wm, pol, start, lang, h, greedy=True)
 
-    t_cache, a = timed(imagine)
-    t_full, b = timed(imagine_without_cache)
+    a, b = run(imagine), run(imagine_without_cache)  # the outputs compared; also the warm-up
+    t_cache = timed(lambda: run(imagine), reps, warmup=0)["best"]
+    t_full = timed(lambda: run(imagine_without_cache), reps, warmup=0)["best"]
     same = bool(torch.equal(a.tokens, b.tokens)) and bool(torch.allclose(a.rewards, b.rewards, atol=1e-4))
     return {
         "embed_dim": cfg.embed_dim,
@@ -128,24 +126,13 @@ def imagination_speed(cfg: WorldModelConfig, batch: int, reps: int) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap = arguments(__doc__, "train_speed")
     ap.add_argument("--paper-batch", type=int, default=8, help="windows per step at paper width (paper: 128)")
     ap.add_argument("--cpu-batch", type=int, default=16)
     ap.add_argument("--steps", type=int, default=3)
-    ap.add_argument("--out", default=str(ROOT / "outputs" / "bench" / "train_speed.json"))
     args = ap.parse_args(argv)
-    cpu_cfg = json.loads((ROOT / "configs" / "cpu.json").read_text())["policy"]
     common = dict(vocab_size=512, image_tokens=16, proprio_tokens=1, horizon=8)
-    paper = WorldModelConfig(**common)
-    cpu = WorldModelConfig(
-        vocab_size=cpu_cfg["vocab_size"],
-        image_tokens=16,
-        proprio_tokens=1,
-        horizon=cpu_cfg["horizon"],
-        embed_dim=cpu_cfg["wm_embed_dim"],
-        num_layers=cpu_cfg["wm_layers"],
-        num_heads=cpu_cfg["wm_heads"],
-    )
+    paper, cpu = WorldModelConfig(**common), cpu_width(common)
     peak = matmul_peak()
     result = {
         "torch_threads": torch.get_num_threads(),
@@ -157,10 +144,9 @@ def main(argv=None) -> int:
         "imagination_cpu_width": imagination_speed(cpu, 64, 3),
         "imagination_paper_width": imagination_speed(paper, 4, 1),
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
+    result["peak_rss_gb"] = round(peak_rss_gb(), 2)
     print(json.dumps(result, indent=2))
+    write_figures("train_speed", result, args.out)
     return 0
 
 

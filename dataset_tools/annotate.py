@@ -1,6 +1,6 @@
 """CALVIN-style automatic language annotation of a play sequence, from the task registry's success rules.
 
-CALVIN's annotator (``calvin_agent/utils/automatic_lang_annotator_mp.py``, reference/calvin.md §2.1)
+CALVIN's annotator (``calvin_agent/utils/automatic_lang_annotator_mp.py`` in CALVIN's repository)
 labels 64-frame windows in which exactly one task was completed, and shortens a window by
 ``prior_steps`` in [16, 32) when the task was already under way in its first half. Here, on a recorded
 sequence of scene states:

@@ -1,4 +1,4 @@
-"""CALVIN's raw on-disk format (reference/calvin.md §2.1): reading it safely, and writing it (for tests,
+"""CALVIN's raw on-disk format: reading it safely, and writing it (for tests,
 benchmarks and for exporting play-table rollouts in CALVIN's layout).
 
 A split directory (``task_D_D/training``, ``.../validation``) holds

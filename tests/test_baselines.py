@@ -354,7 +354,7 @@ def test_mtsac_token_keeps_the_limt_tokenizer_frozen():
     assert all(torch.equal(v, policy.tokenizer.state_dict()[k]) for k, v in tok.items())  # frozen
     assert not policy.tokenizer.training
     # the whole TokenizerConfig travels in the checkpoint's config, so a changed field is caught
-    assert policy.config.tokenizer_config() == limt.config.tokenizer
+    assert policy.config.tokenizer_config() == limt.config.tokenizer_config
     spec = json.loads(policy.config.tokenizer_spec)
     other_cfg = mtsac_token_config(
         limt.config,

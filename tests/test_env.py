@@ -110,7 +110,7 @@ def test_joint_ranges_and_directions_match_scene_d(env):
         p.resetJointState(sc.desk, j, 0.01)
         b = np.array(p.getLinkState(sc.desk, j, computeForwardKinematics=True)[4])
         np.testing.assert_allclose((b - a) / 0.01, directions[name], atol=1e-6)
-    # scene D's URDF limits x 0.8 (reference/calvin.md §2.2); slider 0 = right, larger = left (-x from
+    # scene D's URDF limits x 0.8 (calvin_env's scene D); slider 0 = right, larger = left (-x from
     # the robot, which faces +y)
     assert S.JOINT_RANGES == {
         "slider": (0.0, 0.28),

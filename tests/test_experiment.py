@@ -549,7 +549,7 @@ def test_tier_a_has_no_departure_and_tier_b_shares_its_levers():
     a, b = (load_experiment(root / f"tier_{t}.json") for t in "ab")
     assert (a.tier, b.tier) == ("a", "b") and a.table_set == b.table_set == "test"
     # capacity (network sizes, batch sizes), budget and a speed-only option are what tier (a) may scale
-    scaled = {"cache_dataset", "n_max", "actor_critic.batch_size"}
+    scaled = {"cache_dataset", "actor_critic.batch_size"}
     fields = [f for f in _departure_fields() if f not in scaled]
     assert len(fields) >= 15, fields
     paper = {m.name: policy_config(m, a, 0) for m in a.methods if m.type in ("limt", "mbrl_st")}

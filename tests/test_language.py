@@ -45,7 +45,7 @@ def test_minilm_similarity_structure(minilm):
     )
     # measured: 0.920 vs 0.297
     assert _cos(open_, pull) > _cos(open_, light) + 0.3
-    # the known weakness (reference/offline-assets.md §1): antonyms stay very close under frozen MiniLM
+    # the known weakness: antonyms stay very close under frozen MiniLM
     assert _cos(open_, close) == pytest.approx(0.905, abs=0.01)
 
 

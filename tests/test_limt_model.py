@@ -164,19 +164,16 @@ PAPER = {
     "actor_critic.proprio_repeats": 10,
     "actor_critic.entropy_weight": 1e-4,
     "actor_critic.batch_size": 120,
-    "steps_per_epoch": 200,
     "adam_betas": (0.9, 0.999),
     "max_grad_norm": 10.0,
-    "p_max": 0.5,
     "task_weights": (1.0, 1.0, 1.0, 1.0, 2 / 3, 2 / 3),
     "tokenizer_steps": 200 * 200,
     "world_model_steps": 100 * 200,
     "filtered_steps": 50 * 200,
     "relabel_probability": 0.15,
-    "n_rollout": 120,
-    "episode_steps": 50,
-    "n_max": 5000,
 }
+# the online loop's (TrainOnlineConfig's defaults, the one home of these settings)
+PAPER_ONLINE = {"steps_per_epoch": 200, "p_max": 0.5, "n_rollout": 120, "episode_steps": 50, "n_max": 5000}
 # and what the paper does not change: every departure off
 PAPER_OFF = {
     "tokenizer.dead_code_reinit": False,
@@ -184,7 +181,6 @@ PAPER_OFF = {
     "tokenizer.background_residual": False,
     "tokenizer.perceptual_every": 1,
     "world_model.proprio_head_weight": 0.0,
-    "world_model.scene_head_weight": 0.0,
     "world_model.slot_embedding": False,
     "world_model.copy_hint": False,
     "world_model.reward_target": "raw",
@@ -197,7 +193,6 @@ PAPER_OFF = {
     "language.prototype": False,
     "planning.samples": 0,
     "ac_scene_input": False,
-    "reward_from_state": False,
     "online_frozen": (),
     "train_tokenizer_with_world_model": True,
     "cache_dataset": False,
@@ -205,9 +200,10 @@ PAPER_OFF = {
 
 
 def _get(cfg, key):
-    for part in key.split("."):
-        cfg = getattr(cfg, part)
-    return cfg
+    part, _, leaf = key.rpartition(".")
+    if part:  # the part's whole spec: its options, shapes and fixed internals
+        cfg = getattr(cfg, f"{part}_config", None) or getattr(cfg, part)
+    return getattr(cfg, leaf)
 
 
 def test_defaults_are_the_papers_tables():
@@ -218,6 +214,10 @@ def test_defaults_are_the_papers_tables():
         if (tuple(_get(cfg, k)) if isinstance(v, tuple) else _get(cfg, k)) != pytest.approx(v)
     }
     assert not wrong, f"default != paper: {wrong}"
+    from limt_lerobot.online.config import TrainOnlineConfig
+
+    online = TrainOnlineConfig()
+    assert {k: getattr(online, k) for k in PAPER_ONLINE} == PAPER_ONLINE
     assert len(cfg.tokenizer.ch_mult) == 5  # encoder / decoder layers
 
 
@@ -331,3 +331,30 @@ def test_migrate_checkpoint_with_out_writes_a_migrated_copy_and_its_train_config
     assert "exists" in capsys.readouterr().err
     assert main(["migrate-checkpoint", str(tmp_path / "nowhere")]) == 2
     assert "no config.json" in capsys.readouterr().err
+
+
+def test_a_batch_with_nothing_to_learn_is_a_zero_loss_the_trainer_can_step(play_dataset):
+    """A filtered-stage batch without a target-task window teaches the world model nothing: its loss is zero,
+    and still connected to the parameters, so LeRobot's trainer (which calls backward) takes the step."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_pre_post_processors
+
+    meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
+    p = _policy(meta, cache=False)
+    windows = LeRobotDataset(
+        "local/play",
+        root=play_dataset,
+        video_backend="pyav",
+        delta_timestamps=resolve_delta_timestamps(p.config, meta),
+    )
+    pre, _ = make_pre_post_processors(p.config, dataset_stats=meta.stats)
+    batch = _batch(windows, [0, 5, 40], pre)
+    p.model.target_ids = torch.full_like(p.model.target_ids, 10_000)  # no sample is of a target task
+    p.train_step.fill_(2)  # the filtered stage
+    p.train()
+    loss, metrics = p.forward(batch)
+    assert p.stage == "filtered" and metrics["filtered_frac"] == 0.0
+    assert loss.item() == 0.0 and loss.requires_grad
+    loss.backward()
+    assert all(q.grad is None or not q.grad.any() for q in p.parameters())

@@ -381,7 +381,10 @@ def test_train_online_one_epoch_end_to_end(one_epoch_run):
         assert (ck / "last" / f).is_file(), f
     assert json.loads((ck / "last" / "training_state" / "training_step.json").read_text())["step"] == 1
     policy = load_policy(ck / "last" / "pretrained_model")
-    assert policy.config.online and policy.config.n_rollout == 2 and policy.config.episode_steps == 4
+    # the loop's settings are the run's config, not the policy's
+    assert policy.config.online and not hasattr(policy.config, "n_rollout")
+    run_cfg = json.loads((out / "train_online_config.json").read_text())
+    assert run_cfg["n_rollout"] == 2 and run_cfg["episode_steps"] == 4
     buf = OnlineBuffer(out / "online_buffer", n_max=5000)
     assert buf.num_episodes == 2 and buf.latest_tag()["epoch"] == 1
     assert sorted(buf.chunks()[0].tasks) == sorted(TASKS)  # 2 rollouts spread over 2 tasks: one each
@@ -593,3 +596,18 @@ def test_wandb_logs_losses_success_p_online_and_env_steps(tmp_path, tiny_ckpt, o
     assert all(r.name.endswith(run_id) for r in runs) and len(runs) == 2
     again = _wandb_logged(runs[-1])
     assert again["env_steps"] == 16 and again["epoch"] == 2 and again["_step"] == 4
+
+
+def test_a_resume_keeps_the_runs_loop_settings(tmp_path, one_epoch_run, tiny_ckpt, offline_root):
+    """The checkpoint holds the policy, the run's config file its loop: a resume that asks for another rollout
+    length (as the defaults would, when the flags are left out) is refused, naming the run's own value."""
+    from limt_lerobot.online.config import TrainOnlineConfig
+    from limt_lerobot.online.run_start import CONFIG_FILE, check_same_loop
+
+    src, _ = one_epoch_run
+    saved = src / CONFIG_FILE
+    check_same_loop(TrainOnlineConfig(n_rollout=2, episode_steps=4, batch_size=2, seed=1000), saved)
+    with pytest.raises(
+        ValueError, match="was started with --episode_steps=4; this --resume asks for episode_steps=50"
+    ):
+        check_same_loop(TrainOnlineConfig(n_rollout=2, batch_size=2, seed=1000), saved)

@@ -9,7 +9,7 @@ evaluation and the online loop treat both alike:
   ``scene_obs`` (24,) with the blocks in red, blue, pink order (the project's layout);
 * 7-d relative Cartesian actions in [-1, 1], the gripper binarised to exactly -1 / +1 (calvin_env asserts
   it), applied by calvin_env's own ``step``: ``robot.apply_action``, 8 physics substeps, then
-  ``scene.step()`` (which is what updates the lightbulb and the LED; reference/calvin.md §2.2);
+  ``scene.step()`` (which is what updates the lightbulb and the LED);
 * ``reset(options={"task": ...})`` draws a start state in which the task is feasible by the task
   registry's ``Task.feasible`` in scene D's geometry (rejection sampling over the fixture joints, lights
   consistent with the switch, blocks on scene D's surfaces, robot at CALVIN's neutral evaluation pose);
@@ -65,7 +65,7 @@ MIN_BLOCK_GAP = 0.08  # m between block centres at reset
 INSTALL_HELP = """\
 --env.type=calvin needs calvin_env, which is not installed (it is not on PyPI). In this project:
 
-    make calvin                                  # the vendored copy (../shared/vendor/) when there is one
+    make calvin                                  # a vendored copy, when scripts/install_calvin.sh finds one
     make calvin CALVIN_SRC=/path/to/calvin_env   # your own git clone, or a .tar.gz of one
 
 A clone: git clone --recursive https://github.com/mees/calvin_env.git (calvin_env reads its git commit and

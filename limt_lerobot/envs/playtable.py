@@ -7,7 +7,7 @@ sliding door, a button that toggles a green LED and a switch that lights a light
 blocks (red, blue, pink: scene D's sizes). One static camera looks at the desk from the front right
 like CALVIN's static camera.
 
-Control follows CALVIN (reference/calvin.md §2.4): 7-d relative Cartesian actions in [-1, 1]
+Control follows CALVIN's: 7-d relative Cartesian actions in [-1, 1]
 (position x 0.02 m, euler x 0.05 rad) added to an internal target pose, the gripper binarised
 (>= 0 open, < 0 close), 30 Hz control over 240 Hz physics (8 substeps), the fixtures' lights updated
 once per step after physics. Two guards CALVIN lacks keep the target pose meaningful: it is clipped to

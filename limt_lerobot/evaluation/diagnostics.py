@@ -1,7 +1,7 @@
 """Learning checks for a LIMT checkpoint on held-out episodes of a LeRobot dataset.
 
-Each stage gets its own measurement (reference/learning-on-cpu.md: "it trains" is far from "it
-learns"), each against the obvious baseline:
+Each stage gets its own measurement ("it trains" is far from "it learns"), each against the obvious
+baseline:
 
 * tokenizer: image L1 of reconstructions vs predicting the mean image, overall and on the pixels
   that differ from the static scene (drawer, door, button, switch, lights, blocks, arm); codebook use;

@@ -38,6 +38,7 @@ import torch.nn.functional as F
 from limt_lerobot.models.imagination import ImagineOutput, PolicyFn, PolicyInput, lambda_returns
 
 __all__ = [
+    "ActorCriticOptions",
     "ActorCriticConfig",
     "ActorCritic",
     "TanhNormal",
@@ -51,8 +52,34 @@ _LOG2 = math.log(2.0)
 
 
 @dataclass
-class ActorCriticConfig:
-    """Defaults are the paper's values (appendix Actor Critic table) unless noted as an option."""
+class ActorCriticOptions:
+    """The actor-critic options a LIMT config exposes (``--policy.actor_critic.*``); defaults are the paper's.
+    ``ActorCriticConfig`` adds the shapes and the fixed internals."""
+
+    proprio_repeats: int = 10
+    """b: the raw proprio is repeated b times in the input."""
+    hidden_layers: int = 9
+    hidden_dim: int = 2048
+    gamma: float = 0.65
+    learning_rate: float = 4e-5
+    target_update_interval: int = 200
+    return_normalization: str = "none"
+    """How advantages are scaled before the policy gradient: "none" (paper); "percentile" (DreamerV3: divide by
+    max(limit, EMA(P95) - EMA(P5)) of the lambda-returns); "advantage_std" (divide by the batch std of the
+    advantages, which also scales *up* tiny differences such as the prototype's 0.04-per-step reaching signal)."""
+    bc_weight: float = 0.0
+    """Weight of the behaviour-cloning negative log-likelihood on offline samples (0 = paper)."""
+    batch_size: int = 120
+    """Imagination start states per actor-critic update, drawn from the valid frames of a training batch."""
+    imagination: bool = True
+    """False: the BC control (issue 37): the actor learns from the behaviour-cloning term alone, on the same
+    tokens, instructions and data; no imagination, no critic, the world model unused (needs ``bc_weight`` > 0)."""
+
+
+@dataclass
+class ActorCriticConfig(ActorCriticOptions):
+    """The actor-critic module's spec: the options, the shapes (a LIMT policy sets them from its features and
+    parts, ``LIMTConfig.actor_critic_config``) and the fixed internals (the paper's values unless noted)."""
 
     obs_tokens: int = 17
     """K tokens per frame whose embeddings are inputs."""
@@ -62,16 +89,9 @@ class ActorCriticConfig:
     lang_proj_dim: int = 256
     """Width of the learned instruction projection (not in the paper's table)."""
     proprio_dim: int = 7
-    proprio_repeats: int = 10
-    """b: the raw proprio is repeated b times in the input."""
     action_dim: int = 7
-    hidden_layers: int = 9
-    hidden_dim: int = 2048
     layer_norm: bool = True
-    gamma: float = 0.65
     lam: float = 0.9
-    learning_rate: float = 4e-5
-    target_update_interval: int = 200
     entropy_weight: float = 1e-4
     """eta."""
     value_loss_weight: float = 1.0
@@ -81,24 +101,13 @@ class ActorCriticConfig:
     mean_limit: float = 4.0
     actor_grad: str = "reinforce"
     """Only "reinforce": the token world model is not differentiable end to end."""
-    return_normalization: str = "none"
-    """How advantages are scaled before the policy gradient: "none" (paper); "percentile" (DreamerV3: divide by
-    max(limit, EMA(P95) - EMA(P5)) of the lambda-returns); "advantage_std" (divide by the batch std of the
-    advantages, which also scales *up* tiny differences such as the prototype's 0.04-per-step reaching signal)."""
     return_norm_percentiles: tuple[float, float] = (0.05, 0.95)
     return_norm_rate: float = 0.01
     return_norm_limit: float = 1.0
-    bc_weight: float = 0.0
-    """Weight of the behaviour-cloning negative log-likelihood on offline samples (0 = paper)."""
     bc_action_clip: float = 0.98
     """Expert actions are clipped to +-this before atanh (the gripper is exactly +-1 in the data)."""
     max_grad_norm: float = 10.0
     """Training value (the paper's general max gradient norm); the training loop applies it."""
-    batch_size: int = 120
-    """Imagination start states per actor-critic update, drawn from the valid frames of a training batch."""
-    imagination: bool = True
-    """False: the BC control (issue 37): the actor learns from the behaviour-cloning term alone, on the same
-    tokens, instructions and data; no imagination, no critic, the world model unused (needs ``bc_weight`` > 0)."""
 
     def __post_init__(self) -> None:
         if not self.imagination and self.bc_weight <= 0:

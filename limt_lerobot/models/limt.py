@@ -126,10 +126,10 @@ class LIMTModel(nn.Module):
     def __init__(self, config, proprio_stats: dict | None = None, scene_stats: dict | None = None):
         super().__init__()
         self.config = c = config
-        self.tokenizer = Tokenizer(c.tokenizer)
-        self.world_model = WorldModel(c.world_model)
-        self.actor_critic = ActorCritic(c.actor_critic)
-        d = c.tokenizer.proprio_dim
+        self.tokenizer = Tokenizer(c.tokenizer_config)
+        self.world_model = WorldModel(c.world_model_config)
+        self.actor_critic = ActorCritic(c.actor_critic_config)
+        d = self.tokenizer.config.proprio_dim
         self.register_buffer("proprio_mean", torch.zeros(d))
         self.register_buffer("proprio_std", torch.ones(d))
         self.register_buffer("instruction_stats_set", torch.zeros((), dtype=torch.bool))
@@ -152,7 +152,7 @@ class LIMTModel(nn.Module):
     # ------------------------------------------------------------------ parts
     def _build_scene_probe(self, scene_stats: dict | None) -> None:
         c = self.config
-        k = c.tokenizer.num_tokens
+        k = self.tokenizer.config.num_tokens
         self.scene_probe = nn.Sequential(
             nn.Flatten(-2),
             nn.Linear(k * c.tokenizer.embed_dim, 256),
@@ -186,8 +186,8 @@ class LIMTModel(nn.Module):
         diff = {}
         for part in sorted(parts):
             mine, theirs = (
-                dataclasses.asdict(getattr(self.config, part)),
-                dataclasses.asdict(getattr(other.config, part)),
+                dataclasses.asdict(getattr(self, part).config),
+                dataclasses.asdict(getattr(other, part).config),
             )
             diff.update({f"{part}.{k}": (mine[k], theirs.get(k)) for k in mine if mine[k] != theirs.get(k)})
         if "world_model" in parts and self.config.language.encoder != other.config.language.encoder:
@@ -202,7 +202,7 @@ class LIMTModel(nn.Module):
 
     def reset_actor_critic(self, scene_stats: dict | None = None) -> None:
         """A fresh actor-critic (and scene probe) from the current config."""
-        self.actor_critic = ActorCritic(self.config.actor_critic).to(self.proprio_mean.device)
+        self.actor_critic = ActorCritic(self.config.actor_critic_config).to(self.proprio_mean.device)
         if self.config.ac_scene_input:
             self._build_scene_probe(scene_stats)
         self.instruction_stats_set.fill_(False)
@@ -227,7 +227,7 @@ class LIMTModel(nn.Module):
         for mod in self.world_model.modules():
             for pname, p in mod.named_parameters(recurse=False):
                 (decay if isinstance(mod, nn.Linear) and pname == "weight" else no_decay).append(p)
-        wm = c.world_model
+        wm = self.world_model.config
         return [
             {"params": list(self.tokenizer.parameters()), "lr": c.tokenizer.learning_rate},
             {"params": decay, "lr": wm.learning_rate, "weight_decay": wm.weight_decay},
@@ -330,6 +330,10 @@ class LIMTModel(nn.Module):
                 f"{ {k: round(v, 4) for k, v in metrics.items()} }); lower the learning rates or check the dataset "
                 "for NaN/inf values"
             )
+        if not loss.requires_grad and torch.is_grad_enabled():
+            # nothing to learn in this batch (no target-task window in a filtered batch): a zero loss that still
+            # reaches the parameters, so that any trainer (LeRobot's calls backward) can take the step
+            loss = loss + sum((p.sum() * 0.0 for p in self.parameters() if p.requires_grad), zero)
         metrics["loss"] = loss.item()
         return loss, metrics
 
@@ -430,9 +434,6 @@ class LIMTModel(nn.Module):
         lang = self.embed_instructions(texts, task_ids)
         proprio_n = self.normalize_proprio(batch.state)
         proprio_next = torch.cat([proprio_n[:, 1:], torch.full_like(proprio_n[:, :1], float("nan"))], 1)
-        scene_next = None
-        if batch.scene is not None and self.world_model.config.has_scene_head:
-            scene_next = torch.cat([batch.scene[:, 1:], torch.full_like(batch.scene[:, :1], float("nan"))], 1)
         loss, m = self.world_model.compute_loss(
             tokens,
             batch.actions[:, : tokens.shape[1]],
@@ -441,7 +442,6 @@ class LIMTModel(nn.Module):
             ends,
             step_valid,
             proprio_next=proprio_next,
-            scene_next=scene_next,
         )
         metrics.update({f"wm_{k}": v for k, v in m.items()})
         return loss
@@ -496,19 +496,10 @@ class LIMTModel(nn.Module):
         imagined = ImaginedBatch.from_imagine(out, self.tokenizer.embed)
         imagined.lang = lang_ac
         imagined.proprio = self.ac_proprio(out.tokens, imagined.proprio)
-        if c.reward_from_state and out.scene is not None and out.proprio is not None:
-            raw = self.unnormalize_proprio(out.proprio)
-            imagined.rewards = reward_torch(
-                task_ids[:, None].expand(-1, c.horizon),
-                raw[:, 1:],
-                out.scene[:, 1:],
-                out.scene[:, :-1],
-                c.reward_geometry,
-            )
         loss, m = self.actor_critic.compute_loss(imagined, self._bc_batch(batch, tokens, proprio_n, metrics))
         metrics.update({f"ac_{k}": v for k, v in m.items()})
         if c.ac_scene_input:
-            loss = loss + c.scene_probe_weight * self.scene_probe_loss(batch, tokens, metrics)
+            loss = loss + self.scene_probe_loss(batch, tokens, metrics)
         return loss
 
     def bc_control_loss(self, batch: LIMTBatch, tokens: Tensor, proprio_n: Tensor, metrics: dict) -> Tensor:
@@ -523,7 +514,7 @@ class LIMTModel(nn.Module):
             loss, m = self.actor_critic.compute_loss(None, bc)
             metrics.update({f"ac_{k}": v for k, v in m.items()})
         if c.ac_scene_input:
-            loss = loss + c.scene_probe_weight * self.scene_probe_loss(batch, tokens, metrics)
+            loss = loss + self.scene_probe_loss(batch, tokens, metrics)
         return loss
 
     def _bc_batch(self, batch: LIMTBatch, tokens: Tensor, proprio_n: Tensor, metrics: dict) -> BCBatch | None:
@@ -533,7 +524,7 @@ class LIMTModel(nn.Module):
             return None
         k = batch.valid.shape[1]
         sel = batch.valid & batch.action_valid[:, :k]
-        if c.bc_online_successes_only and batch.imitate is not None:
+        if batch.imitate is not None:
             sel = (
                 sel & batch.imitate[:, :k].bool()
             )  # online rollouts up to their success; no recorded random actions

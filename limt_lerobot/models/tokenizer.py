@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from torch import nn
 
 __all__ = [
+    "TokenizerOptions",
     "TokenizerConfig",
     "Tokenizer",
     "TokenizerEncoderOutput",
@@ -39,11 +40,9 @@ __all__ = [
 
 
 @dataclass
-class TokenizerConfig:
-    """Tokenizer hyperparameters; defaults are the paper's (Table "Tokenizer hyperparameters").
-
-    ``image_size`` and ``proprio_dim`` are shapes: a LIMT policy sets them from its features.
-    """
+class TokenizerOptions:
+    """The tokenizer options a LIMT config exposes (``--policy.tokenizer.*``); defaults are the paper's (Table
+    "Tokenizer hyperparameters"). ``TokenizerConfig`` adds the shapes and the fixed internals."""
 
     vocab_size: int = 512
     """N: entries in each codebook (image and proprio)."""
@@ -57,6 +56,46 @@ class TokenizerConfig:
     """Residual blocks per level (encoder and decoder)."""
     attn_resolutions: tuple[int, ...] = (8, 16)
     """Feature-map sizes at which each residual block is followed by self-attention."""
+    perceptual_weight: float = 1.0
+    """Weight of the LPIPS term; it only applies when ``compute_loss`` is given an LPIPS module."""
+    foreground_weight: float = 1.0
+    """Weight of the L1 on pixels that differ from the static background (see ``set_background``); 1 is
+    plain L1 (paper; departure, docs/departures.md). Values != 1 require ``set_background`` before training."""
+    background_residual: bool = False
+    """Code each frame relative to the static background (``set_background``): the encoder reads image -
+    background and the decoder paints colour and alpha over the background (paper: off, the image itself).
+    The static desk then costs neither codes nor decoder capacity; the moving parts get both."""
+    dead_code_reinit: bool = False
+    """Re-initialise codes whose usage EMA falls below ``dead_code_threshold`` from recent encoder outputs,
+    after the first training step and then every ``reinit_every`` steps (paper: off; departure, docs/departures.md)."""
+    learning_rate: float = 1e-4
+    """Adam learning rate of the tokenizer (paper: 1e-4)."""
+    batch_size: int = 64
+    """Frames per tokenizer update, drawn from the valid frames of a training batch (paper: 64)."""
+    perceptual_every: int = 1
+    """Compute the LPIPS term every n-th tokenizer update (1 = every update, the paper; CPU economy above)."""
+
+    def __post_init__(self) -> None:
+        self.ch_mult = tuple(int(m) for m in self.ch_mult)
+        self.attn_resolutions = tuple(int(r) for r in self.attn_resolutions)
+
+    def to_spec(self) -> str:
+        """The spec (``TokenizerConfig.to_spec``) of the tokenizer these options build, with the shapes its owner
+        gave them (``LIMTConfig`` does, from its features; ``tokenizer_spec_of`` is the way to ask)."""
+        shapes = getattr(self, "shapes", None)
+        if shapes is None:
+            raise ValueError(
+                "these tokenizer options carry no shapes: ask their LIMTConfig's tokenizer_config"
+            )
+        return TokenizerConfig(**dataclasses.asdict(self), **shapes).to_spec()
+
+
+@dataclass
+class TokenizerConfig(TokenizerOptions):
+    """The tokenizer module's spec: the options, the shapes (``image_size``, ``proprio_dim``: a LIMT policy sets
+    them from its features, ``LIMTConfig.tokenizer_config``) and the fixed internals at the values every shipped
+    config uses."""
+
     image_size: int = 64
     """Input height = width."""
     image_channels: int = 3
@@ -65,24 +104,12 @@ class TokenizerConfig:
     dropout: float = 0.0
     commitment_beta: float = 1.0
     """Weight of ``||z - sg(q)||^2`` (the paper weighs both codebook terms 1; VQ-VAE used 0.25)."""
-    perceptual_weight: float = 1.0
-    """Weight of the LPIPS term; it only applies when ``compute_loss`` is given an LPIPS module."""
     perceptual_subbatch: int | None = None
     """Compute LPIPS on the first this-many images of a batch only (LPIPS dominates CPU cost). None: all."""
     proprio_weight: float = 1.0
     """Weight of the proprio MSE (paper: 1)."""
-    foreground_weight: float = 1.0
-    """Weight of the L1 on pixels that differ from the static background (see ``set_background``); 1 is
-    plain L1 (paper; departure, docs/departures.md). Values != 1 require ``set_background`` before training."""
-    background_residual: bool = False
-    """Code each frame relative to the static background (``set_background``): the encoder reads image -
-    background and the decoder paints colour and alpha over the background (paper: off, the image itself).
-    The static desk then costs neither codes nor decoder capacity; the moving parts get both."""
     foreground_threshold: float = 0.05
     """A pixel is foreground when some channel differs from the background by more than this ([0, 1] scale)."""
-    dead_code_reinit: bool = False
-    """Re-initialise codes whose usage EMA falls below ``dead_code_threshold`` from recent encoder outputs,
-    after the first training step and then every ``reinit_every`` steps (paper: off; departure, docs/departures.md)."""
     reinit_every: int = 50
     """Training steps (calls of ``compute_loss`` in train mode) between dead-code checks."""
     dead_code_threshold: float = 0.01
@@ -92,12 +119,6 @@ class TokenizerConfig:
     """EMA decay of per-code usage counts."""
     reinit_pool_size: int = 4096
     """Recent encoder outputs kept (per codebook) to draw re-initialised codes from."""
-    learning_rate: float = 1e-4
-    """Adam learning rate of the tokenizer (paper: 1e-4)."""
-    batch_size: int = 64
-    """Frames per tokenizer update, drawn from the valid frames of a training batch (paper: 64)."""
-    perceptual_every: int = 1
-    """Compute the LPIPS term every n-th tokenizer update (1 = every update, the paper; CPU economy above)."""
 
     def __post_init__(self) -> None:
         self.ch_mult = tuple(int(m) for m in self.ch_mult)

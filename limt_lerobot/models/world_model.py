@@ -47,6 +47,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 __all__ = [
+    "WorldModelOptions",
     "WorldModelConfig",
     "WorldModel",
     "WorldModelOutput",
@@ -71,8 +72,40 @@ def symexp(x: torch.Tensor) -> torch.Tensor:
 
 
 @dataclass
-class WorldModelConfig:
-    """World-model hyperparameters. Defaults are the paper's (appendix, World Model table) unless noted."""
+class WorldModelOptions:
+    """The world-model options a LIMT config exposes (``--policy.world_model.*``); defaults are the paper's
+    (appendix, World Model table). ``WorldModelConfig`` adds the shapes and the fixed internals."""
+
+    embed_dim: int = 512
+    num_layers: int = 10
+    num_heads: int = 4
+    reward_target: str = "raw"
+    """What the reward head regresses: ``raw`` r_t (the paper) or ``symlog`` sign(r) log(1 + |r|), decoded with
+    its inverse wherever rewards are read, so that relabeled far-goal rewards (large negative distance terms)
+    do not dominate the loss (departure, docs/departures.md). ``reward_mse`` is reported in reward units."""
+    slot_embedding: bool = False
+    """Option (not in the paper): add a learned per-slot embedding (K+2 vectors shared by all steps) to the
+    learned absolute positions, so "same slot one step ago" is easy to attend to."""
+    copy_hint: bool = False
+    """Option (not in the paper): add to each position that predicts slot j of frame t an embedding of the
+    token in slot j of frame t-1 (separate hint tables). Most image tokens are static between frames; with the
+    hint, copying them needs no attention circuit and capacity goes to what changes. Hints never reach across
+    the window start (the first block of a window gets none), so cached and recomputed windows agree."""
+    proprio_head_weight: float = 0.0
+    """Weight of a regression head predicting the next raw (normalised) proprioception from the action
+    position; 0 = no head (the paper decodes the proprio token instead; departure, docs/departures.md)."""
+    proprio_head_position_only: bool = False
+    """Weight only the first three (position) dimensions of the proprio regression (sets
+    ``proprio_loss_dim_weights``; departure, docs/departures.md)."""
+    batch_size: int = 128
+    """Windows per world-model update (the paper: 128): the first this-many windows of a training batch."""
+    learning_rate: float = 2e-5
+
+
+@dataclass
+class WorldModelConfig(WorldModelOptions):
+    """The world-model module's spec: the options, the shapes (a LIMT policy sets them from its features and
+    parts, ``LIMTConfig.world_model_config``) and the fixed internals (the paper's values unless noted)."""
 
     vocab_size: int = 512
     """N, image codebook size."""
@@ -86,9 +119,6 @@ class WorldModelConfig:
     """H, imagination horizon and the paper's context window in steps."""
     context_steps: int | None = None
     """Blocks covered by the positional embedding; None = ``horizon + 1`` (see module docstring)."""
-    embed_dim: int = 512
-    num_layers: int = 10
-    num_heads: int = 4
     embed_dropout: float = 0.1
     resid_dropout: float = 0.1
     attn_dropout: float = 0.1
@@ -96,43 +126,19 @@ class WorldModelConfig:
     """Linear layers in each MLP head (the last one is the output layer)."""
     reward_loss_weight: float = 10.0
     """rho: weight of the reward MSE."""
-    reward_target: str = "raw"
-    """What the reward head regresses: ``raw`` r_t (the paper) or ``symlog`` sign(r) log(1 + |r|), decoded with
-    its inverse wherever rewards are read, so that relabeled far-goal rewards (large negative distance terms)
-    do not dominate the loss (departure, docs/departures.md). ``reward_mse`` is reported in reward units."""
     end_head: bool = True
     """Predict episode end d_t (2-way CE at the action position)."""
     end_loss_weight: float = 1.0
     proprio_first: bool = True
     """Block order [proprio, image...] (True) or the tokenizer's [image..., proprio] (False)."""
-    slot_embedding: bool = False
-    """Option (not in the paper): add a learned per-slot embedding (K+2 vectors shared by all steps) to the
-    learned absolute positions, so "same slot one step ago" is easy to attend to."""
-    copy_hint: bool = False
-    """Option (not in the paper): add to each position that predicts slot j of frame t an embedding of the
-    token in slot j of frame t-1 (separate hint tables). Most image tokens are static between frames; with the
-    hint, copying them needs no attention circuit and capacity goes to what changes. Hints never reach across
-    the window start (the first block of a window gets none), so cached and recomputed windows agree."""
-
     proprio_dim: int = 7
-    proprio_head_weight: float = 0.0
-    """Weight of a regression head predicting the next raw (normalised) proprioception from the action
-    position; 0 = no head (the paper decodes the proprio token instead; departure, docs/departures.md)."""
     proprio_loss_dim_weights: tuple[float, ...] | None = None
     """Per-dimension weights of the proprio regression (normalised to sum 1), e.g. (1,1,1,0.1,0.1,0.1,0.1) to
     emphasise position; None = uniform. The loss is ``proprio_head_weight * sum_d w_d mse_d / sum_d w_d``."""
-    proprio_head_position_only: bool = False
-    """Weight only the first three (position) dimensions of the proprio regression (sets
-    ``proprio_loss_dim_weights``; departure, docs/departures.md)."""
     scene_head_dim: int = 0
     """Dimension of the optional next-scene-state regression (24 for CALVIN's scene_obs); 0 = no head. With
     it, rewards can be computed from predicted state through the task registry instead of the reward head."""
     scene_head_weight: float = 0.0
-
-    # Training values (used by ``make_optimizer``; the training loop owns the schedule).
-    batch_size: int = 128
-    """Windows per world-model update (the paper: 128): the first this-many windows of a training batch."""
-    learning_rate: float = 2e-5
     weight_decay: float = 1e-4
     max_grad_norm: float = 10.0
 

@@ -1,5 +1,5 @@
-"""``limt train-online``'s configuration: the draccus config, and the settings a run resolves from it, the
-policy config and the paper's values."""
+"""``limt train-online``'s configuration: the draccus config (the one home of the online loop's settings, the
+paper's values by default), and the settings a run resolves from it."""
 
 from __future__ import annotations
 
@@ -9,8 +9,15 @@ from pathlib import Path
 
 log = logging.getLogger("limt.train_online")
 
-# values used when neither the command line nor the policy config gives one (the paper's)
-PAPER_DEFAULTS = {"n_rollout": 120, "episode_steps": 50, "steps_per_epoch": 200, "n_max": 5000, "p_max": 0.5}
+# the online loop's settings in the paper (appendix, "Online training"): TrainOnlineConfig's defaults
+PAPER_DEFAULTS = {
+    "n_rollout": 120,
+    "episode_steps": 50,
+    "steps_per_epoch": 200,
+    "batch_size": 120,
+    "n_max": 5000,
+    "p_max": 0.5,
+}
 
 try:  # the config classes need LeRobot; the rest of this module's helpers do not
     from lerobot.configs import parser
@@ -35,8 +42,9 @@ class OfflineDatasetConfig:
 class TrainOnlineConfig:
     """``limt train-online`` (draccus, LeRobot's style: ``--policy.path``, ``--env.type``, ``--dataset.root``).
 
-    Fields left at None take the policy config's value (LIMT's ``n_rollout``, ``episode_steps``,
-    ``steps_per_epoch``, ``n_max``, ``p_max``, ``ac_batch_size``, ``target_tasks``), else the paper's.
+    The online loop's settings (``n_rollout``, ``episode_steps``, ``steps_per_epoch``, ``batch_size``, ``n_max``,
+    ``p_max``) live here only, at the paper's values by default; no policy config holds them. ``tasks`` left
+    unset are the policy's ``target_tasks`` (what it learns).
     """
 
     env: EnvConfig | None = None
@@ -46,13 +54,13 @@ class TrainOnlineConfig:
     resume: bool = False
     seed: int = 1000
     epochs: int = 100
-    n_rollout: int | None = None  # rollouts per epoch (paper 120)
-    episode_steps: int | None = None  # T (paper 50)
-    steps_per_epoch: int | None = None  # updates per epoch (paper 200)
-    batch_size: int | None = None  # windows per update (LIMT: ac_batch_size, paper 120)
-    n_max: int | None = None  # online buffer cap, episodes (paper 5000)
-    p_max: float | None = None  # maximum online share (paper 0.5)
-    tasks: list[str] | None = None  # target tasks (default: the policy's)
+    n_rollout: int = PAPER_DEFAULTS["n_rollout"]  # rollouts per epoch
+    episode_steps: int = PAPER_DEFAULTS["episode_steps"]  # T
+    steps_per_epoch: int = PAPER_DEFAULTS["steps_per_epoch"]  # updates per epoch
+    batch_size: int = PAPER_DEFAULTS["batch_size"]  # windows per update
+    n_max: int = PAPER_DEFAULTS["n_max"]  # online buffer cap, episodes: p_online = p_max |D_online| / n_max
+    p_max: float = PAPER_DEFAULTS["p_max"]  # maximum online share of a batch
+    tasks: list[str] | None = None  # target tasks (default: the policy's target_tasks)
     eval_episodes: int = (
         20  # per task (paper 20); 0: no evaluation per epoch (evaluate the checkpoints instead)
     )
@@ -97,7 +105,7 @@ class TrainOnlineConfig:
 
 @dataclass
 class Resolved:
-    """The effective loop settings of a run (config, else policy config, else the paper's)."""
+    """The effective loop settings of a run (the config's, checked; tasks: else the policy's)."""
 
     n_rollout: int
     episode_steps: int
@@ -110,25 +118,18 @@ class Resolved:
 
 
 def resolve(cfg: TrainOnlineConfig, policy_cfg) -> Resolved:
-    def pick(name):
-        v = getattr(cfg, name)
-        if v is None:
-            v = getattr(policy_cfg, name, None)
-        return PAPER_DEFAULTS[name] if v is None else v
-
     from limt_lerobot.tasks.registry import TARGET_TASKS, get_task
 
     tasks = tuple(cfg.tasks or getattr(policy_cfg, "target_tasks", None) or TARGET_TASKS)
     for t in tasks:
         get_task(t)
-    batch = cfg.batch_size or getattr(getattr(policy_cfg, "actor_critic", None), "batch_size", None) or 32
     r = Resolved(
-        int(pick("n_rollout")),
-        int(pick("episode_steps")),
-        int(pick("steps_per_epoch")),
-        int(batch),
-        int(pick("n_max")),
-        float(pick("p_max")),
+        int(cfg.n_rollout),
+        int(cfg.episode_steps),
+        int(cfg.steps_per_epoch),
+        int(cfg.batch_size),
+        int(cfg.n_max),
+        float(cfg.p_max),
         tasks,
         0,
     )

@@ -3,6 +3,7 @@ in ``--output_dir`` (``--resume``), and the policy config it trains, with the on
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,15 +72,38 @@ def find_run_start(cfg: TrainOnlineConfig) -> RunStart:
             )
         policy_cfg, policy_path = cfg.policy, Path(cfg.policy.pretrained_path)
     res = resolve(cfg, policy_cfg)
+    if ckpt is not None:
+        check_same_loop(cfg, out / CONFIG_FILE)
     if hasattr(policy_cfg, "online"):
         policy_cfg.online = True
     in_memory = bool(getattr(policy_cfg, "cache_dataset", False))
     if in_memory:
         # the sampler holds the offline data and the buffer's chunks in memory and builds the windows itself
         policy_cfg.cache_dataset = False
-    for name in ("n_rollout", "episode_steps", "steps_per_epoch", "n_max", "p_max"):
-        if hasattr(policy_cfg, name):
-            setattr(policy_cfg, name, getattr(res, name))
     out.mkdir(parents=True, exist_ok=True)
     dump_config(cfg, out / CONFIG_FILE)
     return RunStart(out, ckpt, policy_cfg, policy_path, res, in_memory)
+
+
+# what a resumed run must keep: the rollouts in its buffer and the mixture they are drawn in are the run's so
+# far (``epochs`` and the updates per epoch may change)
+LOOP_FIELDS = ("n_rollout", "episode_steps", "batch_size", "n_max", "p_max", "seed")
+
+
+def check_same_loop(cfg: TrainOnlineConfig, saved: Path) -> None:
+    """A resumed run takes the loop settings it was started with; other values on the command line are an
+    error that names them (the checkpoint holds the policy, the run's config file the loop)."""
+    try:
+        before = json.loads(saved.read_text())
+    except (OSError, ValueError):
+        return  # a run started before the config file was written: nothing to compare with
+    differ = {
+        k: (before[k], getattr(cfg, k)) for k in LOOP_FIELDS if k in before and before[k] != getattr(cfg, k)
+    }
+    if differ:
+        was = ", ".join(f"--{k}={a}" for k, (a, _) in differ.items())
+        now = ", ".join(f"{k}={b}" for k, (_, b) in differ.items())
+        raise ValueError(
+            f"{saved.parent} was started with {was}; this --resume asks for {now}. Resume with the run's own "
+            "settings, or start another --output_dir"
+        )

@@ -2,8 +2,8 @@
 
 A rule answers three questions about its task so that no other module has to switch on task names:
 
-* ``success(start, now)``: CALVIN's predicate (``calvin_env/envs/tasks.py`` semantics,
-  reference/calvin.md §2.2) on the scene state at the episode start (or last task switch) and now;
+* ``success(start, now)``: CALVIN's predicate (``calvin_env/envs/tasks.py`` semantics) on the scene state at
+  the episode start (or last task switch) and now;
 * ``feasible(scene_obs, geometry)``: whether the task can succeed from a start state in an environment;
 * ``start_draw(draw, rng)``: how the play table changes its uniform start-state draw so the task is
   feasible from it.

@@ -26,11 +26,11 @@ from lerobot.optim import AdamConfig
 
 from limt_lerobot.data.features import InputSpec, resolve_inputs
 from limt_lerobot.data.keys import STATE_KEY
-from limt_lerobot.models.actor_critic import ActorCriticConfig
+from limt_lerobot.models.actor_critic import ActorCriticConfig, ActorCriticOptions
 from limt_lerobot.models.instructions import LanguageConfig
 from limt_lerobot.models.limt import SCENE_PROBE_DIMS, STAGES, PlanningConfig
-from limt_lerobot.models.tokenizer import TokenizerConfig
-from limt_lerobot.models.world_model import WorldModelConfig
+from limt_lerobot.models.tokenizer import TokenizerConfig, TokenizerOptions
+from limt_lerobot.models.world_model import WorldModelConfig, WorldModelOptions
 from limt_lerobot.tasks.registry import TARGET_TASKS, TASK_WEIGHTS
 
 from .config_inputs import check_cache_dataset
@@ -38,6 +38,7 @@ from .config_inputs import check_cache_dataset
 __all__ = [
     "LIMTConfig",
     "LEGACY_FIELDS",
+    "REMOVED_FIELDS",
     "FlatConfigError",
     "flat_fields",
     "migrate_flat_config",
@@ -104,14 +105,136 @@ LEGACY_FIELDS: dict[str, str | None] = {
 }
 
 
+# Fields of configs written before issue #38 (item 4) that are no longer LIMT options -> the value they must have
+# had for the config to load unchanged (``_ANY``: any value, dropped: a shape the config sets from its features,
+# or an online-loop setting, which ``limt train-online`` owns now: ``--n_rollout``, ``--n_max``, ...). Each one
+# ``migrate_fields`` drops; a removed option set to another value is refused (it would change what trains).
+class _Any:
+    def __repr__(self) -> str:
+        return "any value"
+
+
+_ANY = _Any()  # a removed field dropped whatever its value
+
+
+def _fixed_internals() -> dict[str, object]:
+    """``part.field`` -> default of each module-spec field that is neither an option nor a shape."""
+    shapes = {
+        "image_size",
+        "proprio_dim",
+        "obs_tokens",
+        "token_dim",
+        "lang_dim",
+        "action_dim",
+        "max_grad_norm",
+    }
+    shapes |= {
+        "vocab_size",
+        "proprio_vocab_size",
+        "image_tokens",
+        "proprio_tokens",
+        "horizon",
+        "context_steps",
+    }
+    shapes |= {"scene_head_dim", "scene_head_weight", "proprio_loss_dim_weights"}
+    out = {}
+    for part, spec, options in (
+        ("tokenizer", TokenizerConfig, TokenizerOptions),
+        ("world_model", WorldModelConfig, WorldModelOptions),
+        ("actor_critic", ActorCriticConfig, ActorCriticOptions),
+    ):
+        mine = {f.name for f in dataclasses.fields(options)} | shapes
+        out.update({f"{part}.{f.name}": f.default for f in dataclasses.fields(spec) if f.name not in mine})
+    return out
+
+
+REMOVED_FIELDS: dict[str, object] = {
+    # the online loop's settings: TrainOnlineConfig (limt_lerobot/online/config.py)
+    "steps_per_epoch": _ANY,
+    "p_max": _ANY,
+    "n_rollout": _ANY,
+    "episode_steps": _ANY,
+    "n_max": _ANY,
+    # measured and not adopted (docs/departures.md, "Removed options")
+    "reward_from_state": False,
+    "world_model.scene_head_weight": 0.0,
+    "world_model.scene_head_dim": _ANY,
+    # fixed at their only value
+    "scene_probe_weight": 1.0,
+    "bc_online_successes_only": True,
+    # shapes the config sets from its features and parts
+    "tokenizer.image_size": _ANY,
+    "tokenizer.proprio_dim": _ANY,
+    "world_model.vocab_size": _ANY,
+    "world_model.proprio_vocab_size": _ANY,
+    "world_model.image_tokens": _ANY,
+    "world_model.proprio_tokens": _ANY,
+    "world_model.action_dim": _ANY,
+    "world_model.lang_dim": _ANY,
+    "world_model.horizon": _ANY,
+    "world_model.context_steps": _ANY,
+    "world_model.proprio_dim": _ANY,
+    "world_model.proprio_loss_dim_weights": _ANY,
+    "world_model.max_grad_norm": _ANY,
+    "actor_critic.obs_tokens": _ANY,
+    "actor_critic.token_dim": _ANY,
+    "actor_critic.lang_dim": _ANY,
+    "actor_critic.proprio_dim": _ANY,
+    "actor_critic.action_dim": _ANY,
+    "actor_critic.max_grad_norm": _ANY,
+    # the parts' fixed internals (fields of the modules' specs at the values every config used)
+    **_fixed_internals(),
+}
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def removed_fields(d: dict) -> list[str]:
+    """The (dotted) fields of a nested config dict that are no longer LIMT options (``REMOVED_FIELDS``)."""
+    out = []
+    for name in REMOVED_FIELDS:
+        group, _, leaf = name.rpartition(".")
+        holder = d.get(group) if group else d
+        if isinstance(holder, dict) and leaf in holder:
+            out.append(name)
+    return out
+
+
+def drop_removed_fields(d: dict) -> dict:
+    """``d`` (nested layout) without ``REMOVED_FIELDS``; a removed option at another value than the one it is
+    fixed at raises a ValueError naming it (dropping it would change what the config trains)."""
+    names = removed_fields(d)
+    if not names:
+        return d
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in d.items()}
+    bad = []
+    for name in names:
+        group, _, leaf = name.rpartition(".")
+        holder = out[group] if group else out
+        value, fixed = holder.pop(leaf), REMOVED_FIELDS[name]
+        if fixed is not _ANY and not _same(value, fixed):
+            bad.append(f"{name}={value!r} (only {fixed!r} is left)")
+    if bad:
+        raise ValueError(
+            "LIMT config: options removed in issue #38 are set to other values than the one the code keeps: "
+            + "; ".join(bad)
+            + " (docs/departures.md, 'Removed options')"
+        )
+    return out
+
+
 def flat_fields(d: dict) -> list[str]:
     """The flat (pre-nesting) field names a config dict still uses, in its order."""
     return [k for k in d if k in LEGACY_FIELDS]
 
 
 class FlatConfigError(ValueError):
-    """A LIMT config.json in the flat layout of checkpoints written before the nested one: it no longer loads
-    as is; ``limt migrate-checkpoint`` rewrites it once."""
+    """A LIMT config.json written by an older version (the flat layout, or options since removed): it no longer
+    loads as is; ``limt migrate-checkpoint`` rewrites it once."""
 
     def __init__(self, file: str | Path, fields: list[str]):
         self.file, self.fields = Path(file), list(fields)
@@ -119,8 +242,8 @@ class FlatConfigError(ValueError):
             f" and {len(self.fields) - 8} more" if len(self.fields) > 8 else ""
         )
         super().__init__(
-            f"{self.file} is a LIMT config in the flat layout of checkpoints written before the nested one "
-            f"(old fields: {shown}), which no longer loads as is. Migrate the checkpoint once with\n"
+            f"{self.file} is a LIMT config written by an older version (old or removed fields: {shown}), which "
+            "no longer loads as is. Migrate the checkpoint once with\n"
             f"    limt migrate-checkpoint {shlex.quote(str(self.file.parent))}\n"
             f"(it rewrites {self.file.name} in place and keeps the original as {self.file.name}.orig; "
             "--out=DIR writes a migrated copy instead)"
@@ -130,7 +253,7 @@ class FlatConfigError(ValueError):
 def migrate_flat_config(d: dict) -> dict:
     """A config dict in the flat layout -> the nested one (a nested value already present wins)."""
     if not any(k in LEGACY_FIELDS for k in d):
-        return d
+        return drop_removed_fields(d)
     out = {k: v for k, v in d.items() if k not in LEGACY_FIELDS}
     for old, new in LEGACY_FIELDS.items():
         if old not in d or new is None:
@@ -139,7 +262,7 @@ def migrate_flat_config(d: dict) -> dict:
         out.setdefault(group, {})
         if isinstance(out[group], dict):
             out[group].setdefault(name, d[old])
-    return out
+    return drop_removed_fields(out)
 
 
 @PreTrainedConfig.register_subclass("limt")
@@ -159,9 +282,11 @@ class LIMTConfig(PreTrainedConfig):
         normalization_mapping: identity for every feature: rewards are computed from raw state, and the model
             normalises proprioception itself with the dataset's statistics.
         horizon: H, imagined steps and world-model window (H + 1 frames per training sample).
-        tokenizer: the discrete autoencoder (``TokenizerConfig``).
-        world_model: the GPT world model (``WorldModelConfig``).
-        actor_critic: actor and critic MLPs and their objective (``ActorCriticConfig``).
+        tokenizer: the discrete autoencoder's options (``TokenizerOptions``; the module's whole spec, shapes
+            included: ``tokenizer_config``).
+        world_model: the GPT world model's options (``WorldModelOptions``; spec: ``world_model_config``).
+        actor_critic: actor and critic MLPs and their objective (``ActorCriticOptions``; spec:
+            ``actor_critic_config``).
         language: instruction encoders and the actor-critic's front-end (``LanguageConfig``).
         planning: CEM planning at inference (``PlanningConfig``; off).
         target_tasks: the tasks the agent learns (T).
@@ -170,27 +295,18 @@ class LIMTConfig(PreTrainedConfig):
         reward_geometry: whose positions the registry's rewards use ("playtable" or "calvin_d"); the dataset's
             meta/limt.json says which.
         allow_validation_data: train on a dataset converted from CALVIN's validation split (refused otherwise).
-        reward_from_state: imagined rewards computed by the registry from predicted state (departure; needs the
-            world model's proprio and scene heads).
         ac_scene_input: the actor-critic also reads the articulated scene estimated from the tokens by a probe
             trained on the recorded scene state (departure; acting needs the image alone).
-        scene_probe_weight: weight of the probe's MSE.
         tokenizer_steps: N_t epochs x 200 updates of the tokenizer stage.
         world_model_steps: N_w epochs x 200 updates of the world-model stage (with relabeling).
         filtered_steps: N_f epochs x 200 updates on D_filtered.
-        steps_per_epoch: updates per epoch (online phase).
         train_tokenizer_with_world_model: the world-model stages train the tokenizer too (the paper); False keeps
             it fixed after its stage (departure), which lets ``cache_dataset`` reuse each frame's tokens.
         adam_betas: Adam's betas.
         max_grad_norm: gradient clipping of every part.
-        online: every update trains the parts jointly (the online phase; set by ``limt train-online``).
-        p_max: the online share's cap, p_online = p_max |D_online| / n_max.
-        n_rollout: rollouts per online epoch.
-        episode_steps: T, steps per rollout.
-        n_max: online buffer cap (episodes).
+        online: every update trains the parts jointly (the online phase; set by ``limt train-online``, whose
+            config holds the online loop's settings: rollouts, T, updates per epoch, batch, n_max, p_max).
         online_frozen: parts kept fixed online ("tokenizer", "world_model"; departure).
-        bc_online_successes_only: behaviour cloning honours ``limt.imitate``: an online rollout only up to its
-            success, and never the random-action frames a dataset flags (``record-play --random_segments``).
         cache_dataset: keep the training dataset in memory (frames decoded once; tokens cached by frame index
             while the tokenizer is fixed) and read each sample's window from it by the batch's ``index``; the
             dataloader then loads one frame per sample. Same losses as reading windows (tested); no image
@@ -213,9 +329,9 @@ class LIMTConfig(PreTrainedConfig):
     )
     horizon: int = 8
 
-    tokenizer: TokenizerConfig = field(default_factory=TokenizerConfig)
-    world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
-    actor_critic: ActorCriticConfig = field(default_factory=ActorCriticConfig)
+    tokenizer: TokenizerOptions = field(default_factory=TokenizerOptions)
+    world_model: WorldModelOptions = field(default_factory=WorldModelOptions)
+    actor_critic: ActorCriticOptions = field(default_factory=ActorCriticOptions)
     language: LanguageConfig = field(default_factory=LanguageConfig)
     planning: PlanningConfig = field(default_factory=PlanningConfig)
 
@@ -224,25 +340,17 @@ class LIMTConfig(PreTrainedConfig):
     relabel_probability: float = 0.15
     reward_geometry: str = "playtable"
     allow_validation_data: bool = False
-    reward_from_state: bool = False
     ac_scene_input: bool = False
-    scene_probe_weight: float = 1.0
 
     tokenizer_steps: int = 200 * 200
     world_model_steps: int = 100 * 200
     filtered_steps: int = 50 * 200
-    steps_per_epoch: int = 200
     train_tokenizer_with_world_model: bool = True
     adam_betas: tuple[float, float] = (0.9, 0.999)
     max_grad_norm: float = 10.0
 
     online: bool = False
-    p_max: float = 0.5
-    n_rollout: int = 120
-    episode_steps: int = 50
-    n_max: int = 5000
     online_frozen: tuple[str, ...] = ()
-    bc_online_successes_only: bool = True
 
     cache_dataset: bool = False
 
@@ -274,7 +382,6 @@ class LIMTConfig(PreTrainedConfig):
         if not ac.imagination:
             bc += " (alone: no imagination, no critic, no world model)"
         priv = ["scene probe (true scene_state)"] * self.ac_scene_input
-        priv += ["rewards from predicted true state"] * self.reward_from_state
         return {
             "BC term": bc,
             "instruction front-end": describe_front_end(
@@ -301,14 +408,16 @@ class LIMTConfig(PreTrainedConfig):
 
     @staticmethod
     def migrate_fields(fields: dict) -> dict:
-        """A field dict that may use the flat pre-nesting names -> the nested layout (``limt migrate-checkpoint``
-        rewrites a checkpoint's config.json with it)."""
+        """A field dict that may use the flat pre-nesting names -> the nested layout, without the fields that are
+        no longer options (``REMOVED_FIELDS``: shapes, online-loop settings, removed options at their kept value)
+        (``limt migrate-checkpoint`` rewrites a checkpoint's config.json with it)."""
         return migrate_flat_config(dict(fields))
 
     @staticmethod
     def flat_fields(fields: dict) -> list[str]:
-        """The flat pre-nesting names ``fields`` still uses (what ``migrate_fields`` moves)."""
-        return flat_fields(fields)
+        """The flat pre-nesting names and the removed fields ``fields`` still uses (what ``migrate_fields``
+        moves or drops)."""
+        return flat_fields(fields) + removed_fields(fields)
 
     @classmethod
     def from_pretrained(cls, pretrained_name_or_path, **kwargs):
@@ -317,20 +426,35 @@ class LIMTConfig(PreTrainedConfig):
         config_file = Path(pretrained_name_or_path) / "config.json"
         if config_file.is_file():
             with open(config_file) as f:
-                old = flat_fields(json.load(f))
+                d = json.load(f)
+            old = flat_fields(d) + removed_fields(d)
             if old:
                 raise FlatConfigError(config_file, old)
         return super().from_pretrained(pretrained_name_or_path, **kwargs)
 
     def sync_parts(self) -> None:
-        """Set the shapes the parts share from this config and the features (what a user gives for them is
-        overwritten: they are not choices)."""
-        state_dim, action_dim = self._dims()
-        tok = self.tokenizer = dataclasses.replace(
-            self.tokenizer, image_size=self.image_size, proprio_dim=state_dim
+        """Check that the parts' specs build from this config and the features (``tokenizer_config``,
+        ``world_model_config``, ``actor_critic_config``: a ValueError names what is wrong)."""
+        self.actor_critic_config  # noqa: B018 - builds (and so checks) all three
+        # the shapes the nested tokenizer options' ``to_spec`` reads (``tokenizer_spec_of``)
+        state_dim, _ = self._dims()
+        self.tokenizer.shapes = {"image_size": self.image_size, "proprio_dim": state_dim}
+
+    @property
+    def tokenizer_config(self) -> TokenizerConfig:
+        """The tokenizer module's spec: ``tokenizer``'s options with the image size and state size."""
+        state_dim, _ = self._dims()
+        return TokenizerConfig(
+            **dataclasses.asdict(self.tokenizer), image_size=self.image_size, proprio_dim=state_dim
         )
-        self.world_model = dataclasses.replace(
-            self.world_model,
+
+    @property
+    def world_model_config(self) -> WorldModelConfig:
+        """The world-model module's spec: ``world_model``'s options with the shapes the other parts set."""
+        state_dim, action_dim = self._dims()
+        tok = self.tokenizer_config
+        return WorldModelConfig(
+            **dataclasses.asdict(self.world_model),
             vocab_size=tok.vocab_size,
             proprio_vocab_size=tok.vocab_size,
             image_tokens=tok.num_image_tokens,
@@ -340,14 +464,17 @@ class LIMTConfig(PreTrainedConfig):
             lang_dim=self.language.dim,
             horizon=self.horizon,
             context_steps=self.horizon + 1,
-            scene_head_dim=24 if self.world_model.scene_head_weight > 0 else 0,
             max_grad_norm=self.max_grad_norm,
-            proprio_loss_dim_weights=None
-            if self.world_model.proprio_head_position_only
-            else self.world_model.proprio_loss_dim_weights,
         )
-        self.actor_critic = dataclasses.replace(
-            self.actor_critic,
+
+    @property
+    def actor_critic_config(self) -> ActorCriticConfig:
+        """The actor-critic module's spec: ``actor_critic``'s options with the shapes the other parts set."""
+        state_dim, action_dim = self._dims()
+        tok = self.tokenizer_config
+        self.world_model_config  # noqa: B018 - checked with the others
+        return ActorCriticConfig(
+            **dataclasses.asdict(self.actor_critic),
             obs_tokens=tok.num_tokens,
             token_dim=tok.embed_dim,
             lang_dim=self.language.dim,
@@ -397,7 +524,7 @@ class LIMTConfig(PreTrainedConfig):
 
     @property
     def image_tokens(self) -> int:
-        return self.tokenizer.num_image_tokens
+        return self.tokenizer_config.num_image_tokens
 
     @property
     def inputs(self) -> InputSpec:
@@ -420,22 +547,8 @@ class LIMTConfig(PreTrainedConfig):
     def validate_features(self) -> None:
         spec = self.inputs  # raises, naming what is missing
         self.sync_parts()
-        needs_scene = [
-            n
-            for n, on in (
-                ("ac_scene_input", self.ac_scene_input),
-                ("world_model.scene_head_weight > 0", self.world_model.scene_head_weight > 0),
-                ("reward_from_state", self.reward_from_state),
-            )
-            if on
-        ]
-        if needs_scene and spec.scene_key is None:
+        if self.ac_scene_input and spec.scene_key is None:
             raise ValueError(
-                f"LIMT: {', '.join(needs_scene)} need a 24-d scene state (observation.scene_state or "
+                "LIMT: ac_scene_input needs a 24-d scene state (observation.scene_state or "
                 "observation.environment_state, CALVIN's scene_obs layout), which the features lack"
-            )
-        if self.reward_from_state and not spec.registry_state:
-            raise ValueError(
-                f"LIMT: reward_from_state needs {STATE_KEY} to begin with CALVIN's 7 values (TCP position, "
-                f"euler, gripper width); it has {spec.state_dim}"
             )

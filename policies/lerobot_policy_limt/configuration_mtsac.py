@@ -201,7 +201,7 @@ class MTSACConfig(FeatureInputs, PreTrainedConfig):
 
 def tokenizer_spec_of(limt_config) -> str:
     """The JSON ``tokenizer_spec`` of a LIMT config (its ``tokenizer`` config, every field)."""
-    return limt_config.tokenizer.to_spec()
+    return limt_config.tokenizer_config.to_spec()
 
 
 def mtsac_token_config(limt_config, **fields) -> MTSACConfig:

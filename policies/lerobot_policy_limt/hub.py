@@ -130,10 +130,10 @@ def _config_summary(config) -> dict:
     ]
     out = {}
     for k in keys:
-        v = config
-        for part in k.split("."):
-            v = getattr(v, part)
-        out[k] = v
+        part, _, leaf = k.rpartition(".")
+        # a part's whole spec (options, shapes and fixed internals) where the config builds one
+        v = getattr(config, f"{part}_config", None) or getattr(config, part) if part else config
+        out[k] = getattr(v, leaf)
     return out
 
 

@@ -29,10 +29,21 @@ SHARABLE_PARTS = ("tokenizer", "world_model")
 
 @dataclass
 class DataConfig:
-    offline: str | None = None  # the play data (limt-dataset record-play)
-    filtered: str | None = (
-        None  # D_filtered, mixed with the online buffer (limt-dataset filter); default: offline
-    )
+    """The play data (``limt-dataset record-play``; with ``record``: OUTPUT_DIR/data/play) and D_filtered, mixed
+    with the online buffer (``limt-dataset filter``; default: the play data)."""
+
+    offline: str | None = None
+    filtered: str | None = None
+
+
+@dataclass
+class RecordConfig:
+    """Record the play data first, in the experiment's env (``limt-dataset record-play``, then ``filter``)."""
+
+    episodes: int = 200  # annotated episodes (about four per play sequence)
+    sequence_length: int = 360  # frames per play sequence
+    workers: int = 2
+    seed: int = 0
 
 
 @dataclass
@@ -108,6 +119,8 @@ class MethodConfig:
     tokenizer_from: str | None = None  # MT-SAC:token: the frozen tokenizer of this LIMT method of the seed
     share_from: str | None = None  # start from parts of this LIMT method's pretrained checkpoint of the seed
     share: list[str] | None = None  # those parts: ["tokenizer"] or ["tokenizer", "world_model"]
+    # policy fields changed for the online phase only (train-online's --policy.* flags), e.g. a learning rate
+    online_overrides: dict = field(default_factory=dict)
     note: str | None = None  # one line for the levers table
 
 
@@ -123,6 +136,7 @@ class ExperimentConfig:
     seeds: list[int] = field(default_factory=list)
     tasks: list[str] | None = None  # default: the registry's target tasks
     data: DataConfig = field(default_factory=DataConfig)
+    record: RecordConfig | None = None  # record the data into OUTPUT_DIR/data first (``limt demo``'s presets)
     env: dict = field(default_factory=lambda: {"type": "limt_playtable"})  # a LeRobot EnvConfig's fields
     budget: BudgetConfig = field(default_factory=BudgetConfig)
     eval_sets: list[str] = field(

@@ -4,6 +4,7 @@ figures."""
 
 from __future__ import annotations
 
+import json
 import math
 
 from limt_lerobot.evaluation.comparison import comparison_markdown
@@ -97,6 +98,35 @@ def lever_lines(exp: Experiment) -> list[str]:
     return lines
 
 
+def _counts(root) -> str:
+    try:
+        info = json.loads((root / "meta" / "info.json").read_text())
+        return f" ({info['total_episodes']} episodes, {info['total_frames']} frames)"
+    except (OSError, ValueError, KeyError):
+        return ""  # a results folder regenerated where the data is not
+
+
+def curve_lines(exp: Experiment, curves: dict) -> list[str]:
+    """Multi-task success after each epoch (epoch 0: the start checkpoint), mean over the seeds."""
+    epochs = sorted({e for c in curves.values() for e in c["epochs"]})
+    if not epochs:
+        return []
+    split = exp.budget.get("eval_instructions", "val")
+    lines = [
+        f"## Multi-task success (%) over the online phase, `{split}` instructions, mean ± std over seeds",
+        "",
+        "Epoch 0 is the checkpoint the online phase starts from (pretrained, or fresh).",
+        "",
+        "| method | " + " | ".join(f"epoch {e}" for e in epochs) + " |",
+        "|" + "---|" * (len(epochs) + 1),
+    ]
+    for name, c in curves.items():
+        at = {e: (m, sd) for e, m, sd in zip(c["epochs"], c["mean"]["multi_task"], c["std"]["multi_task"])}
+        cells = [_pct({"mean": at[e][0], "std": at[e][1]}) if e in at else "-" for e in epochs]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
 def results_markdown(exp: Experiment, doc: dict) -> str:
     b = exp.budget
     short = SHORT_TASK_NAMES
@@ -131,7 +161,8 @@ def results_markdown(exp: Experiment, doc: dict) -> str:
             if exp.table_set
             else "the table is the final epoch"
         ),
-        f"- offline data: `{exp.offline}`; D_filtered (mixed with the online buffer): `{exp.filtered}`",
+        f"- offline data: `{exp.offline}`{_counts(exp.offline)}; D_filtered (mixed with the online buffer): "
+        f"`{exp.filtered}`{_counts(exp.filtered)}",
         "",
     ]
     tier = f" (tier: {exp.tier})" if exp.tier else ""
@@ -162,6 +193,7 @@ def results_markdown(exp: Experiment, doc: dict) -> str:
             + f" | **{_pct(row['multi_task'])}** | {row['multi_task']['n']} |"
         )
     lines += ["", "Std is the sample standard deviation over seeds (0 with one seed).", ""]
+    lines += curve_lines(exp, doc.get("curves") or {})
     if doc.get("comparison"):
         lines += comparison_markdown(doc["comparison"], doc["table"], exp.env.get("type", "limt_playtable"))
     sets = sorted({k for v in (doc.get("by_instruction_set") or {}).values() for k in v})

@@ -32,8 +32,12 @@ RUN_FIELDS = (
 def finished(exp: Experiment, method: Method, seed: int) -> dict | None:
     """The finished run's result (``results_dir``, which may be all a fresh clone has of it), or None. A run
     finished under another budget is an error (results would mix budgets): rerun it into another output_dir /
-    results_dir or delete its files."""
+    results_dir or delete its files. A run on data the experiment recorded with other settings is redone."""
+    from limt_lerobot.runs.experiment.data import data_fingerprint
+
     d = read_json(exp.result_path(method, seed))
+    if d is not None and data_fingerprint(exp) and d.get("data_fingerprint") != data_fingerprint(exp):
+        return None  # made on data recorded with other settings: redone on the new data
     if d is not None and d.get("budget") not in (None, exp.budget):
         raise ValueError(
             f"{exp.run_dir(method, seed)} finished under the budget {d['budget']}, but the config now "

@@ -15,6 +15,7 @@ from limt_lerobot.runs.experiment.config import (
     ExperimentConfig,
     FiguresConfig,
     MethodConfig,
+    RecordConfig,
     RunConfig,
     deep_merge,
     parse_config,
@@ -36,6 +37,7 @@ class Method:
     tokenizer_from: str | None = None
     share_from: str | None = None
     share: tuple[str, ...] = ()
+    online_overrides: dict = field(default_factory=dict)
     note: str | None = None
 
     @property
@@ -61,6 +63,7 @@ class Experiment:
     results_dir: Path | None = None
     eval_sets: tuple[str, ...] = ()
     table_set: str | None = None
+    record: RecordConfig | None = None  # the data is recorded into offline / filtered first
 
     def __post_init__(self) -> None:
         if self.results_dir is None:
@@ -133,6 +136,7 @@ def _resolve_methods(cfg: ExperimentConfig, where: str) -> list[Method]:
         for k in ("type", "pretrain", "pretrained", "tokenizer_from", "share_from", "share", "note"):
             if getattr(spec, k) is not None:
                 out[k] = getattr(spec, k)
+        out["online_overrides"] = deep_merge(out.get("online_overrides", {}), spec.online_overrides)
         return out
 
     methods = []
@@ -162,6 +166,7 @@ def _resolve_methods(cfg: ExperimentConfig, where: str) -> list[Method]:
                 tokenizer_from=r.get("tokenizer_from"),
                 share_from=r.get("share_from"),
                 share=share,
+                online_overrides=r.get("online_overrides") or {},
                 note=r.get("note"),
             )
         )
@@ -202,8 +207,13 @@ def resolve_experiment(cfg: ExperimentConfig, source: Path | None = None) -> Exp
     tasks = tuple(cfg.tasks or TARGET_TASKS)
     for t in tasks:
         get_task(t)
-    if cfg.data.offline is None:
-        raise KeyError(f"{where}, data: the field 'offline' is missing")
+    name = cfg.name or (source.stem if source else "experiment")
+    out = Path(cfg.output_dir or f"outputs/experiments/{name}").absolute()
+    offline, filtered = cfg.data.offline, cfg.data.filtered
+    if cfg.record is not None and offline is None:
+        offline, filtered = out / "data" / "play", out / "data" / "play_filtered"
+    if offline is None:
+        raise KeyError(f"{where}, data: the field 'offline' is missing (or give a 'record' block)")
     budget = cfg.budget.as_dict()
     for k in BudgetConfig.REQUIRED:
         if k not in budget:
@@ -220,15 +230,13 @@ def resolve_experiment(cfg: ExperimentConfig, source: Path | None = None) -> Exp
         raise ValueError(
             f"{where}: table_set {cfg.table_set!r} must be one of eval_sets {list(cfg.eval_sets)}"
         )
-    name = cfg.name or (source.stem if source else "experiment")
-    out = Path(cfg.output_dir or f"outputs/experiments/{name}").absolute()
     return Experiment(
         name=name,
         output_dir=out,
         seeds=seeds,
         tasks=tasks,
-        offline=Path(cfg.data.offline),
-        filtered=Path(cfg.data.filtered or cfg.data.offline),
+        offline=Path(offline),
+        filtered=Path(filtered or offline),
         env=dict(cfg.env or {"type": "limt_playtable"}),
         budget=budget,
         run=cfg.run,
@@ -239,6 +247,7 @@ def resolve_experiment(cfg: ExperimentConfig, source: Path | None = None) -> Exp
         results_dir=Path(cfg.results_dir).absolute() if cfg.results_dir else None,
         eval_sets=tuple(cfg.eval_sets),
         table_set=cfg.table_set,
+        record=cfg.record,
     )
 
 

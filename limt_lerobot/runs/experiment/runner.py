@@ -17,6 +17,7 @@ import numpy as np
 
 from limt_lerobot.io import atomic_write_json
 from limt_lerobot.runs.experiment import report
+from limt_lerobot.runs.experiment.data import data_fingerprint, record_data
 from limt_lerobot.runs.experiment.resolve import Experiment, Method
 from limt_lerobot.runs.experiment.starts import PRETRAIN_DONE, check_dataset, read_json, start_checkpoint
 from limt_lerobot.runs.phases import Phase, PhaseRunner, code_version, environment, fingerprint
@@ -24,14 +25,6 @@ from limt_lerobot.runs.phases import Phase, PhaseRunner, code_version, environme
 log = logging.getLogger("limt.experiment")
 
 RUN_STATE = "run_state.json"
-# what the online phase takes where the budget leaves a field unset
-ONLINE_DEFAULTS = {
-    "n_max": 5000,
-    "p_max": 0.5,
-    "envs_per_task": 2,
-    "rollout_sampling": True,
-    "eval_instructions": "val",
-}
 
 
 def lr_schedule(name: str | None):
@@ -57,6 +50,17 @@ def env_config(exp: Experiment):
     return EnvConfig.get_choice_class(fields.pop("type", "limt_playtable"))(**fields)
 
 
+def policy_flags(fields: dict, prefix: str = "") -> list[str]:
+    """Nested policy fields as ``--a.b=value`` flags (what ``--policy.*`` on train-online's command line gives)."""
+    flags = []
+    for k, v in fields.items():
+        if isinstance(v, dict):
+            flags += policy_flags(v, f"{prefix}{k}.")
+        else:
+            flags.append(f"--{prefix}{k}={v if isinstance(v, str) else json.dumps(v)}")
+    return flags
+
+
 def final_checkpoint(exp: Experiment, method: Method, seed: int) -> Path:
     return exp.run_dir(method, seed) / "online" / "checkpoints" / "last" / "pretrained_model"
 
@@ -74,11 +78,12 @@ class Runner:
         from limt_lerobot.online.trainer import train_online
 
         exp = self.exp
-        loop = {**ONLINE_DEFAULTS, **{k: v for k, v in exp.budget.items() if k != "lr_schedule"}}
+        # the budget's fields are train-online's own; one left unset takes its default there
+        loop = {k: v for k, v in exp.budget.items() if k != "lr_schedule"}
         cfg = TrainOnlineConfig(
             env=env_config(exp),
             dataset=OfflineDatasetConfig(root=str(exp.filtered)),
-            policy=load_policy_config(start),
+            policy=load_policy_config(start, cli_overrides=policy_flags(method.online_overrides)),
             output_dir=exp.run_dir(method, seed) / "online",
             resume=True,
             seed=int(seed),
@@ -102,7 +107,7 @@ class Runner:
             return {
                 k: str(v) if isinstance(v, Path) else v
                 for k, v in vars(m).items()
-                if k != "note" and not (k in ("share_from", "share") and not v)
+                if k != "note" and not (k in ("share_from", "share", "online_overrides") and not v)
             }
 
         fp_pre = fingerprint(
@@ -113,6 +118,7 @@ class Runner:
             str(self.exp.filtered),
             spec(self.exp.method(method.tokenizer_from)) if method.tokenizer_from else None,
             *([spec(self.exp.method(method.share_from))] if method.share_from else []),
+            *([data] if (data := data_fingerprint(self.exp)) else []),
         )
         fp_online = fingerprint(
             "online", fp_pre, self.exp.budget, list(self.exp.tasks), self.exp.env, random_baseline
@@ -239,6 +245,8 @@ class Runner:
             "code": code_version(),
             "environment": environment(),
         }
+        if data_fingerprint(exp):
+            done["data_fingerprint"] = data_fingerprint(exp)
         done["final_by_set"] = self.final_by_set(Path(done["checkpoint"]), seed, done["final"])
         done["curve"] = [
             {
@@ -272,6 +280,8 @@ class Runner:
         start from, e.g. ``tokenizer_from``'s, are still made as needed)."""
         exp = self.exp
         chosen = self.selection(methods, seeds)
+        if exp.record is not None:
+            record_data(exp, echo=bool(exp.run.progress))
         for root, what in ((exp.offline, "offline"), (exp.filtered, "filtered")):
             check_dataset(root, what)
         exp.output_dir.mkdir(parents=True, exist_ok=True)

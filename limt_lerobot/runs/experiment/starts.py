@@ -126,7 +126,7 @@ def fresh_checkpoint(
         limt = load_policy(tokenizer_ckpt, device="cpu")
         extra = dict(
             encoder="token",
-            tokenizer_spec=limt.config.tokenizer.to_spec(),
+            tokenizer_spec=limt.config.tokenizer_config.to_spec(),
             tokenizer_source=str(tokenizer_ckpt),
             image_size=int(limt.config.image_size),
         )
