@@ -229,9 +229,9 @@ def test_limt_command_dispatch(capsys):
     assert cli.main(["no-such-command"]) == 2
     capsys.readouterr()
     for command, fields in (
-        ("demo", ("--epochs", "--out", "--train_overrides")),
+        ("demo", ("--config_path", "--budget.epochs", "--record.episodes")),
         ("scripted-demo", ("--trials",)),
-        ("experiment", ("--config", "--results_only")),
+        ("experiment", ("--config_path", "--results_only", "--only_methods", "--methods")),
     ):
         with pytest.raises(SystemExit) as exc:  # draccus: --help lists every field
             cli.main([command, "--help"])

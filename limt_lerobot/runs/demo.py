@@ -73,8 +73,14 @@ def run_demo(
 def main(argv: list[str] | None = None) -> int:
     from limt_lerobot.runs.experiment import command
 
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--help" in argv or "-h" in argv:
+        print(
+            "limt demo [--preset=default|tiny|calvin|PATH.json] [--out=outputs/demo] [--FIELD=VALUE ...], the "
+            "fields of an experiment config:"
+        )
     try:
-        path, out, rest = demo_args(list(sys.argv[1:] if argv is None else argv))
+        path, out, rest = demo_args(argv)
     except DemoError as exc:
         print(f"limt demo: error: {exc}", file=sys.stderr)
         return 2

@@ -52,6 +52,11 @@ def _save_resolved(cfg: ExperimentConfig, out: Path) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if "--help" in argv or "-h" in argv:
+        import draccus
+
+        print(USAGE)
+        draccus.parse(ExperimentConfig, args=["--help"], prog="limt experiment")  # every field; exits 0
     path, rest = None, []
     for a in argv:
         key, _, value = a.partition("=")
