@@ -31,7 +31,8 @@ def make_config(policy_type: str, **fields):
 
     ensure_plugins()
     cls = PreTrainedConfig.get_choice_class(policy_type)
-    from lerobot_policy_limt.configuration_limt import LEGACY_FIELDS, LIMTConfig
+    from lerobot_policy_limt.config_migration import LEGACY_FIELDS
+    from lerobot_policy_limt.configuration_limt import LIMTConfig
 
     if not issubclass(cls, LIMTConfig):
         return cls(**fields)

@@ -50,7 +50,7 @@ def _set_by_configs() -> set[str]:
     """Dotted LIMT fields that a config in configs/ sets (paper.json, which lists every field at its default,
     aside): lerobot-train configs' ``policy``, experiments' methods' ``policy`` / ``overrides`` (flat legacy names
     migrated), demo presets' ``--policy.X=`` flags."""
-    from lerobot_policy_limt.configuration_limt import LEGACY_FIELDS
+    from lerobot_policy_limt.config_migration import LEGACY_FIELDS
 
     names: set[str] = set()
 
@@ -78,7 +78,7 @@ def _set_by_configs() -> set[str]:
 
 
 def test_every_limt_field_is_set_by_a_config_or_named_in_a_test():
-    from lerobot_policy_limt.configuration_limt import LEGACY_FIELDS
+    from lerobot_policy_limt.config_migration import LEGACY_FIELDS
 
     configs = _set_by_configs()
     tests = "\n".join(p.read_text() for p in sorted((ROOT / "tests").glob("*.py")))

@@ -287,7 +287,7 @@ def test_an_unmigrated_flat_checkpoint_names_the_file_the_fields_and_the_command
     from draccus.utils import DecodingError
     from lerobot.configs.policies import PreTrainedConfig
 
-    from lerobot_policy_limt.configuration_limt import FlatConfigError
+    from lerobot_policy_limt.config_migration import FlatConfigError
 
     ckpt = _old_checkpoint(tmp_path)
     with pytest.raises(FlatConfigError) as err:
