@@ -205,3 +205,15 @@ def test_the_layer_check_sees_an_upward_import():
     assert upward_imports(graph) == [
         "limt_lerobot.tasks.registry imports limt_lerobot.online.trainer, a layer above it"
     ]
+
+
+def test_every_package_is_installed():
+    """pyproject's package list names every package of the method (an install that is not editable would miss
+    one that is not listed)."""
+    import tomllib
+
+    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    packages = {
+        ".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "limt_lerobot").rglob("__init__.py")
+    }
+    assert packages <= listed, sorted(packages - listed)
