@@ -10,6 +10,7 @@ import numpy as np
 
 from limt_lerobot.evaluation.comparison import compare
 from limt_lerobot.io import atomic_write_json, atomic_write_text
+from limt_lerobot.runs.experiment.data import data_fingerprint
 from limt_lerobot.runs.experiment.markdown import results_markdown
 from limt_lerobot.runs.experiment.resolve import Experiment, Method
 from limt_lerobot.runs.experiment.starts import read_json
@@ -33,8 +34,6 @@ def finished(exp: Experiment, method: Method, seed: int) -> dict | None:
     """The finished run's result (``results_dir``, which may be all a fresh clone has of it), or None. A run
     finished under another budget is an error (results would mix budgets): rerun it into another output_dir /
     results_dir or delete its files. A run on data the experiment recorded with other settings is redone."""
-    from limt_lerobot.runs.experiment.data import data_fingerprint
-
     d = read_json(exp.result_path(method, seed))
     if d is not None and data_fingerprint(exp) and d.get("data_fingerprint") != data_fingerprint(exp):
         return None  # made on data recorded with other settings: redone on the new data
