@@ -25,6 +25,17 @@ def make_policy_processors(policy, dataset_stats: dict | None = None):
     return make_pre_post_processors(cfg, dataset_stats=dataset_stats)
 
 
+def without_dataset_steps(preprocessor):
+    """``preprocessor`` for batches that are not lerobot-train's (the online sampler's, which carry their own
+    windows and flags): a copy without the steps that read the training dataset by the batch's ``index``
+    (``DATASET_WINDOWS_STEP``; such a step sets ``reads_training_dataset``)."""
+    import copy
+
+    out = copy.copy(preprocessor)
+    out.steps = [s for s in preprocessor.steps if not getattr(s, "reads_training_dataset", False)]
+    return out
+
+
 _PLUGINS_LOADED = False
 
 

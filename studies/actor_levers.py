@@ -73,11 +73,13 @@ def set_option(config, key: str, value) -> None:
 
 def train_actor_critic(policy, meta, steps: int, batch_size: int, seed: int = 0) -> list[dict]:
     """``steps`` actor-critic updates on random windows of ``meta``'s dataset, through ``policy.forward``."""
+    from lerobot.policies.factory import make_pre_post_processors
+
     from limt_lerobot.online.update_step import update_step
 
     c = policy.config
     c.cache_dataset = True
-    policy.attach_dataset(meta)
+    pre, _ = make_pre_post_processors(c, dataset_stats=meta.stats, dataset_meta=meta)  # windows from memory
     policy.train_step.fill_(c.stage_boundaries[2])  # the actor-critic stage
     opt = torch.optim.Adam(
         policy.model.actor_critic_parameters(), lr=c.actor_critic.learning_rate, betas=tuple(c.adam_betas)
@@ -88,7 +90,7 @@ def train_actor_critic(policy, meta, steps: int, batch_size: int, seed: int = 0)
         row = update_step(
             policy,
             opt,
-            {"index": torch.randint(meta.total_frames, (batch_size,), generator=gen)},
+            pre({"index": torch.randint(meta.total_frames, (batch_size,), generator=gen)}),
             c.max_grad_norm,
         )
         if step % 50 == 0 or step == steps:

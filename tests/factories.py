@@ -71,6 +71,22 @@ def policy_on_dataset(policy_type: str, meta, cache: bool, **fields):
     return get_policy_class(policy_type)(cfg, dataset_stats=meta.stats, dataset_meta=meta)
 
 
+def lerobot_batch(policy, meta, indices: list[int]) -> dict:
+    """The batch lerobot-train gives ``policy`` for the samples ``indices`` of ``meta``'s dataset: LeRobot's loader
+    with the policy's delta timestamps, collated, then the policy's own preprocessor, built as lerobot-train builds
+    it (by the registered factory, the training dataset known from LeRobot's ``_runtime_dataset_meta``)."""
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import make_pre_post_processors
+    from torch.utils.data import default_collate
+
+    policy.config._runtime_dataset_meta = meta  # what LeRobot's make_policy leaves on the config
+    delta = resolve_delta_timestamps(policy.config, meta)
+    ds = LeRobotDataset(meta.repo_id, root=meta.root, video_backend="pyav", delta_timestamps=delta)
+    pre, _ = make_pre_post_processors(policy.config, dataset_stats=meta.stats)
+    return pre(default_collate([ds[i] for i in indices]))
+
+
 # a LIMT small enough for CPU seconds; integer task ids (no MiniLM), no LPIPS
 TINY_LIMT = {
     "horizon": 2,

@@ -461,34 +461,31 @@ def _plain_and_cached(play_dataset, policy_type: str, **fields):
     return plain, cached, meta
 
 
+def _episode_ends(root) -> list[int]:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ep = torch.as_tensor(LeRobotDataset("local/play", root=root).hf_dataset["episode_index"])
+    return ep.diff().nonzero().flatten().tolist()
+
+
 def test_mbrl_st_cached_dataset_gives_lerobots_loss(play_dataset):
-    """MBRL-ST's ``cache_dataset``: one in-memory dataset windows the batch before it is routed to the members, and
-    each member caches its own tokens; the loss is the one of LeRobot's windowed batches in every stage."""
+    """MBRL-ST's ``cache_dataset``: its preprocessor windows the batch from one in-memory dataset before the policy
+    routes it to the members, and each member caches its own tokens; the loss is the one of LeRobot's windowed
+    batches in every stage."""
     import random
 
-    from factories import TINY_LIMT
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.policies.factory import make_pre_post_processors
-    from torch.utils.data import default_collate
+    from factories import TINY_LIMT, lerobot_batch
 
     plain, cached, meta = _plain_and_cached(
         play_dataset,
         "mbrl_st",
         **{**TINY_LIMT, "tokenizer_steps": 1, "world_model_steps": 1, "filtered_steps": 1},
     )
-    policies = [plain, cached]
     assert cached.config.observation_delta_indices is None and plain.config.observation_delta_indices
     assert not any(m.config.cache_dataset for m in cached.members)
-    pre, _ = make_pre_post_processors(plain.config, dataset_stats=meta.stats)
-    batches = []
-    for p in policies:
-        ds = LeRobotDataset(
-            "local/play", root=play_dataset, delta_timestamps=resolve_delta_timestamps(p.config, meta)
-        )
-        ends = torch.as_tensor(ds.hf_dataset["episode_index"]).diff().nonzero().flatten().tolist()
-        indices = [0, 5, ends[0], ends[1] - 1, 40, 77, 120, 200]  # windows past an episode's end among them
-        batches.append(pre(default_collate([ds[i] for i in indices])))
+    ends = _episode_ends(play_dataset)
+    indices = [0, 5, ends[0], ends[1] - 1, 40, 77, 120, 200]  # windows past an episode's end among them
+    batches = [lerobot_batch(p, meta, indices) for p in (plain, cached)]
     assert bool(batches[0]["observation.state_is_pad"].any())
     for step, stage in enumerate(("tokenizer", "world_model", "filtered", "actor_critic", "online")):
         losses = []
@@ -504,44 +501,38 @@ def test_mbrl_st_cached_dataset_gives_lerobots_loss(play_dataset):
             losses.append(loss.item())
         assert losses[0] == pytest.approx(losses[1], rel=1e-5, abs=1e-6), (stage, losses)
         assert losses[1] == pytest.approx(losses[2], rel=1e-5, abs=1e-6), (stage, losses)  # read back tokens
-    assert cached.dataset_cache is not None and all(m.dataset_cache is None for m in cached.members)
     assert any(m.token_cache.tokens is not None for m in cached.members)
 
 
-def test_mtsac_cached_dataset_gives_lerobots_loss(play_dataset):
-    """MT-SAC's ``cache_dataset`` (the (s_t, s_t+1) pair rebuilt from memory by frame index) gives the loss of
-    LeRobot's own 2-frame batches, on the same samples and random draws, BC term and relabeling included."""
+@pytest.mark.parametrize("action_norm", ["IDENTITY", "MIN_MAX"])
+def test_mtsac_cached_dataset_gives_lerobots_loss(play_dataset, action_norm):
+    """MT-SAC's ``cache_dataset`` (the (s_t, s_t+1) pair read from memory by the preprocessor) gives the loss of
+    LeRobot's own 2-frame batches, on the same samples and random draws, BC term and relabeling included; the
+    preprocessor's normalisation applies to the windows from memory as to LeRobot's (MIN_MAX actions)."""
     import random
 
-    from factories import make_config
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.policies.factory import make_pre_post_processors
-    from torch.utils.data import default_collate
+    from factories import lerobot_batch
 
-    plain, cached, meta = _plain_and_cached(play_dataset, "mtsac", bc_weight=1.0, **TINY_SAC)
-    policies = [plain, cached]
+    norm = {"VISUAL": "IDENTITY", "STATE": "IDENTITY", "ENV": "IDENTITY", "ACTION": action_norm}
+    plain, cached, meta = _plain_and_cached(
+        play_dataset, "mtsac", bc_weight=1.0, normalization_mapping=norm, **TINY_SAC
+    )
     assert cached.config.observation_delta_indices is None and plain.config.observation_delta_indices == [
         0,
         1,
     ]
-    pre, _ = make_pre_post_processors(plain.config, dataset_stats=meta.stats)
-    batches = []
-    for p in policies:
-        ds = LeRobotDataset(
-            "local/play", root=play_dataset, delta_timestamps=resolve_delta_timestamps(p.config, meta)
-        )
-        ends = torch.as_tensor(ds.hf_dataset["episode_index"]).diff().nonzero().flatten().tolist()
-        indices = [0, 5, ends[0], ends[1], 40, 77]  # the last frame of an episode: s_t+1 is padding
-        batches.append(pre(default_collate([ds[i] for i in indices])))
+    ends = _episode_ends(play_dataset)
+    indices = [0, 5, ends[0], ends[1], 40, 77]  # the last frame of an episode: s_t+1 is padding
+    batches = [lerobot_batch(p, meta, indices) for p in (plain, cached)]
     assert bool(batches[0]["observation.state_is_pad"].any())
+    assert torch.allclose(batches[0]["action"], batches[1]["action"], atol=1e-6)
+    raw = lerobot_batch(_plain_and_cached(play_dataset, "mtsac", **TINY_SAC)[0], meta, indices)["action"]
+    assert torch.equal(batches[1]["action"], raw) == (action_norm == "IDENTITY")  # normalised from memory too
     losses = []
-    for p, batch in zip(policies, batches):
+    for p, batch in zip((plain, cached), batches):
         p.train()
         torch.manual_seed(3)
         random.seed(3)
         loss, metrics = p.forward(batch)
         losses.append((loss.item(), metrics["bc_frac"], metrics["relabeled_frac"]))
     assert losses[0] == pytest.approx(losses[1], rel=1e-5, abs=1e-6), losses
-    with pytest.raises(ValueError, match="skips the preprocessor's normalisation"):
-        make_config("mtsac", cache_dataset=True, normalization_mapping={"ACTION": "MIN_MAX"})

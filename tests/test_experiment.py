@@ -436,9 +436,14 @@ def test_config_errors_say_what_is_wrong(tmp_path, data_root):
                 },
                 {"name": "LIMT:nlac", "base": "LIMT", "overrides": {"actor_critic_instruction": "task_id"}},
                 {"name": "MBRL-ST", "base": "LIMT", "type": "mbrl_st"},
+                {"name": "A", "base": "LIMT", "overrides": {"language": {"snap": False}, "horizon": 3}},
+                {"name": "B", "base": "A", "overrides": {"language": {"paraphrase_noise": 0.5}}},
             ],
         )
     )
+    # a method's overrides go on its base's key by key, parts included: B keeps A's language.snap and horizon
+    b = exp.method("B").policy
+    assert b["language"]["snap"] is False and b["language"]["paraphrase_noise"] == 0.5 and b["horizon"] == 3
     nlac, st = exp.method("LIMT:nlac"), exp.method("MBRL-ST")
     assert nlac.type == "limt" and nlac.policy["language"]["actor_critic_encoder"] == "task_id"
     assert nlac.policy["language"]["encoder"] == "minilm" and nlac.pretrain == {

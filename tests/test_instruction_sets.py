@@ -196,3 +196,30 @@ def test_the_baselines_take_limts_front_end_and_say_so(play_dataset):
         assert policy.config.levers()["instruction front-end"] == "minilm, snap (classifier), task prototype"
     limt = make_config("limt", **{"actor_critic.imagination": False, "actor_critic.bc_weight": 1.0})
     assert "alone: no imagination" in limt.levers()["BC term"]
+
+
+def test_paraphrase_noise_moves_training_embeddings_along_their_tasks_wordings_only():
+    """``language.paraphrase_noise``: each training embedding moves by a multiple of the difference of two training
+    paraphrases of its own task (never another task's), by nothing when off; acting reads the embedding as is."""
+    import torch
+
+    from limt_lerobot.models.instructions import InstructionFrontEnd, LanguageConfig
+
+    bank = {t: list(get_task(t).train_instructions) for t in ("open_drawer", "turn_on_led")}
+    texts = [bank["open_drawer"][0]] * 64 + [bank["turn_on_led"][1]] * 64
+    off = InstructionFrontEnd(LanguageConfig(training_instructions=bank))
+    emb = off.embed_actor_critic(texts)
+    assert torch.equal(off.jitter(emb), emb)
+    on = InstructionFrontEnd(LanguageConfig(paraphrase_noise=0.5, training_instructions=bank))
+    torch.manual_seed(0)
+    moved = on.jitter(emb)
+    raw, _, owner = on.bank()[:3]
+    for rows, task in ((slice(0, 64), 0), (slice(64, 128), 1)):
+        step = moved[rows] - emb[rows]
+        assert float(step.norm(dim=1).max()) > 0.05  # they move ...
+        own = raw[owner == task]
+        basis = torch.linalg.qr((own - own[0]).T)[0]  # the span of the task's paraphrase differences
+        off_span = step - (step @ basis) @ basis.T
+        assert float(off_span.norm(dim=1).max()) < 1e-4  # ... within their own task's wordings
+    with pytest.raises(ValueError, match="paraphrase_noise"):
+        LanguageConfig(paraphrase_noise=-1.0)

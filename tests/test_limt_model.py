@@ -18,10 +18,11 @@ from pathlib import Path
 
 import pytest
 import torch
-from factories import TINY_LIMT, policy_on_dataset
+from factories import TINY_LIMT, lerobot_batch, policy_on_dataset
 
 import lerobot_policy_limt  # noqa: F401  (registers the plugin)
 from lerobot_policy_limt import LIMTConfig, LIMTPolicy
+from limt_lerobot.data.keys import FRAME_ID_KEY
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACT = ROOT / "tests" / "artifacts" / "limt_v1_flat"
@@ -43,16 +44,11 @@ def _policy(meta, cache: bool) -> LIMTPolicy:
     return policy_on_dataset("limt", meta, cache, **fields)
 
 
-def _batch(ds, indices, preprocessor) -> dict:
-    from torch.utils.data import default_collate
-
-    return preprocessor(default_collate([ds[i] for i in indices]))
-
-
 def test_cached_dataset_gives_lerobots_loss_in_every_stage(play_dataset):
-    from lerobot.datasets.factory import resolve_delta_timestamps
+    """The same samples through lerobot-train's two paths: LeRobot's windows, and single frames whose windows the
+    preprocessor's ``dataset_windows`` step reads from memory; each policy's own preprocessor, so LeRobot's
+    normalisation applies on both."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-    from lerobot.policies.factory import make_pre_post_processors
 
     meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
     plain, cached = _policy(meta, cache=False), _policy(meta, cache=True)
@@ -61,24 +57,21 @@ def test_cached_dataset_gives_lerobots_loss_in_every_stage(play_dataset):
         plain.config.observation_delta_indices == [0, 1, 2]
         and cached.config.observation_delta_indices is None
     )
-    windows = LeRobotDataset(
-        "local/play",
-        root=play_dataset,
-        video_backend="pyav",
-        delta_timestamps=resolve_delta_timestamps(plain.config, meta),
-    )
-    frames = LeRobotDataset(
-        "local/play",
-        root=play_dataset,
-        video_backend="pyav",
-        delta_timestamps=resolve_delta_timestamps(cached.config, meta),
-    )
-    pre, _ = make_pre_post_processors(plain.config, dataset_stats=meta.stats)
     # windows that run past their episode's end (padding) are among them
-    ends = torch.as_tensor(windows.hf_dataset["episode_index"]).diff().nonzero().flatten().tolist()
+    ends = (
+        torch.as_tensor(LeRobotDataset("local/play", root=play_dataset).hf_dataset["episode_index"])
+        .diff()
+        .nonzero()
+        .flatten()
+        .tolist()
+    )
     indices = [0, 5, ends[0], ends[1] - 1, 40, 77]
-    a, b = _batch(windows, indices, pre), _batch(frames, indices, pre)
+    a, b = lerobot_batch(plain, meta, indices), lerobot_batch(cached, meta, indices)
     assert bool(a["observation.state_is_pad"].any()), "the chosen windows include padding"
+    assert FRAME_ID_KEY in b and FRAME_ID_KEY not in a  # the windows from memory name their frames
+    for key in ("observation.state", "action", "next.reward", "observation.images.static"):
+        assert torch.equal(a[f"{key}_is_pad"], b[f"{key}_is_pad"]), key
+        assert torch.allclose(a[key], b[key], atol=1e-6), key
     for step, stage in enumerate(("tokenizer", "world_model", "filtered", "actor_critic", "online")):
         for p in (plain, cached):
             p.train_step.fill_(min(step, 3))
@@ -93,9 +86,7 @@ def test_cached_dataset_gives_lerobots_loss_in_every_stage(play_dataset):
             losses.append(loss.item())
         assert losses[0] == pytest.approx(losses[1], rel=1e-5, abs=1e-6), (stage, losses)
         assert losses[1] == pytest.approx(losses[2], rel=1e-5, abs=1e-6), (stage, losses)
-    assert (
-        cached.dataset_cache is not None and cached.token_cache.tokens is not None
-    )  # frozen-tokenizer stages cached tokens
+    assert cached.token_cache.tokens is not None  # frozen-tokenizer stages cached tokens
     # relabeling and D_filtered ran on these batches
     cached.config.online = False
     torch.manual_seed(1)
@@ -103,15 +94,30 @@ def test_cached_dataset_gives_lerobots_loss_in_every_stage(play_dataset):
     assert "relabeled_frac" in cached.forward(b)[1]
 
 
+def _preprocessor(policy, meta):
+    from lerobot.policies.factory import make_pre_post_processors
+
+    return make_pre_post_processors(policy.config, dataset_stats=meta.stats, dataset_meta=meta)[0]
+
+
 def test_a_training_batch_of_the_wrong_dataset_is_refused(play_dataset):
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
     p = _policy(meta, cache=True)
+    pre = _preprocessor(p, meta)
     with pytest.raises(KeyError, match="not in the dataset held in memory"):
-        p.forward({"index": torch.tensor([10**7])})
-    with pytest.raises(KeyError, match="no 'index'"):
-        p.forward({"task": ["open the drawer"]})
+        pre({"index": torch.tensor([10**7]), "task": ["open the drawer"]})
+    # a frame of another dataset at an index this one has (a preprocessor saved by a run on other data)
+    state = torch.full((1, meta.features["observation.state"]["shape"][0]), 9.0)
+    with pytest.raises(ValueError, match="are not those of"):
+        pre({"index": torch.tensor([3]), "observation.state": state, "task": ["open the drawer"]})
+    # single frames that skipped the preprocessor: the policy says where the windows come from
+    frame = {"index": torch.tensor([3]), "observation.state": state, "action": torch.zeros(1, 7)}
+    with pytest.raises(ValueError, match="limt_dataset_windows"):
+        p.forward(
+            {**frame, "observation.images.static": torch.zeros(1, 3, 32, 32), "task": ["open the drawer"]}
+        )
 
 
 def test_cache_dataset_names_a_camera_the_dataset_does_not_store(play_dataset):
@@ -126,7 +132,7 @@ def test_cache_dataset_names_a_camera_the_dataset_does_not_store(play_dataset):
     p.config.input_features = feats
     renamed = LIMTPolicy(p.config, dataset_stats=meta.stats, dataset_meta=meta)
     with pytest.raises(ValueError) as err:
-        renamed.forward({"index": torch.tensor([0, 1]), "task": ["open the drawer"] * 2})
+        _preprocessor(renamed, meta)({"index": torch.tensor([0, 1]), "task": ["open the drawer"] * 2})
     msg = str(err.value)
     assert "['observation.images.top']" in msg and "observation.images.static" in msg and "rename_map" in msg
 
@@ -336,20 +342,11 @@ def test_migrate_checkpoint_with_out_writes_a_migrated_copy_and_its_train_config
 def test_a_batch_with_nothing_to_learn_is_a_zero_loss_the_trainer_can_step(play_dataset):
     """A filtered-stage batch without a target-task window teaches the world model nothing: its loss is zero,
     and still connected to the parameters, so LeRobot's trainer (which calls backward) takes the step."""
-    from lerobot.datasets.factory import resolve_delta_timestamps
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset, LeRobotDatasetMetadata
-    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
 
     meta = LeRobotDatasetMetadata("local/play", root=play_dataset)
     p = _policy(meta, cache=False)
-    windows = LeRobotDataset(
-        "local/play",
-        root=play_dataset,
-        video_backend="pyav",
-        delta_timestamps=resolve_delta_timestamps(p.config, meta),
-    )
-    pre, _ = make_pre_post_processors(p.config, dataset_stats=meta.stats)
-    batch = _batch(windows, [0, 5, 40], pre)
+    batch = lerobot_batch(p, meta, [0, 5, 40])
     p.model.target_ids = torch.full_like(p.model.target_ids, 10_000)  # no sample is of a target task
     p.train_step.fill_(2)  # the filtered stage
     p.train()

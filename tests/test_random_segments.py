@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 from dataset_helpers import data_columns
-from factories import tiny_config
+from factories import lerobot_batch, tiny_config
 
 from dataset_tools.record_play import record_play
 from dataset_tools.scripted_play import play_backend, play_sequence
@@ -71,7 +71,8 @@ def test_without_random_segments_the_recording_is_unchanged():
 
 
 def test_lerobot_preprocessing_keeps_the_index_and_drops_the_flags():
-    """Why the policies read the flags by frame index: LeRobot's converters drop keys they do not know."""
+    """Why the preprocessor's first step reads the flags by frame index: LeRobot's converters drop keys they do not
+    know."""
     from lerobot.processor.converters import batch_to_transition, transition_to_batch
 
     out = transition_to_batch(
@@ -101,10 +102,9 @@ def test_limt_behaviour_cloning_skips_the_random_frames(flagged, cached):
     ds = window_dataset(flagged, cfg.horizon)
     # windows that start just before a random segment, plus the first ones
     starts = np.flatnonzero(np.diff(flags.astype(int)) == -1)[:6].tolist() + [0, 1]
-    batch = collate(ds, starts)
-    batch.pop(IMITATE_KEY, None)  # as lerobot-train's preprocessor gives it
-    if cached:
-        batch = policy._cached_windows(batch)
+    batch = lerobot_batch(
+        policy, meta, starts
+    )  # the flags (and with the cache the windows) from its preprocessor
     mb = policy.model_batch(batch)
     k = mb.valid.shape[1]
     assert mb.imitate is not None and not bool(mb.imitate.all())
@@ -117,18 +117,24 @@ def test_limt_behaviour_cloning_skips_the_random_frames(flagged, cached):
 
 def test_the_baselines_and_the_sampler_read_the_same_flags(flagged):
     from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+    from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_policy_limt.baseline_common import frame_imitate
+    from lerobot_policy_limt.dataset_windows import DatasetWindowsStep
     from limt_lerobot.online.sampling import MixtureSampler, open_offline_dataset
 
     meta = LeRobotDatasetMetadata("local/flagged", root=flagged)
     flags = ImitateFlags.of(meta)
     want = flags.frames(np.arange(meta.total_frames))
     index = torch.arange(meta.total_frames)
-    assert torch.equal(frame_imitate({"index": index}, flags), torch.as_tensor(want))
-    assert frame_imitate({"index": index}, None) is None
-    given = torch.zeros(3, dtype=torch.bool)
-    assert frame_imitate({"index": index[:3], IMITATE_KEY: given}, flags) is given  # the sampler's wins
+    pre, _ = make_pre_post_processors(tiny_config(), dataset_stats=meta.stats, dataset_meta=meta)
+    assert isinstance(pre.steps[0], DatasetWindowsStep)
+    state = torch.zeros(len(index), meta.features["observation.state"]["shape"][0])
+    frames = {"index": index, "observation.state": state, "task": ["open the drawer"] * len(index)}
+    got = pre(frames)[IMITATE_KEY]
+    assert torch.equal(got.reshape(-1), torch.as_tensor(want))  # single frames: each frame's own flag
+    # a preprocessor that knows no training dataset (an env's, the online sampler's) adds none
+    bare, _ = make_pre_post_processors(tiny_config(), dataset_stats=meta.stats)
+    assert IMITATE_KEY not in bare(frames)
 
     cfg = tiny_config()
     for in_memory in (False, True):
@@ -144,12 +150,12 @@ def test_the_baselines_and_the_sampler_read_the_same_flags(flagged):
 
 @pytest.mark.parametrize("policy_type", ["lcbc", "mtsac"])
 def test_the_baselines_clone_no_random_frame_under_lerobot_train(flagged, policy_type):
-    """A lerobot-train batch (single frames for LC-BC, pairs for MT-SAC; the flags dropped by the preprocessor):
-    behaviour cloning reads the frames' stored flags by index."""
+    """A lerobot-train batch (single frames for LC-BC, pairs for MT-SAC) through the policy's preprocessor:
+    behaviour cloning reads the frames' stored flags, which its first step looked up by index."""
     from factories import make_config
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.policies.factory import get_policy_class
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     from limt_lerobot.factory import ensure_plugins
     from limt_lerobot.tasks.registry import PLAY_TASKS
@@ -181,8 +187,10 @@ def test_the_baselines_clone_no_random_frame_under_lerobot_train(flagged, policy
     policy = get_policy_class(policy_type)(cfg, dataset_stats=ds.meta.stats, dataset_meta=ds.meta)
     flags = ImitateFlags(flagged).frames(np.arange(ds.meta.total_frames))
     index = np.r_[np.flatnonzero(~flags)[:8], np.flatnonzero(flags)[:8]]
-    batch = collate(ds, index.tolist())
-    batch.pop(IMITATE_KEY, None)
+    pre, _ = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats, dataset_meta=ds.meta)
+    batch = pre(
+        collate(ds, index.tolist())
+    )  # LeRobot's converters drop the stored flags; the first step adds them
     _, metrics = policy.forward(batch)
     if policy_type == "lcbc":
         assert metrics["bc_frames"] == 8

@@ -31,6 +31,9 @@ IMITATE_KEY = "limt.imitate"
 # Not stored: (B, T) int64, the row each window frame was read from (with the owner's offset, unique within a
 # sampler), so that a consumer can cache per-frame work (LIMT's tokens) across batches.
 FRAME_ID_KEY = "limt.frame_id"
+# The registry name of the preprocessor step that completes lerobot-train's batches from the training dataset
+# (the plugin's ``DatasetWindowsStep``); pipelines fed by other sources (the online sampler, an env) drop it.
+DATASET_WINDOWS_STEP = "limt_dataset_windows"
 
 LEROBOT_NAMES = {  # lerobot.utils.constants' name -> the key here
     "OBS_PREFIX": OBS_PREFIX, "OBS_STATE": STATE_KEY, "OBS_IMAGES": IMAGES_PREFIX,

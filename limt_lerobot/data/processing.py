@@ -60,9 +60,10 @@ def make_pre_post_processors(
     dataset_stats: dict | None = None,
     image_size: int | None = None,
     image_keys: list[str] | None = None,
+    source_steps: list | None = None,
 ):
     """LeRobot's default pipelines (rename -> batch -> device -> normalise; unnormalise -> cpu) with the camera
-    resize between device and normalisation."""
+    resize between device and normalisation; ``source_steps`` come first (they complete the loader's batch)."""
     from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
     s = make_default_policy_processor_steps(config, dataset_stats)
@@ -70,6 +71,6 @@ def make_pre_post_processors(
         image_keys=list(image_keys or []), size=int(image_size or config.image_size)
     )
     return make_policy_processor_pipelines(
-        input_steps=[s.rename_observations, s.add_batch_dim, s.to_device, resize, s.normalize],
+        input_steps=[*(source_steps or []), s.rename_observations, s.add_batch_dim, s.to_device, resize, s.normalize],
         output_steps=[s.unnormalize, s.to_cpu],
     )

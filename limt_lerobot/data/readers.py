@@ -41,8 +41,8 @@ def read_columns(root: Path, columns: list[str]) -> dict[str, np.ndarray]:
 
 class ImitateFlags:
     """A dataset's per-frame ``limt.imitate`` (``record-play --random_segments``: False on random actions), looked
-    up by frame index. LeRobot's preprocessor drops batch keys it does not know, so a policy trained by
-    lerobot-train reads the flags of its batch's frames here, by the ``index`` the batch keeps."""
+    up by frame index. LeRobot's converters drop batch keys they do not know, so the policies' preprocessor step
+    ``limt_dataset_windows`` reads the flags of a lerobot-train batch's frames here, by the ``index`` it keeps."""
 
     def __init__(self, root: Path):
         self.root = Path(root)

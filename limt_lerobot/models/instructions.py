@@ -45,6 +45,10 @@ class LanguageConfig:
             regression on the training paraphrases' standardised embeddings).
         prototype: the actor-critic reads the named task's prototype, the mean MiniLM embedding of its training
             paraphrases (departure; MiniLM only).
+        paraphrase_noise: sigma > 0 jitters the actor-critic's MiniLM instruction embeddings in training by
+            sigma * z * (e_a - e_b), z ~ N(0, 1), e_a and e_b two training paraphrases of the task drawn at random:
+            the actor learns the spread of wordings a task has, not only the bank's points; acting reads the
+            instruction's own embedding (departure).
         training_instructions: ``{task: [instruction, ...]}``, the instructions of the dataset the policy trains
             on (filled from it when the policy is built; saved in config.json). The bank, classifier, prototypes,
             standardisation and relabeling texts use these and nothing else. Empty: the task registry's play-task
@@ -58,6 +62,7 @@ class LanguageConfig:
     snap: bool = False
     snap_by: str = "mean_cosine"
     prototype: bool = False
+    paraphrase_noise: float = 0.0
     training_instructions: dict[str, list[str]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -66,6 +71,8 @@ class LanguageConfig:
                 raise ValueError(f"language.{name} must be one of {ENCODERS}, got {getattr(self, name)!r}")
         if self.snap_by not in SNAP_RULES:
             raise ValueError(f"language.snap_by must be one of {SNAP_RULES}, got {self.snap_by!r}")
+        if self.paraphrase_noise < 0:
+            raise ValueError(f"language.paraphrase_noise must be >= 0, got {self.paraphrase_noise}")
 
 
 def describe_front_end(
@@ -202,6 +209,20 @@ class InstructionFrontEnd:
         emb = self.encoder("minilm").encode(list(texts)).to(device)
         task, _ = self.instruction_tasks(emb)
         return self.bank()[4].to(emb.device)[task].to(emb.dtype)
+
+    def jitter(self, emb: Tensor) -> Tensor:
+        """Training-time ``paraphrase_noise`` on the actor-critic's MiniLM embeddings (B, D) (unchanged when off, for
+        task-id or prototype inputs): each moved along the difference of two random training paraphrases of the
+        task it names (a bank instruction its own task), scaled by sigma times a standard normal draw."""
+        c = self.config
+        if c.paraphrase_noise <= 0 or c.actor_critic_encoder != "minilm" or c.prototype or not len(emb):
+            return emb
+        raw, _, owner = (t.to(emb.device) for t in self.bank()[:3])
+        task, _ = self.instruction_tasks(emb)
+        same = (owner[None] == task[:, None]).float()  # (B, P) the paraphrases of each sample's task
+        a, b = torch.multinomial(same, 1).squeeze(1), torch.multinomial(same, 1).squeeze(1)
+        z = torch.randn(len(emb), 1, device=emb.device)
+        return emb + (c.paraphrase_noise * z * (raw[a] - raw[b])).to(emb.dtype)
 
     def bank(self) -> tuple[Tensor, ...]:
         """The bank's instructions under MiniLM: raw embeddings (P, D), unit vectors, owning task (P,), per-task

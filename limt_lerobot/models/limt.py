@@ -276,9 +276,13 @@ class LIMTModel(nn.Module):
         """The world model's instruction embeddings (B, dim)."""
         return self.language.embed_world_model(list(texts), task_ids, self.proprio_mean.device)
 
-    def embed_ac_instructions(self, texts: list[str], task_ids: Tensor | None = None) -> Tensor:
-        """The actor-critic's instruction embeddings (B, dim)."""
-        return self.language.embed_actor_critic(list(texts), task_ids, self.proprio_mean.device)
+    def embed_ac_instructions(
+        self, texts: list[str], task_ids: Tensor | None = None, jitter: bool = False
+    ) -> Tensor:
+        """The actor-critic's instruction embeddings (B, dim); ``jitter``: with ``language.paraphrase_noise`` (the
+        training losses' inputs, never acting's)."""
+        emb = self.language.embed_actor_critic(list(texts), task_ids, self.proprio_mean.device)
+        return self.language.jitter(emb) if jitter else emb
 
     def ac_proprio(
         self, tokens: Tensor, proprio_n: Tensor | None, emb: Tensor | None = None
@@ -485,7 +489,7 @@ class LIMTModel(nn.Module):
         task_ids, texts = self.goal_instructions(batch)
         task_ids, texts = task_ids[w], [texts[i] for i in w.tolist()]
         lang_wm = self.embed_instructions(texts, task_ids)
-        lang_ac = self.embed_ac_instructions(texts, task_ids)
+        lang_ac = self.embed_ac_instructions(texts, task_ids, jitter=True)
         out = self.imagine(
             tokens[w, t0],
             proprio_n[w, t0],
@@ -531,7 +535,7 @@ class LIMTModel(nn.Module):
         metrics["bc_frames"] = float(sel.sum())
         if not bool(sel.any()):
             return None
-        lang_real = self.embed_ac_instructions(list(batch.texts), batch.task_ids)
+        lang_real = self.embed_ac_instructions(list(batch.texts), batch.task_ids, jitter=True)
         with torch.no_grad():
             emb = self.tokenizer.embed(tokens[sel])
         return BCBatch(

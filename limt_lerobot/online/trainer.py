@@ -54,6 +54,7 @@ from pathlib import Path
 import numpy as np
 
 from limt_lerobot.data.keys import IMAGE_KEY
+from limt_lerobot.factory import without_dataset_steps
 from limt_lerobot.io import atomic_write_json
 from limt_lerobot.online.buffer import OnlineBuffer
 from limt_lerobot.online.buffer_chunk import OnlineEpisode
@@ -103,7 +104,8 @@ class OnlineTrainer:
     ):
         self.cfg, self.res, self.out = cfg, res, out
         self.learner, self.policy = learner, learner.policy
-        self.preprocessor, self.postprocessor = preprocessor, postprocessor
+        self.preprocessor, self.postprocessor = preprocessor, postprocessor  # saved with each checkpoint
+        self.sampler_preprocessor = without_dataset_steps(preprocessor)  # the sampler brings its own windows
         self.buffer, self.sampler = buffer, sampler
         self.state, self.step, self.doc_config = state, step, doc_config
         self.history: list[dict] = list(state["history"]) if state else []
@@ -367,7 +369,7 @@ class OnlineTrainer:
             bar = tqdm(total=res.steps_per_epoch, desc=f"train epoch {epoch}", unit="update", leave=False)
         for i in range(res.steps_per_epoch):
             raw = self.sampler.sample(res.batch_size)
-            batch = with_sampler_keys(self.preprocessor(raw), raw)
+            batch = with_sampler_keys(self.sampler_preprocessor(raw), raw)
             n_online += self.sampler.last_online
             row = self.learner.update(batch)
             self.step += 1

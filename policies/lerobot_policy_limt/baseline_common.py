@@ -16,7 +16,6 @@ from torch import Tensor
 from limt_lerobot.data.features import batch_tasks
 from limt_lerobot.data.keys import IMAGE_KEY, IMITATE_KEY, REWARD_KEY, SCENE_KEY, STATE_KEY, TASK_ID_KEY
 from limt_lerobot.data.processing import resize_images
-from limt_lerobot.data.readers import ImitateFlags
 from limt_lerobot.models.actor_critic import ResidualMLP
 from limt_lerobot.models.instructions import InstructionFrontEnd, LanguageConfig
 from limt_lerobot.tasks import scene as S
@@ -251,12 +250,9 @@ def acting_task_ids(batch: dict, texts: list[str]) -> Tensor | None:
     return None
 
 
-def frame_imitate(batch: dict, flags: ImitateFlags | None) -> Tensor | None:
-    """(B,) or (B, T): whether each sample's recorded action is worth imitating. The batch's ``limt.imitate``
-    (the online sampler's), else the training dataset's stored flags of the batch's frames (by ``index``: LeRobot's
-    preprocessor drops the key), else None: every frame."""
+def frame_imitate(batch: dict) -> Tensor | None:
+    """(B,) or (B, T): whether each sample's recorded action is worth imitating, ``limt.imitate``: the online
+    sampler's, or the training dataset's stored flags (the preprocessor's ``dataset_windows`` step adds them);
+    None: every frame."""
     got = batch.get(IMITATE_KEY)
-    if got is not None or flags is None or "index" not in batch:
-        return got
-    index = batch["index"]
-    return torch.as_tensor(flags.frames(index.reshape(-1).cpu().numpy()), device=index.device)
+    return None if got is None else got.to(batch[STATE_KEY].device)

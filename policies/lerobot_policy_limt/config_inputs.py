@@ -1,5 +1,5 @@
 """What the policies' configs share: inputs read from the dataset's features, the gripper rule, the
-``cache_dataset`` check, the training instructions they keep."""
+training instructions they keep."""
 
 from __future__ import annotations
 
@@ -30,18 +30,6 @@ class FeatureInputs:
     def validate_features(self) -> None:
         """A ValueError naming what is missing when the features lack a camera, the state or the action."""
         _ = self.inputs
-
-
-def check_cache_dataset(config, who: str) -> None:
-    """``cache_dataset`` rebuilds windows from the stored frames, past LeRobot's preprocessor: only an IDENTITY
-    normalisation keeps them equal to what the loader would give."""
-    modes = {k: getattr(v, "value", v) for k, v in (config.normalization_mapping or {}).items()}
-    other = {k: v for k, v in modes.items() if v != "IDENTITY"}
-    if getattr(config, "cache_dataset", False) and other:
-        raise ValueError(
-            f"{who}: cache_dataset reads windows from the stored frames, which skips the preprocessor's "
-            f"normalisation {other}; train without --policy.cache_dataset, or with IDENTITY normalisation"
-        )
 
 
 def adopt_dataset_instructions(config, dataset_meta, who: str) -> None:

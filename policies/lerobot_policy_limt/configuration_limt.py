@@ -32,7 +32,6 @@ from limt_lerobot.models.tokenizer import TokenizerConfig, TokenizerOptions
 from limt_lerobot.models.world_model import WorldModelConfig, WorldModelOptions
 from limt_lerobot.tasks.registry import TARGET_TASKS, TASK_WEIGHTS
 
-from .config_inputs import check_cache_dataset
 from .config_migration import (
     FlatConfigError,
     flat_fields,
@@ -89,10 +88,10 @@ class LIMTConfig(PreTrainedConfig):
         online: every update trains the parts jointly (the online phase; set by ``limt train-online``, whose
             config holds the online loop's settings: rollouts, T, updates per epoch, batch, n_max, p_max).
         online_frozen: parts kept fixed online ("tokenizer", "world_model"; departure).
-        cache_dataset: keep the training dataset in memory (frames decoded once; tokens cached by frame index
-            while the tokenizer is fixed) and read each sample's window from it by the batch's ``index``; the
-            dataloader then loads one frame per sample. Same losses as reading windows (tested); no image
-            augmentation in this mode.
+        cache_dataset: the dataloader loads one frame per sample and the preprocessor's first step replaces it by
+            its window, read by the batch's ``index`` from the training dataset held in memory (frames decoded
+            once; ``dataset_windows``); the policy caches tokens by frame while the tokenizer is fixed. Same
+            losses as LeRobot's windows (tested); no image augmentation in this mode.
     """
 
     n_obs_steps: int = 1
@@ -144,7 +143,6 @@ class LIMTConfig(PreTrainedConfig):
                 '(on the command line as JSON: --policy.online_frozen=\'["tokenizer","world_model"]\')'
             )
         super().__post_init__()
-        check_cache_dataset(self, "LIMT")
         self.planning.check(self.horizon)
         from limt_lerobot.tasks.geometry import get_geometry
 
@@ -268,7 +266,7 @@ class LIMTConfig(PreTrainedConfig):
     # ------------------------------------------------------------------ LeRobot contract
     @property
     def observation_delta_indices(self) -> list[int] | None:
-        # o_t .. o_{t+H}; with cache_dataset the policy reads the window from memory by the frame index
+        # o_t .. o_{t+H}; with cache_dataset the preprocessor builds the window from memory by the frame index
         return None if self.cache_dataset else list(range(self.horizon + 1))
 
     # H + 1 complete steps (observation, action, reward) per window: the world model's context is H + 1

@@ -11,8 +11,8 @@ frames, its world model on at most ``ceil(world_model.batch_size / N)`` windows 
 ``ceil(actor_critic.batch_size / N)`` start states. So updates, samples, imagined rollouts and env steps (the
 online loop spreads rollouts evenly over the tasks) equal LIMT's in total.
 
-``cache_dataset`` works as LIMT's: the policy holds the training dataset in memory once and builds each sample's
-window from it before routing; every member caches its own tokenizer's tokens by frame id.
+``cache_dataset`` works as LIMT's: the preprocessor holds the training dataset in memory once and builds each
+sample's window from it before the policy routes it; every member caches its own tokenizer's tokens by frame id.
 
 This config subclasses the LIMT plugin's ``LIMTConfig``, so the baselines package depends on the plugin here
 (and only here and in ``modeling_mbrl_st``).
@@ -46,7 +46,7 @@ class MBRLSTConfig(LIMTConfig):
             task_weights=(1.0,),
             push_to_hub=False,
             repo_id=None,
-            cache_dataset=False,  # MBRL-ST windows the batch from its one in-memory dataset before routing it
+            cache_dataset=False,  # MBRL-ST's preprocessor gives the members their windows
             tokenizer=dataclasses.replace(self.tokenizer, batch_size=share(self.tokenizer.batch_size)),
             world_model=dataclasses.replace(self.world_model, batch_size=share(self.world_model.batch_size)),
             actor_critic=dataclasses.replace(

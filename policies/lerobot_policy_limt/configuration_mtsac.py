@@ -41,7 +41,7 @@ from lerobot.optim import AdamConfig
 
 from limt_lerobot.tasks.registry import TARGET_TASKS, TASK_WEIGHTS
 
-from .config_inputs import FeatureInputs, check_cache_dataset, front_end_lever
+from .config_inputs import FeatureInputs, front_end_lever
 
 ENCODERS = ("raw", "token")
 
@@ -129,8 +129,8 @@ class MTSACConfig(FeatureInputs, PreTrainedConfig):
     reward_geometry: str = "playtable"  # whose positions relabeled rewards use ("playtable" or "calvin_d")
     allow_validation_data: bool = False  # train on a dataset converted from CALVIN's validation split
     online_ratio: float | None = 0.5
-    # keep the training dataset in memory (frames decoded once) and read each sample's (s_t, s_t+1) pair from it
-    # by the batch's index, as LIMT's cache_dataset does; online, the sampler holds its data in memory instead
+    # the loader gives single frames and the preprocessor reads each sample's (s_t, s_t+1) pair from the training
+    # dataset in memory, as LIMT's cache_dataset does; online, the sampler holds its data in memory instead
     cache_dataset: bool = False
 
     def levers(self) -> dict[str, str]:
@@ -168,14 +168,13 @@ class MTSACConfig(FeatureInputs, PreTrainedConfig):
                 "MT-SAC:token (encoder='token') needs tokenizer_spec, the pretrained LIMT tokenizer's "
                 "config: build it with lerobot_policy_limt.configuration_mtsac.mtsac_token_config"
             )
-        check_cache_dataset(self, "MT-SAC")
         if self.online_ratio is not None and not 0 <= self.online_ratio <= 1:
             raise ValueError(f"online_ratio must lie in [0, 1] or be None, got {self.online_ratio}")
 
     # ------------------------------------------------------------------ LeRobot contract
     @property
     def observation_delta_indices(self) -> list[int] | None:
-        return None if self.cache_dataset else [0, 1]  # s_t, s_{t+1} (with the cache: read from memory)
+        return None if self.cache_dataset else [0, 1]  # s_t, s_{t+1} (with the cache: the preprocessor's)
 
     @property
     def action_delta_indices(self) -> list[int] | None:

@@ -8,7 +8,7 @@ import torch.nn as nn
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
-from limt_lerobot.data import ImitateFlags, check_training_dataset
+from limt_lerobot.data import check_training_dataset
 from limt_lerobot.data.features import batch_tasks
 from limt_lerobot.data.processing import resize_images
 from limt_lerobot.models.actor_critic import TanhNormal
@@ -40,7 +40,6 @@ class LCBCPolicy(PreTrainedPolicy):
         if dataset_meta is not None:
             check_training_dataset(dataset_meta, config, "LC-BC")
         adopt_dataset_instructions(config, dataset_meta, "LC-BC")
-        self._imitate_flags = ImitateFlags.of(dataset_meta)  # the training dataset's random-action frames
         self.config = c = config
         self.spec = spec = c.inputs
         self.action_dim = spec.action_dim
@@ -97,9 +96,7 @@ class LCBCPolicy(PreTrainedPolicy):
         images = resize_images(batch[self.spec.image_key].float(), c.image_size)
         state, action = batch[STATE_KEY].float(), batch["action"].float()
         ids = batch_tasks(batch, state.device).ids if c.instruction_encoder == "task_id" else None
-        imitate = frame_imitate(
-            batch, self._imitate_flags
-        )  # False: a recorded random action, a failed rollout
+        imitate = frame_imitate(batch)  # False: a recorded random action, a failed rollout
         if images.dim() == 5:  # windows (another policy's delta indices): every valid frame is a sample
             valid = ~batch.get(
                 f"{STATE_KEY}_is_pad", torch.zeros(images.shape[:2], dtype=torch.bool, device=images.device)

@@ -10,22 +10,29 @@ instruction. The stage follows from the update counter ``train_step``, advanced 
 import logging
 from collections import deque
 
-import numpy as np
 import torch
 from lerobot.policies.pretrained import PreTrainedPolicy
 from safetensors.torch import load_file
 from torch import Tensor
 
-from limt_lerobot.data import ImitateFlags, check_training_dataset
+from limt_lerobot.data import check_training_dataset
 from limt_lerobot.data.features import batch_tasks, relabel_unavailable
-from limt_lerobot.data.keys import IMITATE_KEY, REWARD_KEY, STATE_KEY, TASK_ID_KEY, TASK_INDEX_KEY
+from limt_lerobot.data.keys import (
+    FRAME_ID_KEY,
+    IMITATE_KEY,
+    REWARD_KEY,
+    STATE_KEY,
+    TASK_ID_KEY,
+    TASK_INDEX_KEY,
+)
 from limt_lerobot.data.processing import resize_images
 from limt_lerobot.models.limt import STAGES, LIMTBatch, LIMTModel
 
 from .config_inputs import adopt_dataset_instructions
 from .configuration_limt import LIMTConfig
-from .dataset_cache import FRAME_ID_KEY, TokenCache, cached_windows, training_windows
+from .dataset_windows import check_windowed
 from .distributed import same_keys_on_every_rank
+from .token_cache import TokenCache
 
 log = logging.getLogger(__name__)
 LEGACY_TOP_LEVEL = (
@@ -58,12 +65,9 @@ class LIMTPolicy(PreTrainedPolicy):
             scene_stats=stats.get(spec.scene_key) if spec.scene_key else None,
         )
         self.register_buffer("train_step", torch.zeros((), dtype=torch.long))
-        self._dataset_meta = dataset_meta
-        self._imitate_flags = ImitateFlags.of(dataset_meta)  # the training dataset's random-action frames
         # why relabeling / D_filtered are off for the training dataset (None: on, or no dataset to judge by)
         self._relabel_reason = _check_dataset(config, spec, dataset_meta)
         self._notices: set[str] = set()
-        self._cache = None  # DatasetWindows, built on the first cached forward
         self._token_cache = TokenCache()  # tokens of frames the batches name (FRAME_ID_KEY)
         self._tokenizer_version = 0  # advanced by every update that trains the tokenizer
         self.reset()
@@ -110,8 +114,8 @@ class LIMTPolicy(PreTrainedPolicy):
         """The current stage's loss and metrics; with several processes the metrics carry every rank's keys
         (``same_keys_on_every_rank``; ``sync_metrics=False`` for a caller that syncs them itself, MBRL-ST)."""
         stage = self.stage
-        if self.config.cache_dataset:
-            batch = self._cached_windows(batch)
+        if self.config.cache_dataset and self.training:
+            check_windowed(batch, "LIMT")
         mb = self.model_batch(batch)
         ids = batch.get(FRAME_ID_KEY)
         if (
@@ -159,12 +163,9 @@ class LIMTPolicy(PreTrainedPolicy):
         imitate = batch.get(IMITATE_KEY)
         imitate = None if imitate is None else imitate.reshape(b, -1).bool()
         if imitate is not None and imitate.shape[1] != t:
-            # a stored flag LeRobot did not window (it windows observation.*, action and next.reward only)
-            imitate = None
-        if imitate is None and self._imitate_flags is not None and "index" in batch:
-            # lerobot-train without cache_dataset (its preprocessor drops the stored flags): the window's frames
-            index = batch["index"].reshape(b, -1)[:, :1].cpu().numpy() + np.arange(t)[None]
-            imitate = torch.as_tensor(self._imitate_flags.frames(index), device=images.device)
+            imitate = None  # flags of other windows than this batch's (a caller's own batch)
+        elif imitate is not None:
+            imitate = imitate.to(images.device)
         return LIMTBatch(
             state=state.float(),
             actions=actions.float(),
@@ -179,25 +180,10 @@ class LIMTPolicy(PreTrainedPolicy):
             imitate=imitate,
         )
 
-    def _cached_windows(self, batch: dict) -> dict:
-        def open_cache(meta):
-            return training_windows(meta, self.spec, self.config.image_size, self.config.horizon)
-
-        self._cache, windows = cached_windows(self._cache, batch, self._dataset_meta, open_cache)
-        return {
-            k: v.to(self.model.proprio_mean.device) if isinstance(v, Tensor) else v
-            for k, v in windows.items()
-        }
-
     @property
     def token_cache(self) -> TokenCache:
         """Tokens of the frames batches name in ``FRAME_ID_KEY``, kept while the tokenizer does not change."""
         return self._token_cache
-
-    @property
-    def dataset_cache(self):
-        """The in-memory training dataset of ``cache_dataset`` (None until the first cached forward)."""
-        return self._cache
 
     def adopt_parts(self, other: "LIMTPolicy", parts) -> int:
         """Start from ``parts`` of another pretrained LIMT of the same data (``LIMTModel.load_parts``): the update
@@ -221,11 +207,6 @@ class LIMTPolicy(PreTrainedPolicy):
         self.model.load_parts(other.model, parts)
         self.train_step.fill_(start)
         return start
-
-    def attach_dataset(self, dataset_meta) -> None:
-        """The dataset ``cache_dataset`` reads (lerobot-train passes it at construction)."""
-        self._dataset_meta, self._cache, self._token_cache = dataset_meta, None, TokenCache()
-        self._imitate_flags = ImitateFlags.of(dataset_meta)
 
     def _check_batch(self, batch: dict, keys: list[str]) -> None:
         missing = [k for k in keys if k not in batch]

@@ -12,7 +12,7 @@ from limt_lerobot.tasks.registry import task_index, task_of_instruction
 from .baseline_common import observation_inputs
 from .config_inputs import adopt_dataset_instructions
 from .configuration_mbrl_st import MBRLSTConfig
-from .dataset_cache import cached_windows, training_windows
+from .dataset_windows import check_windowed
 from .distributed import same_keys_on_every_rank
 from .modeling_limt import LIMTPolicy
 
@@ -44,8 +44,6 @@ class MBRLSTPolicy(PreTrainedPolicy):
             LIMTPolicy(config.member_config(t), dataset_stats=dataset_stats, dataset_meta=dataset_meta)
             for t in config.target_tasks
         )
-        self._dataset_meta = dataset_meta
-        self._cache = None  # cache_dataset: the training dataset in memory, one for all members
         # one instruction encoder for all members (MiniLM loads once), not part of the checkpoint
         self.__dict__["_encoders"] = {}
         for m in self.members:
@@ -75,29 +73,9 @@ class MBRLSTPolicy(PreTrainedPolicy):
             route[other] = torch.randint(len(targets), (int(other.sum()),), device=task_ids.device)
         return route
 
-    @property
-    def dataset_cache(self):
-        """The in-memory training dataset of ``cache_dataset`` (None until the first cached forward)."""
-        return self._cache
-
-    def attach_dataset(self, dataset_meta) -> None:
-        """The dataset ``cache_dataset`` reads (lerobot-train passes it at construction)."""
-        self._dataset_meta, self._cache = dataset_meta, None
-        for m in self.members:
-            m.attach_dataset(dataset_meta)
-
-    def _cached_windows(self, batch: dict) -> dict:
-        c = self.config
-
-        def open_cache(meta):
-            return training_windows(meta, c.inputs, c.image_size, c.horizon)
-
-        self._cache, windows = cached_windows(self._cache, batch, self._dataset_meta, open_cache)
-        return windows
-
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
-        if self.config.cache_dataset:
-            batch = self._cached_windows(batch)
+        if self.config.cache_dataset and self.training:
+            check_windowed(batch, "MBRL-ST")
         size = len(batch["task"])
         tasks = batch_tasks(batch)
         # tasks the registry does not know (dataset task_index) are no member's task: each goes to a drawn member

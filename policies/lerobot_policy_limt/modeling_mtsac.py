@@ -17,7 +17,7 @@ import torch.nn as nn
 from lerobot.policies.pretrained import PreTrainedPolicy
 from torch import Tensor
 
-from limt_lerobot.data import ImitateFlags, check_training_dataset
+from limt_lerobot.data import check_training_dataset
 from limt_lerobot.data.features import batch_tasks
 from limt_lerobot.data.processing import resize_images
 from limt_lerobot.models.actor_critic import TanhNormal
@@ -41,7 +41,7 @@ from .baseline_common import (
 )
 from .config_inputs import adopt_dataset_instructions, seen_instructions
 from .configuration_mtsac import MTSACConfig, tokenizer_spec_of
-from .dataset_cache import cached_windows, training_windows
+from .dataset_windows import check_windowed
 from .distributed import same_keys_on_every_rank
 
 
@@ -55,8 +55,6 @@ class MTSACPolicy(PreTrainedPolicy):
         if dataset_meta is not None:
             check_training_dataset(dataset_meta, config, "MT-SAC")
         adopt_dataset_instructions(config, dataset_meta, "MT-SAC")
-        self._imitate_flags = ImitateFlags.of(dataset_meta)  # the training dataset's random-action frames
-        self._dataset_meta, self._cache = dataset_meta, None  # cache_dataset: the dataset's frames in memory
         self.config = config
         c = config
         self.spec = spec = c.inputs
@@ -194,23 +192,10 @@ class MTSACPolicy(PreTrainedPolicy):
         return (task_ids[:, None] == self._target_ids.to(task_ids.device)[None]).long().argmax(1)
 
     # ------------------------------------------------------------------ training
-    def attach_dataset(self, dataset_meta) -> None:
-        """The dataset ``cache_dataset`` reads (lerobot-train passes it at construction)."""
-        self._dataset_meta, self._cache = dataset_meta, None
-        self._imitate_flags = ImitateFlags.of(dataset_meta)
-
-    def _cached_windows(self, batch: dict) -> dict:
-        # windows of 2 frames for every key: forward reads the first action and reward
-        def open_cache(meta):
-            return training_windows(meta, self.spec, self.config.image_size, 1)
-
-        self._cache, windows = cached_windows(self._cache, batch, self._dataset_meta, open_cache)
-        return windows
-
     def forward(self, batch: dict[str, Tensor], reduction: str = "mean") -> tuple[Tensor, dict]:
         c = self.config
         if c.cache_dataset and self.training:
-            batch = self._cached_windows(batch)
+            check_windowed(batch, "MT-SAC")
         for k in (self.spec.image_key, STATE_KEY, "action", REWARD_KEY, "task"):
             if k not in batch:
                 raise KeyError(
@@ -279,7 +264,7 @@ class MTSACPolicy(PreTrainedPolicy):
         actor_loss = ((alpha.detach() * logp0 - q_pi) * w).sum() / n
         bc_nll, bc_frac = None, 0.0
         if c.bc_weight > 0:
-            imitate = frame_imitate(batch, self._imitate_flags)
+            imitate = frame_imitate(batch)
             keep = (w > 0) & ~swapped
             if imitate is not None:
                 keep = keep & imitate.reshape(b, -1)[:, 0].to(keep.device).bool()

@@ -1,5 +1,6 @@
-"""Pre/post-processors for LC-BC: LeRobot's default pipeline (rename, batch, device, normalise) with the
-camera resized to the policy's input resolution (``limt_lerobot.data.processing``).
+"""Pre/post-processors for LC-BC: LeRobot's default pipeline (rename, batch, device, normalise) after the
+training dataset's step (``dataset_windows``: the stored imitate flags), with the camera resized to the policy's
+input resolution (``limt_lerobot.data.processing``).
 
 The normalisation mapping is IDENTITY throughout (as LIMT's): actions are already in [-1, 1] and the policy
 standardises proprioception itself with the dataset statistics it keeps as buffers.
@@ -10,7 +11,15 @@ from __future__ import annotations
 from limt_lerobot.data.processing import make_pre_post_processors
 
 from .configuration_lcbc import LCBCConfig
+from .dataset_windows import dataset_windows_step
 
 
-def make_lcbc_pre_post_processors(config: LCBCConfig, dataset_stats: dict | None = None, **kwargs):
-    return make_pre_post_processors(config, dataset_stats, config.image_size, [config.inputs.image_key])
+def make_lcbc_pre_post_processors(
+    config: LCBCConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs
+):
+    source = dataset_windows_step(
+        config, dataset_meta, [0], [0], [0], from_memory=False
+    )  # the stored flags only
+    return make_pre_post_processors(
+        config, dataset_stats, config.image_size, [config.inputs.image_key], [source]
+    )

@@ -1,5 +1,6 @@
-"""Pre/post-processors for MT-SAC: LeRobot's default pipeline (rename, batch, device, normalise) with the
-camera resized to the policy's input resolution (``limt_lerobot.data.processing``).
+"""Pre/post-processors for MT-SAC: LeRobot's default pipeline (rename, batch, device, normalise) after the training
+dataset's step (``dataset_windows``: stored imitate flags; the (s_t, s_t+1) windows with ``cache_dataset``), with
+the camera resized to the policy's input resolution (``limt_lerobot.data.processing``).
 
 The normalisation mapping is IDENTITY throughout (as LIMT's): actions are already in [-1, 1] and the policy
 standardises proprioception itself with the dataset statistics it keeps as buffers.
@@ -10,7 +11,14 @@ from __future__ import annotations
 from limt_lerobot.data.processing import make_pre_post_processors
 
 from .configuration_mtsac import MTSACConfig
+from .dataset_windows import dataset_windows_step
 
 
-def make_mtsac_pre_post_processors(config: MTSACConfig, dataset_stats: dict | None = None, **kwargs):
-    return make_pre_post_processors(config, dataset_stats, config.image_size, [config.inputs.image_key])
+def make_mtsac_pre_post_processors(
+    config: MTSACConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs
+):
+    # (s_t, s_{t+1}) and a_t, r_t, as LeRobot's loader windows them without the cache
+    source = dataset_windows_step(config, dataset_meta, [0, 1], [0], [0], config.cache_dataset)
+    return make_pre_post_processors(
+        config, dataset_stats, config.image_size, [config.inputs.image_key], [source]
+    )

@@ -132,7 +132,7 @@ def _resolve_methods(cfg: ExperimentConfig, where: str) -> list[Method]:
         )
         if spec.policy is not None:
             out["policy"], out["overrides"] = _policy_fields(spec, f"{where}, method {name!r}"), {}
-        out["overrides"] = {**out["overrides"], **spec.overrides}
+        out["overrides"] = deep_merge(out["overrides"], spec.overrides)  # a part's fields key by key
         for k in ("type", "pretrain", "pretrained", "tokenizer_from", "share_from", "share", "note"):
             if getattr(spec, k) is not None:
                 out[k] = getattr(spec, k)
