@@ -217,3 +217,28 @@ def test_every_package_is_installed():
         ".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "limt_lerobot").rglob("__init__.py")
     }
     assert packages <= listed, sorted(packages - listed)
+
+
+def _imported_symbols(path: Path) -> set[str]:
+    """Every name a module imports (``from m import a`` gives ``a``; ``import m.n`` gives ``m.n``), also in functions."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            out |= {a.name for a in node.names}
+    return out
+
+
+def test_the_policies_see_only_batches():
+    """The plugin's policies read no dataset: the one module that opens lerobot-train's training dataset is the
+    preprocessor step ``dataset_windows.py`` (windows from memory, stored flags); a policy gets what it passes on."""
+    readers = {"LeRobotDataset", "FrameMemory", "ImitateFlags", "read_columns", "load_meta"}
+    plugin = ROOT / "policies" / "lerobot_policy_limt"
+    offenders = [
+        f"{path.name}: {sorted(_imported_symbols(path) & readers)}"
+        for path in sorted(plugin.glob("*.py"))
+        if path.name != "dataset_windows.py" and _imported_symbols(path) & readers
+    ]
+    assert not offenders, offenders
+    assert {"LeRobotDataset", "FrameMemory", "ImitateFlags"} <= _imported_symbols(
+        plugin / "dataset_windows.py"
+    )
