@@ -17,6 +17,7 @@ its own flags) pass unchanged, and ``limt_lerobot.factory.make_policy_processors
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -177,24 +178,27 @@ class DatasetWindowsStep(ProcessorStep):
         return out
 
 
-def dataset_windows_step(
-    config, dataset_meta, observation: list[int], action: list[int], reward: list[int], from_memory: bool
-) -> DatasetWindowsStep:
+def dataset_windows_step(config, dataset_meta=None) -> DatasetWindowsStep:
     """The step for a policy ``config`` (its ``inputs`` name the camera and scene key) trained on ``dataset_meta``
-    (None: LeRobot's ``_runtime_dataset_meta`` on the config, else a step that passes batches unchanged), with the
-    offsets LeRobot's loader would window each kind of key at."""
+    (None: LeRobot's ``_runtime_dataset_meta`` on the config, else a step that passes batches unchanged). Its
+    windows are the ones LeRobot's loader would give the config without ``cache_dataset`` (its own delta indices;
+    single frames for a policy that asks for none), built from memory when the config asks for the cache."""
     meta = dataset_meta if dataset_meta is not None else getattr(config, "_runtime_dataset_meta", None)
+    uncached = copy.copy(config)  # the delta indices without the cache (no __post_init__ on a shallow copy)
+    uncached.cache_dataset = False
+    observation = uncached.observation_delta_indices or [0]
     spec = config.inputs
     obs_keys = [spec.image_key, STATE_KEY, TASK_ID_KEY] + ([spec.scene_key] if spec.scene_key else [])
     deltas = {k: list(observation) for k in obs_keys}
-    deltas.update({ACTION_KEY: list(action), REWARD_KEY: list(reward)})
+    deltas[ACTION_KEY] = list(uncached.action_delta_indices or [0])
+    deltas[REWARD_KEY] = list(uncached.reward_delta_indices or [0])
     root = getattr(meta, "root", None)
     return DatasetWindowsStep(
         repo_id=getattr(meta, "repo_id", None),
         root=None if root is None else str(root),
         deltas=deltas,
         image_size=int(config.image_size),
-        from_memory=bool(from_memory),
+        from_memory=bool(getattr(config, "cache_dataset", False)),
     )
 
 

@@ -17,9 +17,7 @@ from .dataset_windows import dataset_windows_step
 def make_lcbc_pre_post_processors(
     config: LCBCConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs
 ):
-    source = dataset_windows_step(
-        config, dataset_meta, [0], [0], [0], from_memory=False
-    )  # the stored flags only
+    source = dataset_windows_step(config, dataset_meta)
     return make_pre_post_processors(
         config, dataset_stats, config.image_size, [config.inputs.image_key], [source]
     )

@@ -30,8 +30,7 @@ def make_limt_pre_post_processors(
     PolicyProcessorPipeline[dict[str, Any], dict[str, Any]],
     PolicyProcessorPipeline[PolicyAction, PolicyAction],
 ]:
-    window = list(range(config.horizon + 1))  # o_t .. o_{t+H}, a_t .. a_{t+H}, r_t .. r_{t+H}
-    source = dataset_windows_step(config, dataset_meta, window, window, window, config.cache_dataset)
+    source = dataset_windows_step(config, dataset_meta)
     return make_pre_post_processors(
         config, dataset_stats, config.image_size, [config.inputs.image_key], [source]
     )

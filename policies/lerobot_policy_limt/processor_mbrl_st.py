@@ -18,8 +18,7 @@ from .dataset_windows import dataset_windows_step
 def make_mbrl_st_pre_post_processors(
     config: MBRLSTConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs
 ):
-    window = list(range(config.horizon + 1))  # the members' windows (LIMT's), built once for all of them
-    source = dataset_windows_step(config, dataset_meta, window, window, window, config.cache_dataset)
+    source = dataset_windows_step(config, dataset_meta)
     return make_pre_post_processors(
         config, dataset_stats, config.image_size, [config.inputs.image_key], [source]
     )

@@ -17,8 +17,7 @@ from .dataset_windows import dataset_windows_step
 def make_mtsac_pre_post_processors(
     config: MTSACConfig, dataset_stats: dict | None = None, dataset_meta=None, **kwargs
 ):
-    # (s_t, s_{t+1}) and a_t, r_t, as LeRobot's loader windows them without the cache
-    source = dataset_windows_step(config, dataset_meta, [0, 1], [0], [0], config.cache_dataset)
+    source = dataset_windows_step(config, dataset_meta)
     return make_pre_post_processors(
         config, dataset_stats, config.image_size, [config.inputs.image_key], [source]
     )
