@@ -106,3 +106,24 @@ def test_unmatched_rollouts_are_refused():
     }
     with pytest.raises(ValueError, match="same start states"):
         compare(methods, TASKS, "test")
+
+
+def test_the_controls_are_tested_where_both_methods_ran_and_rendered_with_their_question():
+    good, some = [True] * 8 + [False] * 2, [True] * 5 + [False] * 5
+    methods = {
+        "LIMT": [run(s, {t: good for t in TASKS}) for s in range(2)],
+        "BC control": [run(s, {t: some[: 9 + s] + [False] * (1 - s) for t in TASKS}) for s in range(2)],
+        "LIMT:paper": [run(s, {t: good for t in TASKS}) for s in range(2)],  # ties LIMT
+        "MT-SAC:raw": [],  # no finished run: neither an ordering nor a control
+    }
+    comp = compare(methods, TASKS, "test")
+    controls = {(t["a"], t["b"]): t for t in comp["controls"]}
+    assert set(controls) == {("LIMT", "BC control"), ("LIMT", "LIMT:paper")}
+    assert controls[("LIMT", "BC control")]["verdict"] == "holds"
+    assert controls[("LIMT", "LIMT:paper")]["verdict"] == "tie"
+    assert controls[("LIMT", "BC control")]["over_rollouts"]["only_a"] == 2 * 2 * 3
+    table = {m: {"multi_task": {"mean": 0.5, "std": 0.1, "n": 2}} for m in methods if methods[m]}
+    md = "\n".join(comparison_markdown(comp, table, "calvin"))
+    assert "## The controls: why LIMT wins" in md
+    assert "| does imagination add anything over cloning on LIMT's tokens? | LIMT > BC control | 2 |" in md
+    assert "LIMT:nl" not in md.split("## The controls")[1]  # no run, no row

@@ -27,6 +27,15 @@ PAPER_TABLE = {
 }
 # The paper's ordering, best first.
 PAPER_ORDER = ("LIMT", "LIMT:nlac", "LIMT:nl", "MT-SAC:token", "MT-SAC:raw")
+# The controls that say why LIMT wins: "A > B" and the question a win answers. Each is tested when both
+# methods have finished runs, with the same two tests as the paper's orderings.
+CONTROL_QUESTIONS = (
+    ("LIMT", "BC control", "does imagination add anything over cloning on LIMT's tokens?"),
+    ("LIMT", "LIMT:nl", "does language add anything over task ids (world model and actor-critic)?"),
+    ("LIMT", "LIMT:nlac", "does language add anything over task ids in the actor-critic?"),
+    ("LIMT", "LIMT:paper", "does the instruction front-end (snap + prototype) add anything?"),
+    ("LIMT:paper", "LIMT:nl", "does the paper's LIMT (the instruction's own embedding) beat task ids?"),
+)
 SIGNIFICANCE = 0.05
 
 
@@ -128,11 +137,24 @@ def compare(methods: dict[str, list[dict]], tasks, which: str | None) -> dict:
             "ratio": float(la / lb) if lb > 0 else None,
             "paper": PAPER_TABLE["LIMT"] / PAPER_TABLE["MT-SAC:raw"],
         }
-    return {"instructions": which, "orderings": tests, "ratio": ratio}
+    controls = [
+        {"a": a, "b": b, "question": q, **ordering_test(methods[a], methods[b], tasks, which)}
+        for a, b, q in CONTROL_QUESTIONS
+        if a in present and b in present
+    ]
+    return {"instructions": which, "orderings": tests, "controls": controls, "ratio": ratio}
 
 
 def _p(p: float | None) -> str:
     return "-" if p is None else ("< 0.001" if p < 1e-3 else f"{p:.3f}")
+
+
+def _test_row(t: dict) -> str:
+    s, r = t["over_seeds"], t["over_rollouts"]
+    return (
+        f"| {t['a']} > {t['b']} | {s['n']} | {100 * s['diff']:+.1f} | {_p(s['p'])} | "
+        f"{r['only_a']} / {r['only_b']} | {_p(r['p'])} | {t['verdict']} |"
+    )
 
 
 def comparison_markdown(comp: dict, table: dict, env: str = "this experiment's env") -> list[str]:
@@ -166,14 +188,19 @@ def comparison_markdown(comp: dict, table: dict, env: str = "this experiment's e
         "p, over rollouts | verdict |",
         "|---|---|---|---|---|---|---|",
     ]
-    for t in comp["orderings"]:
-        s, r = t["over_seeds"], t["over_rollouts"]
-        lines.append(
-            f"| {t['a']} > {t['b']} | {s['n']} | {100 * s['diff']:+.1f} | {_p(s['p'])} | "
-            f"{r['only_a']} / {r['only_b']} | {_p(r['p'])} | {t['verdict']} |"
-        )
+    lines += [_test_row(t) for t in comp["orderings"]]
     if not comp["orderings"]:
         lines.append("| (no two methods of the paper's ordering have finished runs) | | | | | | |")
+    if comp.get("controls"):
+        lines += [
+            "",
+            f"## The controls: why LIMT wins (the same tests, `{which}` instructions)",
+            "",
+            "| question | ordering | seeds | mean difference (points) | p, over seeds | rollouts A only / B only | "
+            "p, over rollouts | verdict |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        lines += [f"| {t['question']} {_test_row(t)}" for t in comp["controls"]]
     r = comp.get("ratio")
     if r is not None:
         ours = "undefined (MT-SAC:raw scores 0)" if r["ratio"] is None else f"{r['ratio']:.1f}x"
