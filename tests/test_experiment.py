@@ -747,6 +747,36 @@ def test_methods_share_the_pretrained_tokenizer_and_world_model(tmp_path, data_r
         load_experiment(write_config(tmp_path / "bad.json", data_root, methods=bad, seeds=[0]))
 
 
+def test_a_pretrained_mtsac_token_trains_on_the_frozen_tokenizer(tmp_path, data_root):
+    """tokenizer_from with a pretraining budget: lerobot-train starts from a fresh MT-SAC holding the seed's LIMT
+    tokenizer, reads its tokens (not a conv encoder of its own) and leaves the tokenizer as it was."""
+    from safetensors.torch import load_file
+
+    from limt_lerobot.runs.experiment.markdown import method_levers
+    from limt_lerobot.runs.experiment.resolve import load_experiment
+    from limt_lerobot.runs.experiment.starts import PRETRAIN_DONE, start_checkpoint
+
+    pre = {"steps": 3, "batch_size": 2}
+    methods = [
+        {"name": "LIMT", "type": "limt", "policy": TINY_LIMT, "pretrain": {"steps": 2, "batch_size": 2}},
+        {"name": "MT-SAC:raw", "type": "mtsac", "policy": TINY_SAC, "pretrain": pre},
+        {"name": "MT-SAC:token", "base": "MT-SAC:raw", "tokenizer_from": "LIMT"},
+    ]
+    exp = load_experiment(write_config(tmp_path / "tok.json", data_root, methods=methods, seeds=[0]))
+    ckpt = start_checkpoint(exp, exp.method("MT-SAC:token"), 0)
+    limt = load_file(start_checkpoint(exp, exp.method("LIMT"), 0) / "model.safetensors")
+    sac = load_file(ckpt / "model.safetensors")
+    assert json.loads((ckpt / "config.json").read_text())["encoder"] == "token"
+    assert not any(k.startswith("encoder.") for k in sac)
+    tok = [k for k in limt if k.startswith("model.tokenizer.")]
+    assert tok and all(torch.equal(limt[k], sac[k.removeprefix("model.")]) for k in tok)
+    assert int(sac["train_step"]) == 3
+    done = json.loads((exp.run_dir(exp.method("MT-SAC:token"), 0) / "pretrain" / PRETRAIN_DONE).read_text())
+    assert done["kind"] == "lerobot-train from the frozen tokenizer of LIMT"
+    start = method_levers(exp.method("MT-SAC:token"), exp)["pretraining"]
+    assert start.endswith("on the frozen pretrained tokenizer of LIMT"), start
+
+
 def test_shared_parts_must_have_the_same_config():
     from factories import make_tiny_policy
 
@@ -796,5 +826,6 @@ def test_the_claim_tier_has_every_row_and_gives_every_method_its_levers():
         v["privileged state"] == "none" for v in lev.values()
     )
     assert "alone" in lev["BC control"]["BC term"] and "tokenizer of LIMT" in lev["BC control"]["pretraining"]
+    assert "frozen pretrained tokenizer of LIMT" in lev["MT-SAC:token"]["pretraining"]
     train = {t for texts in CALVIN_TRAIN.values() for t in texts}
     assert all(not set(instructions_of(t, "test")) & train for t in c.tasks)

@@ -67,6 +67,8 @@ def _start_of(m: Method, cfg) -> str:
                 f", starting from the {' and '.join(m.share)} of {m.share_from}"
                 f" (its first {given} updates; {int(m.pretrain['steps']) - given} run here)"
             )
+        if m.tokenizer_from:
+            shared = f", on the frozen pretrained tokenizer of {m.tokenizer_from}"
         return (
             f"lerobot-train, {m.pretrain['steps']} updates of batch {m.pretrain.get('batch_size', 8)} on the "
             f"{m.pretrain.get('dataset', 'offline')} data{shared}"

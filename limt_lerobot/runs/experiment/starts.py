@@ -110,6 +110,19 @@ def shared_start(method: Method, exp: Experiment, seed: int, source: Path, dest:
     return dest, start
 
 
+def token_fields(limt, tokenizer_ckpt: Path | None) -> dict:
+    """The policy fields that make an MT-SAC read the frozen tokens of the LIMT ``limt`` (loaded from
+    ``tokenizer_ckpt``); none without one."""
+    if limt is None:
+        return {}
+    return dict(
+        encoder="token",
+        tokenizer_spec=limt.config.tokenizer_config.to_spec(),
+        tokenizer_source=str(tokenizer_ckpt),
+        image_size=int(limt.config.image_size),
+    )
+
+
 def fresh_checkpoint(
     method: Method, exp: Experiment, seed: int, dest: Path, tokenizer_ckpt: Path | None = None
 ) -> Path:
@@ -120,17 +133,8 @@ def fresh_checkpoint(
 
     from limt_lerobot.factory import load_policy
 
-    limt = None
-    extra = {}
-    if tokenizer_ckpt is not None:
-        limt = load_policy(tokenizer_ckpt, device="cpu")
-        extra = dict(
-            encoder="token",
-            tokenizer_spec=limt.config.tokenizer_config.to_spec(),
-            tokenizer_source=str(tokenizer_ckpt),
-            image_size=int(limt.config.image_size),
-        )
-    cfg = policy_config(method, exp, seed, **extra)
+    limt = None if tokenizer_ckpt is None else load_policy(tokenizer_ckpt, device="cpu")
+    cfg = policy_config(method, exp, seed, **token_fields(limt, tokenizer_ckpt))
     meta = _dataset_meta(exp.offline)
     torch.manual_seed(seed)
     policy = make_policy(cfg, ds_meta=meta)
@@ -141,10 +145,17 @@ def fresh_checkpoint(
 
 
 def _lerobot_train(
-    method: Method, exp: Experiment, seed: int, root: Path, init: Path | None = None, done_updates: int = 0
+    method: Method,
+    exp: Experiment,
+    seed: int,
+    root: Path,
+    init: Path | None = None,
+    done_updates: int = 0,
+    fields: dict | None = None,
 ) -> Path:
     """Pretrain with ``lerobot-train`` into ``root/train`` (resumed after a kill); returns the last checkpoint.
-    ``init``: the start weights (``shared_start``), whose first ``done_updates`` of the budget are done."""
+    ``init``: the start weights (``shared_start``, ``fresh_checkpoint``), whose first ``done_updates`` of the
+    budget are done; ``fields``: policy fields over the method's (the frozen tokenizer's, with ``init``)."""
     pre = method.pretrain
     data = exp.offline if pre.get("dataset", "offline") == "offline" else exp.filtered
     out = root / "train"
@@ -152,7 +163,7 @@ def _lerobot_train(
     steps = int(pre["steps"]) - int(done_updates)
     args = []
     if not (last / "train_config.json").is_file():
-        cfg = policy_config(method, exp, seed)
+        cfg = policy_config(method, exp, seed, **(fields or {}))
         policy_block = {
             k: v for k, v in encode_policy(cfg).items() if k not in ("input_features", "output_features")
         }
@@ -211,6 +222,15 @@ def start_checkpoint(exp: Experiment, method: Method, seed: int, create: bool = 
         init, shared = shared_start(method, exp, seed, source, root / "init")
         ckpt = _lerobot_train(method, exp, seed, root, init=init, done_updates=shared)
         kind = f"lerobot-train from the {' and '.join(method.share)} of {method.share_from}"
+    elif method.pretrain is not None and method.tokenizer_from is not None:
+        # MT-SAC:token pretrained: lerobot-train from a fresh policy holding the tokenizer, which stays frozen
+        tok = start_checkpoint(exp, exp.method(method.tokenizer_from), seed)
+        init = fresh_checkpoint(method, exp, seed, root / "init", tokenizer_ckpt=tok)
+        from limt_lerobot.factory import load_policy
+
+        fields = token_fields(load_policy(tok, device="cpu"), tok)
+        ckpt = _lerobot_train(method, exp, seed, root, init=init, fields=fields)
+        kind = f"lerobot-train from the frozen tokenizer of {method.tokenizer_from}"
     elif method.pretrain is not None:
         ckpt = _lerobot_train(method, exp, seed, root)
         kind = "lerobot-train"
