@@ -127,3 +127,28 @@ def test_the_controls_are_tested_where_both_methods_ran_and_rendered_with_their_
     assert "## The controls: why LIMT wins" in md
     assert "| does imagination add anything over cloning on LIMT's tokens? | LIMT > BC control | 2 |" in md
     assert "LIMT:nl" not in md.split("## The controls")[1]  # no run, no row
+
+
+def test_a_paper_row_is_read_by_the_method_the_experiment_maps_it_to():
+    # "LIMT" here is the project's variant; the paper's recipe is "LIMT:paper", which the paper's LIMT row maps to
+    good, some = [True] * 8 + [False] * 2, [True] * 5 + [False] * 5
+    methods = {
+        "LIMT": [run(s, {t: good for t in TASKS}) for s in range(2)],
+        "LIMT:paper": [run(s, {t: some for t in TASKS}) for s in range(2)],
+        "MT-SAC:raw": [run(s, {t: [False] * 10 for t in TASKS}) for s in range(2)],
+    }
+    assert paper_orderings(list(methods), {"LIMT": "LIMT:paper"}) == [("LIMT:paper", "MT-SAC:raw")]
+    comp = compare(methods, TASKS, "test", {"LIMT": "LIMT:paper"})
+    assert [(t["a"], t["b"]) for t in comp["orderings"]] == [("LIMT:paper", "MT-SAC:raw")]
+    assert comp["ratio"]["a"] == "LIMT:paper" and comp["ratio"]["limt"] == pytest.approx(0.5)
+    table = {m: {"multi_task": {"mean": 0.5, "std": 0.1, "n": 2}} for m in methods}
+    md = "\n".join(comparison_markdown(comp, table, "calvin"))
+    assert "| LIMT:paper | 52.12 (the paper's LIMT) | 50.0 ± 10.0 | 2 |" in md
+    assert "| LIMT | - | 50.0 ± 10.0 | 2 |" in md  # the namesake no longer borrows the paper's figure
+    assert "LIMT:paper / MT-SAC:raw: **undefined (MT-SAC:raw scores 0)**" in md
+    # without the map, the namesake stands for the row (the default every other experiment keeps)
+    assert compare(methods, TASKS, "test")["orderings"][0]["a"] == "LIMT"
+    with pytest.raises(KeyError, match="not rows of the paper's table"):
+        compare(methods, TASKS, "test", {"LIMT:best": "LIMT"})
+    with pytest.raises(ValueError, match="two of the paper's rows"):
+        compare(methods, TASKS, "test", {"LIMT:nl": "LIMT"})

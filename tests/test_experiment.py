@@ -419,6 +419,10 @@ def test_config_errors_say_what_is_wrong(tmp_path, data_root):
                 methods=[{"name": "S", "type": "mtsac", "tokenizer_from": "LIMT"}],
             )
         )
+    with pytest.raises(KeyError, match="paper_rows.*name no method"):
+        load_experiment(write_config(tmp_path / "p.json", data_root, paper_rows={"LIMT": "LIMT:paper"}))
+    with pytest.raises(KeyError, match="not rows of the paper's table"):
+        load_experiment(write_config(tmp_path / "q.json", data_root, paper_rows={"LIMT:x": "LIMT"}))
     missing = write_config(tmp_path / "d.json", tmp_path / "no_such_dataset")
     with pytest.raises(FileNotFoundError, match="limt-dataset record-play"):
         run_experiment(missing)
@@ -816,6 +820,8 @@ def test_the_claim_tier_has_every_row_and_gives_every_method_its_levers():
         "LC-BC",
     ]
     assert c.env["type"] == "calvin" and c.table_set == "test" and set(c.eval_sets) >= {"dev", "test"}
+    # the paper's LIMT row is read by the paper's recipe, not by the row with the project's front-end
+    assert c.paper_rows == {"LIMT": "LIMT:paper"}
     lev = {m.name: method_levers(m, c) for m in c.methods}
     for name in ("MT-SAC:raw", "MT-SAC:token", "LC-BC", "BC control"):
         assert "snap (classifier)" in lev[name]["instruction front-end"], name

@@ -111,27 +111,50 @@ def _plural(k: int, word: str) -> str:
     return f"{k} {word}{'' if k == 1 else 's'}"
 
 
-def paper_orderings(present) -> list[tuple[str, str]]:
-    """The paper's ordering restricted to the methods present: each adjacent pair, plus LIMT > MT-SAC:raw."""
-    chain = [m for m in PAPER_ORDER if m in set(present)]
+def paper_methods(paper_rows: dict[str, str] | None = None) -> dict[str, str]:
+    """The method that stands for each of the paper's rows: the one ``paper_rows`` names, else the namesake
+    (an experiment whose "LIMT" is not the paper's recipe maps the paper's LIMT row to the method that is)."""
+    rows = dict(paper_rows or {})
+    unknown = sorted(set(rows) - set(PAPER_TABLE))
+    if unknown:
+        raise KeyError(f"paper_rows: {unknown} are not rows of the paper's table ({', '.join(PAPER_TABLE)})")
+    out = {p: rows.get(p, p) for p in PAPER_ORDER}
+    if len(set(out.values())) < len(out):
+        raise ValueError(f"paper_rows: two of the paper's rows would be read by one method ({out})")
+    return out
+
+
+def paper_orderings(present, paper_rows: dict[str, str] | None = None) -> list[tuple[str, str]]:
+    """The paper's ordering over the methods that stand for its rows, restricted to the methods present: each
+    adjacent pair, plus LIMT > MT-SAC:raw."""
+    rows = paper_methods(paper_rows)
+    chain = [rows[p] for p in PAPER_ORDER if rows[p] in set(present)]
     pairs = list(zip(chain, chain[1:]))
-    if "LIMT" in chain and "MT-SAC:raw" in chain and ("LIMT", "MT-SAC:raw") not in pairs:
-        pairs.append(("LIMT", "MT-SAC:raw"))
+    top, raw = rows["LIMT"], rows["MT-SAC:raw"]
+    if top in chain and raw in chain and (top, raw) not in pairs:
+        pairs.append((top, raw))
     return pairs
 
 
-def compare(methods: dict[str, list[dict]], tasks, which: str | None) -> dict:
-    """Orderings and the LIMT / MT-SAC:raw ratio from each method's finished runs (``{name: [result, ...]}``)."""
+def compare(
+    methods: dict[str, list[dict]], tasks, which: str | None, paper_rows: dict[str, str] | None = None
+) -> dict:
+    """Orderings and the LIMT / MT-SAC:raw ratio from each method's finished runs (``{name: [result, ...]}``),
+    the paper's rows read by the methods ``paper_rows`` maps them to (default: the namesakes)."""
+    rows = paper_methods(paper_rows)
     present = [m for m, runs in methods.items() if runs]
     tests = [
         {"a": a, "b": b, **ordering_test(methods[a], methods[b], tasks, which)}
-        for a, b in paper_orderings(present)
+        for a, b in paper_orderings(present, rows)
     ]
     ratio = None
-    if "LIMT" in present and "MT-SAC:raw" in present:
-        la = np.mean([_final(d, which)["multi_task"] for d in methods["LIMT"]])
-        lb = np.mean([_final(d, which)["multi_task"] for d in methods["MT-SAC:raw"]])
+    top, raw = rows["LIMT"], rows["MT-SAC:raw"]
+    if top in present and raw in present:
+        la = np.mean([_final(d, which)["multi_task"] for d in methods[top]])
+        lb = np.mean([_final(d, which)["multi_task"] for d in methods[raw]])
         ratio = {
+            "a": top,
+            "b": raw,
             "limt": float(la),
             "mtsac_raw": float(lb),
             "ratio": float(la / lb) if lb > 0 else None,
@@ -142,7 +165,7 @@ def compare(methods: dict[str, list[dict]], tasks, which: str | None) -> dict:
         for a, b, q in CONTROL_QUESTIONS
         if a in present and b in present
     ]
-    return {"instructions": which, "orderings": tests, "controls": controls, "ratio": ratio}
+    return {"instructions": which, "paper_rows": rows, "orderings": tests, "controls": controls, "ratio": ratio}
 
 
 def _p(p: float | None) -> str:
@@ -166,11 +189,14 @@ def comparison_markdown(comp: dict, table: dict, env: str = "this experiment's e
         f"| method | paper (CALVIN D) | ours ({env}, mean ± std) | seeds |",
         "|---|---|---|---|",
     ]
-    for name in dict.fromkeys([*PAPER_ORDER[::-1], *table]):
+    # method -> the paper's row it stands for, the paper's worst first
+    stands_for = {m: p for p, m in reversed(paper_methods(comp.get("paper_rows")).items())}
+    for name in dict.fromkeys([*stands_for, *table]):
         row = table.get(name)
-        if name not in PAPER_TABLE and row is None:
+        p = stands_for.get(name)
+        if p is None and row is None:
             continue
-        paper = f"{PAPER_TABLE[name]:.2f}" if name in PAPER_TABLE else "-"
+        paper = "-" if p is None else f"{PAPER_TABLE[p]:.2f}" + ("" if p == name else f" (the paper's {p})")
         ours = (
             "-"
             if row is None
@@ -203,10 +229,11 @@ def comparison_markdown(comp: dict, table: dict, env: str = "this experiment's e
         lines += [f"| {t['question']} {_test_row(t)}" for t in comp["controls"]]
     r = comp.get("ratio")
     if r is not None:
-        ours = "undefined (MT-SAC:raw scores 0)" if r["ratio"] is None else f"{r['ratio']:.1f}x"
+        a, b = r.get("a", "LIMT"), r.get("b", "MT-SAC:raw")
+        ours = f"undefined ({b} scores 0)" if r["ratio"] is None else f"{r['ratio']:.1f}x"
         lines += [
             "",
-            f"LIMT / MT-SAC:raw: **{ours}** ({100 * r['limt']:.1f} / {100 * r['mtsac_raw']:.1f}); the paper's: "
-            f"{r['paper']:.1f}x.",
+            f"{a} / {b}: **{ours}** ({100 * r['limt']:.1f} / {100 * r['mtsac_raw']:.1f}); the paper's "
+            f"LIMT / MT-SAC:raw: {r['paper']:.1f}x.",
         ]
     return lines + [""]

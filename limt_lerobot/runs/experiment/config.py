@@ -143,6 +143,9 @@ class ExperimentConfig:
         default_factory=list
     )  # instruction splits the final checkpoint is evaluated on
     table_set: str | None = None  # the split of the main table (one of eval_sets); None: the last epoch's
+    # the method that stands for a row of the paper's table when the names differ, e.g. {"LIMT": "LIMT:paper"}
+    # where "LIMT" is not the paper's recipe; a row not named here is read by the method of its name
+    paper_rows: dict[str, str] = field(default_factory=dict)
     run: RunConfig = field(default_factory=RunConfig)
     figures: FiguresConfig = field(default_factory=FiguresConfig)
     methods: list[MethodConfig] = field(default_factory=list)

@@ -84,7 +84,7 @@ def write_results(exp: Experiment, figures: bool = True) -> dict:
         "by_instruction_set": by_set,
         "random_policy": random_row,
         "curves": curves,
-        "comparison": compare(got["methods"], exp.tasks, exp.table_set),
+        "comparison": compare(got["methods"], exp.tasks, exp.table_set, exp.paper_rows),
         "runs": {n: [{k: d.get(k) for k in RUN_FIELDS} for d in runs] for n, runs in got["methods"].items()},
     }
     out = exp.output_dir

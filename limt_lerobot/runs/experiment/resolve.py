@@ -9,6 +9,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from limt_lerobot.evaluation.comparison import paper_methods
 from limt_lerobot.runs.experiment.config import (
     SHARABLE_PARTS,
     BudgetConfig,
@@ -64,6 +65,7 @@ class Experiment:
     eval_sets: tuple[str, ...] = ()
     table_set: str | None = None
     record: RecordConfig | None = None  # the data is recorded into offline / filtered first
+    paper_rows: dict[str, str] = field(default_factory=dict)  # the paper's row -> the method that stands for it
 
     def __post_init__(self) -> None:
         if self.results_dir is None:
@@ -230,6 +232,15 @@ def resolve_experiment(cfg: ExperimentConfig, source: Path | None = None) -> Exp
         raise ValueError(
             f"{where}: table_set {cfg.table_set!r} must be one of eval_sets {list(cfg.eval_sets)}"
         )
+    methods = _resolve_methods(cfg, where)
+    try:
+        paper_methods(cfg.paper_rows)
+    except (KeyError, ValueError) as exc:
+        raise type(exc)(f"{where}: {exc.args[0]}") from None
+    names = {m.name for m in methods}
+    missing = {p: m for p, m in cfg.paper_rows.items() if m not in names}
+    if missing:
+        raise KeyError(f"{where}, paper_rows: {missing} name no method; methods: {sorted(names)}")
     return Experiment(
         name=name,
         output_dir=out,
@@ -240,7 +251,7 @@ def resolve_experiment(cfg: ExperimentConfig, source: Path | None = None) -> Exp
         env=dict(cfg.env or {"type": "limt_playtable"}),
         budget=budget,
         run=cfg.run,
-        methods=_resolve_methods(cfg, where),
+        methods=methods,
         figures=cfg.figures,
         source=source,
         tier=cfg.tier,
@@ -248,6 +259,7 @@ def resolve_experiment(cfg: ExperimentConfig, source: Path | None = None) -> Exp
         eval_sets=tuple(cfg.eval_sets),
         table_set=cfg.table_set,
         record=cfg.record,
+        paper_rows=dict(cfg.paper_rows),
     )
 
 
