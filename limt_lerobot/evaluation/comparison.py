@@ -165,7 +165,13 @@ def compare(
         for a, b, q in CONTROL_QUESTIONS
         if a in present and b in present
     ]
-    return {"instructions": which, "paper_rows": rows, "orderings": tests, "controls": controls, "ratio": ratio}
+    return {
+        "instructions": which,
+        "paper_rows": rows,
+        "orderings": tests,
+        "controls": controls,
+        "ratio": ratio,
+    }
 
 
 def _p(p: float | None) -> str:

@@ -65,7 +65,9 @@ class Experiment:
     eval_sets: tuple[str, ...] = ()
     table_set: str | None = None
     record: RecordConfig | None = None  # the data is recorded into offline / filtered first
-    paper_rows: dict[str, str] = field(default_factory=dict)  # the paper's row -> the method that stands for it
+    paper_rows: dict[str, str] = field(
+        default_factory=dict
+    )  # the paper's row -> the method that stands for it
 
     def __post_init__(self) -> None:
         if self.results_dir is None:
