@@ -210,6 +210,9 @@ def test_results_regenerate_from_the_result_files_alone(finished, tmp_path):
     assert "| LIMT > MT-SAC:raw | 2 |" in md and "The paper's table beside ours" in md
     links = re.findall(r"!\[\w+\]\(([^)]+)\)", copy)
     assert links and all((tmp_path / "committed" / link).is_file() for link in links), links
+    # and says where they are and how a clone draws them, which the output_dir's own copy needs not say
+    assert f"`{tmp_path / 'clone_out'}/`, which is not committed" in copy and "--results_only=true" in copy
+    assert "not committed" not in md
 
     # the main table on the test instructions: the final checkpoint's test evaluation, as each run recorded it
     raw.update(output_dir=str(tmp_path / "test_out"), table_set="test")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 from limt_lerobot.evaluation.comparison import comparison_markdown
 from limt_lerobot.runs.experiment.resolve import Experiment, Method
@@ -238,6 +239,16 @@ def results_markdown(exp: Experiment, doc: dict) -> str:
     figs = doc.get("figures") or {}
     if figs:
         lines += ["", "## Figures", ""]
+        if any(
+            str(v).startswith("..") for v in figs.values()
+        ):  # the committed copy: figures live in output_dir
+            config = _shown(exp.source) if exp.source else "CONFIG"
+            lines += [
+                f"The figures are drawn beside the runs in `{_shown(exp.output_dir)}/`, which is not committed; "
+                f"`limt experiment --config_path={config} --results_only=true` draws them again (the curves and "
+                "bars from the result files alone, the imagined trajectories from a checkpoint where one is here).",
+                "",
+            ]
         for key, title in (
             ("curves", "success over env steps per task (bands: std over seeds)"),
             ("bars", "final success per task (error bars: std over seeds)"),
@@ -251,3 +262,9 @@ def results_markdown(exp: Experiment, doc: dict) -> str:
             if key in figs:
                 lines.append(f"- {title}: ![{key}]({figs[key]})")
     return "\n".join(lines) + "\n"
+
+
+def _shown(path) -> str:
+    """A path as a reader of the committed file can follow it: relative to here when it is under here."""
+    p = Path(path).absolute()
+    return str(p.relative_to(Path.cwd())) if p.is_relative_to(Path.cwd()) else str(p)

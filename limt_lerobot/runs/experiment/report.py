@@ -96,7 +96,11 @@ def write_results(exp: Experiment, figures: bool = True) -> dict:
     if not results.is_relative_to(out.resolve()):
         # the committed copy beside the result files; its figure links point back into output_dir
         rel = os.path.relpath(out.resolve(), results)
-        linked = {**doc, "figures": {k: f"{rel}/{v}" for k, v in doc["figures"].items()}}
+        linked = {
+            **doc,
+            "figures": {k: f"{rel}/{v}" for k, v in doc["figures"].items()},
+            "figures_elsewhere": True,
+        }
         atomic_write_text(results / RESULTS_MD, results_markdown(exp, linked))
     return doc
 
