@@ -820,12 +820,20 @@ def test_the_claim_tier_has_every_row_and_gives_every_method_its_levers():
         "MT-SAC:raw",
         "MT-SAC:token",
         "BC control",
+        "BC control:frames",
         "LC-BC",
     ]
     assert c.env["type"] == "calvin" and c.table_set == "test" and set(c.eval_sets) >= {"dev", "test"}
     # the paper's LIMT row is read by the paper's recipe, not by the row with the project's front-end
     assert c.paper_rows == {"LIMT": "LIMT:paper"}
     lev = {m.name: method_levers(m, c) for m in c.methods}
+    # the frames control differs from the BC control in its pretraining batch alone
+    bc, frames = c.method("BC control"), c.method("BC control:frames")
+    assert frames.policy == bc.policy and frames.share == bc.share and frames.share_from == bc.share_from
+    assert {k: v for k, v in frames.pretrain.items() if k != "batch_size"} == {
+        k: v for k, v in bc.pretrain.items() if k != "batch_size"
+    }
+    assert (bc.pretrain["batch_size"], frames.pretrain["batch_size"]) == (120, 15)
     for name in ("MT-SAC:raw", "MT-SAC:token", "LC-BC", "BC control"):
         assert "snap (classifier)" in lev[name]["instruction front-end"], name
         assert "task prototype" in lev[name]["instruction front-end"], name

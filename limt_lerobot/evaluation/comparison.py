@@ -35,6 +35,16 @@ CONTROL_QUESTIONS = (
     ("LIMT", "LIMT:nlac", "does language add anything over task ids in the actor-critic?"),
     ("LIMT", "LIMT:paper", "does the instruction front-end (snap + prototype) add anything?"),
     ("LIMT:paper", "LIMT:nl", "does the paper's LIMT (the instruction's own embedding) beat task ids?"),
+    (
+        "BC control",
+        "BC control:frames",
+        "do the BC control's frames per update (about 8x the baselines') matter?",
+    ),
+    (
+        "BC control:frames",
+        "LC-BC",
+        "at the baselines' frames per update, do LIMT's frozen tokens beat a conv encoder?",
+    ),
 )
 SIGNIFICANCE = 0.05
 
