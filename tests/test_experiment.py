@@ -265,6 +265,23 @@ def test_code_version_is_the_commit_and_marks_changed_code(tmp_path):
     assert code_version(tmp_path) == head + "+dirty"
 
 
+def test_a_run_refuses_a_policy_plugin_from_another_checkout(tmp_path):
+    """A second checkout on PYTHONPATH gets its own limt_lerobot but, through the editable install, the first
+    checkout's lerobot_policy_limt: the recorded commit would describe neither. The run refuses, naming both."""
+    from limt_lerobot.runs.phases import REPO_ROOT, check_one_checkout
+
+    check_one_checkout()  # this checkout, as the tests import it: one checkout
+    check_one_checkout(REPO_ROOT, REPO_ROOT / "policies" / "lerobot_policy_limt" / "__init__.py")
+    other = tmp_path / "other_clone"
+    (other / ".git").mkdir(parents=True)
+    with pytest.raises(RuntimeError, match="mix two checkouts") as err:
+        check_one_checkout(other, REPO_ROOT / "policies" / "lerobot_policy_limt" / "__init__.py")
+    assert str(other / "policies") in str(err.value) and "PYTHONPATH" in str(err.value)
+    check_one_checkout(
+        tmp_path / "installed", "/site-packages/lerobot_policy_limt/__init__.py"
+    )  # no checkout
+
+
 def test_constraints_pin_the_packages_a_result_records():
     """constraints.txt (what make setup installs under) pins every package a result's ``environment`` names, at the
     version installed here: a run on this .venv is a run on the pinned environment."""

@@ -62,6 +62,29 @@ def code_version(root: str | Path | None = None) -> str | None:
     return head.stdout.strip() + ("+dirty" if changed.stdout.strip() else "")
 
 
+def check_one_checkout(root: str | Path | None = None, plugin_origin: str | Path | None = None) -> None:
+    """Refuse a run whose policy plugin (``lerobot_policy_limt``) comes from another checkout than this package:
+    the commit a result file records would not describe the code that trained it. That happens with a second
+    checkout on ``PYTHONPATH`` while the editable install maps the plugin to the first one."""
+    root = Path(root) if root is not None else REPO_ROOT
+    if not (root / ".git").exists():
+        return  # an installed package, not a checkout: no commit is recorded, nothing to mix
+    if plugin_origin is None:
+        import importlib.util
+
+        spec = importlib.util.find_spec("lerobot_policy_limt")  # located, not imported
+        if spec is None or spec.origin is None:
+            return
+        plugin_origin = spec.origin
+    origin = Path(plugin_origin).resolve()
+    if not origin.is_relative_to(root.resolve()):
+        raise RuntimeError(
+            f"lerobot_policy_limt is imported from {origin.parent}, but limt_lerobot from the checkout {root}: "
+            f"a run would mix two checkouts and record {root}'s commit for both. Put {root / 'policies'} on "
+            "PYTHONPATH beside the checkout (PYTHONPATH=CHECKOUT:CHECKOUT/policies) or reinstall it editable."
+        )
+
+
 # the installed packages a run's numbers depend on: the same code and seed can train another model under others
 ENVIRONMENT_PACKAGES = (
     "torch",

@@ -13,6 +13,7 @@ from limt_lerobot.runs.experiment import report
 from limt_lerobot.runs.experiment.config import ExperimentConfig, parse_config
 from limt_lerobot.runs.experiment.resolve import load_experiment, resolve_experiment
 from limt_lerobot.runs.experiment.runner import Runner
+from limt_lerobot.runs.phases import check_one_checkout
 
 USAGE = (
     "limt experiment --config_path=EXPERIMENT.json [--budget.epochs=4 ...] [--results_only=true] "
@@ -38,6 +39,7 @@ def run_experiment(
     exp = load_experiment(config, output_dir, overrides)
     if results_only:
         return report.write_results(exp, figures=True)
+    check_one_checkout()
     return Runner(exp, wandb).run(methods, seeds)
 
 
