@@ -239,9 +239,9 @@ def results_markdown(exp: Experiment, doc: dict) -> str:
     figs = doc.get("figures") or {}
     if figs:
         lines += ["", "## Figures", ""]
-        if any(
-            str(v).startswith("..") for v in figs.values()
-        ):  # the committed copy: figures live in output_dir
+        if doc.get(
+            "figures_elsewhere"
+        ):  # the committed copy (report.write_results): figures live in output_dir
             config = _shown(exp.source) if exp.source else "CONFIG"
             lines += [
                 f"The figures are drawn beside the runs in `{_shown(exp.output_dir)}/`, which is not committed; "
