@@ -73,7 +73,7 @@ def test_verdicts_read_the_seed_test_and_the_ratio_is_the_means():
     comp = compare(methods, TASKS, "test")
     verdict = {(t["a"], t["b"]): t["verdict"] for t in comp["orderings"]}
     assert verdict[("LIMT", "LIMT:nl")] == "holds"
-    assert verdict[("LIMT:nl", "MT-SAC:raw")] in ("reversed", "same direction, not significant")
+    assert verdict[("LIMT:nl", "MT-SAC:raw")] == "same direction, not significant"
     assert verdict[("LIMT", "MT-SAC:raw")] == "same direction, not significant"
     first = comp["orderings"][0]["over_rollouts"]
     assert first["pairs"] == 3 * 2 * 10 and first["only_a"] > first["only_b"]
@@ -87,6 +87,26 @@ def test_verdicts_read_the_seed_test_and_the_ratio_is_the_means():
     assert "| LIMT:nlac | 27.15 | - | 0 |" in md  # the paper's rows are kept even where we have no run
     assert "LIMT / MT-SAC:raw: **3.0x**" in md and "holds" in md
     assert set(PAPER_TABLE) <= {line.split(" | ")[0].lstrip("| ") for line in md.splitlines() if "|" in line}
+
+
+def test_a_negative_mean_is_reversed_only_where_the_other_direction_is_significant():
+    def rate(k):  # k successes out of 10 on every task
+        return {t: [True] * k + [False] * (10 - k) for t in TASKS}
+
+    methods = {
+        "LIMT": [run(s, rate(k)) for s, k in enumerate((2, 3, 2))],
+        # above LIMT on every seed by a steady margin: B > A is significant
+        "LIMT:nlac": [run(s, rate(k)) for s, k in enumerate((6, 8, 6))],
+        # above LIMT on average, below it on one seed: B > A is not significant
+        "LIMT:nl": [run(s, rate(k)) for s, k in enumerate((9, 1, 6))],
+    }
+    tests = {(t["a"], t["b"]): t for t in compare(methods, TASKS, "test")["orderings"]}
+    assert tests[("LIMT", "LIMT:nlac")]["over_seeds"]["diff"] < 0
+    assert tests[("LIMT", "LIMT:nlac")]["verdict"] == "reversed"
+    assert tests[("LIMT:nlac", "LIMT:nl")]["over_seeds"]["diff"] > 0
+    assert tests[("LIMT:nlac", "LIMT:nl")]["verdict"] == "same direction, not significant"
+    nl = compare({"LIMT": methods["LIMT"], "LIMT:nl": methods["LIMT:nl"]}, TASKS, "test")["orderings"]
+    assert nl[0]["over_seeds"]["diff"] < 0 and nl[0]["verdict"] == "other direction, not significant"
 
 
 def test_one_paired_seed_is_left_untested():

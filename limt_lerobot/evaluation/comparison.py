@@ -9,6 +9,10 @@ Two paired tests per ordering "A > B", both one-sided, both on the main table's 
   method shares. It conditions on the trained policies, so it says whether the difference is more than
   evaluation noise for these networks, not whether it would survive retraining.
 
+The verdict reads the seed test both ways: "holds" (A > B significant), "reversed" (B > A significant), "same
+direction, not significant" or "other direction, not significant" by the sign of the mean difference, "tie",
+or "untested" with fewer than two paired seeds.
+
 Pure functions of the result dicts that ``limt experiment`` writes (``results/<tier>/<method>/seed<k>.json``).
 """
 
@@ -111,7 +115,9 @@ def ordering_test(runs_a: list[dict], runs_b: list[dict], tasks, which: str | No
     elif seed_test["diff"] > 0:
         verdict = "same direction, not significant"
     elif seed_test["diff"] < 0:
-        verdict = "reversed"
+        # "reversed" only where B > A is itself significant; a negative mean alone is seed noise as often
+        reverse = paired_t([f["multi_task"] for f in fb], [f["multi_task"] for f in fa])
+        verdict = "reversed" if reverse["p"] < SIGNIFICANCE else "other direction, not significant"
     else:
         verdict = "tie"
     return {"seeds": seeds, "over_seeds": seed_test, "over_rollouts": roll, "verdict": verdict}
