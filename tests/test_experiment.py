@@ -608,6 +608,10 @@ def test_tier_a_has_no_departure_and_tier_b_shares_its_levers():
         assert lev[name]["pretraining"].startswith("lerobot-train, 1405 updates"), name
     assert "standardised" in lev["LIMT"]["instruction front-end"]
     assert "standardised" in lev["MT-SAC:raw"]["instruction front-end"]
+    # one batch size, three meanings: the table says what a batch element is
+    horizon = policy_config(b.method("LIMT"), b, 0).horizon
+    assert f"batch 120 (windows of {horizon + 1} frames)" in lev["LIMT"]["pretraining"]
+    assert "batch 120 (transitions)" in lev["MT-SAC:raw"]["pretraining"]
     assert b.budget == {**a.budget, "n_max": b.budget["n_max"], "lr_schedule": "cosine"}
 
 

@@ -69,6 +69,11 @@ class LCBCConfig(FeatureInputs, PreTrainedConfig):
     mean_limit: float = 4.0
     target_tasks: tuple[str, ...] = TARGET_TASKS  # the tasks it is evaluated on (it clones every task's data)
 
+    @property
+    def batch_sample(self) -> str:
+        """What one element of a training batch is, for a levers table."""
+        return "frames"
+
     def levers(self) -> dict[str, str]:
         """The levers this config gives LC-BC, as an experiment's levers table shows them."""
         return {

@@ -153,6 +153,12 @@ class LIMTConfig(PreTrainedConfig):
             )
         self.sync_parts()
 
+    @property
+    def batch_sample(self) -> str:
+        """What one element of a training batch is, for a levers table (batch sizes differ in meaning across
+        policies: LIMT's counts windows, MT-SAC's transitions, LC-BC's frames)."""
+        return f"windows of {self.horizon + 1} frames"
+
     def levers(self) -> dict[str, str]:
         """The levers this config gives LIMT, as an experiment's levers table shows them."""
         from limt_lerobot.models.instructions import describe_front_end

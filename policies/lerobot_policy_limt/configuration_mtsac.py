@@ -133,6 +133,11 @@ class MTSACConfig(FeatureInputs, PreTrainedConfig):
     # dataset in memory, as LIMT's cache_dataset does; online, the sampler holds its data in memory instead
     cache_dataset: bool = False
 
+    @property
+    def batch_sample(self) -> str:
+        """What one element of a training batch is, for a levers table."""
+        return "transitions"
+
     def levers(self) -> dict[str, str]:
         """The levers this config gives MT-SAC, as an experiment's levers table shows them."""
         return {

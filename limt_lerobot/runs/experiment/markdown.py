@@ -71,7 +71,8 @@ def _start_of(m: Method, cfg) -> str:
         if m.tokenizer_from:
             shared = f", on the frozen pretrained tokenizer of {m.tokenizer_from}"
         return (
-            f"lerobot-train, {m.pretrain['steps']} updates of batch {m.pretrain.get('batch_size', 8)} on the "
+            f"lerobot-train, {m.pretrain['steps']} updates of batch {m.pretrain.get('batch_size', 8)}"
+            f" ({getattr(cfg, 'batch_sample', 'samples')}) on the "
             f"{m.pretrain.get('dataset', 'offline')} data{shared}"
         )
     if m.tokenizer_from:
