@@ -101,7 +101,8 @@ def ordering_test(runs_a: list[dict], runs_b: list[dict], tasks, which: str | No
     seeds = sorted(set(by_a) & set(by_b))
     fa = [_final(by_a[s], which) for s in seeds]
     fb = [_final(by_b[s], which) for s in seeds]
-    seed_test = paired_t([f["multi_task"] for f in fa], [f["multi_task"] for f in fb])
+    sa, sb = [f["multi_task"] for f in fa], [f["multi_task"] for f in fb]
+    seed_test = paired_t(sa, sb)
     ra, rb = [], []
     for x, y in zip(fa, fb):
         u, v = _matched_rollouts(x, y, tasks)
@@ -116,8 +117,7 @@ def ordering_test(runs_a: list[dict], runs_b: list[dict], tasks, which: str | No
         verdict = "same direction, not significant"
     elif seed_test["diff"] < 0:
         # "reversed" only where B > A is itself significant; a negative mean alone is seed noise as often
-        reverse = paired_t([f["multi_task"] for f in fb], [f["multi_task"] for f in fa])
-        verdict = "reversed" if reverse["p"] < SIGNIFICANCE else "other direction, not significant"
+        verdict = "reversed" if paired_t(sb, sa)["p"] < SIGNIFICANCE else "other direction, not significant"
     else:
         verdict = "tie"
     return {"seeds": seeds, "over_seeds": seed_test, "over_rollouts": roll, "verdict": verdict}
